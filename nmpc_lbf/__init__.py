@@ -1,0 +1,1 @@
+"""NMPC-LBF fleet: shared contract (wire) and the `nmpc-lbf` command line."""

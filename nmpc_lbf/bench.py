@@ -1,0 +1,21 @@
+"""`nmpc-lbf bench {world,controller,fleet}`: each benchmark lives beside the code it measures."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+BENCHMARKS = {
+    "world": ("world_server.bench", "world step time for 1, 8 and 64 robots x 360 rays"),
+    "controller": ("robot_agent.bench", "sampling, barrier update, solve and control latency"),
+    "fleet": ("nmpc_lbf_deploy.bench_fleet", "agents in realtime with no missed deadline"),
+}
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in BENCHMARKS:
+        print("usage: nmpc-lbf bench {world,controller,fleet} [--json FILE] [options]\n")
+        for name, (_, text) in BENCHMARKS.items():
+            print(f"  {name:<11} {text}")
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    return int(importlib.import_module(BENCHMARKS[argv[0]][0]).main(argv[1:]) or 0)

@@ -1,0 +1,32 @@
+"""The wire contract every component imports: keys, ROS 2 message types and codecs, Zenoh sessions.
+
+The agent never imports the world server and the world server never imports the agent; both
+import this package only, so a real robot behind zenoh-bridge-ros2dds can replace the world.
+"""
+
+from nmpc_lbf.wire.codec import (
+    TYPESTORE,
+    decode,
+    encode,
+    msgdef,
+    stamp_from_seconds,
+    seconds_from_stamp,
+    header,
+)
+from nmpc_lbf.wire.keys import (
+    CLOCK,
+    TF,
+    WORLD_EVENTS,
+    WORLD_MARKERS,
+    WORLD_SERVER_TOKEN,
+    RobotKeys,
+    robot_of_key,
+    type_of_key,
+)
+from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session, session_config
+
+__all__ = [
+    "TYPESTORE", "decode", "encode", "msgdef", "stamp_from_seconds", "seconds_from_stamp", "header",
+    "CLOCK", "TF", "WORLD_EVENTS", "WORLD_MARKERS", "WORLD_SERVER_TOKEN", "RobotKeys",
+    "robot_of_key", "type_of_key", "DEFAULT_ENDPOINT", "open_session", "session_config",
+]

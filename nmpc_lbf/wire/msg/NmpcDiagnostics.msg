@@ -1,0 +1,32 @@
+# nmpc_lbf_msgs/msg/NmpcDiagnostics: one control step of one robot's NMPC-LBF loop.
+# header.stamp is the stamp of the observation (scan) this step answered.
+std_msgs/Header header
+uint32 step
+# phase: "learning" (start-up, robot held still), "navigating", "reached", "idle" (no goal)
+string phase
+# wall-clock timings of this step, milliseconds
+float64 sample_ms
+float64 train_ms
+float64 solve_ms
+float64 step_ms
+# solver
+string solver_status
+bool solver_success
+int32 solver_iterations
+# barrier network quality on the newest samples
+float64 barrier_loss
+float64 barrier_accuracy
+float64 false_safe_rate
+float64 false_safe_rate_near
+bool barrier_trusted
+# age of the barrier used by the solver, seconds of simulation time since its training scan
+float64 barrier_age_s
+# barrier condition along the returned plan
+float64 min_predicted_h
+float64 max_slack
+# fallback: "" (none), "shifted_plan" or "brake"
+string fallback
+uint32 fallbacks_total
+uint32 solver_failures_total
+# distance of the controlled point to the goal, metres
+float64 goal_distance_m

@@ -1,0 +1,44 @@
+"""The Zenoh session configuration, built in one place from the editable files in deploy/zenoh/."""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def config_file(name: str) -> Path:
+    """Path of deploy/zenoh/<name> (installed as package data of nmpc_lbf_deploy)."""
+    return Path(str(resources.files("nmpc_lbf_deploy") / "zenoh" / name))
+
+
+def session_config(
+    connect: str | None = DEFAULT_ENDPOINT,
+    *,
+    mode: str = "client",
+    listen: str | None = None,
+    file: str | Path | None = None,
+) -> zenoh.Config:
+    """Config of a client of the router at `connect` (default), or of the router listening on `listen`."""
+    if mode not in ("client", "router", "peer"):
+        raise ValueError(f"zenoh mode must be client, router or peer, got {mode!r}")
+    path = Path(file) if file else config_file("router.json5" if mode == "router" else "client.json5")
+    conf = zenoh.Config.from_file(str(path))
+    conf.insert_json5("mode", json.dumps(mode))
+    if mode == "router":
+        conf.insert_json5("listen/endpoints", json.dumps([listen or DEFAULT_ENDPOINT]))
+        conf.insert_json5("connect/endpoints", json.dumps([connect] if connect else []))
+    else:
+        conf.insert_json5("connect/endpoints", json.dumps([connect or DEFAULT_ENDPOINT]))
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps([listen]))
+    return conf
+
+
+def open_session(connect: str | None = DEFAULT_ENDPOINT, **kwargs) -> zenoh.Session:
+    """Open a session; use as `with open_session(endpoint) as session:`."""
+    return zenoh.open(session_config(connect, **kwargs))

@@ -1,0 +1,52 @@
+"""Shared fixtures: a real Zenoh router on a free loopback port, and processes that are always stopped."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from nmpc_lbf.processes import endpoint, free_port, nmpc_lbf_command, spawn, stop_all, wait_for_line
+
+REPO = Path(__file__).resolve().parents[1]
+SCENARIOS = REPO / "deploy" / "scenarios"
+
+
+class Processes:
+    """Spawns `nmpc-lbf` subcommands with logs under a folder; stops them all by PID at teardown."""
+
+    def __init__(self, log_dir: Path):
+        self.log_dir = log_dir
+        self.procs = []
+
+    def start(self, name: str, *args: str, ready: str | None = None, timeout: float = 30.0):
+        log = self.log_dir / f"{name}.log"
+        proc = spawn(nmpc_lbf_command(*args), log)
+        self.procs.append(proc)
+        if ready is not None and not wait_for_line(log, ready, timeout, proc):
+            raise RuntimeError(f"{name} did not say {ready!r} in {timeout} s:\n{self.log(name)}")
+        return proc
+
+    def log(self, name: str) -> str:
+        path = self.log_dir / f"{name}.log"
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    def stop_all(self) -> None:
+        stop_all(self.procs)
+
+
+@pytest.fixture
+def processes(tmp_path):
+    procs = Processes(tmp_path / "logs")
+    try:
+        yield procs
+    finally:
+        procs.stop_all()
+
+
+@pytest.fixture
+def router(processes) -> str:
+    """Endpoint of a fresh `nmpc-lbf router` on a free 127.0.0.1 port."""
+    ep = endpoint(free_port())
+    processes.start("router", "router", "--listen", ep, ready="router ready")
+    return ep
