@@ -1,0 +1,36 @@
+"""What one control step of the agent sees: its own LiDAR scan and its odometry pose. No ROS types here."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Scan:
+    """A planar LiDAR scan in the robot's frame (REP-117: +inf = no return, -inf = too close).
+
+    Ray i points at angle_min + i * angle_increment from the robot's heading, counter-clockwise.
+    """
+
+    ranges: np.ndarray
+    angle_min: float
+    angle_increment: float
+    range_min: float
+    range_max: float
+    stamp: float  # seconds (simulation time), the observation's header stamp
+
+    @property
+    def angles(self) -> np.ndarray:
+        return self.angle_min + self.angle_increment * np.arange(len(self.ranges))
+
+
+@dataclass(frozen=True)
+class Pose:
+    """The robot's pose from odometry: axle centre (x, y) in metres and heading theta in radians."""
+
+    x: float
+    y: float
+    theta: float
+    stamp: float = 0.0
