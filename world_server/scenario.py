@@ -1,0 +1,367 @@
+"""Scenario files (TOML, DESIGN section 5): loading and validation into frozen dataclasses.
+
+Every error is a ScenarioError that names the file, the key (`robots[2].start`) and what was
+expected, so a bad scenario fails at load time and never as a crash in the middle of a run.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from nmpc_lbf.wire.keys import ROBOT_NAME
+
+# TurtleBot3 Burger
+ROBOT_RADIUS = 0.105  # m, footprint circle around the axle centre
+MAX_LINEAR_SPEED = 0.22  # m/s, |v| limit
+MAX_ANGULAR_SPEED = 2.84  # rad/s, |w| limit
+DEFAULT_GOAL_TOLERANCE = 0.1  # m, the paper's e_ref, used when [agent].e_ref is absent
+
+SHAPES = ("circle", "box", "polygon", "segment")
+MOTIONS = ("loop", "pingpong")
+MODES = ("lockstep", "realtime")
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be run: `file: key: what was expected`."""
+
+    def __init__(self, source: str, key: str, message: str):
+        self.source, self.key, self.message = source, key, message
+        super().__init__(f"{source}: {key}: {message}")
+
+
+@dataclass(frozen=True)
+class WorldSettings:
+    name: str
+    bounds: tuple[float, float, float, float]  # xmin ymin xmax ymax
+    dt: float = 0.05  # control and simulation period Ts, s
+    duration: float = 90.0  # timeout, s of simulation time
+    seed: int = 0
+    mode: str = "lockstep"  # or "realtime"
+    walls: bool = True  # wall segments on the boundary
+
+
+@dataclass(frozen=True)
+class LidarSettings:
+    """The simulated LDS-01 of a TurtleBot3."""
+
+    rays: int = 360
+    range_min: float = 0.12  # m; a return closer than this reads -inf (REP-117)
+    range_max: float = 3.5  # m; no return within this reads +inf
+    noise_std: float = 0.0  # m, Gaussian noise on every return, seeded by world.seed
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """One obstacle as written in the file; geometry at time t is in world_server.geometry.
+
+    circle: center, radius. box: center, size (full extents along its own x and y), yaw.
+    polygon: points (>= 3 vertices, absolute, at t = 0). segment: points (2 end points).
+    A moving obstacle's reference point (center; for polygon and segment the mean of its points)
+    goes from there through `waypoints` at `speed` m/s, `motion` "loop" (back to the start, again)
+    or "pingpong" (back and forth); `spin` rad/s turns it about that point.
+    """
+
+    index: int
+    shape: str
+    center: tuple[float, float]
+    radius: float = 0.0
+    size: tuple[float, float] = (0.0, 0.0)
+    yaw: float = 0.0
+    points: tuple[tuple[float, float], ...] = ()
+    waypoints: tuple[tuple[float, float], ...] = ()
+    speed: float = 0.0
+    motion: str = "loop"
+    spin: float = 0.0
+    name: str = ""
+
+    @property
+    def moving(self) -> bool:
+        return bool(self.waypoints and self.speed > 0) or self.spin != 0.0
+
+    @property
+    def label(self) -> str:
+        return f"obstacle:{self.index}"
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    name: str
+    start: tuple[float, float, float]  # x y theta of the axle centre
+    goal: tuple[float, ...]  # x y or x y theta
+
+
+@dataclass(frozen=True)
+class Scenario:
+    world: WorldSettings
+    lidar: LidarSettings
+    agent: dict  # controller overrides, opaque here (the launcher validates them)
+    obstacles: tuple[Obstacle, ...]
+    robots: tuple[RobotSpec, ...]
+    source: str = "<scenario>"
+
+    @property
+    def goal_tolerance(self) -> float:
+        return float(self.agent.get("e_ref", DEFAULT_GOAL_TOLERANCE))
+
+    def robot(self, name: str) -> RobotSpec:
+        for spec in self.robots:
+            if spec.name == name:
+                return spec
+        raise KeyError(name)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ScenarioError(str(path), "<file>", f"cannot be read ({exc.strerror or exc})") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(str(path), "<file>", f"is not valid TOML ({exc})") from exc
+    return parse_scenario(data, str(path))
+
+
+def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
+    return _Parser(source).scenario(data)
+
+
+class _Parser:
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, key: str, message: str):
+        raise ScenarioError(self.source, key, message)
+
+    # -- typed fields ---------------------------------------------------------------------
+    def table(self, data: Any, key: str, allowed: tuple[str, ...]) -> dict:
+        if not isinstance(data, dict):
+            self.fail(key, f"expected a table, got {_kind(data)}")
+        for name in data:
+            if name not in allowed:
+                self.fail(f"{key}.{name}" if key else name, f"unknown key (expected one of: {', '.join(allowed)})")
+        return data
+
+    def number(self, value: Any, key: str, *, positive=False, nonnegative=False) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            self.fail(key, f"expected a number, got {_kind(value)}")
+        value = float(value)
+        if not math.isfinite(value):
+            self.fail(key, f"expected a finite number, got {value}")
+        if positive and value <= 0:
+            self.fail(key, f"expected a number > 0, got {value}")
+        if nonnegative and value < 0:
+            self.fail(key, f"expected a number >= 0, got {value}")
+        return value
+
+    def integer(self, value: Any, key: str, minimum: int | None = None) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.fail(key, f"expected an integer, got {_kind(value)}")
+        if minimum is not None and value < minimum:
+            self.fail(key, f"expected an integer >= {minimum}, got {value}")
+        return value
+
+    def string(self, value: Any, key: str, choices: tuple[str, ...] | None = None) -> str:
+        if not isinstance(value, str):
+            self.fail(key, f"expected a string, got {_kind(value)}")
+        if choices and value not in choices:
+            self.fail(key, f"expected one of {', '.join(choices)}, got {value!r}")
+        return value
+
+    def boolean(self, value: Any, key: str) -> bool:
+        if not isinstance(value, bool):
+            self.fail(key, f"expected true or false, got {_kind(value)}")
+        return value
+
+    def vector(self, value: Any, key: str, lengths: tuple[int, ...], what: str) -> tuple[float, ...]:
+        if not isinstance(value, list) or len(value) not in lengths:
+            self.fail(key, f"expected {what}, got {_kind(value)}")
+        return tuple(self.number(v, f"{key}[{i}]") for i, v in enumerate(value))
+
+    def points(self, value: Any, key: str, minimum: int, maximum: int | None = None) -> tuple:
+        what = f"a list of {minimum}{'' if maximum == minimum else ' or more'} [x, y] points"
+        if not isinstance(value, list) or len(value) < minimum or (maximum and len(value) > maximum):
+            self.fail(key, f"expected {what}, got {_kind(value)}")
+        return tuple(self.vector(p, f"{key}[{i}]", (2,), "[x, y]") for i, p in enumerate(value))
+
+    # -- sections -------------------------------------------------------------------------
+    def scenario(self, data: dict) -> Scenario:
+        self.table(data, "", ("world", "lidar", "agent", "obstacles", "robots"))
+        if "world" not in data:
+            self.fail("world", "missing table [world]")
+        world = self.world(data["world"])
+        lidar = self.lidar(data.get("lidar", {}))
+        agent = self.agent(data.get("agent", {}))
+        obstacles = tuple(self.obstacle(o, i) for i, o in enumerate(self.array(data, "obstacles", 0)))
+        robots = tuple(self.robot(r, i) for i, r in enumerate(self.array(data, "robots", 1)))
+        scenario = Scenario(world, lidar, agent, obstacles, robots, self.source)
+        self.check_placement(scenario)
+        return scenario
+
+    def array(self, data: dict, key: str, minimum: int) -> list:
+        value = data.get(key, [])
+        if not isinstance(value, list):
+            self.fail(key, f"expected an array of tables [[{key}]], got {_kind(value)}")
+        if len(value) < minimum:
+            self.fail(key, f"expected at least {minimum} [[{key}]] table")
+        return value
+
+    def world(self, data: Any) -> WorldSettings:
+        keys = ("name", "bounds", "dt", "duration", "seed", "mode", "walls")
+        self.table(data, "world", keys)
+        if "bounds" not in data:
+            self.fail("world.bounds", "missing: expected [xmin, ymin, xmax, ymax]")
+        bounds = self.vector(data["bounds"], "world.bounds", (4,), "[xmin, ymin, xmax, ymax]")
+        if not (bounds[0] < bounds[2] and bounds[1] < bounds[3]):
+            self.fail("world.bounds", f"expected xmin < xmax and ymin < ymax, got {list(bounds)}")
+        default = WorldSettings("", bounds)
+        dt = self.number(data.get("dt", default.dt), "world.dt", positive=True)
+        duration = self.number(data.get("duration", default.duration), "world.duration", positive=True)
+        if duration < dt:
+            self.fail("world.duration", f"expected at least one period dt = {dt}, got {duration}")
+        return WorldSettings(
+            name=self.string(data.get("name", Path(self.source).stem), "world.name"),
+            bounds=bounds,
+            dt=dt,
+            duration=duration,
+            seed=self.integer(data.get("seed", default.seed), "world.seed", minimum=0),
+            mode=self.string(data.get("mode", default.mode), "world.mode", MODES),
+            walls=self.boolean(data.get("walls", default.walls), "world.walls"),
+        )
+
+    def lidar(self, data: Any) -> LidarSettings:
+        self.table(data, "lidar", ("rays", "range_min", "range_max", "noise_std"))
+        d = LidarSettings()
+        lidar = LidarSettings(
+            rays=self.integer(data.get("rays", d.rays), "lidar.rays", minimum=4),
+            range_min=self.number(data.get("range_min", d.range_min), "lidar.range_min", nonnegative=True),
+            range_max=self.number(data.get("range_max", d.range_max), "lidar.range_max", positive=True),
+            noise_std=self.number(data.get("noise_std", d.noise_std), "lidar.noise_std", nonnegative=True),
+        )
+        if lidar.range_max <= lidar.range_min:
+            self.fail("lidar.range_max", f"expected > range_min = {lidar.range_min}, got {lidar.range_max}")
+        return lidar
+
+    def agent(self, data: Any) -> dict:
+        if not isinstance(data, dict):
+            self.fail("agent", f"expected a table, got {_kind(data)}")
+        if "e_ref" in data:
+            self.number(data["e_ref"], "agent.e_ref", positive=True)
+        return dict(data)
+
+    def obstacle(self, data: Any, index: int) -> Obstacle:
+        key = f"obstacles[{index}]"
+        motion_keys = ("waypoints", "speed", "motion", "spin", "name")
+        if not isinstance(data, dict):
+            self.fail(key, f"expected a table, got {_kind(data)}")
+        if "shape" not in data:
+            self.fail(f"{key}.shape", f"missing: expected one of {', '.join(SHAPES)}")
+        shape = self.string(data["shape"], f"{key}.shape", SHAPES)
+        own = {"circle": ("center", "radius"), "box": ("center", "size", "yaw"),
+               "polygon": ("points",), "segment": ("points",)}[shape]
+        self.table(data, key, ("shape", *own, *motion_keys))
+        for name in own:
+            if name not in data and name != "yaw":
+                self.fail(f"{key}.{name}", f"missing: a {shape} needs {', '.join(n for n in own if n != 'yaw')}")
+        fields: dict[str, Any] = {}
+        if shape == "circle":
+            fields["center"] = self.vector(data["center"], f"{key}.center", (2,), "[x, y]")
+            fields["radius"] = self.number(data["radius"], f"{key}.radius", positive=True)
+        elif shape == "box":
+            fields["center"] = self.vector(data["center"], f"{key}.center", (2,), "[x, y]")
+            size = self.vector(data["size"], f"{key}.size", (2,), "[width, height]")
+            if min(size) <= 0:
+                self.fail(f"{key}.size", f"expected positive width and height, got {list(size)}")
+            fields["size"] = size
+            fields["yaw"] = self.number(data.get("yaw", 0.0), f"{key}.yaw")
+        else:
+            count = (3, None) if shape == "polygon" else (2, 2)
+            points = self.points(data["points"], f"{key}.points", *count)
+            if shape == "polygon" and abs(_signed_area(points)) < 1e-9:
+                self.fail(f"{key}.points", "expected a polygon with non-zero area")
+            if shape == "segment" and math.dist(*points) < 1e-9:
+                self.fail(f"{key}.points", "expected two distinct end points")
+            fields["points"] = points
+            fields["center"] = tuple(sum(p[i] for p in points) / len(points) for i in range(2))
+        waypoints = self.points(data["waypoints"], f"{key}.waypoints", 1) if "waypoints" in data else ()
+        speed = self.number(data.get("speed", 0.0), f"{key}.speed", nonnegative=True)
+        if waypoints and speed <= 0:
+            self.fail(f"{key}.speed", "expected a speed > 0 (m/s) for an obstacle with waypoints")
+        if speed > 0 and not waypoints:
+            self.fail(f"{key}.waypoints", "expected waypoints [[x, y], ...] for an obstacle with a speed")
+        return Obstacle(
+            index=index, shape=shape, waypoints=waypoints, speed=speed,
+            motion=self.string(data.get("motion", "loop"), f"{key}.motion", MOTIONS),
+            spin=self.number(data.get("spin", 0.0), f"{key}.spin"),
+            name=self.string(data.get("name", ""), f"{key}.name"),
+            **fields,
+        )
+
+    def robot(self, data: Any, index: int) -> RobotSpec:
+        key = f"robots[{index}]"
+        self.table(data, key, ("name", "start", "goal"))
+        for name in ("name", "start", "goal"):
+            if name not in data:
+                self.fail(f"{key}.{name}", "missing")
+        name = self.string(data["name"], f"{key}.name")
+        if not ROBOT_NAME.match(name) or name == "world":
+            self.fail(f"{key}.name", f"expected a ROS 2 name (a letter, then letters, digits, _), not 'world'; got {name!r}")
+        return RobotSpec(
+            name=name,
+            start=self.vector(data["start"], f"{key}.start", (3,), "[x, y, theta]"),
+            goal=self.vector(data["goal"], f"{key}.goal", (2, 3), "[x, y] or [x, y, theta]"),
+        )
+
+    # -- placement ------------------------------------------------------------------------
+    def check_placement(self, scenario: Scenario) -> None:
+        from world_server.geometry import Scene  # geometry imports this module's dataclasses
+
+        scene = Scene(scenario)
+        xmin, ymin, xmax, ymax = scenario.world.bounds
+        r = ROBOT_RADIUS
+        seen: dict[str, int] = {}
+        for i, robot in enumerate(scenario.robots):
+            if robot.name in seen:
+                self.fail(f"robots[{i}].name", f"duplicate robot name {robot.name!r} (also robots[{seen[robot.name]}])")
+            seen[robot.name] = i
+            for what, point in (("start", robot.start), ("goal", robot.goal)):
+                x, y = point[0], point[1]
+                if not (xmin + r <= x <= xmax - r and ymin + r <= y <= ymax - r):
+                    self.fail(f"robots[{i}].{what}", f"({x}, {y}) is out of bounds: the robot (radius {r} m) "
+                              f"must fit inside {list(scenario.world.bounds)}")
+            start_clear, start_label = scene.obstacle_clearance(robot.start[:2], t=0.0, static_only=False)
+            if start_clear < 0:
+                self.fail(f"robots[{i}].start", f"robot (radius {r} m) overlaps {start_label} at t = 0 "
+                          f"(clearance {start_clear:.3f} m)")
+            goal_clear, goal_label = scene.obstacle_clearance(robot.goal[:2], t=0.0, static_only=True)
+            if goal_clear < 0:
+                self.fail(f"robots[{i}].goal", f"goal is inside {goal_label} or closer than the robot radius "
+                          f"{r} m to it (clearance {goal_clear:.3f} m)")
+        for i, a in enumerate(scenario.robots):
+            for j in range(i):
+                b = scenario.robots[j]
+                if math.dist(a.start[:2], b.start[:2]) < 2 * r:
+                    self.fail(f"robots[{i}].start", f"robot {a.name} overlaps robot {b.name} (robots[{j}]) at the start")
+                if math.dist(a.goal[:2], b.goal[:2]) < 2 * r:
+                    self.fail(f"robots[{i}].goal", f"goal of {a.name} overlaps the goal of {b.name} (robots[{j}])")
+
+
+def _signed_area(points) -> float:
+    return 0.5 * sum(x1 * y2 - x2 * y1 for (x1, y1), (x2, y2) in zip(points, points[1:] + points[:1]))
+
+
+def _kind(value: Any) -> str:
+    if isinstance(value, bool):
+        return f"a boolean ({str(value).lower()})"
+    if isinstance(value, (int, float)):
+        return f"a number ({value})"
+    if isinstance(value, str):
+        return f"a string ({value!r})"
+    if isinstance(value, list):
+        return f"an array of {len(value)}"
+    if isinstance(value, dict):
+        return "a table"
+    return type(value).__name__
