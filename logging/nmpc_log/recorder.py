@@ -1,0 +1,209 @@
+"""`nmpc-lbf record`: every key on the wire to an MCAP file, bytes unchanged; and `--recover`.
+
+How it works:
+- One Zenoh subscriber on `--keys` (default `**`). Its callback only stamps the receive time and
+  puts (key, bytes, time) on an unbounded queue, so a slow disk never makes Zenoh drop or block;
+  one writer thread appends to the file (nmpc_log.mcap_io.RunWriter: typed channels for the
+  wire contract's keys, schemaless ones for any other key, never a key dropped).
+- A liveliness subscriber (with history) on `*/agent` turns agents appearing and disappearing into
+  `world/events` messages of kind "agent_up" / "agent_down" (robot = the name, stamped with the
+  newest `clock` seen), encoded here.
+- The writer closes a chunk at least every `flush_period_s` (0.5 s) and hands it to the OS, so a
+  SIGKILL loses at most about the last half second; `nmpc-lbf record --recover IN OUT` rebuilds a
+  valid file from such a cut file. SIGINT/SIGTERM finish the file (last chunk, summary, index).
+- Prints "recorder ready" once subscribed, a progress line every `report_period_s`, and a table of
+  counts per key at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from nmpc_lbf.wire.codec import encode, msg_class, stamp_from_seconds
+from nmpc_lbf.wire.keys import CLOCK, WORLD_EVENTS
+from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session
+from nmpc_log.mcap_io import RunWriter, WriterSettings, header_stamp_ns
+
+log = logging.getLogger("recorder")
+
+AGENT_TOKENS = "*/agent"
+EVENT_TYPE = "nmpc_lbf_msgs/msg/WorldEvent"
+
+
+@dataclass(frozen=True)
+class RecorderSettings:
+    out: Path
+    connect: str = DEFAULT_ENDPOINT
+    keys: str = "**"  # Zenoh key expression to record
+    flush_period_s: float = 0.5  # a chunk is closed and written at least this often
+    report_period_s: float = 5.0  # progress line period
+    writer: WriterSettings = field(default_factory=WriterSettings)
+
+
+def agent_event(kind: str, robot: str, sim_time_ns: int) -> bytes:
+    """CDR of a WorldEvent for an agent's liveliness token appearing ("agent_up") or going ("agent_down")."""
+    event = msg_class(EVENT_TYPE)(
+        header=msg_class("std_msgs/msg/Header")(
+            stamp=stamp_from_seconds(sim_time_ns * 1e-9), frame_id="map"
+        ),
+        kind=kind, robot=robot, other="", x=0.0, y=0.0, detail=f"liveliness token {robot}/agent",
+    )
+    return encode(event, EVENT_TYPE)
+
+
+class Recorder:
+    """Queue fed by Zenoh callbacks, drained into a RunWriter by `run` (the writer thread)."""
+
+    _STOP = object()
+
+    def __init__(self, settings: RecorderSettings):
+        self.settings = settings
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.writer = RunWriter(settings.out, settings.writer)
+        self.record_events = zenoh.KeyExpr(settings.keys).intersects(zenoh.KeyExpr(WORLD_EVENTS))
+        self.sim_time_ns = 0  # newest clock seen
+        self.written = 0
+
+    # --- Zenoh callbacks: as little work as possible
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        self.queue.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+    def on_liveliness(self, sample: zenoh.Sample) -> None:
+        kind = "agent_up" if sample.kind == zenoh.SampleKind.PUT else "agent_down"
+        robot = str(sample.key_expr).rsplit("/", 1)[0]
+        self.queue.put((None, (kind, robot), time.time_ns()))
+
+    def stop(self) -> None:
+        """Ask the writer thread to drain the queue and return (call after undeclaring subscribers)."""
+        self.queue.put(self._STOP)
+
+    # --- the writer thread
+    def _write(self, item) -> None:
+        key, payload, t_ns = item
+        if key is None:
+            if not self.record_events:
+                return
+            kind, robot = payload
+            log.info("%s %s", kind, robot)
+            key, payload = WORLD_EVENTS, agent_event(kind, robot, self.sim_time_ns)
+        elif key == CLOCK:
+            self.sim_time_ns = header_stamp_ns(payload, "rosgraph_msgs/msg/Clock") or self.sim_time_ns
+        if key not in self.writer.counts:
+            log.info("new key %s", key)
+        self.writer.write(key, payload, t_ns)
+        self.written += 1
+
+    def run(self) -> None:
+        period = self.settings.flush_period_s
+        next_flush = time.monotonic() + period
+        next_report = time.monotonic() + self.settings.report_period_s
+        last_count, last_report = 0, time.monotonic()
+        unflushed = 0
+        while True:
+            try:
+                item = self.queue.get(timeout=max(0.0, next_flush - time.monotonic()))
+            except queue.Empty:
+                item = None
+            if item is self._STOP:
+                break
+            if item is not None:
+                try:
+                    self._write(item)
+                    unflushed += 1
+                except Exception:  # one bad sample must not stop the recording
+                    log.exception("could not record a sample on %r", item[0])
+            now = time.monotonic()
+            if now >= next_flush:
+                if unflushed:
+                    self.writer.flush()
+                    unflushed = 0
+                next_flush = now + period
+            if now >= next_report:
+                rate = (self.written - last_count) / (now - last_report)
+                print(f"recorder: {self.written} messages on {len(self.writer.counts)} keys, "
+                      f"{rate:.0f} msg/s, queue {self.queue.qsize()}", flush=True)
+                last_count, last_report, next_report = self.written, now, now + self.settings.report_period_s
+        self.writer.close()
+
+
+def counts_table(counts: dict[str, int]) -> str:
+    width = max((len(k) for k in counts), default=3)
+    lines = [f"  {key:<{width}}  {n:>8}" for key, n in sorted(counts.items())]
+    return "\n".join(lines + [f"  {'total':<{width}}  {sum(counts.values()):>8}"])
+
+
+def record(settings: RecorderSettings, stop: threading.Event) -> dict[str, int]:
+    """Record until `stop` is set; returns the count of messages per key written to the file."""
+    recorder = Recorder(settings)
+    writer_thread = threading.Thread(target=recorder.run, name="mcap-writer", daemon=True)
+    writer_thread.start()
+    try:
+        with open_session(settings.connect) as session:
+            subscriber = session.declare_subscriber(settings.keys, recorder.on_sample)
+            tokens = session.liveliness().declare_subscriber(AGENT_TOKENS, recorder.on_liveliness, history=True)
+            log.info("recording %s from %s to %s", settings.keys, settings.connect, settings.out)
+            print(f"recorder ready: {settings.keys} -> {settings.out}", flush=True)
+            stop.wait()
+            tokens.undeclare()
+            subscriber.undeclare()
+    finally:
+        recorder.stop()
+        writer_thread.join()
+    print(f"recorder: finished {settings.out}\n{counts_table(recorder.writer.counts)}", flush=True)
+    return dict(recorder.writer.counts)
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="nmpc-lbf record",
+        description="Record every Zenoh key to MCAP (ROS 2 profile, CDR bytes unchanged), "
+        "or rebuild a valid file from a truncated one with --recover.",
+    )
+    parser.add_argument("--out", type=Path, help="MCAP file to write (e.g. run.mcap)")
+    parser.add_argument("--connect", default=DEFAULT_ENDPOINT, help="router endpoint (default %(default)s)")
+    parser.add_argument("--keys", default="**", help="Zenoh key expression to record (default %(default)s)")
+    parser.add_argument("--flush-period", type=float, default=RecorderSettings.flush_period_s,
+                        help="close and write a chunk at least every this many seconds (default %(default)s)")
+    parser.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd",
+                        help="chunk compression (default %(default)s)")
+    parser.add_argument("--recover", nargs=2, metavar=("IN", "OUT"), type=Path,
+                        help="rebuild OUT from every complete chunk of the truncated file IN, then exit")
+    args = parser.parse_args(argv)
+    if args.recover is None and args.out is None:
+        parser.error("--out is required (or --recover IN OUT)")
+    if args.flush_period <= 0:
+        parser.error("--flush-period must be positive")
+    return args
+
+
+def main(argv: list[str]) -> int:
+    args = parse_args(argv)
+    if args.recover is not None:
+        from nmpc_log.recovery import recover
+
+        result = recover(*args.recover)
+        print(result.describe(), flush=True)
+        return 0 if result.messages > 0 else 1
+    settings = RecorderSettings(
+        out=args.out, connect=args.connect, keys=args.keys, flush_period_s=args.flush_period,
+        writer=WriterSettings(compression=args.compression),
+    )
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    record(settings, stop)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,161 @@
+"""`nmpc-lbf replay RUN.mcap`: republish a recording's raw bytes on its original keys with its timing.
+
+- Messages are sent in log-time order, message i at `start + (log_time_i - log_time_0) / speed`
+  on the monotonic clock (absolute targets, so a late message does not delay the ones after it).
+- `--keys EXPR` keeps the keys that EXPR includes, with Zenoh key-expression semantics
+  (`'*/scan'`, `'tb3_1/**'`); it may be repeated: `--keys '*/scan' --keys '*/odom'` drives a
+  live agent open-loop from a recording.
+- Every publisher is declared before the clock starts, then the selected messages are loaded
+  into memory (a truncated file is read up to its last complete chunk), so neither declaring nor
+  decompressing ever delays a message.
+- Prints "replay ready" when its publishers are declared, progress every few seconds, and a line
+  at the end; SIGINT or SIGTERM stop it cleanly (exit 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session
+from nmpc_log.mcap_io import iter_messages, list_channels
+
+log = logging.getLogger("replay")
+
+
+@dataclass(frozen=True)
+class ReplaySettings:
+    path: Path
+    connect: str = DEFAULT_ENDPOINT
+    speed: float = 1.0  # 2.0 plays twice as fast
+    keys: tuple[str, ...] = ("**",)  # a key is replayed when any of these expressions includes it
+    loop: bool = False  # start again at the end, until stopped
+    start_delay_s: float = 0.2  # pause between declaring the publishers and the first message
+    progress_period_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not self.speed > 0:
+            raise ValueError(f"speed must be positive, got {self.speed}")
+
+
+def key_filter(expressions: tuple[str, ...]):
+    """Predicate on concrete keys: True when one of the key expressions includes the key."""
+    exprs = [zenoh.KeyExpr(e) for e in expressions]
+    return lambda key: any(e.includes(zenoh.KeyExpr(key)) for e in exprs)
+
+
+def selected_keys(path: Path, expressions: tuple[str, ...]) -> list[str]:
+    wanted = key_filter(expressions)
+    return sorted(key for key in list_channels(path) if wanted(key))
+
+
+def load_messages(path: Path, keys: list[str]) -> list[tuple[int, str, bytes]]:
+    """(log_time ns, key, bytes) of the selected keys, in log-time order."""
+    keep = set(keys)
+    messages = [(m.log_time, m.key, m.data) for m in iter_messages(path) if m.key in keep]
+    messages.sort(key=lambda m: m[0])
+    return messages
+
+
+def play(
+    messages: list[tuple[int, str, bytes]],
+    publishers: dict[str, zenoh.Publisher],
+    settings: ReplaySettings,
+    stop: threading.Event,
+) -> int:
+    """Publish once with the recorded spacing; returns how many were sent before the end or `stop`."""
+    if not messages:
+        return 0
+    t0 = messages[0][0]
+    span = (messages[-1][0] - t0) * 1e-9
+    start = time.monotonic()
+    next_progress = start + settings.progress_period_s
+    scale = 1e-9 / settings.speed
+    for sent, (log_time, key, data) in enumerate(messages):
+        target = start + (log_time - t0) * scale
+        delay = target - time.monotonic()
+        if delay > 0 and stop.wait(delay):
+            return sent
+        if stop.is_set():
+            return sent
+        publishers[key].put(data)
+        now = time.monotonic()
+        if now >= next_progress:
+            print(f"replay: {sent + 1}/{len(messages)} messages, "
+                  f"{(log_time - t0) * 1e-9:.1f}/{span:.1f} s of the recording", flush=True)
+            next_progress = now + settings.progress_period_s
+    return len(messages)
+
+
+def replay(settings: ReplaySettings, stop: threading.Event) -> int:
+    """Replay (once, or until stopped with `loop`); returns the number of messages published."""
+    keys = selected_keys(settings.path, settings.keys)
+    if not keys:
+        print(f"replay: no key of {settings.path} matches {' '.join(settings.keys)}", flush=True)
+        return 0
+    total = 0
+    with open_session(settings.connect) as session:
+        publishers = {
+            key: session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK, express=True
+            )
+            for key in keys
+        }
+        messages = load_messages(settings.path, keys)
+        print(f"replay ready: {len(messages)} messages on {len(keys)} keys from {settings.path}", flush=True)
+        if stop.wait(settings.start_delay_s):
+            return 0
+        while not stop.is_set():
+            t = time.monotonic()
+            sent = play(messages, publishers, settings, stop)
+            total += sent
+            print(f"replay: sent {sent}/{len(messages)} messages in {time.monotonic() - t:.2f} s", flush=True)
+            if not settings.loop or not messages:
+                break
+        for publisher in publishers.values():
+            publisher.undeclare()
+    return total
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="nmpc-lbf replay",
+        description="Republish a recording's bytes on their original Zenoh keys with the recorded timing.",
+    )
+    parser.add_argument("mcap", type=Path, help="recording (a truncated one is read up to its last complete chunk)")
+    parser.add_argument("--connect", default=DEFAULT_ENDPOINT, help="router endpoint (default %(default)s)")
+    parser.add_argument("--speed", type=float, default=1.0, help="playback speed factor (default %(default)s)")
+    parser.add_argument("--keys", action="append", default=None, metavar="EXPR",
+                        help="replay only keys this Zenoh key expression includes, e.g. '*/scan'; "
+                        "repeat for several (default **)")
+    parser.add_argument("--loop", action="store_true", help="start again at the end until stopped")
+    args = parser.parse_args(argv)
+    if not args.speed > 0:
+        parser.error("--speed must be positive")
+    if not args.mcap.exists():
+        parser.error(f"{args.mcap} does not exist")
+    return args
+
+
+def main(argv: list[str]) -> int:
+    args = parse_args(argv)
+    settings = ReplaySettings(
+        path=args.mcap, connect=args.connect, speed=args.speed, keys=tuple(args.keys or ["**"]), loop=args.loop
+    )
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    replay(settings, stop)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
