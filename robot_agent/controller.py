@@ -1,0 +1,231 @@
+"""One robot's NMPC-LBF controller as a plain object: scan + pose in, command + plan + diagnostics out.
+
+Data flow of `Controller.step` (the paper's Algorithm 1, one loop iteration):
+    scan, pose -> sampling.sample_scan -> samples -> BarrierLearner.update -> barrier snapshot
+               -> Nmpc.solve (barrier condition with the snapshot's weights) -> command (v, w)
+
+Decisions the paper leaves open:
+- Start-up: the robot is held still (command (0, 0), phase "learning") until the learner says its
+  barrier is trustworthy (judged by its false-safe rate, see robot_agent.barrier).
+- Goal: the world judges success by the AXLE CENTRE within e_ref of the goal, while the NMPC
+  controls the look-ahead point p = axle + a (cos th, sin th). The reference for p is therefore the
+  goal shifted by a along the current heading, so the axle (not p) converges to the goal. Within
+  `reached_radius` (< e_ref) of the goal the robot stops and holds (phase "reached"); it resumes
+  only if it is pushed out beyond e_ref.
+- Heading: theta is unwrapped across steps so warm starts never jump by 2 pi; a goal heading, if
+  given, is taken modulo 2 pi nearest the current heading, and its weight is 0 otherwise.
+- Failures never reach the robot: the command is always finite and within bounds (see Nmpc).
+- The barrier in use is the one trained on this step's scan (age 0); diagnostics report its age.
+
+The plan returned is the predicted AXLE trajectory (x, y, theta), Np + 1 rows, first row now.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from robot_agent import barrier_export
+from robot_agent.barrier import BarrierLearner
+from robot_agent.nmpc import Nmpc, lookahead_state
+from robot_agent.observation import Pose, Scan
+from robot_agent.sampling import sample_scan
+from robot_agent.settings import ControllerSettings
+
+PHASE_IDLE, PHASE_LEARNING, PHASE_NAVIGATING, PHASE_REACHED = "idle", "learning", "navigating", "reached"
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    """One control step; exactly the fields of nmpc_lbf_msgs/msg/NmpcDiagnostics without header.
+
+    Unknown values are 0.0 (never NaN). goal_distance_m is the AXLE centre's distance to the goal
+    (the world's success test), 0.0 without a goal.
+    """
+
+    step: int
+    phase: str
+    sample_ms: float
+    train_ms: float
+    solve_ms: float
+    step_ms: float
+    solver_status: str
+    solver_success: bool
+    solver_iterations: int
+    barrier_loss: float
+    barrier_accuracy: float
+    false_safe_rate: float
+    false_safe_rate_near: float
+    barrier_trusted: bool
+    barrier_age_s: float
+    min_predicted_h: float
+    max_slack: float
+    fallback: str
+    fallbacks_total: int
+    solver_failures_total: int
+    goal_distance_m: float
+
+
+@dataclass(frozen=True)
+class StepResult:
+    command: tuple[float, float]  # (v m/s, w rad/s), always finite and within the robot's bounds
+    plan: np.ndarray  # (Np + 1, 3) predicted axle poses (x, y, theta), row 0 = now
+    diagnostics: Diagnostics
+
+
+def _finite(value: float) -> float:
+    value = float(value)
+    return value if math.isfinite(value) else 0.0
+
+
+class Controller:
+    """The NMPC-LBF controller of one robot. Build once per process (the solver is built here)."""
+
+    def __init__(self, settings: ControllerSettings | None = None, goal: tuple[float, ...] | None = None):
+        self.settings = settings or ControllerSettings()
+        self.learner = BarrierLearner(self.settings.barrier)
+        self.nmpc = Nmpc(self.settings.nmpc, self.learner.snapshot().layer_sizes)
+        self.goal: tuple[float, ...] | None = None
+        self._reached = False
+        self._step = 0
+        self._theta: float | None = None
+        if goal is not None:
+            self.set_goal(goal)
+
+    # ---- public API ----------------------------------------------------------------------------
+
+    def set_goal(self, goal: tuple[float, ...] | None) -> None:
+        """(x, y) or (x, y, theta) in the odometry frame; None stops the robot (phase "idle")."""
+        if goal is not None:
+            goal = tuple(float(g) for g in goal)
+            if len(goal) not in (2, 3) or not all(math.isfinite(g) for g in goal):
+                raise ValueError(f"goal must be 2 or 3 finite numbers (x, y[, theta]), got {goal}")
+        if goal != self.goal:
+            self.goal = goal
+            self._reached = False
+            self.nmpc.reset_warm_start()
+
+    def barrier_snapshot(self) -> barrier_export.BarrierSnapshot:
+        """The barrier network now (layer sizes, weights, input transform, training scan stamp)."""
+        return self.learner.snapshot()
+
+    def close(self) -> None:
+        """Release the learner's resources (a background thread, if any)."""
+        close = getattr(self.learner, "close", None)
+        if close is not None:
+            close()
+
+    def step(self, scan: Scan, pose: Pose) -> StepResult:
+        """One control step: learn from the scan, solve the NMPC, return the command to apply now."""
+        t_start = time.perf_counter()
+        if not all(math.isfinite(v) for v in (pose.x, pose.y, pose.theta)):
+            raise ValueError(f"pose must be finite, got ({pose.x}, {pose.y}, {pose.theta})")
+        theta = self._unwrap(pose.theta)
+        axle = np.array([pose.x, pose.y, theta])
+
+        t0 = time.perf_counter()
+        samples = sample_scan(scan, pose, self.settings.sampling)
+        t1 = time.perf_counter()
+        stats = self.learner.update(samples, scan.stamp)
+        t2 = time.perf_counter()
+        sample_ms, train_ms = 1000 * (t1 - t0), 1000 * (t2 - t1)
+
+        trusted = bool(self.learner.trusted)
+        ready = bool(getattr(self.learner, "ready", trusted))  # trusted once: start-up is over
+        snapshot = self.learner.snapshot()
+        params = barrier_export.barrier_parameters(snapshot) if ready else None
+        a = self.settings.nmpc.lookahead
+        state = lookahead_state(pose.x, pose.y, theta, a)
+        goal_distance = self._goal_distance(axle)
+
+        phase = self._phase(goal_distance, ready)
+        solve = None
+        if phase == PHASE_NAVIGATING:
+            reference, heading_weight = self._reference(theta)
+            solve = self.nmpc.solve(state, reference, params, heading_weight)
+            command = solve.command
+            plan = self._axle_plan(solve.states)
+        else:
+            command = (0.0, 0.0)
+            plan = np.tile(axle, (self.settings.nmpc.horizon + 1, 1))
+            if phase != PHASE_REACHED:
+                self.nmpc.reset_warm_start()
+
+        if solve is not None:
+            min_h = solve.min_predicted_h
+        elif params is not None:
+            min_h = float(barrier_export.evaluate_parameters(snapshot.layer_sizes, params, state[None, :2])[0])
+        else:
+            min_h = 0.0
+        diagnostics = Diagnostics(
+            step=self._step,
+            phase=phase,
+            sample_ms=sample_ms,
+            train_ms=train_ms,
+            solve_ms=solve.solve_ms if solve else 0.0,
+            step_ms=1000 * (time.perf_counter() - t_start),
+            solver_status=solve.status if solve else "",
+            solver_success=bool(solve.success) if solve else False,
+            solver_iterations=int(solve.iterations) if solve else 0,
+            barrier_loss=_finite(getattr(stats, "loss", 0.0)),
+            barrier_accuracy=_finite(getattr(stats, "accuracy", 0.0)),
+            false_safe_rate=_finite(getattr(stats, "false_safe_rate", 0.0)),
+            false_safe_rate_near=_finite(getattr(stats, "false_safe_rate_near", 0.0)),
+            barrier_trusted=trusted,
+            barrier_age_s=_finite(max(0.0, scan.stamp - snapshot.stamp)),
+            min_predicted_h=_finite(min_h),
+            max_slack=_finite(solve.max_slack) if solve else 0.0,
+            fallback=solve.fallback if solve else "",
+            fallbacks_total=self.nmpc.fallbacks,
+            solver_failures_total=self.nmpc.solver_failures,
+            goal_distance_m=_finite(goal_distance),
+        )
+        self._step += 1
+        v, w = command
+        command = (_finite(v), _finite(w))
+        return StepResult(command=command, plan=plan, diagnostics=diagnostics)
+
+    # ---- helpers -------------------------------------------------------------------------------
+
+    def _unwrap(self, theta: float) -> float:
+        if self._theta is None:
+            self._theta = math.atan2(math.sin(theta), math.cos(theta))
+        else:
+            self._theta += math.remainder(theta - self._theta, 2 * math.pi)
+        return self._theta
+
+    def _goal_distance(self, axle: np.ndarray) -> float:
+        if self.goal is None:
+            return 0.0
+        return math.hypot(axle[0] - self.goal[0], axle[1] - self.goal[1])
+
+    def _phase(self, goal_distance: float, trusted: bool) -> str:
+        if self.goal is None:
+            return PHASE_IDLE
+        if not trusted:
+            return PHASE_LEARNING
+        if self._reached and goal_distance > self.settings.nmpc.e_ref:
+            self._reached = False  # pushed away: go back
+        if goal_distance <= self.settings.reached_radius:
+            self._reached = True
+        return PHASE_REACHED if self._reached else PHASE_NAVIGATING
+
+    def _reference(self, theta: float) -> tuple[np.ndarray, float]:
+        """Reference for the look-ahead point: the goal shifted by a along the heading it will have."""
+        a = self.settings.nmpc.lookahead
+        if len(self.goal) == 3:
+            goal_theta = theta + math.remainder(self.goal[2] - theta, 2 * math.pi)
+            weight = self.settings.nmpc.q_weights[2]
+        else:
+            goal_theta, weight = theta, 0.0
+        return np.array([self.goal[0] + a * math.cos(goal_theta), self.goal[1] + a * math.sin(goal_theta), goal_theta]), weight
+
+    def _axle_plan(self, states: np.ndarray) -> np.ndarray:
+        a = self.settings.nmpc.lookahead
+        plan = states.copy()
+        plan[:, 0] -= a * np.cos(states[:, 2])
+        plan[:, 1] -= a * np.sin(states[:, 2])
+        return plan

@@ -1,0 +1,375 @@
+"""The paper's NMPC-LBF problem in CasADi, built once per process and solved every control step.
+
+State x = (px, py, theta) of the look-ahead point p = axle + a (cos theta, sin theta); the
+modified unicycle x(k+1) = x(k) + f(x(k), u(k)) Ts with u = (v, w) is the exact kinematics of that
+point. Multiple shooting: states and inputs are decision variables, laid out stage by stage
+[x0, u0, s0, x1, u1, s1, ..., xNp] so fatrop can exploit the structure.
+
+The discrete barrier condition holds at every step k = 0..Np-1:
+    h_hat(p(k+1)) - h_hat(p(k)) + gamma h_hat(p(k)) + s(k) >= 0,  s(k) >= 0,
+with p(k+1) written as the function of (x(k), u(k)) it is, so the condition is local to stage k
+(fatrop needs that; the terminal stage carries no slack). The slack has a heavy L1 weight; a hard
+condition is locally infeasible on a few percent of steps when h_hat is slightly negative at the
+robot.
+
+Cost: sum_k ||x(k) - x_ref||_Q^2 + ||u(k)||_R^2 + slack_weight * s(k), plus, where enabled, a small
+deadlock-breaking side bias (see NmpcSettings.side_bias) that prefers turning right where the
+barrier is close to active. The state cost runs over x(1)..x(Np) (x(0) is fixed, so the paper's
+k = 0 term is a constant; the terminal state is added so the last input is not free).
+
+Parameters: current state, reference, heading weight and the barrier network's weights, so the
+solver is never rebuilt. Failures never reach the robot: a failed or unusable solve resets the
+warm start and falls back to the shifted previous plan if it still satisfies the condition under
+the current barrier, else brakes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+import casadi
+import numpy as np
+
+from robot_agent import barrier_export
+from robot_agent.settings import NmpcSettings
+
+NX, NU = 3, 2
+FALLBACK_NONE, FALLBACK_SHIFTED, FALLBACK_BRAKE = "", "shifted_plan", "brake"
+_UNUSABLE = 1e3  # any state or input larger than this (m, rad, m/s) is a diverged iterate
+_CBC_TOLERANCE = 1e-4  # a plan "satisfies the condition" up to this, in barrier units
+
+
+@dataclass(frozen=True)
+class NmpcResult:
+    """One solve: the command to apply (always finite, within bounds) and the plan behind it."""
+
+    command: tuple[float, float]
+    states: np.ndarray  # (Np+1, 3) predicted look-ahead point states
+    inputs: np.ndarray  # (Np, 2)
+    success: bool  # the solver converged and its iterate was usable
+    status: str
+    iterations: int
+    solve_ms: float
+    max_slack: float
+    min_predicted_h: float  # min of h_hat over the plan's states (nan without a barrier)
+    fallback: str  # "", "shifted_plan" or "brake"
+
+
+def lookahead_state(axle_x: float, axle_y: float, theta: float, a: float) -> np.ndarray:
+    """The modified unicycle's state (px, py, theta) for an axle-centre pose."""
+    return np.array([axle_x + a * math.cos(theta), axle_y + a * math.sin(theta), theta])
+
+
+def model_step(state: np.ndarray, u: np.ndarray, dt: float, a: float) -> np.ndarray:
+    """x(k+1) = x(k) + f(x(k), u(k)) dt, the paper's Eq. (1), in numpy (rows or one state)."""
+    th = state[..., 2]
+    v, w = u[..., 0], u[..., 1]
+    step = np.stack([v * np.cos(th) - a * w * np.sin(th), v * np.sin(th) + a * w * np.cos(th), w], axis=-1)
+    return state + dt * step
+
+
+def rollout(state: np.ndarray, inputs: np.ndarray, dt: float, a: float) -> np.ndarray:
+    """States (N+1, 3) from a start state and inputs (N, 2)."""
+    states = [np.asarray(state, dtype=float)]
+    for u in inputs:
+        states.append(model_step(states[-1], u, dt, a))
+    return np.array(states)
+
+
+def barrier_condition_values(h: np.ndarray, gamma: float) -> np.ndarray:
+    """h(k+1) - h(k) + gamma h(k) for k = 0..N-1 from h over N+1 states."""
+    return h[1:] - (1.0 - gamma) * h[:-1]
+
+
+def batched_barrier(layer_sizes: Sequence[int], points: casadi.MX, params: casadi.MX) -> casadi.MX:
+    """h_hat at the columns of points (2 x N) as a 1 x N row, in barrier_export's parameter layout
+    (each layer's weight out x in row-major then bias; then offset_x, offset_y, scale)."""
+    sizes = tuple(layer_sizes)
+    n_points = points.shape[1]
+    ones = casadi.DM.ones(1, n_points)
+    a = (points - casadi.mtimes(params[-3:-1], ones)) * params[-1]
+    k = 0
+    for layer, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+        w = casadi.reshape(params[k:k + n_out * n_in], n_in, n_out).T
+        k += n_out * n_in
+        b = params[k:k + n_out]
+        k += n_out
+        a = casadi.mtimes(w, a) + casadi.mtimes(b, ones)
+        if layer != len(sizes) - 2:
+            a = casadi.tanh(a)
+    return a
+
+
+class Nmpc:
+    """The NMPC-LBF solver for one robot. Build once; call `solve` every step."""
+
+    def __init__(self, settings: NmpcSettings, layer_sizes: Sequence[int] = barrier_export.PAPER_LAYER_SIZES):
+        self.settings = settings
+        self.layer_sizes = tuple(layer_sizes)
+        self.n_barrier_params = barrier_export.n_parameters(self.layer_sizes)
+        self.fallbacks = 0
+        self.solver_failures = 0
+        self._build()
+        self.reset_warm_start()
+
+    # ---- construction -------------------------------------------------------------------------
+
+    def _build(self) -> None:
+        s = self.settings
+        n, dt, a = s.horizon, s.dt, s.lookahead
+        with_cbc = s.barrier_condition
+        self.ns = 1 if with_cbc else 0
+
+        x_c = casadi.MX.sym("x_c", NX)
+        x_ref = casadi.MX.sym("x_ref", NX)
+        q_theta = casadi.MX.sym("q_theta")
+        wb = casadi.MX.sym("barrier", self.n_barrier_params)
+        params = casadi.vertcat(x_c, x_ref, q_theta, wb)
+
+        xs = [casadi.MX.sym(f"x{k}", NX) for k in range(n + 1)]
+        us = [casadi.MX.sym(f"u{k}", NU) for k in range(n)]
+        ss = [casadi.MX.sym(f"s{k}", self.ns) for k in range(n)]
+
+        def f_step(x, u):
+            th = x[2]
+            return x + dt * casadi.vertcat(
+                u[0] * casadi.cos(th) - a * u[1] * casadi.sin(th),
+                u[0] * casadi.sin(th) + a * u[1] * casadi.cos(th),
+                u[1],
+            )
+
+        qx, qy, _ = s.q_weights
+        rv, rw = s.r_weights
+
+        def state_cost(x):
+            e = x - x_ref
+            return qx * e[0] ** 2 + qy * e[1] ** 2 + q_theta * e[2] ** 2
+
+        variables, lbx, ubx = [], [], []
+        constraints, lbg, ubg, equality = [], [], [], []
+        cost = 0
+        inf = float("inf")
+        bx_lo = [-inf, -inf, -inf] if s.state_bounds is None else [s.state_bounds[0], s.state_bounds[1], -inf]
+        bx_hi = [inf, inf, inf] if s.state_bounds is None else [s.state_bounds[2], s.state_bounds[3], inf]
+        v_lo = -s.v_max if s.allow_reverse else 0.0
+
+        def add_constraint(expr, lo, hi, eq):
+            constraints.append(expr)
+            size = expr.shape[0]
+            lbg.extend([lo] * size)
+            ubg.extend([hi] * size)
+            equality.extend([eq] * size)
+
+        x_nexts = [f_step(xs[k], us[k]) for k in range(n)]
+        if with_cbc:
+            # One batched network over all 2 Np points: a few dense matrix nodes instead of 2 Np
+            # calls, which makes the MX Hessian about an order of magnitude cheaper. Column k of
+            # the result depends on stage k only, so fatrop still sees a stage-wise structure.
+            points = casadi.horzcat(*[x[:2] for x in xs[:n]], *[x[:2] for x in x_nexts])
+            h_all = batched_barrier(self.layer_sizes, points, wb)
+            h_now, h_next = h_all[:n], h_all[n:]
+
+        for k in range(n):
+            x, u = xs[k], us[k]
+            variables += [x, u] + ([ss[k]] if with_cbc else [])
+            lbx += (bx_lo if k > 0 else [-inf] * NX) + [v_lo, -s.w_max] + [0.0] * self.ns
+            ubx += (bx_hi if k > 0 else [inf] * NX) + [s.v_max, s.w_max] + [inf] * self.ns
+            # fatrop's stage layout: the gap constraint of stage k first, then stage k's own.
+            add_constraint(xs[k + 1] - x_nexts[k], 0.0, 0.0, True)
+            if k == 0:
+                add_constraint(x - x_c, 0.0, 0.0, True)
+            cost += rv * u[0] ** 2 + rw * u[1] ** 2 + state_cost(xs[k + 1])
+            if with_cbc:
+                add_constraint(h_next[k] - (1.0 - s.gamma) * h_now[k] + ss[k], 0.0, inf, False)
+                cost += s.slack_weight * ss[k]
+                if s.side_bias > 0:
+                    active = 1.0 / (1.0 + casadi.exp((h_now[k] - s.side_bias_h_on) / s.side_bias_h_width))
+                    cost += s.side_bias * u[1] * active
+        variables.append(xs[n])
+        lbx += bx_lo
+        ubx += bx_hi
+
+        nlp = {"x": casadi.vertcat(*variables), "p": params, "f": cost, "g": casadi.vertcat(*constraints)}
+        self._lbx, self._ubx = np.array(lbx), np.array(ubx)
+        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+        self._stage = NX + NU + self.ns
+        if s.solver == "fatrop":
+            options = {
+                "structure_detection": "auto",
+                "equality": equality,
+                "print_time": False,
+                "fatrop": {"print_level": 0, "max_iter": s.max_iterations, "tol": s.tolerance, "mu_init": 1e-1},
+            }
+        else:
+            options = {
+                "print_time": False,
+                "ipopt": {
+                    "print_level": 0,
+                    "sb": "yes",
+                    "max_iter": s.max_iterations,
+                    "tol": s.tolerance,
+                    "acceptable_tol": 10 * s.tolerance,
+                    "warm_start_init_point": "yes",
+                    "warm_start_bound_push": 1e-6,
+                    "warm_start_mult_bound_push": 1e-6,
+                    "mu_init": 1e-3,
+                },
+            }
+        self._solver = casadi.nlpsol("nmpc_lbf", s.solver, nlp, options)
+        self._nw = nlp["x"].shape[0]
+        self._ng = nlp["g"].shape[0]
+
+    # ---- packing -----------------------------------------------------------------------------
+
+    def _pack(self, states: np.ndarray, inputs: np.ndarray, slack: np.ndarray) -> np.ndarray:
+        n = self.settings.horizon
+        w = np.empty(self._nw)
+        for k in range(n):
+            i = k * self._stage
+            w[i:i + NX] = states[k]
+            w[i + NX:i + NX + NU] = inputs[k]
+            if self.ns:
+                w[i + NX + NU] = slack[k]
+        w[n * self._stage:] = states[n]
+        return w
+
+    def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n = self.settings.horizon
+        stages = w[: n * self._stage].reshape(n, self._stage)
+        states = np.vstack([stages[:, :NX], w[n * self._stage:][None, :]])
+        inputs = stages[:, NX:NX + NU]
+        slack = stages[:, NX + NU] if self.ns else np.zeros(n)
+        return states, inputs, slack
+
+    # ---- solving -----------------------------------------------------------------------------
+
+    def reset_warm_start(self) -> None:
+        """Forget the previous solution: the next solve starts from rest at the current state."""
+        self._prev_states: np.ndarray | None = None
+        self._prev_inputs: np.ndarray | None = None
+        self._lam_x = np.zeros(self._nw)
+        self._lam_g = np.zeros(self._ng)
+
+    def _initial_guess(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = self.settings.horizon
+        if self._prev_inputs is None:
+            inputs = np.zeros((n, NU))
+        else:
+            inputs = np.vstack([self._prev_inputs[1:], self._prev_inputs[-1:]])
+        return rollout(state, inputs, self.settings.dt, self.settings.lookahead), inputs
+
+    def barrier_along(self, states: np.ndarray, barrier_params: np.ndarray) -> np.ndarray:
+        """h_hat at every state's (px, py) with the given network parameters."""
+        return barrier_export.evaluate_parameters(self.layer_sizes, barrier_params, states[:, :2])
+
+    def _plan_satisfies_condition(self, states: np.ndarray, barrier_params: np.ndarray | None) -> bool:
+        if not self.settings.barrier_condition or barrier_params is None:
+            return True
+        h = self.barrier_along(states, barrier_params)
+        return bool(np.all(np.isfinite(h)) and np.all(barrier_condition_values(h, self.settings.gamma) >= -_CBC_TOLERANCE))
+
+    def _usable(self, states: np.ndarray, inputs: np.ndarray, slack: np.ndarray) -> bool:
+        s = self.settings
+        arrays = (states, inputs, slack)
+        if not all(np.all(np.isfinite(x)) and np.all(np.abs(x) < _UNUSABLE) for x in arrays):
+            return False
+        v_lo = -s.v_max if s.allow_reverse else 0.0
+        return bool(
+            np.all(inputs[:, 0] >= v_lo - 1e-3) and np.all(inputs[:, 0] <= s.v_max + 1e-3)
+            and np.all(np.abs(inputs[:, 1]) <= s.w_max + 1e-3)
+        )
+
+    def solve(
+        self,
+        state: np.ndarray,
+        reference: np.ndarray,
+        barrier_params: np.ndarray | None,
+        heading_weight: float = 0.0,
+    ) -> NmpcResult:
+        """Solve from `state` (px, py, theta) towards `reference` (px, py, theta).
+
+        barrier_params: the network's parameter vector (barrier_export.barrier_parameters); may be
+        None only when the barrier condition is switched off. heading_weight: Q's theta weight,
+        0 when the goal has no heading.
+        """
+        s = self.settings
+        state = np.asarray(state, dtype=float).reshape(NX)
+        reference = np.asarray(reference, dtype=float).reshape(NX)
+        if not (np.all(np.isfinite(state)) and np.all(np.isfinite(reference))):
+            raise ValueError(f"NMPC state and reference must be finite, got {state} and {reference}")
+        if barrier_params is None:
+            if s.barrier_condition:
+                raise ValueError("the barrier condition is on: barrier_params are required")
+            barrier_params = np.zeros(self.n_barrier_params)
+        barrier_params = np.asarray(barrier_params, dtype=float).ravel()
+        if barrier_params.size != self.n_barrier_params or not np.all(np.isfinite(barrier_params)):
+            raise ValueError(f"barrier_params must be {self.n_barrier_params} finite values")
+
+        guess_states, guess_inputs = self._initial_guess(state)
+        w0 = self._pack(guess_states, guess_inputs, np.zeros(s.horizon))
+        p = np.concatenate([state, reference, [heading_weight], barrier_params])
+        args = dict(x0=w0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
+        if s.solver == "ipopt" and self._prev_inputs is not None:
+            args.update(lam_x0=self._lam_x, lam_g0=self._lam_g)
+
+        t0 = time.perf_counter()
+        try:
+            out = self._solver(**args)
+            stats = self._solver.stats()
+            converged = bool(stats.get("success", False))
+            status = str(stats.get("return_status", stats.get("unified_return_status", "")))
+            iterations = int(stats.get("iter_count", -1))
+            w = np.asarray(out["x"]).ravel()
+        except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN in a function, ...)
+            converged, status, iterations, w = False, f"error: {exc}"[:120], -1, np.full(self._nw, np.nan)
+            out = None
+        solve_ms = 1000.0 * (time.perf_counter() - t0)
+
+        states, inputs, slack = self._unpack(w)
+        if converged and self._usable(states, inputs, slack):
+            self._prev_states, self._prev_inputs = states, inputs
+            if out is not None:
+                self._lam_x = np.asarray(out["lam_x"]).ravel()
+                self._lam_g = np.asarray(out["lam_g"]).ravel()
+            h = self.barrier_along(states, barrier_params) if s.barrier_condition else np.full(len(states), np.nan)
+            return NmpcResult(
+                command=self._clip(inputs[0]), states=states, inputs=inputs, success=True, status=status,
+                iterations=iterations, solve_ms=solve_ms, max_slack=float(np.max(slack, initial=0.0)),
+                min_predicted_h=float(np.min(h)), fallback=FALLBACK_NONE,
+            )
+        return self._fall_back(state, barrier_params, status, iterations, solve_ms)
+
+    def _fall_back(self, state, barrier_params, status, iterations, solve_ms) -> NmpcResult:
+        """Solver failed: reset the warm start; shifted previous plan if still safe, else brake."""
+        s = self.settings
+        self.solver_failures += 1
+        self.fallbacks += 1
+        previous = self._prev_inputs
+        self.reset_warm_start()
+        if previous is not None:
+            inputs = np.vstack([previous[1:], np.zeros((1, NU))])
+            states = rollout(state, inputs, s.dt, s.lookahead)
+            if self._plan_satisfies_condition(states, barrier_params):
+                self._prev_inputs = inputs  # keep shifting it if the next solve fails too
+                return self._fallback_result(states, inputs, barrier_params, FALLBACK_SHIFTED, status, iterations, solve_ms)
+        inputs = np.zeros((s.horizon, NU))
+        states = rollout(state, inputs, s.dt, s.lookahead)
+        return self._fallback_result(states, inputs, barrier_params, FALLBACK_BRAKE, status, iterations, solve_ms)
+
+    def _fallback_result(self, states, inputs, barrier_params, kind, status, iterations, solve_ms) -> NmpcResult:
+        h = self.barrier_along(states, barrier_params) if self.settings.barrier_condition else np.full(len(states), np.nan)
+        return NmpcResult(
+            command=self._clip(inputs[0]), states=states, inputs=inputs, success=False, status=status,
+            iterations=iterations, solve_ms=solve_ms, max_slack=0.0,
+            min_predicted_h=float(np.min(h)) if np.all(np.isfinite(h)) else float("nan"), fallback=kind,
+        )
+
+    def _clip(self, u: np.ndarray) -> tuple[float, float]:
+        s = self.settings
+        v_lo = -s.v_max if s.allow_reverse else 0.0
+        v = float(np.clip(u[0], v_lo, s.v_max)) if np.isfinite(u[0]) else 0.0
+        w = float(np.clip(u[1], -s.w_max, s.w_max)) if np.isfinite(u[1]) else 0.0
+        return v, w
