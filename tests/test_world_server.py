@@ -1,0 +1,241 @@
+"""The world server as a real process behind a real router, driven by a plain Zenoh client.
+
+The client uses only zenoh (through nmpc_lbf.wire.open_session) and rosbags' typestore, like any
+client outside the project would: it decodes scan and odom, publishes TwistStamped commands, and
+holds a `<robot>/agent` liveliness token when it wants the lockstep world to wait for it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from nmpc_lbf.processes import stop
+from nmpc_lbf.wire.codec import decode, encode, msg_class, stamp_key
+from nmpc_lbf.wire.session import open_session
+
+pytestmark = pytest.mark.integration
+
+SCENARIO = """
+[world]
+name = "probe"
+bounds = [-2.5, -2.5, 2.5, 2.5]
+dt = 0.05
+duration = 60.0
+
+[[obstacles]]
+shape = "circle"
+center = [1.0, 0.0]
+radius = 0.2
+
+[[robots]]
+name = "tb3_1"
+start = [0.0, 0.0, 0.0]
+goal = [-2.0, 2.0]
+"""
+
+
+class Client:
+    """Subscribes tb3_1/scan, tb3_1/odom and world/events; publishes tb3_1/cmd_vel."""
+
+    def __init__(self, endpoint: str, robot: str = "tb3_1"):
+        self.robot = robot
+        self.session = open_session(endpoint)
+        self.cond = threading.Condition()
+        self.scans, self.odoms, self.events = [], [], []
+        self.subs = [
+            self.session.declare_subscriber(f"{robot}/scan", self._on("scans", "sensor_msgs/msg/LaserScan")),
+            self.session.declare_subscriber(f"{robot}/odom", self._on("odoms", "nav_msgs/msg/Odometry")),
+            self.session.declare_subscriber("world/events", self._on("events", "nmpc_lbf_msgs/msg/WorldEvent")),
+        ]
+        self.cmd_pub = self.session.declare_publisher(f"{robot}/cmd_vel")
+        self.token = None
+
+    def _on(self, name, typename):
+        def callback(sample):
+            msg = decode(sample.payload.to_bytes(), typename)
+            with self.cond:
+                getattr(self, name).append(msg)
+                self.cond.notify_all()
+        return callback
+
+    def declare_agent(self) -> None:
+        self.token = self.session.liveliness().declare_token(f"{self.robot}/agent")
+
+    def wait(self, predicate, timeout: float = 20.0, what: str = "condition"):
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while True:
+                value = predicate()
+                if value:
+                    return value
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise AssertionError(f"timed out waiting for {what}")
+                self.cond.wait(remaining)
+
+    def odom_at(self, key: int, timeout: float = 20.0):
+        return self.wait(lambda: next((o for o in self.odoms if stamp_key(o.header.stamp) == key), None),
+                         timeout, f"odom stamped {key} ns")
+
+    def latest_odom(self):
+        return self.wait(lambda: self.odoms[-1] if self.odoms else None, what="an odom")
+
+    def event(self, kind: str, timeout: float = 20.0):
+        return self.wait(lambda: next((e for e in self.events if e.kind == kind), None), timeout, f"event {kind}")
+
+    def send(self, v: float, w: float, stamp=None) -> None:
+        self.cmd_pub.put(encode(twist_stamped(v, w, stamp), "geometry_msgs/msg/TwistStamped"))
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def twist_stamped(v, w, stamp=None):
+    time_msg = stamp or msg_class("builtin_interfaces/msg/Time")(sec=0, nanosec=0)
+    vec = msg_class("geometry_msgs/msg/Vector3")
+    return msg_class("geometry_msgs/msg/TwistStamped")(
+        header=msg_class("std_msgs/msg/Header")(stamp=time_msg, frame_id="tb3_1/base_footprint"),
+        twist=msg_class("geometry_msgs/msg/Twist")(linear=vec(x=v, y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=w)),
+    )
+
+
+def pose_of(odom):
+    p, q = odom.pose.pose.position, odom.pose.pose.orientation
+    return p.x, p.y, 2 * math.atan2(q.z, q.w)
+
+
+def nanoseconds(step: int, dt: float = 0.05) -> int:
+    t = step * dt
+    sec = int(math.floor(t))
+    return sec * 1_000_000_000 + int(round((t - sec) * 1e9))
+
+
+@pytest.fixture
+def scenario_file(tmp_path):
+    path = tmp_path / "probe.toml"
+    path.write_text(SCENARIO)
+    return path
+
+
+@pytest.fixture
+def client_of(router):
+    clients = []
+
+    def make():
+        clients.append(Client(router))
+        return clients[-1]
+
+    yield make
+    for c in clients:
+        try:
+            c.close()
+        except Exception:  # noqa: BLE001 - already closed by the test
+            pass
+
+
+def start_world(processes, router, scenario_file, *args):
+    return processes.start("world", "world", str(scenario_file), "--connect", router, *args, ready="world ready")
+
+
+def test_scan_matches_geometry_and_a_twist_moves_the_robot_as_a_unicycle(processes, router, scenario_file, client_of):
+    client = client_of()
+    client.declare_agent()
+    start_world(processes, router, scenario_file, "--wait-agents", "30", "--step-timeout", "30")
+
+    scan = client.wait(lambda: client.scans[0] if client.scans else None, what="a scan")
+    ranges = np.asarray(scan.ranges)
+    assert scan.header.frame_id == "tb3_1/base_scan" and len(ranges) == 360
+    assert scan.angle_min == 0.0 and scan.angle_increment == pytest.approx(2 * math.pi / 360)
+    assert ranges[0] == pytest.approx(0.8, abs=1e-5)  # circle at x = 1, radius 0.2
+    assert ranges[90] == pytest.approx(2.5, abs=1e-5)  # walls of the bounds
+    assert ranges[180] == pytest.approx(2.5, abs=1e-5)
+    assert ranges[45] == np.inf  # the corner is 3.54 m away, beyond range_max 3.5
+
+    v, w, steps = 0.2, 1.0, 20
+    for k in range(steps):
+        odom = client.odom_at(nanoseconds(k))
+        client.send(v, w, odom.header.stamp)
+    odom = client.odom_at(nanoseconds(steps))
+    x, y, theta = pose_of(odom)
+    elapsed = steps * 0.05
+    assert x == pytest.approx(v / w * math.sin(w * elapsed), abs=1e-9)
+    assert y == pytest.approx(v / w * (1 - math.cos(w * elapsed)), abs=1e-9)
+    assert theta == pytest.approx(w * elapsed, abs=1e-9)
+    assert odom.twist.twist.linear.x == pytest.approx(v) and odom.twist.twist.angular.z == pytest.approx(w)
+    assert odom.header.frame_id == "odom" and odom.child_frame_id == "tb3_1/base_footprint"
+
+
+def test_lockstep_waits_for_a_correctly_stamped_command_from_the_live_agent(processes, router, scenario_file, client_of):
+    client = client_of()
+    client.declare_agent()
+    start_world(processes, router, scenario_file, "--wait-agents", "30", "--step-timeout", "30")
+    first = client.odom_at(0)
+    client.send(0.2, 0.0, msg_class("builtin_interfaces/msg/Time")(sec=7, nanosec=0))  # answers no observation
+    client.wait(lambda: len(client.odoms) >= 4, what="re-published observations of step 0")
+    assert {stamp_key(o.header.stamp) for o in client.odoms} == {0}, "the world advanced without a command"
+    client.send(0.2, 0.0, first.header.stamp)
+    moved = client.odom_at(nanoseconds(1))
+    assert pose_of(moved)[0] == pytest.approx(0.2 * 0.05, abs=1e-12)
+
+
+def test_an_agent_that_disappears_gets_its_robot_stopped_and_the_world_goes_on(processes, router, scenario_file, client_of):
+    observer = client_of()
+    driver = client_of()
+    driver.declare_agent()
+    start_world(processes, router, scenario_file, "--wait-agents", "30", "--step-timeout", "30")
+    for k in range(5):
+        driver.send(0.2, 0.0, driver.odom_at(nanoseconds(k)).header.stamp)
+    observer.odom_at(nanoseconds(5))
+    driver.close()  # token and session gone without a word
+    down = observer.event("agent_down")
+    assert down.robot == "tb3_1"
+    later = observer.odom_at(nanoseconds(30))
+    assert later.twist.twist.linear.x == 0.0
+    stopped_at = pose_of(later)
+    assert stopped_at[0] == pytest.approx(5 * 0.2 * 0.05, abs=1e-9)
+    final = observer.odom_at(nanoseconds(40))
+    assert pose_of(final) == pytest.approx(stopped_at)
+
+
+def test_garbage_commands_are_ignored_and_the_world_survives(processes, router, scenario_file, client_of):
+    client = client_of()
+    start_world(processes, router, scenario_file, "--mode", "realtime")
+    client.latest_odom()
+    client.cmd_pub.put(os.urandom(64))
+    client.cmd_pub.put(b"")
+    client.send(float("nan"), 0.0)
+    client.send(0.1, float("inf"))
+    bad = client.event("bad_command")
+    assert bad.robot == "tb3_1"
+    count = len(client.odoms)
+    client.wait(lambda: len(client.odoms) > count + 10, what="odometry after the garbage")
+    assert pose_of(client.odoms[-1]) == pytest.approx((0.0, 0.0, 0.0))
+    assert sum(e.kind == "bad_command" for e in client.events) == 1
+    # still alive and still obeying good commands (realtime: the latest command, held)
+    deadline = time.monotonic() + 20
+    while pose_of(client.odoms[-1])[0] < 0.01:
+        assert time.monotonic() < deadline, "a good command after the garbage did not move the robot"
+        client.send(0.2, 0.0)
+        time.sleep(0.05)
+    assert "Traceback" not in processes.log("world")
+
+
+def test_run_ends_with_run_finished_and_sigterm_stops_cleanly(processes, router, scenario_file, client_of):
+    client = client_of()
+    short = start_world(processes, router, scenario_file, "--duration", "0.5")
+    finished = client.event("run_finished")
+    assert finished.detail == "timeout"
+    short.wait(10)
+    assert short.returncode == 0
+
+    client.events.clear()
+    running = processes.start("world2", "world", str(scenario_file), "--connect", router, ready="world ready")
+    client.wait(lambda: len(client.odoms) > 3, what="odometry")
+    assert stop(running) == 0
+    assert client.event("run_finished").detail == "stopped"

@@ -1,0 +1,171 @@
+"""ROS 2 messages the world publishes, built as rosbags typestore objects (encode with wire.encode)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from nmpc_lbf.wire.codec import TYPESTORE, header, msg_class, stamp_from_seconds
+from world_server.geometry import Scene
+from world_server.scenario import ROBOT_RADIUS, LidarSettings, Scenario
+from world_server.sim import Event, Observation
+
+LASER_SCAN = "sensor_msgs/msg/LaserScan"
+ODOMETRY = "nav_msgs/msg/Odometry"
+TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
+CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
+WORLD_EVENT = "nmpc_lbf_msgs/msg/WorldEvent"
+
+_NUMPY = {
+    "bool": np.bool_, "byte": np.uint8, "char": np.uint8, "octet": np.uint8,
+    "int8": np.int8, "uint8": np.uint8, "int16": np.int16, "uint16": np.uint16,
+    "int32": np.int32, "uint32": np.uint32, "int64": np.int64, "uint64": np.uint64,
+    "float32": np.float32, "float64": np.float64,
+}
+
+
+def default_msg(typename: str, **fields):
+    """A message of `typename` with every field zero / empty, then `fields` set."""
+    _, fielddefs = TYPESTORE.fielddefs[typename]
+    values = {}
+    for name, (nodetype, spec) in fielddefs:
+        if name in fields:
+            values[name] = fields[name]
+        else:
+            values[name] = _default_value(int(nodetype), spec)
+    unknown = set(fields) - set(values)
+    if unknown:
+        raise TypeError(f"{typename} has no field {sorted(unknown)}")
+    return msg_class(typename)(**values)
+
+
+def _default_value(nodetype: int, spec):
+    if nodetype == 1:  # BASE
+        kind = spec[0]
+        return "" if kind in ("string", "wstring") else (False if kind == "bool" else 0)
+    if nodetype == 2:  # NAME
+        return default_msg(spec)
+    (inner_type, inner_spec), length = spec
+    if int(inner_type) == 1 and inner_spec[0] in _NUMPY:
+        return np.zeros(length if nodetype == 3 else 0, dtype=_NUMPY[inner_spec[0]])
+    if nodetype == 3:  # fixed ARRAY of strings or messages
+        return [_default_value(int(inner_type), inner_spec) for _ in range(length)]
+    return []  # SEQUENCE
+
+
+def quaternion_from_yaw(yaw: float):
+    return msg_class("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+
+
+def _point(x: float, y: float, z: float = 0.0):
+    return msg_class("geometry_msgs/msg/Point")(x=float(x), y=float(y), z=float(z))
+
+
+def _pose(x: float, y: float, yaw: float, z: float = 0.0):
+    return msg_class("geometry_msgs/msg/Pose")(position=_point(x, y, z), orientation=quaternion_from_yaw(yaw))
+
+
+def laser_scan(robot: str, obs: Observation, lidar: LidarSettings, dt: float):
+    inc = 2 * math.pi / lidar.rays
+    return default_msg(
+        LASER_SCAN,
+        header=header(obs.stamp, f"{robot}/base_scan"),
+        angle_min=0.0,
+        angle_max=2 * math.pi - inc,
+        angle_increment=inc,
+        scan_time=dt,
+        range_min=lidar.range_min,
+        range_max=lidar.range_max,
+        ranges=np.asarray(obs.ranges, np.float32),
+    )
+
+
+def odometry(robot: str, obs: Observation, frame_id: str):
+    """Odometry of the axle centre: `odom` frame for the agent, `map` for ground truth."""
+    x, y, yaw = obs.pose
+    v, w = obs.twist
+    pose = default_msg("geometry_msgs/msg/PoseWithCovariance", pose=_pose(x, y, yaw))
+    twist = default_msg(
+        "geometry_msgs/msg/TwistWithCovariance",
+        twist=msg_class("geometry_msgs/msg/Twist")(
+            linear=msg_class("geometry_msgs/msg/Vector3")(x=float(v), y=0.0, z=0.0),
+            angular=msg_class("geometry_msgs/msg/Vector3")(x=0.0, y=0.0, z=float(w)),
+        ),
+    )
+    return default_msg(ODOMETRY, header=header(obs.stamp, frame_id),
+                       child_frame_id=f"{robot}/base_footprint", pose=pose, twist=twist)
+
+
+def clock(t: float):
+    return msg_class(CLOCK_TYPE)(clock=stamp_from_seconds(t))
+
+
+def tf_message(t: float, observations: dict[str, Observation]):
+    vec = msg_class("geometry_msgs/msg/Vector3")
+    transforms = [
+        msg_class("geometry_msgs/msg/TransformStamped")(
+            header=header(t, "map"),
+            child_frame_id=f"{name}/base_footprint",
+            transform=msg_class("geometry_msgs/msg/Transform")(
+                translation=vec(x=obs.pose[0], y=obs.pose[1], z=0.0), rotation=quaternion_from_yaw(obs.pose[2])
+            ),
+        )
+        for name, obs in observations.items()
+    ]
+    return msg_class(TF_MESSAGE)(transforms=transforms)
+
+
+def world_event(event: Event):
+    return msg_class(WORLD_EVENT)(
+        header=header(event.t, "map"), kind=event.kind, robot=event.robot, other=event.other,
+        x=float(event.x), y=float(event.y), detail=event.detail,
+    )
+
+
+# visualization_msgs/Marker constants
+_CUBE, _CYLINDER, _LINE_STRIP, _TEXT = 1, 3, 4, 9
+OBSTACLE_HEIGHT = 0.3  # m, only for drawing
+
+
+def _color(r, g, b, a=1.0):
+    return msg_class("std_msgs/msg/ColorRGBA")(r=r, g=g, b=b, a=a)
+
+
+def _scale(x, y, z):
+    return msg_class("geometry_msgs/msg/Vector3")(x=float(x), y=float(y), z=float(z))
+
+
+def markers(t: float, scenario: Scenario, scene: Scene):
+    """Obstacles (ns "obstacles", id = obstacle index), walls (ns "walls") and goals (ns "goals")."""
+    out = []
+    grey, blue = _color(0.5, 0.5, 0.5), _color(0.2, 0.4, 1.0, 0.6)
+    for o in scenario.obstacles:
+        x, y, yaw = scene.pose(o, t)
+        common = dict(header=header(t, "map"), ns="obstacles", id=o.index, action=0, color=grey, text=o.name or o.label)
+        if o.shape == "circle":
+            out.append(default_msg("visualization_msgs/msg/Marker", type=_CYLINDER, pose=_pose(x, y, 0.0, OBSTACLE_HEIGHT / 2),
+                                   scale=_scale(2 * o.radius, 2 * o.radius, OBSTACLE_HEIGHT), **common))
+        elif o.shape == "box":
+            out.append(default_msg("visualization_msgs/msg/Marker", type=_CUBE, pose=_pose(x, y, yaw, OBSTACLE_HEIGHT / 2),
+                                   scale=_scale(o.size[0], o.size[1], OBSTACLE_HEIGHT), **common))
+        else:
+            _, vertices, closed = scene.outline(o, t)
+            chain = list(vertices) + ([vertices[0]] if closed else [])
+            out.append(default_msg("visualization_msgs/msg/Marker", type=_LINE_STRIP, pose=_pose(0, 0, 0),
+                                   scale=_scale(0.02, 0, 0), points=[_point(px, py) for px, py in chain], **common))
+    if scenario.world.walls:
+        xmin, ymin, xmax, ymax = scenario.world.bounds
+        corners = [(xmin, ymin), (xmax, ymin), (xmax, ymax), (xmin, ymax), (xmin, ymin)]
+        out.append(default_msg("visualization_msgs/msg/Marker", header=header(t, "map"), ns="walls", id=0,
+                               type=_LINE_STRIP, action=0, pose=_pose(0, 0, 0), scale=_scale(0.02, 0, 0),
+                               color=grey, points=[_point(*c) for c in corners]))
+    for i, robot in enumerate(scenario.robots):
+        gx, gy = robot.goal[:2]
+        gyaw = robot.goal[2] if len(robot.goal) > 2 else 0.0
+        out.append(default_msg("visualization_msgs/msg/Marker", header=header(t, "map"), ns="goals", id=i,
+                               type=_CYLINDER, action=0, pose=_pose(gx, gy, gyaw, 0.005),
+                               scale=_scale(2 * ROBOT_RADIUS, 2 * ROBOT_RADIUS, 0.01), color=blue, text=robot.name))
+    return msg_class(MARKER_ARRAY)(markers=out)

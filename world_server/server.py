@@ -1,0 +1,352 @@
+"""`nmpc-lbf world SCENARIO`: the simulation over Zenoh, a thin loop around world_server.sim.World.
+
+Per robot it publishes `<robot>/scan`, `<robot>/odom` (frame "odom", perfect odometry) and
+`<robot>/ground_truth` (frame "map"), and globally `clock`, `tf`, `world/markers` (at start and
+at 2 Hz of simulation time) and `world/events`; every stamp is the simulation time of the step.
+It subscribes `<robot>/cmd_vel` (TwistStamped) and watches the `<robot>/agent` liveliness tokens.
+
+lockstep: publish step k, wait until every robot with a live agent token has sent a cmd_vel
+stamped with step k's stamp (or --step-timeout passes), then step; robots without a live agent
+get (0, 0). While waiting, step k's scan and odom are re-published every 0.25 s. With no live
+agent at all, the world steps at the wall-clock rate (dt per step) instead of racing.
+realtime: step every dt of wall time with each robot's latest command; a command older than
+0.5 s stops the robot (a base's watchdog).
+The run ends with a `run_finished` event (detail "all_reached", "collided", "timeout", or
+"stopped" on SIGINT/SIGTERM), then the world lingers 0.5 s and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from nmpc_lbf.wire.codec import decode, encode, header, stamp_key
+from nmpc_lbf.wire.keys import CLOCK, TF, WORLD_EVENTS, WORLD_MARKERS, WORLD_SERVER_TOKEN, RobotKeys
+from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session
+from world_server import messages as msgs
+from world_server.scenario import Scenario, ScenarioError, load_scenario
+from world_server.sim import RUN_FINISHED, Event, World
+
+log = logging.getLogger("world")
+
+
+@dataclass(frozen=True)
+class ServerSettings:
+    mode: str = "lockstep"  # "lockstep" or "realtime"
+    step_timeout: float = 1.0  # s of wall time a lockstep step waits for the live agents' commands
+    wait_agents: float = 0.0  # s of wall time step 0 waits for every robot's agent token (0: do not wait)
+    republish_period: float = 0.25  # s, re-publish the waiting step's scan and odom this often
+    cmd_timeout: float = 0.5  # s, realtime watchdog: an older command stops the robot
+    marker_period: float = 0.5  # s of simulation time between world/markers (2 Hz)
+    progress_period: float = 5.0  # s of simulation time between progress log lines
+    linger: float = 0.5  # s, keep the session open after run_finished so recorders get it
+
+
+@dataclass
+class Command:
+    v: float
+    w: float
+    stamp: int  # stamp_key of header.stamp: the observation it answers
+    received: float  # time.monotonic()
+
+
+class Inbox:
+    """What arrives from Zenoh threads: commands and agent liveliness, guarded by one condition."""
+
+    def __init__(self, robots: list[str]):
+        self.robots = set(robots)
+        self.cond = threading.Condition()
+        self.latest: dict[str, Command] = {}
+        self.alive: set[str] = set()
+        self.bad: dict[str, int] = {}  # robot -> bad payloads seen
+        self.events: list[Event] = []  # to publish from the main loop
+
+    def on_cmd_vel(self, sample: zenoh.Sample) -> None:
+        robot = str(sample.key_expr).partition("/")[0]
+        if robot not in self.robots:
+            return
+        try:
+            command = parse_command(sample.payload.to_bytes())
+        except Exception as exc:  # noqa: BLE001 - any bad payload is logged and ignored
+            self.reject(robot, str(exc) or type(exc).__name__)
+            return
+        with self.cond:
+            self.latest[robot] = command
+            self.cond.notify_all()
+
+    def reject(self, robot: str, reason: str) -> None:
+        with self.cond:
+            self.bad[robot] = self.bad.get(robot, 0) + 1
+            first = self.bad[robot] == 1
+            if first:
+                self.events.append(Event("bad_command", robot, detail=reason[:200]))
+        if first:
+            log.warning("%s/cmd_vel: ignoring a bad command (%s); further ones are ignored silently", robot, reason)
+
+    def on_agent_token(self, sample: zenoh.Sample) -> None:
+        robot = str(sample.key_expr).partition("/")[0]
+        if robot not in self.robots:
+            return
+        up = sample.kind == zenoh.SampleKind.PUT
+        with self.cond:
+            if up == (robot in self.alive):
+                return
+            if up:
+                self.alive.add(robot)
+            else:
+                self.alive.discard(robot)
+                self.latest.pop(robot, None)  # its robot stops
+            self.events.append(Event("agent_up" if up else "agent_down", robot))
+            self.cond.notify_all()
+        log.info("agent of %s %s", robot, "is up" if up else "is gone: robot stopped")
+
+    def take_events(self) -> list[Event]:
+        with self.cond:
+            events, self.events = self.events, []
+        return events
+
+
+def parse_command(payload: bytes) -> Command:
+    """(v, w) and stamp of a TwistStamped; raises on anything that is not a clean one."""
+    msg = decode(payload, msgs.TWIST_STAMPED)
+    if len(encode(msg, msgs.TWIST_STAMPED)) != len(payload):
+        raise ValueError("payload length does not match a TwistStamped")
+    stamp = msg.header.stamp
+    if stamp.sec < 0 or not 0 <= stamp.nanosec < 1_000_000_000:
+        raise ValueError(f"invalid stamp {stamp.sec}.{stamp.nanosec}")
+    lin, ang = msg.twist.linear, msg.twist.angular
+    values = (lin.x, lin.y, lin.z, ang.x, ang.y, ang.z)
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"non-finite twist {values}")
+    return Command(float(lin.x), float(ang.z), stamp_key(stamp), time.monotonic())
+
+
+class WorldServer:
+    def __init__(self, world: World, session: zenoh.Session, settings: ServerSettings,
+                 stop: threading.Event | None = None):
+        self.world = world
+        self.session = session
+        self.settings = settings
+        self.scenario = world.scenario
+        self.inbox = Inbox(world.names)
+        self.stop = stop or threading.Event()
+        self.keys = {name: RobotKeys(name) for name in world.names}
+        fast = dict(express=True)
+        self.pub = {
+            (name, kind): session.declare_publisher(getattr(keys, kind), **fast)
+            for name, keys in self.keys.items()
+            for kind in ("scan", "odom", "ground_truth")
+        }
+        self.clock_pub = session.declare_publisher(CLOCK, **fast)
+        self.tf_pub = session.declare_publisher(TF)
+        self.markers_pub = session.declare_publisher(WORLD_MARKERS)
+        self.events_pub = session.declare_publisher(
+            WORLD_EVENTS, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+        )
+        self.token = session.liveliness().declare_token(WORLD_SERVER_TOKEN)
+        self.cmd_sub = session.declare_subscriber("*/cmd_vel", self.inbox.on_cmd_vel)
+        self.agent_sub = session.liveliness().declare_subscriber("*/agent", self.inbox.on_agent_token, history=True)
+        self.marker_every = max(1, round(settings.marker_period / world.dt))
+        self.progress_every = max(1, round(settings.progress_period / world.dt))
+        self.wall_start = time.monotonic()
+        self.timeouts = 0
+
+    # -- publishing -----------------------------------------------------------------------
+    def publish_sensors(self) -> None:
+        """scan and odom of the current step (also what is re-published while waiting)."""
+        lidar, dt = self.scenario.lidar, self.world.dt
+        for name, obs in self.world.observe().items():
+            self.pub[name, "scan"].put(encode(msgs.laser_scan(name, obs, lidar, dt), msgs.LASER_SCAN))
+            self.pub[name, "odom"].put(encode(msgs.odometry(name, obs, "odom"), msgs.ODOMETRY))
+
+    def publish_step(self) -> None:
+        world = self.world
+        t = world.t
+        self.clock_pub.put(encode(msgs.clock(t), msgs.CLOCK_TYPE))
+        observations = world.observe()
+        for name, obs in observations.items():
+            self.pub[name, "ground_truth"].put(encode(msgs.odometry(name, obs, "map"), msgs.ODOMETRY))
+        self.tf_pub.put(encode(msgs.tf_message(t, observations), msgs.TF_MESSAGE))
+        if world.step_index % self.marker_every == 0:
+            self.markers_pub.put(encode(msgs.markers(t, self.scenario, world.scene), msgs.MARKER_ARRAY))
+        self.publish_sensors()
+
+    def publish_events(self, events: list[Event]) -> None:
+        for event in events:
+            if not event.t:
+                event = dataclasses.replace(event, t=self.world.t)
+            self.events_pub.put(encode(msgs.world_event(event), msgs.WORLD_EVENT))
+            if event.kind in ("collision", "goal_reached", RUN_FINISHED):
+                log.info("t=%.2f %s %s %s %s", event.t, event.kind, event.robot, event.other, event.detail)
+
+    # -- the loop -------------------------------------------------------------------------
+    def run(self) -> int:
+        world = self.world
+        self.publish_events([Event("world_started", detail=f"{self.scenario.world.name} {self.settings.mode}")])
+        print("world ready", flush=True)
+        log.info("scenario %s: %d robots, dt %.3f s, duration %.1f s, mode %s", self.scenario.world.name,
+                 len(world.names), world.dt, self.scenario.world.duration, self.settings.mode)
+        next_tick = time.monotonic()
+        while not world.finished and not self.stop.is_set():
+            self.publish_step()
+            self.publish_events(self.inbox.take_events())
+            if self.settings.mode == "lockstep":
+                if world.step_index == 0 and self.settings.wait_agents > 0:
+                    self.wait_for_agents()
+                commands = self.lockstep_commands()
+            else:
+                next_tick += world.dt
+                commands = self.realtime_commands(next_tick)
+            if self.stop.is_set():
+                break
+            events = world.step(commands)
+            self.publish_events(self.inbox.take_events() + events)
+            if world.step_index % self.progress_every == 0:
+                self.log_progress()
+        if world.finished:
+            self.publish_step()  # the final state, for recorders
+        else:
+            self.publish_events([world.finish("stopped")])
+        self.log_progress()
+        time.sleep(0.1 if self.stop.is_set() else self.settings.linger)
+        return 0
+
+    def wait_for_agents(self) -> None:
+        deadline = time.monotonic() + self.settings.wait_agents
+        everyone = set(self.world.names)
+        log.info("waiting up to %.0f s for the agents of %s", self.settings.wait_agents, ", ".join(sorted(everyone)))
+        while not self.stop.is_set() and time.monotonic() < deadline:
+            with self.inbox.cond:
+                if everyone <= self.inbox.alive:
+                    return
+                self.inbox.cond.wait(min(self.settings.republish_period, max(0.0, deadline - time.monotonic())))
+            self.publish_sensors()
+            self.publish_events(self.inbox.take_events())
+        if not self.stop.is_set():
+            with self.inbox.cond:
+                missing = everyone - self.inbox.alive
+            if missing:
+                log.warning("starting without agents for %s", ", ".join(sorted(missing)))
+
+    def lockstep_commands(self) -> dict[str, tuple[float, float]]:
+        """Wait for the commands answering this step from every live agent (or the step timeout)."""
+        world = self.world
+        wanted = stamp_key(header(world.t).stamp)
+        started = time.monotonic()
+        deadline = started + self.settings.step_timeout
+        next_republish = started + self.settings.republish_period
+        inbox = self.inbox
+        while not self.stop.is_set():
+            now = time.monotonic()
+            with inbox.cond:
+                waiting_for = {r for r in inbox.alive if not world.has_collided(r)}
+                pending = {r for r in waiting_for if r not in inbox.latest or inbox.latest[r].stamp != wanted}
+                if not waiting_for:
+                    # nobody drives: keep the wall-clock pace instead of racing to the timeout
+                    if now >= started + world.dt:
+                        break
+                    inbox.cond.wait(min(0.05, started + world.dt - now))
+                    continue
+                if not pending:
+                    break
+                if now >= deadline:
+                    self.note_timeout(pending)
+                    break
+                inbox.cond.wait(max(0.0, min(deadline, next_republish, now + 0.1) - now))
+            if time.monotonic() >= next_republish:
+                self.publish_sensors()
+                self.publish_events(inbox.take_events())
+                next_republish += self.settings.republish_period
+        with inbox.cond:
+            return {
+                r: (c.v, c.w) for r, c in inbox.latest.items()
+                if r in inbox.alive and c.stamp == wanted
+            }
+
+    def note_timeout(self, pending: set[str]) -> None:
+        self.timeouts += 1
+        if self.timeouts == 1 or self.timeouts % 100 == 0:
+            log.warning("step %d: no command from %s within %.2f s (step timeout #%d); they get (0, 0)",
+                        self.world.step_index, ", ".join(sorted(pending)), self.settings.step_timeout, self.timeouts)
+
+    def realtime_commands(self, tick: float) -> dict[str, tuple[float, float]]:
+        while not self.stop.is_set():
+            remaining = tick - time.monotonic()
+            if remaining <= 0:
+                break
+            time.sleep(min(remaining, 0.1))
+        now = time.monotonic()
+        with self.inbox.cond:
+            return {r: (c.v, c.w) for r, c in self.inbox.latest.items() if now - c.received <= self.settings.cmd_timeout}
+
+    def log_progress(self) -> None:
+        w = self.world
+        with self.inbox.cond:
+            alive = len(self.inbox.alive)
+        log.info("t=%.1f s step %d: reached %d/%d, collided %d, agents %d, wall %.1f s", w.t, w.step_index,
+                 int(w.reached.sum()), len(w.names), int(w.collided.sum()), alive, time.monotonic() - self.wall_start)
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    d = ServerSettings()
+    parser = argparse.ArgumentParser(prog="nmpc-lbf world", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("scenario", type=Path, help="scenario file (TOML, see deploy/scenarios)")
+    parser.add_argument("--connect", default=DEFAULT_ENDPOINT, help="router endpoint (default %(default)s)")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
+                        help="clock mode (default: the scenario's world.mode, itself lockstep by default)")
+    parser.add_argument("--step-timeout", type=float, default=d.step_timeout,
+                        help="lockstep: s of wall time to wait for the live agents' commands (default %(default)s)")
+    parser.add_argument("--wait-agents", type=float, default=d.wait_agents,
+                        help="lockstep: hold step 0 up to S s until every robot's agent token is up (default %(default)s)")
+    parser.add_argument("--duration", type=float, default=None, help="override world.duration, s of simulation time")
+    parser.add_argument("--seed", type=int, default=None, help="override world.seed (LiDAR noise)")
+    return parser.parse_args(argv)
+
+
+def scenario_with_overrides(args: argparse.Namespace) -> Scenario:
+    scenario = load_scenario(args.scenario)
+    changes = {}
+    if args.duration is not None:
+        if not args.duration > 0:
+            raise ScenarioError(str(args.scenario), "--duration", f"expected > 0, got {args.duration}")
+        changes["duration"] = args.duration
+    if args.seed is not None:
+        changes["seed"] = args.seed
+    if args.mode is not None:
+        changes["mode"] = args.mode
+    if changes:
+        scenario = dataclasses.replace(scenario, world=dataclasses.replace(scenario.world, **changes))
+    return scenario
+
+
+def main(argv: list[str]) -> int:
+    args = parse_args(argv)
+    try:
+        scenario = scenario_with_overrides(args)
+    except ScenarioError as exc:
+        log.error("%s", exc)
+        return 2
+    if args.step_timeout <= 0 or args.wait_agents < 0:
+        log.error("--step-timeout must be > 0 and --wait-agents >= 0")
+        return 2
+    settings = ServerSettings(mode=scenario.world.mode, step_timeout=args.step_timeout, wait_agents=args.wait_agents)
+    world = World(scenario)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with open_session(args.connect) as session:
+        if stop.is_set():
+            return 0
+        code = WorldServer(world, session, settings, stop).run()
+    log.info("world stopped: %s at t=%.2f s", world.finish_reason, world.t)
+    return code
