@@ -161,6 +161,24 @@ def marker_array(markers):
     return msg_class("visualization_msgs/msg/MarkerArray")(markers=list(markers))
 
 
+def fitted_barrier(t: float, center: tuple[float, float], scene, *, half_width: float = 1.5,
+                   delta: float = 0.2, hidden: int = 48, seed: int = 0):
+    """BarrierWeights of a one-hidden-layer tanh network fitted (least squares on random tanh
+    features) to h = clearance to the scene's obstacles - delta around `center`: a barrier that
+    looks like a learned one, for plots and tests, with the wire layout and input transform."""
+    rng = np.random.default_rng(seed)
+    w1 = rng.normal(0.0, 2.5, size=(hidden, 2))
+    b1 = rng.uniform(-3.0, 3.0, size=hidden)
+    g = np.linspace(-half_width, half_width, 41)
+    local = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
+    target = np.clip(scene.clearances(local + np.asarray(center), robot_radius=0.0) - delta, -1.0, 1.0)
+    features = np.tanh(local @ w1.T + b1)
+    design = np.hstack([features, np.ones((len(local), 1))])
+    w2, *_ = np.linalg.lstsq(design, target, rcond=None)
+    weights = np.concatenate([w1.ravel(), b1, w2[:-1], w2[-1:]])
+    return barrier_weights(t, (2, hidden, 1), weights, offset=center, scale=1.0)
+
+
 def write_straight_past_circle(
     path: str | Path,
     *,
@@ -222,4 +240,89 @@ def write_straight_past_circle(
         "time_to_goal_s": reached_at,
         "steps": n_total + 1,
         "sim_time_s": t_end,
+    }
+
+
+def write_two_robots_passing(path: str | Path, *, collide: bool = False, speed: float = 0.2, dt: float = 0.05,
+                             settings: WriterSettings = WriterSettings()) -> dict:
+    """Two robots on parallel lines 0.3 m apart driving in opposite directions past a rotated box
+    (above), a triangle (below), a segment obstacle (left) inside walls, with 1 Hz barriers and
+    wobbling commands. With `collide`, both report a robot-robot collision when they meet and stop.
+
+    Returns the numbers the report must find, per robot.
+    """
+    from nmpc_log.scene import Scene
+
+    names = ("tb3_1", "tb3_2")
+    lanes = {"tb3_1": ((-1.0, 0.15), (1.0, 0.15)), "tb3_2": ((1.0, -0.15), (-1.0, -0.15))}
+    box = dict(cx=0.0, cy=0.6, sx=0.4, sy=0.2, yaw=0.3)
+    triangle = [(-0.2, -0.5), (0.2, -0.5), (0.0, -0.8)]
+    segment = [(-1.3, -0.5), (-1.3, 0.5)]
+    bounds = (-1.5, -1.0, 1.5, 1.0)
+    xmin, ymin, xmax, ymax = bounds
+    walls = [(xmin, ymin), (xmax, ymin), (xmax, ymax), (xmin, ymax), (xmin, ymin)]
+    markers = marker_array([
+        box_marker(0.0, 0, **box),
+        polygon_marker(0.0, 1, triangle),
+        marker(0.0, "obstacles", 2, MARKER_LINE_STRIP, points=segment, sx=0.02, text="segment"),
+        marker(0.0, "walls", 0, MARKER_LINE_STRIP, points=walls, sx=0.02),
+        *[goal_marker(0.0, i, name, *lanes[name][1]) for i, name in enumerate(names)],
+    ])
+    scene = Scene()
+    scene.apply(markers)
+    n_drive = int(round(2.0 / (speed * dt)))
+    n_meet = n_drive // 2
+    n_total = n_drive + 20
+    wall0 = time.time_ns()
+    with RunWriter(path, settings) as writer:
+        def put(key, msg, typename, t):
+            writer.write(key, encode(msg, typename), wall0 + int(t * 1e9))
+
+        put(WORLD_EVENTS, world_event(0.0, "world_started", detail="scenario=two_robots_passing mode=lockstep e_ref=0.1"),
+            "nmpc_lbf_msgs/msg/WorldEvent", 0.0)
+        put(WORLD_MARKERS, markers, "visualization_msgs/msg/MarkerArray", 0.0)
+        for k in range(n_total + 1):
+            t = k * dt
+            put(CLOCK, msg_class("rosgraph_msgs/msg/Clock")(clock=header(t).stamp), "rosgraph_msgs/msg/Clock", t)
+            for i, name in enumerate(names):
+                keys = RobotKeys(name)
+                (x0, y0), (gx, gy) = lanes[name]
+                direction = 1.0 if gx > x0 else -1.0
+                moved = min(k, n_meet if collide else n_drive)
+                x, y, yaw = x0 + direction * moved * speed * dt, y0, 0.0 if direction > 0 else math.pi
+                moving = k < (n_meet if collide else n_drive)
+                v = speed if moving else 0.0
+                w = 0.4 * math.sin(0.8 * t + i) if moving else 0.0
+                put(keys.ground_truth, odometry(t, x, y, yaw, v, w), "nav_msgs/msg/Odometry", t)
+                put(keys.cmd_vel, twist_stamped(t, v, w), "geometry_msgs/msg/TwistStamped", t + 0.002)
+                put(keys.diagnostics, diagnostics(
+                    t, k, step_ms=5.0 + 2.0 * math.sin(k), solve_ms=3.5 + (k % 7) * 0.3, train_ms=2.0 + (k % 4) * 0.5,
+                    fallback="brake" if k == 7 and i == 1 else "", fallbacks_total=int(k >= 7 and i == 1),
+                    goal_distance_m=math.hypot(gx - x, gy - y)), "nmpc_lbf_msgs/msg/NmpcDiagnostics", t + 0.003)
+                if k % 20 == 0:
+                    put(keys.barrier, fitted_barrier(t, (x, y), scene, seed=k), "nmpc_lbf_msgs/msg/BarrierWeights", t + 0.004)
+                if collide and k == n_meet:
+                    other = names[1 - i]
+                    put(WORLD_EVENTS, world_event(t, "collision", robot=name, other=other, x=x, y=y),
+                        "nmpc_lbf_msgs/msg/WorldEvent", t + 0.001)
+                if not collide and k == n_drive:
+                    put(WORLD_EVENTS, world_event(t, "goal_reached", robot=name, x=x, y=y, detail="error 0.000 m"),
+                        "nmpc_lbf_msgs/msg/WorldEvent", t + 0.001)
+        t_end = n_total * dt
+        put(WORLD_EVENTS, world_event(t_end, "run_finished", detail="collided" if collide else "all_reached"),
+            "nmpc_lbf_msgs/msg/WorldEvent", t_end)
+    c, s = math.cos(box["yaw"]), math.sin(box["yaw"])
+    half_x, half_y = box["sx"] / 2, box["sy"] / 2
+    box_bottom = box["cy"] + min(dx * s + dy * c for dx in (-half_x, half_x) for dy in (-half_y, half_y))
+    segment_gap = -1.0 - segment[0][0]  # both lanes end or start at x = -1, the segment is at x = -1.3
+    wall_gap = xmax - 1.0
+    return {
+        "tb3_1": {"min_clearance_obstacle_m": min(box_bottom - 0.15, segment_gap, wall_gap) - 0.105,
+                  "path_length_m": (n_meet if collide else n_drive) * speed * dt},
+        "tb3_2": {"min_clearance_obstacle_m": min(-0.15 - triangle[0][1], wall_gap,
+                                                  math.inf if collide else segment_gap) - 0.105,
+                  "path_length_m": (n_meet if collide else n_drive) * speed * dt},
+        "min_clearance_robot_m": 0.3 - 2 * 0.105,
+        "time_to_goal_s": None if collide else n_drive * dt,
+        "sim_time_s": n_total * dt,
     }

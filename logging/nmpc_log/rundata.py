@@ -1,0 +1,215 @@
+"""A recording decoded into what the report needs: trajectories, commands, diagnostics, events, scene.
+
+Only the keys the report uses are decoded (scans and plans are skipped); a message that does not
+decode is counted in `undecodable`, never fatal. Times are simulation seconds (header stamps)
+unless named `log_*` (receive time, ns).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from nmpc_lbf.wire.codec import decode
+from nmpc_lbf.wire.keys import CLOCK, WORLD_EVENTS, WORLD_MARKERS, robot_of_key
+from nmpc_log.mcap_io import header_stamp_ns, iter_messages
+from nmpc_log.scene import Scene, marker_stamp
+
+log = logging.getLogger("report")
+
+DIAGNOSTIC_FIELDS = ("step", "step_ms", "solve_ms", "train_ms", "sample_ms", "solver_success",
+                     "fallbacks_total", "solver_failures_total", "goal_distance_m", "min_predicted_h")
+
+
+@dataclass
+class Trajectory:
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray
+
+    @property
+    def xy(self) -> np.ndarray:
+        return np.stack([self.x, self.y], axis=1)
+
+
+@dataclass(frozen=True)
+class Event:
+    t: float
+    kind: str
+    robot: str
+    other: str
+    x: float
+    y: float
+    detail: str
+
+
+@dataclass(frozen=True)
+class Barrier:
+    t: float
+    layer_sizes: tuple[int, ...]
+    weights: np.ndarray
+    input_offset: np.ndarray
+    input_scale: float
+
+
+@dataclass
+class RunData:
+    path: Path
+    ground_truth: dict[str, Trajectory] = field(default_factory=dict)
+    commands: dict[str, np.ndarray] = field(default_factory=dict)  # (N, 3): t, v, w
+    diagnostics: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # field -> (N,)
+    fallback_kinds: dict[str, Counter] = field(default_factory=dict)
+    barriers: dict[str, list[Barrier]] = field(default_factory=dict)
+    events: list[Event] = field(default_factory=list)
+    scenes: list[tuple[float, Scene]] = field(default_factory=list)  # scene from that time on
+    goal_poses: dict[str, tuple[float, float]] = field(default_factory=dict)
+    sim_time_max: float | None = None
+    log_start: int | None = None
+    log_end: int | None = None
+    messages: int = 0
+    undecodable: Counter = field(default_factory=Counter)
+
+    @property
+    def scene(self) -> Scene:
+        """The last known scene (obstacles and goals), empty without markers."""
+        return self.scenes[-1][1] if self.scenes else Scene()
+
+    def scene_at(self, t: float) -> Scene:
+        current = self.scenes[0][1] if self.scenes else Scene()
+        for start, scene in self.scenes:
+            if start <= t:
+                current = scene
+            else:
+                break
+        return current
+
+    def world_started(self) -> dict:
+        """Fields of the world_started event's detail: a JSON object, `k=v` pairs, or a bare scenario name."""
+        for event in self.events:
+            if event.kind == "world_started":
+                return parse_detail(event.detail)
+        return {}
+
+    @property
+    def robots(self) -> list[str]:
+        names = set(self.ground_truth) | set(self.diagnostics) | set(self.scene.goals) | set(self.commands)
+        names |= {e.robot for e in self.events if e.robot and e.kind in ("goal_reached", "collision", "agent_up")}
+        return sorted(names)
+
+    def goal(self, robot: str) -> tuple[float, float] | None:
+        return self.scene.goals.get(robot) or self.goal_poses.get(robot)
+
+
+def parse_detail(detail: str) -> dict:
+    detail = detail.strip()
+    if not detail:
+        return {}
+    if detail.startswith("{"):
+        try:
+            value = json.loads(detail)
+            return value if isinstance(value, dict) else {}
+        except json.JSONDecodeError:
+            return {}
+    if "=" in detail:
+        pairs = (item.partition("=") for item in detail.replace(",", " ").split())
+        return {k: v for k, _, v in pairs if k}
+    return {"scenario": detail}
+
+
+def _seconds(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def _yaw(q) -> float:
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+def load_run(path: str | Path) -> RunData:
+    """Decode a recording (complete or cut short) into a RunData."""
+    run = RunData(Path(path))
+    poses: dict[str, list] = defaultdict(list)
+    commands: dict[str, list] = defaultdict(list)
+    diags: dict[str, list] = defaultdict(list)
+    fallbacks: dict[str, Counter] = defaultdict(Counter)
+    marker_arrays = []
+    sim_max = -math.inf
+    for m in iter_messages(path):
+        run.messages += 1
+        run.log_start = m.log_time if run.log_start is None else min(run.log_start, m.log_time)
+        run.log_end = m.log_time if run.log_end is None else max(run.log_end, m.log_time)
+        if m.typename is None:
+            continue
+        if m.key == CLOCK:
+            stamp = header_stamp_ns(m.data, m.typename)
+            if stamp is not None:
+                sim_max = max(sim_max, stamp * 1e-9)
+            continue
+        robot = robot_of_key(m.key)
+        suffix = m.key.partition("/")[2] if robot else m.key
+        if robot is None and m.key not in (WORLD_EVENTS, WORLD_MARKERS):
+            continue
+        if robot is not None and suffix not in ("ground_truth", "cmd_vel", "nmpc/diagnostics", "nmpc/barrier", "goal_pose"):
+            continue
+        try:
+            msg = decode(m.data, m.typename)
+        except Exception:  # a publisher that sent bad bytes: count, go on
+            run.undecodable[m.key] += 1
+            continue
+        if m.key == WORLD_EVENTS:
+            run.events.append(Event(_seconds(msg.header.stamp), msg.kind, msg.robot, msg.other, msg.x, msg.y, msg.detail))
+        elif m.key == WORLD_MARKERS:
+            marker_arrays.append(msg)
+        elif suffix == "ground_truth":
+            p = msg.pose.pose
+            t = _seconds(msg.header.stamp)
+            poses[robot].append((t, p.position.x, p.position.y, _yaw(p.orientation)))
+            sim_max = max(sim_max, t)
+        elif suffix == "cmd_vel":
+            commands[robot].append((_seconds(msg.header.stamp), msg.twist.linear.x, msg.twist.angular.z))
+        elif suffix == "nmpc/diagnostics":
+            diags[robot].append(tuple(getattr(msg, f) for f in DIAGNOSTIC_FIELDS))
+            if msg.fallback:
+                fallbacks[robot][msg.fallback] += 1
+        elif suffix == "nmpc/barrier":
+            run.barriers.setdefault(robot, []).append(Barrier(
+                _seconds(msg.header.stamp), tuple(int(n) for n in msg.layer_sizes),
+                np.asarray(msg.weights, dtype=np.float64), np.asarray(msg.input_offset, dtype=np.float64),
+                float(msg.input_scale),
+            ))
+        elif suffix == "goal_pose":
+            run.goal_poses[robot] = (msg.pose.position.x, msg.pose.position.y)
+    for robot, rows in poses.items():
+        a = np.array(sorted(rows))
+        run.ground_truth[robot] = Trajectory(a[:, 0], a[:, 1], a[:, 2], a[:, 3])
+    for robot, rows in commands.items():
+        run.commands[robot] = np.array(sorted(rows), dtype=float).reshape(-1, 3)
+    for robot, rows in diags.items():
+        columns = list(zip(*rows))
+        run.diagnostics[robot] = {f: np.asarray(c, dtype=float) for f, c in zip(DIAGNOSTIC_FIELDS, columns)}
+    run.fallback_kinds = dict(fallbacks)
+    for robot in run.barriers:
+        run.barriers[robot].sort(key=lambda b: b.t)
+    run.events.sort(key=lambda e: e.t)
+    scene = Scene()
+    for array in marker_arrays:
+        stamp = marker_stamp(array)
+        scene = scene.copy()
+        scene.apply(array)
+        t = stamp if stamp is not None else (run.scenes[-1][0] if run.scenes else 0.0)
+        if run.scenes and run.scenes[-1][0] >= t:
+            run.scenes[-1] = (run.scenes[-1][0], scene)
+        else:
+            run.scenes.append((t, scene))
+    if run.undecodable:
+        log.warning("messages that did not decode: %s", dict(run.undecodable))
+    events_max = max((e.t for e in run.events), default=-math.inf)
+    sim_max = max(sim_max, events_max)
+    run.sim_time_max = sim_max if math.isfinite(sim_max) else None
+    return run

@@ -1,0 +1,136 @@
+"""The report on synthetic recordings with known geometry gives the known numbers, and draws its plots."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from nmpc_log.barrier_net import evaluate
+from nmpc_log.mcap_io import WriterSettings
+from nmpc_log.report import write_report
+from nmpc_log.scene import Scene
+from nmpc_log.synthetic import (
+    fitted_barrier, marker, marker_array, polygon_marker, write_straight_past_circle, write_two_robots_passing,
+)
+
+TOP_KEYS = ["scenario", "mode", "sim_time_s", "wall_time_s", "success", "collisions", "makespan_s", "robots"]
+ROBOT_KEYS = ["reached", "time_to_goal_s", "final_error_m", "path_length_m", "min_clearance_obstacle_m",
+              "min_clearance_robot_m", "collisions", "steps", "fallbacks", "solver_failures",
+              "step_ms", "solve_ms", "train_ms"]
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def assert_design_shape(summary: dict) -> None:
+    """Exactly the keys of DESIGN section 7, JSON-serializable (no NaN or inf)."""
+    assert list(summary) == TOP_KEYS
+    for robot in summary["robots"].values():
+        assert list(robot) == ROBOT_KEYS
+        assert list(robot["step_ms"]) == ["p50", "p95", "max"]
+        assert list(robot["solve_ms"]) == list(robot["train_ms"]) == ["p50", "p95"]
+    json.dumps(summary, allow_nan=False)
+
+
+def test_straight_past_a_circle_gives_the_known_numbers(tmp_path):
+    known = write_straight_past_circle(tmp_path / "run.mcap")
+    summary = write_report(tmp_path / "run.mcap", tmp_path / "out")
+    assert_design_shape(summary)
+    assert json.loads((tmp_path / "out" / "summary.json").read_text()) == summary
+    robot = summary["robots"]["tb3_1"]
+    assert robot["path_length_m"] == pytest.approx(known["path_length_m"], abs=1e-6)
+    assert robot["min_clearance_obstacle_m"] == pytest.approx(known["min_clearance_obstacle_m"], abs=1e-6)
+    assert robot["time_to_goal_s"] == pytest.approx(known["time_to_goal_s"], abs=1e-6)
+    assert robot["final_error_m"] == pytest.approx(0.0, abs=1e-6)
+    assert robot["min_clearance_robot_m"] is None
+    assert robot["steps"] == known["steps"] and robot["collisions"] == 0
+    assert robot["step_ms"] == {"p50": 6.0, "p95": 8.0, "max": 8.0}  # 4 + (k % 5) ms
+    assert summary["success"] and summary["collisions"] == 0
+    assert summary["makespan_s"] == pytest.approx(known["time_to_goal_s"])
+    assert summary["sim_time_s"] == pytest.approx(known["sim_time_s"])
+    assert summary["scenario"] == "straight_past_circle" and summary["mode"] == "lockstep"
+    assert summary["wall_time_s"] == pytest.approx(known["sim_time_s"], abs=0.05)
+    for name in ("trajectories", "goal_distance", "controls", "timings"):
+        assert (tmp_path / "out" / "plots" / f"{name}.png").read_bytes().startswith(PNG)
+
+
+def test_two_robots_passing_clearances_to_box_triangle_segment_and_each_other(tmp_path):
+    known = write_two_robots_passing(tmp_path / "run.mcap")
+    summary = write_report(tmp_path / "run.mcap", tmp_path / "out")
+    assert_design_shape(summary)
+    assert summary["success"] and summary["scenario"] == "two_robots_passing"
+    for name in ("tb3_1", "tb3_2"):
+        robot = summary["robots"][name]
+        assert robot["min_clearance_obstacle_m"] == pytest.approx(known[name]["min_clearance_obstacle_m"], abs=2e-3)
+        assert robot["path_length_m"] == pytest.approx(known[name]["path_length_m"], abs=1e-6)
+        assert robot["min_clearance_robot_m"] == pytest.approx(known["min_clearance_robot_m"], abs=1e-6)
+        assert robot["reached"] and robot["time_to_goal_s"] == pytest.approx(known["time_to_goal_s"])
+    assert summary["robots"]["tb3_2"]["fallbacks"] == 1 and summary["robots"]["tb3_1"]["fallbacks"] == 0
+    plots = tmp_path / "out" / "plots"
+    assert (plots / "barrier_tb3_1.png").read_bytes().startswith(PNG)
+    assert (plots / "barrier_tb3_2.png").read_bytes().startswith(PNG)
+
+
+def test_a_robot_robot_collision_counts_once_and_fails_the_run(tmp_path):
+    known = write_two_robots_passing(tmp_path / "run.mcap", collide=True)
+    summary = write_report(tmp_path / "run.mcap", tmp_path / "out", plots=False)
+    assert summary["collisions"] == 1  # both robots report it at the same stamp
+    assert not summary["success"] and summary["makespan_s"] is None
+    for name in ("tb3_1", "tb3_2"):
+        robot = summary["robots"][name]
+        assert robot["collisions"] == 1 and not robot["reached"] and robot["time_to_goal_s"] is None
+        assert robot["final_error_m"] == pytest.approx(1.0, abs=1e-6)
+        assert robot["min_clearance_obstacle_m"] == pytest.approx(known[name]["min_clearance_obstacle_m"], abs=2e-3)
+    assert not (tmp_path / "out" / "plots").exists()
+
+
+def test_cli_writes_the_same_summary_and_copes_with_a_cut_file(tmp_path):
+    write_straight_past_circle(tmp_path / "run.mcap", settings=WriterSettings(chunk_size=8192))
+    expected = write_report(tmp_path / "run.mcap", tmp_path / "api", plots=False)
+    out = subprocess.run([sys.executable, "-m", "nmpc_lbf.cli", "report", str(tmp_path / "run.mcap"),
+                          "--out", str(tmp_path / "cli"), "--no-plots"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "SUCCESS" in out.stdout and "tb3_1" in out.stdout
+    cli = json.loads((tmp_path / "cli" / "summary.json").read_text())
+    cli.pop("wall_time_s"), expected.pop("wall_time_s")
+    assert cli == expected
+
+    data = (tmp_path / "run.mcap").read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[: len(data) // 2])
+    cut = write_report(tmp_path / "cut.mcap", tmp_path / "cut", plots=False)
+    assert_design_shape(cut)
+    assert 0 < cut["robots"]["tb3_1"]["steps"] < expected["robots"]["tb3_1"]["steps"]
+
+
+def test_closed_walls_are_segments_and_polygons_are_filled():
+    scene = Scene()
+    walls = [(-1, -1), (1, -1), (1, 1), (-1, 1), (-1, -1)]
+    scene.apply(marker_array([marker(0.0, "walls", 0, 4, points=walls)]))
+    assert scene.clearances(np.array([[0.0, 0.0]]), robot_radius=0.0)[0] == pytest.approx(1.0)
+    scene.apply(marker_array([polygon_marker(0.0, 1, [(-0.2, -0.2), (0.2, -0.2), (0.2, 0.2), (-0.2, 0.2)])]))
+    assert scene.clearances(np.array([[0.0, 0.0]]), robot_radius=0.0)[0] == pytest.approx(-0.2)
+    assert scene.clearances(np.array([[0.5, 0.0]]), robot_radius=0.105)[0] == pytest.approx(0.3 - 0.105)
+
+
+def test_numpy_barrier_equals_the_agents_export():
+    export = pytest.importorskip("robot_agent.barrier_export")
+    rng = np.random.default_rng(3)
+    sizes = export.PAPER_LAYER_SIZES
+    snapshot = export.BarrierSnapshot(sizes, rng.normal(0, 0.5, export.n_weights(sizes)),
+                                      np.array([0.3, -0.2]), 0.7, 1.0)
+    points = rng.uniform(-2, 2, size=(50, 2))
+    ours = evaluate(sizes, np.asarray(snapshot.weights, np.float32), snapshot.input_offset, snapshot.input_scale, points)
+    theirs = export.evaluate_snapshot(
+        export.BarrierSnapshot(sizes, np.asarray(snapshot.weights, np.float32).astype(np.float64),
+                               snapshot.input_offset, snapshot.input_scale, 1.0), points)
+    np.testing.assert_allclose(ours, theirs, rtol=1e-9, atol=1e-12)
+
+
+def test_fitted_synthetic_barrier_is_negative_inside_an_obstacle():
+    scene = Scene()
+    scene.apply(marker_array([polygon_marker(0.0, 0, [(0.5, -0.3), (1.0, -0.3), (1.0, 0.3), (0.5, 0.3)])]))
+    msg = fitted_barrier(0.0, (0.0, 0.0), scene)
+    h = evaluate(msg.layer_sizes, msg.weights, msg.input_offset, msg.input_scale, np.array([[0.75, 0.0], [-0.8, 0.0]]))
+    assert h[0] < 0 < h[1]
