@@ -239,3 +239,21 @@ def test_run_ends_with_run_finished_and_sigterm_stops_cleanly(processes, router,
     client.wait(lambda: len(client.odoms) > 3, what="odometry")
     assert stop(running) == 0
     assert client.event("run_finished").detail == "stopped"
+
+
+def test_realtime_watchdog_stops_a_robot_whose_commands_stop(processes, router, scenario_file, client_of):
+    client = client_of()
+    start_world(processes, router, scenario_file, "--mode", "realtime")
+    client.latest_odom()
+    deadline = time.monotonic() + 20
+    while client.latest_odom().twist.twist.linear.x != pytest.approx(0.1):
+        assert time.monotonic() < deadline, "the command never took effect"
+        client.send(0.1, 0.0)
+        time.sleep(0.05)
+    # no more commands: within cmd_timeout (0.5 s) plus a step the robot must stand still
+    client.wait(lambda: client.odoms[-1].twist.twist.linear.x == 0.0, timeout=10, what="the watchdog stop")
+    stopped = pose_of(client.odoms[-1])
+    count = len(client.odoms)
+    client.wait(lambda: len(client.odoms) > count + 5, what="more odometry")
+    assert pose_of(client.odoms[-1]) == pytest.approx(stopped)
+    assert stopped[0] > 0

@@ -34,44 +34,59 @@ def cast_rays(
     """
     origins = np.asarray(origins, float).reshape(-1, 2)
     headings = np.asarray(headings, float).reshape(-1)
+    beams = ray_angles(rays)
+    frame = _RobotFrames(origins, headings, np.cos(beams), np.sin(beams))
     ranges = np.full((len(origins), rays), np.inf)
     flat = ranges.reshape(-1)
     for index, t in (
-        _edge_hits(origins, headings, rays, range_max, np.asarray(edges, float).reshape(-1, 4)),
-        _circle_hits(origins, headings, rays, range_max, np.asarray(circles, float).reshape(-1, 3), exclude_circle),
+        _edge_hits(frame, rays, range_max, np.asarray(edges, float).reshape(-1, 4)),
+        _circle_hits(frame, rays, range_max, np.asarray(circles, float).reshape(-1, 3), exclude_circle),
     ):
         np.minimum.at(flat, index, t)
     ranges[ranges > range_max] = np.inf
     return ranges
 
 
-def _window_rays(robot, start, width, rays):
-    """Expand each (robot, angular window [start, start + width]) into the ray indices inside it.
+class _RobotFrames:
+    """World points expressed in each robot's frame (origin at its LiDAR, x along its heading)."""
 
-    Returns (pair, flat index robot * rays + k, beam angle relative to the heading); one ray of
-    margin on each side, since the exact test below rejects the rays that miss.
+    def __init__(self, origins, headings, beam_cos, beam_sin):
+        self.origins = origins
+        self.cos, self.sin = np.cos(headings)[:, None], np.sin(headings)[:, None]
+        self.beam_cos, self.beam_sin = beam_cos, beam_sin
+
+    def local(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, K) local coordinates of K world points (x, y)."""
+        dx = x[None, :] - self.origins[:, 0:1]
+        dy = y[None, :] - self.origins[:, 1:2]
+        return self.cos * dx + self.sin * dy, self.cos * dy - self.sin * dx
+
+
+def _window_rays(robot, start, width, rays):
+    """Expand each (robot, angular window [start, start + width]) into the beams inside it.
+
+    start is relative to the heading. Returns (pair, flat index robot * rays + k, k); the window is
+    widened by a hair so that rounding never drops a beam the exact test would accept.
     """
     inc = 2 * np.pi / rays
-    first = np.floor(start / inc).astype(int) - 1
-    last = np.ceil((start + width) / inc).astype(int) + 1
+    first = np.ceil(start / inc - 1e-7).astype(int)
+    last = np.floor((start + width) / inc + 1e-7).astype(int)
     count = np.clip(last - first + 1, 0, rays)
     pair = np.repeat(np.arange(len(robot)), count)
     offset = np.arange(len(pair)) - np.repeat(np.cumsum(count) - count, count)
     k = (first[pair] + offset) % rays
-    return pair, robot[pair] * rays + k, k * inc
+    return pair, robot[pair] * rays + k, k
 
 
 _NONE = (np.zeros(0, int), np.zeros(0))
 
 
-def _edge_hits(origins, headings, rays, range_max, edges):
-    """Ray o + t d meets segment p + s e where t = (q x e) / (d x e), s = (q x d) / (d x e), q = p - o."""
+def _edge_hits(frame: _RobotFrames, rays, range_max, edges):
+    """Ray t d meets segment a + s e where t = (a x e) / (d x e), s = (a x d) / (d x e) (robot frame)."""
     if not len(edges):
         return _NONE
-    ax = edges[None, :, 0] - origins[:, 0:1]  # (N, M) end points relative to each origin
-    ay = edges[None, :, 1] - origins[:, 1:2]
-    bx = edges[None, :, 2] - origins[:, 0:1]
-    by = edges[None, :, 3] - origins[:, 1:2]
+    ax, ay = frame.local(edges[:, 0], edges[:, 1])  # (N, M) end points in each robot's frame
+    bx, by = frame.local(edges[:, 2], edges[:, 3])
     ex, ey = bx - ax, by - ay
     # distance from the origin to the segment: no ray can hit an edge beyond range_max
     s0 = np.clip(-(ax * ex + ay * ey) / np.maximum(ex * ex + ey * ey, 1e-18), 0.0, 1.0)
@@ -80,12 +95,11 @@ def _edge_hits(origins, headings, rays, range_max, edges):
     if not len(robot):
         return _NONE
     ax, ay, ex, ey = ax[robot, edge], ay[robot, edge], ex[robot, edge], ey[robot, edge]
-    bearing_a = np.arctan2(ay, ax) - headings[robot]
+    bearing_a = np.arctan2(ay, ax)
     sweep = np.arctan2(ax * (ay + ey) - ay * (ax + ex), ax * (ax + ex) + ay * (ay + ey))  # angle a -> b
     start = np.where(sweep >= 0, bearing_a, bearing_a + sweep)
-    pair, index, beam = _window_rays(robot, start, np.abs(sweep), rays)
-    angle = headings[robot[pair]] + beam
-    dx, dy = np.cos(angle), np.sin(angle)
+    pair, index, k = _window_rays(robot, start, np.abs(sweep), rays)
+    dx, dy = frame.beam_cos[k], frame.beam_sin[k]
     qx, qy, ex, ey = ax[pair], ay[pair], ex[pair], ey[pair]
     den = dx * ey - dy * ex
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -95,12 +109,11 @@ def _edge_hits(origins, headings, rays, range_max, edges):
     return index[hit], t[hit]
 
 
-def _circle_hits(origins, headings, rays, range_max, circles, exclude_circle):
-    """Ray o + t d meets circle |x - c| = r at t = b - sqrt(b^2 - c), b = d.(c - o), c = |c - o|^2 - r^2."""
+def _circle_hits(frame: _RobotFrames, rays, range_max, circles, exclude_circle):
+    """Ray t d meets circle |x - c| = r at t = b - sqrt(b^2 - c), b = d.c, c = |c|^2 - r^2 (robot frame)."""
     if not len(circles):
         return _NONE
-    cx = circles[None, :, 0] - origins[:, 0:1]  # (N, C) centre relative to the origin
-    cy = circles[None, :, 1] - origins[:, 1:2]
+    cx, cy = frame.local(circles[:, 0], circles[:, 1])  # (N, C) centres in each robot's frame
     r = np.broadcast_to(circles[None, :, 2], cx.shape)
     d = np.hypot(cx, cy)
     candidate = d - r <= range_max
@@ -114,11 +127,9 @@ def _circle_hits(origins, headings, rays, range_max, circles, exclude_circle):
     cx, cy, r, d = cx[robot, circle], cy[robot, circle], r[robot, circle], d[robot, circle]
     inside = d <= r
     half_width = np.where(inside, np.pi, np.arcsin(np.clip(r / np.maximum(d, 1e-12), 0.0, 1.0)))
-    bearing = np.arctan2(cy, cx) - headings[robot]
-    pair, index, beam = _window_rays(robot, bearing - half_width, 2 * half_width, rays)
-    angle = headings[robot[pair]] + beam
-    b = cx[pair] * np.cos(angle) + cy[pair] * np.sin(angle)
-    disc = b * b - (d[pair] ** 2 - r[pair] ** 2)
+    pair, index, k = _window_rays(robot, np.arctan2(cy, cx) - half_width, 2 * half_width, rays)
+    b = cx[pair] * frame.beam_cos[k] + cy[pair] * frame.beam_sin[k]
+    disc = b * b - (d * d - r * r)[pair]
     with np.errstate(invalid="ignore"):
         t = b - np.sqrt(disc)
     inside = inside[pair]
