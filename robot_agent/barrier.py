@@ -1,0 +1,291 @@
+"""The barrier network h_hat(x, y) and its online (incremental) training from labelled samples.
+
+(decisions and measured numbers: see the block at the end of this docstring, filled by measurement)
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+
+from robot_agent.barrier_export import PAPER_LAYER_SIZES, BarrierSnapshot, n_weights
+from robot_agent.sampling import Samples
+
+__all__ = ["BarrierLearner", "BarrierNet", "BarrierSettings", "BarrierSnapshot", "TrainStats"]
+
+Batching = Literal["minibatch", "full"]
+
+
+@dataclass(frozen=True)
+class BarrierSettings:
+    """The network and how it learns. Network, optimizer and epochs default to the paper's."""
+
+    layer_sizes: tuple[int, ...] = PAPER_LAYER_SIZES
+    """Input 2, hidden 32-32-16-16-8, output 1 (the paper's)."""
+    activation: Literal["tanh"] = "tanh"
+    """Hidden activation; the output is linear. Only tanh (the paper's) is exported to CasADi."""
+    learning_rate: float = 0.01
+    """Adam's learning rate (the paper's)."""
+    epochs: int = 20
+    """Adam steps per update once trusted (the paper's 20 epochs). "full": each step is the whole
+    newest scan; "minibatch": each step is batch_size samples from the replay buffer."""
+    batching: Batching = "minibatch"
+    """"minibatch" (replay of recent scans) or "full" (the paper: full batch of the newest scan)."""
+    batch_size: int = 512
+    """Samples per Adam step in "minibatch" mode."""
+    replay_scans: int = 4
+    """"minibatch": the newest scans whose samples are drawn from (1 = the newest only)."""
+    unsafe_weight: float = 1.0
+    """Weight of the squared error on unsafe samples (label < 0) relative to safe ones."""
+    near_weight: float = 1.0
+    """Weight of the squared error on samples within near_radius of their scan's origin (multiplies)."""
+    input_scale: float = 1.0 / 1.5
+    """The network's input is (p - offset) * input_scale: 1 / d_max maps the samples to the unit disc."""
+    center_inputs: bool = True
+    """offset = robot position at the newest scan (re-centred exactly: the first bias absorbs the shift)."""
+    startup_epochs_per_call: int = 20
+    """Adam steps per update while not trusted: bounds each call's time while the robot waits."""
+    trust_margin: float = 0.05
+    """Metres. Trust counts a false safe only on samples deeper than this in the unsafe band
+    (label < -trust_margin): shallower ones still leave the body (radius 0.105 < delta = 0.2)
+    at least delta - 0.105 - trust_margin = 4.5 cm clear, and they are where every smooth fit
+    errs (measured: the near false safes of a well-fitted network lie within 1-4 cm of h = 0)."""
+    max_false_safe_rate: float = 0.05
+    """Trusted only if at most this share of the deep unsafe samples has h_hat >= 0 ..."""
+    max_false_safe_rate_near: float = 0.02
+    """... and at most this share of the deep unsafe samples within near_radius of the robot."""
+    ready_after: int = 3
+    """Start-up ends (`ready`) after this many consecutive trusted updates, not one lucky pass."""
+    near_radius: float = 0.5
+    """Metres: the region the plan can reach in one horizon (0.22 m/s x 20 x 0.05 s) with margin."""
+    eval_samples: int = 3072
+    """Each update is judged on about this many of the newest scan's samples (every unsafe one,
+    then every k-th safe one from a seeded random start), to bound its cost."""
+    seed: int = 0
+    """Seeds the initial weights and the mini-batch draws: a run is reproducible."""
+
+    def __post_init__(self) -> None:
+        if self.activation != "tanh":
+            raise ValueError(f"activation must be 'tanh', got {self.activation!r}")
+        if self.batching not in ("minibatch", "full"):
+            raise ValueError(f"batching must be 'minibatch' or 'full', got {self.batching!r}")
+        counts = (self.epochs, self.batch_size, self.replay_scans, self.startup_epochs_per_call, self.ready_after)
+        if min(counts) < 1:
+            raise ValueError("epochs, batch_size, replay_scans, startup_epochs_per_call, ready_after must be >= 1")
+        n_weights(self.layer_sizes)  # validates the sizes
+
+
+@dataclass(frozen=True)
+class TrainStats:
+    """One update, judged on the newest scan's samples after training."""
+
+    loss: float
+    """Mean squared error of h_hat against the labels."""
+    accuracy: float
+    """Share of samples where sign(h_hat) agrees with sign(label) (>= 0 counted safe)."""
+    false_safe_rate: float
+    """Share of unsafe samples (label < 0) with h_hat >= 0; 0 when there are none."""
+    false_safe_rate_near: float
+    """The same over the unsafe samples within near_radius of the robot."""
+    deep_false_safe_rate: float
+    """Share of the deep unsafe samples (label < -trust_margin) with h_hat >= 0: what trust uses."""
+    deep_false_safe_rate_near: float
+    """The same within near_radius of the robot."""
+    epochs: int
+    """Adam steps taken in this update."""
+    train_ms: float
+    """Wall time of this update (training and judging), milliseconds."""
+    trusted: bool
+    """Whether the barrier met the trust thresholds after this update."""
+
+
+class BarrierNet(torch.nn.Module):
+    """Fully connected, tanh on every hidden layer, linear output; float32."""
+
+    def __init__(self, layer_sizes: tuple[int, ...] = PAPER_LAYER_SIZES) -> None:
+        super().__init__()
+        n_weights(layer_sizes)
+        self.layer_sizes = tuple(layer_sizes)
+        self.linears = torch.nn.ModuleList(
+            torch.nn.Linear(n_in, n_out) for n_in, n_out in zip(layer_sizes[:-1], layer_sizes[1:])
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for linear in self.linears[:-1]:
+            x = torch.tanh(linear(x))
+        return self.linears[-1](x)[..., 0]
+
+    def flat_weights(self) -> np.ndarray:
+        """Every layer's weight (out x in, row-major) then bias, float64: the export order."""
+        with torch.no_grad():
+            return np.concatenate(
+                [t.detach().double().numpy().ravel() for lin in self.linears for t in (lin.weight, lin.bias)]
+            )
+
+
+@dataclass
+class _Batch:
+    points: torch.Tensor  # (N, 2) float32, global
+    labels: torch.Tensor  # (N,) float32
+    weights: torch.Tensor  # (N,) float32, the squared error's weight
+
+
+class BarrierLearner:
+    """Online learner of h_hat: `update(samples, stamp)` per scan, warm-started across calls.
+
+    Until the first time it is trusted the learner is in start-up (`ready` is False) and the robot
+    must not move; `trusted` tells whether the newest update met the thresholds.
+    """
+
+    def __init__(self, settings: BarrierSettings = BarrierSettings()) -> None:
+        self.settings = settings
+        self._generator = torch.Generator().manual_seed(settings.seed)
+        self._eval_rng = np.random.default_rng(settings.seed)
+        torch.manual_seed(settings.seed)
+        self.net = BarrierNet(settings.layer_sizes)
+        self._optimizer = torch.optim.Adam(self.net.parameters(), lr=settings.learning_rate, fused=True)
+        self._offset = np.zeros(2)
+        self._replay: list[_Batch] = []
+        self._stamp = float("nan")
+        self.trusted = False
+        self.ready = False
+        self._trusted_streak = 0
+        self.epochs_total = 0
+        self.epochs_to_ready: int | None = None
+        self.last_stats: TrainStats | None = None
+
+    # -- public API ---------------------------------------------------------------------------
+
+    def update(self, samples: Samples, stamp: float | None = None) -> TrainStats:
+        """Train on a new scan's samples; returns how well h_hat fits them afterwards."""
+        start = time.perf_counter()
+        s = self.settings
+        if s.center_inputs:
+            self._recenter(samples.origin)
+        labels = torch.as_tensor(samples.labels, dtype=torch.float32)
+        weights = torch.where(labels < 0, s.unsafe_weight, 1.0) * torch.where(
+            torch.as_tensor(samples.distances <= s.near_radius), s.near_weight, 1.0
+        )
+        batch = _Batch(torch.as_tensor(samples.points, dtype=torch.float32), labels, weights)
+        self._replay = (self._replay + [batch])[-(s.replay_scans if s.batching == "minibatch" else 1) :]
+        epochs = s.epochs if self.ready else s.startup_epochs_per_call
+        self._train(epochs)
+        self.epochs_total += epochs
+        self._stamp = float(samples.stamp if stamp is None else stamp)
+
+        stats = self._judge(samples, epochs)
+        self.trusted = stats.trusted
+        self._trusted_streak = self._trusted_streak + 1 if stats.trusted else 0
+        if not self.ready and self._trusted_streak >= s.ready_after:
+            self.ready = True
+            self.epochs_to_ready = self.epochs_total
+        stats = TrainStats(**{**stats.__dict__, "train_ms": (time.perf_counter() - start) * 1e3})
+        self.last_stats = stats
+        return stats
+
+    def assess(self, samples: Samples) -> TrainStats:
+        """Judge the current network on samples without training it (epochs = 0)."""
+        start = time.perf_counter()
+        stats = self._judge(samples, 0)
+        return TrainStats(**{**stats.__dict__, "train_ms": (time.perf_counter() - start) * 1e3})
+
+    def snapshot(self) -> BarrierSnapshot:
+        """The current network with its input transform, for export and for the wire."""
+        return BarrierSnapshot(
+            layer_sizes=self.settings.layer_sizes,
+            weights=self.net.flat_weights(),
+            input_offset=self._offset.copy(),
+            input_scale=self.settings.input_scale,
+            stamp=self._stamp,
+        )
+
+    def value(self, points: np.ndarray) -> np.ndarray:
+        """h_hat at global points (N, 2), float64 (computed in float32)."""
+        with torch.no_grad():
+            return self.net(self._inputs(torch.as_tensor(np.atleast_2d(points), dtype=torch.float32))).double().numpy()
+
+    # -- internals ----------------------------------------------------------------------------
+
+    def _inputs(self, points: torch.Tensor) -> torch.Tensor:
+        offset = torch.as_tensor(self._offset, dtype=torch.float32)
+        return (points - offset) * self.settings.input_scale
+
+    def _recenter(self, origin: np.ndarray) -> None:
+        """Move the input offset to origin without changing the function: the first bias absorbs it.
+
+        W ((p - o_new) s) + b' = W ((p - o_old) s) + b  <=>  b' = b + s W (o_new - o_old).
+        """
+        shift = np.asarray(origin, dtype=np.float64) - self._offset
+        first = self.net.linears[0]
+        with torch.no_grad():
+            first.bias += self.settings.input_scale * (first.weight.double() @ torch.as_tensor(shift)).float()
+        self._offset = np.asarray(origin, dtype=np.float64).copy()
+
+    def _train(self, epochs: int) -> None:
+        s = self.settings
+        inputs = self._inputs(torch.cat([b.points for b in self._replay]))
+        labels = torch.cat([b.labels for b in self._replay])
+        weights = torch.cat([b.weights for b in self._replay])
+        if s.batching == "minibatch":
+            draws = torch.randint(len(labels), (epochs, min(s.batch_size, len(labels))), generator=self._generator)
+        for epoch in range(epochs):
+            if s.batching == "minibatch":
+                idx = draws[epoch]
+                x, y, w = inputs[idx], labels[idx], weights[idx]
+            else:
+                x, y, w = inputs, labels, weights
+            self._optimizer.zero_grad(set_to_none=True)
+            loss = (w * (self.net(x) - y) ** 2).mean()
+            loss.backward()
+            self._optimizer.step()
+
+    def _judge(self, samples: Samples, epochs: int) -> TrainStats:
+        s = self.settings
+        idx, share = self._eval_indices(samples)
+        points = torch.as_tensor(samples.points[idx], dtype=torch.float32)
+        labels = samples.labels[idx]
+        with torch.no_grad():
+            h = self.net(self._inputs(points)).double().numpy()
+        unsafe = labels < 0
+        near = samples.distances[idx] <= s.near_radius
+        deep = labels < -s.trust_margin
+        deep_fsr = _false_safe_rate(h, deep)
+        deep_fsr_near = _false_safe_rate(h[near], deep[near])
+        return TrainStats(
+            loss=float(np.average((h - labels) ** 2, weights=share)),
+            accuracy=float(np.average((h >= 0) == (labels >= 0), weights=share)),
+            false_safe_rate=_false_safe_rate(h, unsafe),
+            false_safe_rate_near=_false_safe_rate(h[near], unsafe[near]),
+            deep_false_safe_rate=deep_fsr,
+            deep_false_safe_rate_near=deep_fsr_near,
+            epochs=epochs,
+            train_ms=0.0,
+            trusted=deep_fsr <= s.max_false_safe_rate and deep_fsr_near <= s.max_false_safe_rate_near,
+        )
+
+    def _eval_indices(self, samples: Samples) -> tuple[np.ndarray, np.ndarray]:
+        """Every unsafe sample, then a random share of the safe ones, about eval_samples in all.
+
+        Returns the indices and each one's weight (how many samples it stands for): the
+        false-safe rates, which only look at unsafe samples, are exact, and loss and accuracy
+        remain means over the whole scan.
+        """
+        n = len(samples)
+        if n <= self.settings.eval_samples:
+            return np.arange(n), np.ones(n)
+        unsafe = samples.labels < 0
+        safe = np.flatnonzero(~unsafe)
+        stride = max(len(safe) // max(self.settings.eval_samples - int(unsafe.sum()), 1), 1)
+        chosen = safe[int(self._eval_rng.integers(stride)) :: stride]
+        idx = np.concatenate([np.flatnonzero(unsafe), chosen])
+        share = np.concatenate([np.ones(int(unsafe.sum())), np.full(len(chosen), len(safe) / max(len(chosen), 1))])
+        return idx, share
+
+
+def _false_safe_rate(h: np.ndarray, unsafe: np.ndarray) -> float:
+    n_unsafe = int(unsafe.sum())
+    return float(np.count_nonzero(h[unsafe] >= 0) / n_unsafe) if n_unsafe else 0.0

@@ -1,0 +1,126 @@
+"""Online barrier learning on a synthetic scan of a known circle, trust, and export equality."""
+
+import casadi
+import numpy as np
+import pytest
+import torch
+
+from robot_agent.barrier import BarrierLearner, BarrierSettings
+from robot_agent.barrier_export import barrier_parameters, casadi_barrier, evaluate_snapshot
+from robot_agent.observation import Pose, Scan
+from robot_agent.sampling import SamplingSettings, sample_scan
+
+CENTER, RADIUS = np.array([1.2, 0.5]), 0.25
+POSE = Pose(0.5, 0.5, 0.4, stamp=2.0)  # 0.7 m from the circle's centre; its near face 0.45 m away
+
+
+def circle_scan(pose, center=CENTER, radius=RADIUS, rays=360):
+    """Exact ranges of a 360-ray LiDAR at pose seeing one circle; +inf elsewhere."""
+    angles = -np.pi + 2 * np.pi / rays * np.arange(rays)
+    d = np.stack([np.cos(angles + pose.theta), np.sin(angles + pose.theta)], axis=1)
+    oc = center - [pose.x, pose.y]
+    b = d @ oc
+    disc = b * b - (oc @ oc - radius**2)
+    t = b - np.sqrt(np.maximum(disc, 0.0))
+    ranges = np.where((disc >= 0) & (t > 0), t, np.inf)
+    return Scan(ranges, -np.pi, 2 * np.pi / rays, 0.12, 3.5, stamp=pose.stamp)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    torch.set_num_threads(1)
+    samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
+    learner = BarrierLearner(BarrierSettings())
+    calls = 0
+    while not learner.ready and calls < 100:
+        stats = learner.update(samples, stamp=POSE.stamp)
+        calls += 1
+    return learner, samples, stats
+
+
+def test_cold_start_is_not_trusted():
+    samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
+    learner = BarrierLearner(BarrierSettings())
+    stats = learner.update(samples)
+    assert not learner.ready and not stats.trusted and stats.epochs == 20
+
+
+def test_start_up_ends_trusted_and_learns_the_circle(trained):
+    learner, samples, stats = trained
+    assert learner.ready and learner.trusted and stats.trusted
+    s = learner.settings
+    assert stats.deep_false_safe_rate <= s.max_false_safe_rate
+    assert stats.deep_false_safe_rate_near <= s.max_false_safe_rate_near
+    assert learner.epochs_to_ready == learner.epochs_total and learner.epochs_total % 20 == 0
+    # the seen half of the obstacle and its surface are unsafe (within delta of the seen face)
+    toward = (CENTER - [POSE.x, POSE.y]) / np.linalg.norm(CENTER - [POSE.x, POSE.y])
+    normal = np.array([-toward[1], toward[0]])
+    face = CENTER - RADIUS * toward
+    inside = [face, face + 0.05 * toward, face + 0.1 * toward, face + 0.1 * toward + 0.1 * normal, CENTER - 0.1 * normal]
+    assert np.all(learner.value(np.array(inside)) < 0)
+    # clearly free space (>= 0.4 m from the obstacle, inside the sampled disc) is safe, the robot too
+    free = np.array([[POSE.x, POSE.y], [0.0, 0.5], [0.5, 1.2], [0.5, -0.2], [0.9, -0.4], [1.3, 1.3]])
+    assert np.all(learner.value(free) > 0)
+
+
+def test_a_network_calling_everything_safe_is_not_trusted_despite_high_accuracy(trained):
+    _, samples, _ = trained
+    learner = BarrierLearner(BarrierSettings())
+    with torch.no_grad():
+        last = learner.net.linears[-1]
+        last.weight.zero_()
+        last.bias.fill_(0.5)
+    stats = learner.assess(samples)
+    assert stats.accuracy > 0.9  # most samples are safe, so the sign is mostly right ...
+    assert stats.false_safe_rate == 1.0 and stats.deep_false_safe_rate == 1.0  # ... yet every unsafe one is missed
+    assert not stats.trusted
+
+
+def test_snapshot_exports_to_casadi_equal_to_the_learner(trained):
+    learner, _, _ = trained
+    snapshot = learner.snapshot()
+    assert snapshot.stamp == POSE.stamp
+    np.testing.assert_allclose(snapshot.input_offset, [POSE.x, POSE.y])  # centred on the robot
+    params = barrier_parameters(snapshot)
+    h_hat = casadi_barrier(snapshot.layer_sizes)
+    points = np.random.default_rng(0).uniform(-1.0, 2.0, size=(50, 2))
+    expected = learner.value(points)
+    via_casadi = np.array([float(h_hat(p, params)) for p in points])
+    np.testing.assert_allclose(via_casadi, expected, atol=1e-5)
+    np.testing.assert_allclose(evaluate_snapshot(snapshot, points), expected, atol=1e-5)
+
+
+def test_recentring_keeps_the_function(trained):
+    learner, samples, _ = trained
+    clone = BarrierLearner(learner.settings)
+    clone.net.load_state_dict(learner.net.state_dict())
+    clone._offset = learner.snapshot().input_offset
+    points = np.random.default_rng(1).uniform(-1.0, 2.0, size=(50, 2))
+    before = clone.value(points)
+    clone._recenter(np.array([0.9, -0.3]))
+    np.testing.assert_allclose(clone.snapshot().input_offset, [0.9, -0.3])
+    np.testing.assert_allclose(clone.value(points), before, atol=1e-5)
+
+
+def test_updates_are_reproducible_with_a_seed():
+    samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
+    a, b = BarrierLearner(BarrierSettings(seed=3)), BarrierLearner(BarrierSettings(seed=3))
+    for _ in range(2):
+        a.update(samples)
+        b.update(samples)
+    np.testing.assert_array_equal(a.snapshot().weights, b.snapshot().weights)
+
+
+def test_full_batch_mode_trains_on_the_newest_scan():
+    samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
+    learner = BarrierLearner(BarrierSettings(batching="full", startup_epochs_per_call=5))
+    first = learner.update(samples)
+    second = learner.update(samples)
+    assert first.epochs == 5 and second.loss < first.loss
+
+
+def test_bad_settings_are_errors():
+    with pytest.raises(ValueError, match="batching"):
+        BarrierSettings(batching="stochastic")
+    with pytest.raises(ValueError):
+        BarrierSettings(layer_sizes=(3, 8, 1))
