@@ -120,7 +120,9 @@ class World:
             ranges = ranges + rng.normal(0.0, lidar.noise_std, ranges.shape)  # inf stays inf
             ranges[ranges > lidar.range_max] = np.inf
         ranges[ranges < lidar.range_min] = -np.inf
-        return ranges.astype(np.float32)
+        ranges = ranges.astype(np.float32)
+        ranges.flags.writeable = False  # observations are cached and shared: nobody may edit them
+        return ranges
 
     # -- stepping -------------------------------------------------------------------------
     def step(self, commands: dict[str, tuple[float, float]] | None = None) -> list[Event]:
