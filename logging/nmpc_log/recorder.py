@@ -56,7 +56,7 @@ def agent_event(kind: str, robot: str, sim_time_ns: int) -> bytes:
         header=msg_class("std_msgs/msg/Header")(
             stamp=stamp_from_seconds(sim_time_ns * 1e-9), frame_id="map"
         ),
-        kind=kind, robot=robot, other="", x=0.0, y=0.0, detail=f"liveliness token {robot}/agent",
+        kind=kind, robot=robot, other="", x=0.0, y=0.0, detail=f"recorder saw liveliness token {robot}/agent",
     )
     return encode(event, EVENT_TYPE)
 

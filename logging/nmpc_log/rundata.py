@@ -107,7 +107,12 @@ class RunData:
         return self.scene.goals.get(robot) or self.goal_poses.get(robot)
 
 
+MODES = ("lockstep", "realtime")
+
+
 def parse_detail(detail: str) -> dict:
+    """world_started's detail as a dict. The world sends "<scenario> <mode>" (world_server.server);
+    a JSON object or `key=value` pairs are read too."""
     detail = detail.strip()
     if not detail:
         return {}
@@ -120,7 +125,12 @@ def parse_detail(detail: str) -> dict:
     if "=" in detail:
         pairs = (item.partition("=") for item in detail.replace(",", " ").split())
         return {k: v for k, _, v in pairs if k}
-    return {"scenario": detail}
+    words = detail.split()
+    info = {"scenario": words[0]}
+    modes = [w for w in words[1:] if w in MODES]
+    if modes:
+        info["mode"] = modes[0]
+    return info
 
 
 def _seconds(stamp) -> float:

@@ -208,7 +208,7 @@ def write_straight_past_circle(
         def put(key, msg, typename, t):
             writer.write(key, encode(msg, typename), wall0 + int(t * 1e9))
 
-        put(WORLD_EVENTS, world_event(0.0, "world_started", detail=f'{{"scenario": "{scenario}", "mode": "lockstep"}}'),
+        put(WORLD_EVENTS, world_event(0.0, "world_started", detail=f"{scenario} lockstep"),
             "nmpc_lbf_msgs/msg/WorldEvent", 0.0)
         put(WORLD_MARKERS, marker_array([circle_marker(0.0, 0, cx, cy, radius), goal_marker(0.0, 0, robot, gx, gy)]),
             "visualization_msgs/msg/MarkerArray", 0.0)
