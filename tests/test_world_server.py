@@ -257,3 +257,36 @@ def test_realtime_watchdog_stops_a_robot_whose_commands_stop(processes, router, 
     client.wait(lambda: len(client.odoms) > count + 5, what="more odometry")
     assert pose_of(client.odoms[-1]) == pytest.approx(stopped)
     assert stopped[0] > 0
+
+
+def test_clock_tf_ground_truth_and_markers_are_on_the_wire(processes, router, scenario_file, client_of):
+    client = client_of()
+    types = {"clock": "rosgraph_msgs/msg/Clock", "tf": "tf2_msgs/msg/TFMessage",
+             "world/markers": "visualization_msgs/msg/MarkerArray", "tb3_1/ground_truth": "nav_msgs/msg/Odometry"}
+    got: dict[str, list] = {key: [] for key in types}
+
+    def on_sample(sample):
+        key = str(sample.key_expr)
+        if key in types:
+            msg = decode(sample.payload.to_bytes(), types[key])
+            with client.cond:
+                got[key].append(msg)
+                client.cond.notify_all()
+
+    sub = client.session.declare_subscriber("**", on_sample)
+    start_world(processes, router, scenario_file)
+    client.wait(lambda: all(len(v) >= 2 for v in got.values()), what="clock, tf, ground truth and two marker arrays")
+    sub.undeclare()
+    clock = [stamp_key(m.clock) for m in got["clock"][:2]]
+    assert clock == [nanoseconds(0), nanoseconds(1)]  # one clock per step, from 0
+    tf = got["tf"][0].transforms[0]
+    assert tf.header.frame_id == "map" and tf.child_frame_id == "tb3_1/base_footprint"
+    truth = got["tb3_1/ground_truth"][0]
+    assert truth.header.frame_id == "map" and pose_of(truth) == pytest.approx((0.0, 0.0, 0.0))
+    markers = got["world/markers"][0].markers
+    obstacle = next(m for m in markers if m.ns == "obstacles")
+    assert obstacle.id == 0 and obstacle.pose.position.x == pytest.approx(1.0) and obstacle.scale.x == pytest.approx(0.4)
+    goal = next(m for m in markers if m.ns == "goals")
+    assert goal.text == "tb3_1" and (goal.pose.position.x, goal.pose.position.y) == pytest.approx((-2.0, 2.0))
+    marker_times = [m.markers[0].header.stamp for m in got["world/markers"][:2]]
+    assert stamp_key(marker_times[1]) - stamp_key(marker_times[0]) == 500_000_000  # 2 Hz of simulation time
