@@ -145,7 +145,7 @@ class Controller:
         solve = None
         if phase == PHASE_NAVIGATING:
             reference, heading_weight = self._reference(theta)
-            solve = self.nmpc.solve(state, reference, params, heading_weight)
+            solve = self.nmpc.solve(state, reference, params, heading_weight, self._position_scale(goal_distance))
             command = solve.command
             plan = self._axle_plan(solve.states)
         else:
@@ -222,6 +222,12 @@ class Controller:
         else:
             goal_theta, weight = theta, 0.0
         return np.array([self.goal[0] + a * math.cos(goal_theta), self.goal[1] + a * math.sin(goal_theta), goal_theta]), weight
+
+    def _position_scale(self, goal_distance: float) -> float:
+        s = self.settings
+        if s.goal_gain_radius <= 0:
+            return 1.0
+        return float(np.clip((s.goal_gain_radius / max(goal_distance, 1e-6)) ** 2, 1.0, s.goal_gain_max))
 
     def _axle_plan(self, states: np.ndarray) -> np.ndarray:
         a = self.settings.nmpc.lookahead

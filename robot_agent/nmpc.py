@@ -126,8 +126,9 @@ class Nmpc:
         x_c = casadi.MX.sym("x_c", NX)
         x_ref = casadi.MX.sym("x_ref", NX)
         q_theta = casadi.MX.sym("q_theta")
+        q_scale = casadi.MX.sym("q_scale")
         wb = casadi.MX.sym("barrier", self.n_barrier_params)
-        params = casadi.vertcat(x_c, x_ref, q_theta, wb)
+        params = casadi.vertcat(x_c, x_ref, q_theta, q_scale, wb)
 
         xs = [casadi.MX.sym(f"x{k}", NX) for k in range(n + 1)]
         us = [casadi.MX.sym(f"u{k}", NU) for k in range(n)]
@@ -146,7 +147,7 @@ class Nmpc:
 
         def state_cost(x):
             e = x - x_ref
-            return qx * e[0] ** 2 + qy * e[1] ** 2 + q_theta * e[2] ** 2
+            return q_scale * (qx * e[0] ** 2 + qy * e[1] ** 2) + q_theta * e[2] ** 2
 
         variables, lbx, ubx = [], [], []
         constraints, lbg, ubg, equality = [], [], [], []
@@ -288,12 +289,14 @@ class Nmpc:
         reference: np.ndarray,
         barrier_params: np.ndarray | None,
         heading_weight: float = 0.0,
+        position_weight_scale: float = 1.0,
     ) -> NmpcResult:
         """Solve from `state` (px, py, theta) towards `reference` (px, py, theta).
 
         barrier_params: the network's parameter vector (barrier_export.barrier_parameters); may be
         None only when the barrier condition is switched off. heading_weight: Q's theta weight,
-        0 when the goal has no heading.
+        0 when the goal has no heading. position_weight_scale: multiplies Q's position weights
+        (the controller raises it near the goal, see ControllerSettings.goal_gain_radius).
         """
         s = self.settings
         state = np.asarray(state, dtype=float).reshape(NX)
@@ -310,7 +313,7 @@ class Nmpc:
 
         guess_states, guess_inputs = self._initial_guess(state)
         w0 = self._pack(guess_states, guess_inputs, np.zeros(s.horizon))
-        p = np.concatenate([state, reference, [heading_weight], barrier_params])
+        p = np.concatenate([state, reference, [heading_weight, position_weight_scale], barrier_params])
         args = dict(x0=w0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
         if s.solver == "ipopt" and self._prev_inputs is not None:
             args.update(lam_x0=self._lam_x, lam_g0=self._lam_g)

@@ -51,9 +51,10 @@ class NmpcSettings:
     """|v| bound, m/s (TurtleBot3 Burger)."""
     w_max: float = 2.84
     """|w| bound, rad/s (TurtleBot3 Burger)."""
-    allow_reverse: bool = False
-    """If false, v >= 0: a LiDAR-learned barrier behind the robot is as good as ahead, but driving
-    forward keeps the robot's motion where the scan is dense and avoids reversing oscillations."""
+    allow_reverse: bool = True
+    """If true (the paper's symmetric bounds), -v_max <= v <= v_max; else v >= 0. Forward-only
+    robots that overshoot the goal must turn around, which a 1 s horizon does not see (measured:
+    stalls 0.15 m past the goal turning slowly in place)."""
     state_bounds: tuple[float, float, float, float] | None = None
     """Optional box (xmin, ymin, xmax, ymax) on the look-ahead point, m; None = unbounded."""
     barrier_condition: bool = True
@@ -109,6 +110,13 @@ class ControllerSettings:
     reached_radius: float = 0.05
     """Axle distance to the goal, m, below which the robot stops and holds ("reached"); below
     e_ref so the world's e_ref test passes with margin."""
+    goal_gain_radius: float = 0.4
+    """Within this axle distance to the goal, m, Q's position weights are scaled by
+    (goal_gain_radius / distance)^2 (at most goal_gain_max). The paper's quadratic cost pulls with
+    a force proportional to the error, which near the goal is weaker than the cost of turning: a
+    robot arriving sideways stalled 0.1-0.2 m from its goal (measured). 0 disables."""
+    goal_gain_max: float = 16.0
+    """Upper bound of that scale."""
     background_training: bool = False
     """Train the barrier in a background thread while the solver runs (if the learner offers it)."""
 
