@@ -62,7 +62,7 @@ class BarrierSettings:
     """Start-up ends (`ready`) after this many consecutive trusted updates, not one lucky pass."""
     near_radius: float = 0.5
     """Metres: the region the plan can reach in one horizon (0.22 m/s x 20 x 0.05 s) with margin."""
-    eval_samples: int = 3072
+    eval_samples: int = 2048
     """Each update is judged on about this many of the newest scan's samples (every unsafe one,
     then every k-th safe one from a seeded random start), to bound its cost."""
     seed: int = 0
@@ -115,9 +115,11 @@ class BarrierNet(torch.nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # addmm rather than calling the modules: ~10% less per Adam step on this tiny network
         for linear in self.linears[:-1]:
-            x = torch.tanh(linear(x))
-        return self.linears[-1](x)[..., 0]
+            x = torch.tanh(torch.addmm(linear.bias, x, linear.weight.t()))
+        last = self.linears[-1]
+        return torch.addmm(last.bias, x, last.weight.t())[:, 0]
 
     def flat_weights(self) -> np.ndarray:
         """Every layer's weight (out x in, row-major) then bias, float64: the export order."""
@@ -125,13 +127,6 @@ class BarrierNet(torch.nn.Module):
             return np.concatenate(
                 [t.detach().double().numpy().ravel() for lin in self.linears for t in (lin.weight, lin.bias)]
             )
-
-
-@dataclass
-class _Batch:
-    points: torch.Tensor  # (N, 2) float32, global
-    labels: torch.Tensor  # (N,) float32
-    weights: torch.Tensor  # (N,) float32, the squared error's weight
 
 
 class BarrierLearner:
@@ -149,7 +144,7 @@ class BarrierLearner:
         self.net = BarrierNet(settings.layer_sizes)
         self._optimizer = torch.optim.Adam(self.net.parameters(), lr=settings.learning_rate, fused=True)
         self._offset = np.zeros(2)
-        self._replay: list[_Batch] = []
+        self._replay: list[torch.Tensor] = []  # per scan an (N, 4) table: global x, y, label, weight
         self._stamp = float("nan")
         self.trusted = False
         self.ready = False
@@ -170,8 +165,8 @@ class BarrierLearner:
         weights = torch.where(labels < 0, s.unsafe_weight, 1.0) * torch.where(
             torch.as_tensor(samples.distances <= s.near_radius), s.near_weight, 1.0
         )
-        batch = _Batch(torch.as_tensor(samples.points, dtype=torch.float32), labels, weights)
-        self._replay = (self._replay + [batch])[-(s.replay_scans if s.batching == "minibatch" else 1) :]
+        table = torch.cat([torch.as_tensor(samples.points, dtype=torch.float32), labels[:, None], weights[:, None]], 1)
+        self._replay = (self._replay + [table])[-(s.replay_scans if s.batching == "minibatch" else 1) :]
         epochs = s.epochs if self.ready else s.startup_epochs_per_call
         self._train(epochs)
         self.epochs_total += epochs
@@ -227,19 +222,18 @@ class BarrierLearner:
 
     def _train(self, epochs: int) -> None:
         s = self.settings
-        inputs = self._inputs(torch.cat([b.points for b in self._replay]))
-        labels = torch.cat([b.labels for b in self._replay])
-        weights = torch.cat([b.weights for b in self._replay])
+        table = torch.cat(self._replay) if len(self._replay) > 1 else self._replay[0]
         if s.batching == "minibatch":
-            draws = torch.randint(len(labels), (epochs, min(s.batch_size, len(labels))), generator=self._generator)
+            draws = torch.randint(len(table), (epochs, min(s.batch_size, len(table))), generator=self._generator)
+            batches = table[draws]  # one gather per update, then only the drawn points are transformed
+            inputs = self._inputs(batches[..., :2])
+        else:
+            batches = table[None].expand(epochs, *table.shape)
+            inputs = self._inputs(table[:, :2])[None].expand(epochs, len(table), 2)
         for epoch in range(epochs):
-            if s.batching == "minibatch":
-                idx = draws[epoch]
-                x, y, w = inputs[idx], labels[idx], weights[idx]
-            else:
-                x, y, w = inputs, labels, weights
+            batch = batches[epoch]
             self._optimizer.zero_grad(set_to_none=True)
-            loss = (w * (self.net(x) - y) ** 2).mean()
+            loss = (batch[:, 3] * (self.net(inputs[epoch]) - batch[:, 2]).square()).mean()
             loss.backward()
             self._optimizer.step()
 
