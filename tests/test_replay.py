@@ -99,3 +99,22 @@ def test_key_filter_uses_zenoh_semantics():
     assert scans("tb3_1/scan") and not scans("tb3_1/odom") and not scans("a/b/scan")
     robot = key_filter(("tb3_2/**",))
     assert robot("tb3_2/nmpc/plan") and not robot("tb3_1/nmpc/plan")
+
+
+def test_loop_replays_until_sigint_and_exits_cleanly(router, processes, tmp_path):
+    import signal
+
+    path = tmp_path / "run.mcap"
+    recorded = write_recording(path, seconds=0.4, seed=2)
+    arrivals = Arrivals()
+    with open_session(router) as session:
+        session.declare_subscriber(ROBOT.scan, arrivals)
+        time.sleep(0.3)
+        proc = processes.start("replay", "replay", str(path), "--connect", router, "--loop", ready="replay ready")
+        deadline = time.monotonic() + 20
+        scans = sum(1 for _, k, _ in recorded if k == ROBOT.scan)
+        while len(arrivals.samples) < 2 * scans + 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(10) == 0, processes.log("replay")
+    assert len(arrivals.samples) > 2 * scans, "it went round more than twice"

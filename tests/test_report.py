@@ -134,3 +134,21 @@ def test_fitted_synthetic_barrier_is_negative_inside_an_obstacle():
     msg = fitted_barrier(0.0, (0.0, 0.0), scene)
     h = evaluate(msg.layer_sizes, msg.weights, msg.input_offset, msg.input_scale, np.array([[0.75, 0.0], [-0.8, 0.0]]))
     assert h[0] < 0 < h[1]
+
+
+def test_a_recording_without_markers_or_diagnostics_still_gives_the_design_shape(tmp_path):
+    from nmpc_lbf.wire import encode
+    from nmpc_log.mcap_io import RunWriter
+    from nmpc_log.synthetic import odometry
+
+    with RunWriter(tmp_path / "bare.mcap") as writer:
+        for k in range(11):
+            writer.write("r1/ground_truth", encode(odometry(0.1 * k, 0.1 * k, 0.0, 0.0), "nav_msgs/msg/Odometry"),
+                         1_000_000_000 + k * 100_000_000)
+    summary = write_report(tmp_path / "bare.mcap", tmp_path / "out")
+    assert_design_shape(summary)
+    robot = summary["robots"]["r1"]
+    assert robot["path_length_m"] == pytest.approx(1.0)
+    assert robot["min_clearance_obstacle_m"] is None and robot["final_error_m"] is None
+    assert not robot["reached"] and not summary["success"] and summary["scenario"] == "unknown"
+    assert summary["wall_time_s"] == pytest.approx(1.0) and summary["sim_time_s"] == pytest.approx(1.0)
