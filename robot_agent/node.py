@@ -1,0 +1,545 @@
+"""`nmpc-lbf agent --robot NAME --goal X Y [THETA]`: one robot's NMPC-LBF loop over Zenoh.
+
+A thin shell around `robot_agent.controller.Controller`. It sees only its own robot:
+
+    subscribes  <robot>/scan, <robot>/odom, <robot>/goal_pose, clock
+    publishes   <robot>/cmd_vel (TwistStamped, header.stamp = the scan stamp it answers),
+                <robot>/nmpc/plan (Path), <robot>/nmpc/diagnostics, <robot>/nmpc/barrier (~1 Hz)
+    declares    the liveliness token <robot>/agent, once the solver is built ("agent ready")
+
+Decisions:
+- Zenoh callbacks only decode, validate and file the message; the control step runs on one
+  worker thread, always on the NEWEST complete observation (scan and odom with equal stamps);
+  older pending observations are dropped.
+- Each observation stamp is answered at most once: the world's re-publications of a step it is
+  waiting for, and anything older than the last answer, are skipped. If the clock jumps back by
+  more than `restart_jump_s` (a new world), the agent forgets its last answer and starts over.
+- Garbage (undecodable bytes, NaN ranges or poses, inconsistent scan geometry) and stale
+  observations (older than `stale_after_s` of simulation time behind `clock`) are logged, rate
+  limited, and skipped. A controller exception answers that observation with (0, 0) (brake).
+  A command is always finite: anything else is replaced by (0, 0) before it is published.
+- SIGINT/SIGTERM: stop the worker, publish (0, 0) answering the newest observation seen,
+  undeclare the token, close the session, exit 0.
+"""
+
+from __future__ import annotations
+
+import os
+
+# One thread per agent, before numpy or torch load their thread pools (N agents share 2 cores).
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import logging  # noqa: E402
+import math  # noqa: E402
+import signal  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from typing import Callable  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from nmpc_lbf.wire.codec import decode, encode, header, msg_class, seconds_from_stamp, stamp_key  # noqa: E402
+from nmpc_lbf.wire.keys import CLOCK, RobotKeys  # noqa: E402
+from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session  # noqa: E402
+from robot_agent.observation import Pose, Scan  # noqa: E402
+
+log = logging.getLogger("agent")
+
+LASER_SCAN = "sensor_msgs/msg/LaserScan"
+ODOMETRY = "nav_msgs/msg/Odometry"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
+CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
+PATH = "nav_msgs/msg/Path"
+DIAGNOSTICS = "nmpc_lbf_msgs/msg/NmpcDiagnostics"
+BARRIER = "nmpc_lbf_msgs/msg/BarrierWeights"
+
+PLAN_FRAME = "odom"  # the plan and the barrier are in the odometry frame, where the agent lives
+
+
+@dataclass(frozen=True)
+class NodeSettings:
+    """How the agent shell around the controller behaves (not the controller itself)."""
+
+    robot: str
+    goal: tuple[float, ...] | None = None  # x y [theta] in the odometry frame
+    connect: str = DEFAULT_ENDPOINT
+    stale_after_s: float = 0.5
+    """An observation this much simulation time older than the newest `clock` is skipped (the
+    world's realtime watchdog would drop its answer anyway)."""
+    restart_jump_s: float = 1.0
+    """A clock jump backwards by more than this means a new world: forget the last answer."""
+    barrier_period_s: float = 1.0
+    """Simulation time between `nmpc/barrier` messages."""
+    warn_period_s: float = 5.0
+    """Wall time between two log lines about the same kind of bad input."""
+    pending_slots: int = 8
+    """Unpaired scans (and odoms) kept while waiting for their partner."""
+
+
+# ---- decoding and validation (transport-free) --------------------------------------------------
+
+
+class BadInput(ValueError):
+    """An input message that is not usable; the message says why."""
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(float(v)) for v in values)
+
+
+def _check_stamp(stamp) -> None:
+    if stamp.sec < 0 or not 0 <= stamp.nanosec < 1_000_000_000:
+        raise BadInput(f"invalid stamp {stamp.sec}.{stamp.nanosec}")
+
+
+def yaw_from_quaternion(q) -> float:
+    """Heading of a (possibly unnormalized) quaternion, about z: atan2 of the rotated x axis."""
+    norm = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
+    if not math.isfinite(norm) or norm < 1e-9:
+        raise BadInput(f"orientation is not a rotation (|q| = {norm})")
+    x, y, z, w = q.x / norm, q.y / norm, q.z / norm, q.w / norm
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def scan_from_msg(msg) -> Scan:
+    """A validated Scan from a LaserScan; BadInput if its geometry or ranges are unusable.
+
+    REP-117: +inf (no return) and -inf (too close) are valid; NaN (a failed measurement) makes the
+    whole scan unusable, because treating it as either would be a guess about free space.
+    """
+    _check_stamp(msg.header.stamp)
+    ranges = np.asarray(msg.ranges, dtype=np.float64)
+    if ranges.ndim != 1 or ranges.size == 0:
+        raise BadInput("scan has no ranges")
+    if np.isnan(ranges).any():
+        raise BadInput(f"scan has {int(np.isnan(ranges).sum())} NaN ranges")
+    if not _finite(msg.angle_min, msg.angle_max, msg.angle_increment, msg.range_min, msg.range_max):
+        raise BadInput("scan geometry is not finite")
+    if msg.angle_increment == 0 or not 0 <= msg.range_min < msg.range_max:
+        raise BadInput(f"scan geometry is inconsistent (increment {msg.angle_increment}, "
+                       f"range {msg.range_min}..{msg.range_max})")
+    rays = (msg.angle_max - msg.angle_min) / msg.angle_increment + 1
+    if abs(rays - ranges.size) > 1.01:
+        raise BadInput(f"scan has {ranges.size} ranges but its angles span {rays:.1f} rays")
+    if (ranges[np.isfinite(ranges)] < 0).any():
+        raise BadInput("scan has negative ranges")
+    return Scan(
+        ranges=ranges,
+        angle_min=float(msg.angle_min),
+        angle_increment=float(msg.angle_increment),
+        range_min=float(msg.range_min),
+        range_max=float(msg.range_max),
+        stamp=seconds_from_stamp(msg.header.stamp),
+    )
+
+
+def pose_from_odom(msg) -> Pose:
+    """The axle pose (x, y, yaw) of an Odometry; BadInput if it is not finite."""
+    _check_stamp(msg.header.stamp)
+    position = msg.pose.pose.position
+    if not _finite(position.x, position.y):
+        raise BadInput(f"odometry position is not finite ({position.x}, {position.y})")
+    theta = yaw_from_quaternion(msg.pose.pose.orientation)
+    return Pose(float(position.x), float(position.y), theta, seconds_from_stamp(msg.header.stamp))
+
+
+def goal_from_pose_stamped(msg) -> tuple[float, float, float]:
+    """(x, y, theta) of a PoseStamped goal (Nav2 style: the heading is part of the goal)."""
+    position = msg.pose.position
+    if not _finite(position.x, position.y):
+        raise BadInput(f"goal position is not finite ({position.x}, {position.y})")
+    return float(position.x), float(position.y), yaw_from_quaternion(msg.pose.orientation)
+
+
+# ---- message building ------------------------------------------------------------------------
+
+
+def _time(key: int):
+    return msg_class("builtin_interfaces/msg/Time")(sec=key // 1_000_000_000, nanosec=key % 1_000_000_000)
+
+
+def _header(key: int, frame_id: str):
+    return msg_class("std_msgs/msg/Header")(stamp=_time(key), frame_id=frame_id)
+
+
+def safe_command(command) -> tuple[float, float]:
+    """The command itself if both values are finite, else (0, 0)."""
+    try:
+        v, w = (float(c) for c in command)
+    except (TypeError, ValueError):
+        return 0.0, 0.0
+    return (v, w) if _finite(v, w) else (0.0, 0.0)
+
+
+def cmd_vel_msg(robot: str, key: int, command: tuple[float, float]):
+    v, w = safe_command(command)
+    vec = msg_class("geometry_msgs/msg/Vector3")
+    twist = msg_class("geometry_msgs/msg/Twist")(linear=vec(x=v, y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=w))
+    return msg_class(TWIST_STAMPED)(header=_header(key, f"{robot}/base_footprint"), twist=twist)
+
+
+def _pose_stamped(t: float, x: float, y: float, theta: float):
+    point = msg_class("geometry_msgs/msg/Point")(x=float(x), y=float(y), z=0.0)
+    quat = msg_class("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=math.sin(theta / 2), w=math.cos(theta / 2))
+    return msg_class(POSE_STAMPED)(
+        header=header(t, PLAN_FRAME), pose=msg_class("geometry_msgs/msg/Pose")(position=point, orientation=quat)
+    )
+
+
+def plan_msg(key: int, plan: np.ndarray, dt: float):
+    """The predicted poses as a Path, pose i stamped i * dt after the observation."""
+    t0 = key * 1e-9
+    rows = np.asarray(plan, dtype=np.float64).reshape(-1, 3)
+    rows = rows[np.isfinite(rows).all(axis=1)]
+    poses = [_pose_stamped(t0 + i * dt, *row) for i, row in enumerate(rows)]
+    return msg_class(PATH)(header=_header(key, PLAN_FRAME), poses=poses)
+
+
+def diagnostics_msg(key: int, diagnostics) -> object:
+    fields = dataclasses.asdict(diagnostics)
+    for name, value in fields.items():
+        if isinstance(value, float) and not math.isfinite(value):
+            fields[name] = 0.0
+    return msg_class(DIAGNOSTICS)(header=_header(key, PLAN_FRAME), **fields)
+
+
+def barrier_msg(snapshot) -> object:
+    return msg_class(BARRIER)(
+        header=header(max(0.0, float(snapshot.stamp)), PLAN_FRAME),
+        layer_sizes=np.asarray(snapshot.layer_sizes, dtype=np.uint32),
+        weights=np.asarray(snapshot.weights, dtype=np.float32).ravel(),
+        input_offset=np.asarray(snapshot.input_offset, dtype=np.float64).ravel(),
+        input_scale=float(snapshot.input_scale),
+        activation="tanh",
+    )
+
+
+# ---- pairing and freshness (transport-free) --------------------------------------------------
+
+
+class Throttled:
+    """Log a warning at most once per `period` s for each kind of problem, counting the rest."""
+
+    def __init__(self, period: float, logger: logging.Logger = log):
+        self.period = period
+        self.logger = logger
+        self.last: dict[str, float] = {}
+        self.suppressed: dict[str, int] = {}
+        self.lock = threading.Lock()
+
+    def __call__(self, kind: str, message: str, *args) -> None:
+        now = time.monotonic()
+        with self.lock:
+            if now - self.last.get(kind, -math.inf) < self.period:
+                self.suppressed[kind] = self.suppressed.get(kind, 0) + 1
+                return
+            self.last[kind] = now
+            skipped = self.suppressed.pop(kind, 0)
+        suffix = f" ({skipped} more like it suppressed)" if skipped else ""
+        self.logger.warning(message + suffix, *args)
+
+
+class ObservationPairer:
+    """Pairs scans and odometry by equal stamp; hands out only the newest unanswered pair.
+
+    Thread-safe: Zenoh callbacks call add_scan/add_odom, the worker calls wait_newest.
+    """
+
+    def __init__(self, slots: int = 8):
+        self.slots = slots
+        self.cond = threading.Condition()
+        self.scans: dict[int, Scan] = {}
+        self.odoms: dict[int, Pose] = {}
+        self.ready: tuple[int, Scan, Pose] | None = None
+        self.answered = -1  # stamp key of the newest observation handed out
+        self.newest_seen = -1  # stamp key of the newest scan or odom received
+        self.closed = False
+
+    def add_scan(self, key: int, scan: Scan) -> bool:
+        return self._add(key, scan, self.scans, self.odoms, scan_first=True)
+
+    def add_odom(self, key: int, pose: Pose) -> bool:
+        return self._add(key, pose, self.odoms, self.scans, scan_first=False)
+
+    def _add(self, key: int, item, mine: dict, theirs: dict, scan_first: bool) -> bool:
+        """False if the observation is a duplicate or older than the last answered one."""
+        with self.cond:
+            self.newest_seen = max(self.newest_seen, key)
+            if key <= self.answered or (self.ready is not None and key <= self.ready[0]):
+                return False
+            partner = theirs.pop(key, None)
+            if partner is None:
+                mine[key] = item
+                while len(mine) > self.slots:
+                    del mine[min(mine)]
+                return True
+            scan, pose = (item, partner) if scan_first else (partner, item)
+            self.ready = (key, scan, pose)
+            for pending in (self.scans, self.odoms):  # anything older than the newest pair is stale
+                for old in [k for k in pending if k < key]:
+                    del pending[old]
+            self.cond.notify_all()
+            return True
+
+    def wait_newest(self, timeout: float) -> tuple[int, Scan, Pose] | None:
+        """The newest complete pair not yet handed out, waiting up to `timeout` s; None if none."""
+        with self.cond:
+            if self.ready is None and not self.closed:
+                self.cond.wait(timeout)
+            ready, self.ready = self.ready, None
+            if ready is not None:
+                self.answered = ready[0]
+            return ready
+
+    def forget(self) -> None:
+        """A new world (its clock went back): answer its observations from scratch."""
+        with self.cond:
+            self.scans.clear()
+            self.odoms.clear()
+            self.ready = None
+            self.answered = -1
+            self.newest_seen = -1
+
+    def close(self) -> None:
+        with self.cond:
+            self.closed = True
+            self.cond.notify_all()
+
+
+# ---- the node --------------------------------------------------------------------------------
+
+
+class AgentNode:
+    """Zenoh subscriptions and publications of one robot around a controller.
+
+    `controller` needs step(scan, pose) -> StepResult, set_goal(goal), barrier_snapshot(), and
+    `controller.settings.nmpc.dt` is read if present (for plan stamps).
+    """
+
+    def __init__(self, session, controller, settings: NodeSettings):
+        self.session = session
+        self.controller = controller
+        self.settings = settings
+        self.keys = RobotKeys(settings.robot)
+        self.warn = Throttled(settings.warn_period_s)
+        self.pairer = ObservationPairer(settings.pending_slots)
+        self.stop = threading.Event()
+        self.clock = -math.inf  # newest simulation time seen on `clock`, s
+        self.goal_lock = threading.Lock()
+        self.pending_goal: tuple[float, ...] | None = None
+        self.last_barrier_t = -math.inf
+        self.steps = 0
+        self.dt = float(getattr(getattr(getattr(controller, "settings", None), "nmpc", None), "dt", 0.05))
+        self.token = None
+        fast = dict(express=True)
+        keys = self.keys
+        self.cmd_pub = session.declare_publisher(keys.cmd_vel, **fast)
+        self.plan_pub = session.declare_publisher(keys.plan)
+        self.diag_pub = session.declare_publisher(keys.diagnostics)
+        self.barrier_pub = session.declare_publisher(keys.barrier)
+        self.subs = [
+            session.declare_subscriber(keys.scan, self._guarded("scan", self.on_scan)),
+            session.declare_subscriber(keys.odom, self._guarded("odom", self.on_odom)),
+            session.declare_subscriber(keys.goal_pose, self._guarded("goal_pose", self.on_goal)),
+            session.declare_subscriber(CLOCK, self._guarded("clock", self.on_clock)),
+        ]
+        self.worker = threading.Thread(target=self._work, name=f"{settings.robot}-control", daemon=True)
+
+    # -- Zenoh callbacks: decode, validate, file; never raise, never compute ------------------
+    def _guarded(self, what: str, handler: Callable[[bytes], None]):
+        def callback(sample) -> None:
+            try:
+                handler(sample.payload.to_bytes())
+            except Exception as exc:  # noqa: BLE001 - bad input must never kill the agent
+                self.warn(what, "%s: skipping a bad message: %s", what, str(exc)[:200] or type(exc).__name__)
+        return callback
+
+    def on_scan(self, payload: bytes) -> None:
+        msg = decode(payload, LASER_SCAN)
+        scan = scan_from_msg(msg)
+        key = stamp_key(msg.header.stamp)
+        if self._stale(key, "scan"):
+            return
+        self.pairer.add_scan(key, scan)
+
+    def on_odom(self, payload: bytes) -> None:
+        msg = decode(payload, ODOMETRY)
+        pose = pose_from_odom(msg)
+        key = stamp_key(msg.header.stamp)
+        if self._stale(key, "odom"):
+            return
+        self.pairer.add_odom(key, pose)
+
+    def on_goal(self, payload: bytes) -> None:
+        goal = goal_from_pose_stamped(decode(payload, POSE_STAMPED))
+        with self.goal_lock:
+            self.pending_goal = goal
+        log.info("new goal (%.3f, %.3f, %.3f)", *goal)
+
+    def on_clock(self, payload: bytes) -> None:
+        stamp = decode(payload, CLOCK_TYPE).clock
+        _check_stamp(stamp)
+        t = seconds_from_stamp(stamp)
+        if t < self.clock - self.settings.restart_jump_s:
+            log.info("clock went back from %.2f to %.2f s: a new world, starting over", self.clock, t)
+            self.pairer.forget()
+            self.last_barrier_t = -math.inf
+        self.clock = t
+
+    def _stale(self, key: int, what: str) -> bool:
+        t = key * 1e-9
+        if t < self.clock - self.settings.stale_after_s:
+            self.warn("stale_" + what, "%s stamped %.3f s is stale (clock %.3f s): skipped", what, t, self.clock)
+            return True
+        return False
+
+    # -- the control loop, on its own thread ---------------------------------------------------
+    def start(self) -> None:
+        self.worker.start()
+        self.token = self.session.liveliness().declare_token(self.keys.agent_token)
+
+    def _work(self) -> None:
+        while not self.stop.is_set():
+            observation = self.pairer.wait_newest(0.1)
+            if observation is None or self.stop.is_set():
+                continue
+            key, scan, pose = observation
+            if key * 1e-9 < self.clock - self.settings.stale_after_s:
+                self.warn("stale", "observation %.3f s went stale (clock %.3f s) before its step: skipped",
+                          key * 1e-9, self.clock)
+                continue
+            self._apply_pending_goal()
+            self.control_step(key, scan, pose)
+
+    def _apply_pending_goal(self) -> None:
+        with self.goal_lock:
+            goal, self.pending_goal = self.pending_goal, None
+        if goal is not None:
+            try:
+                self.controller.set_goal(goal)
+            except Exception as exc:  # noqa: BLE001
+                self.warn("goal", "goal %s rejected: %s", goal, exc)
+
+    def control_step(self, key: int, scan: Scan, pose: Pose) -> None:
+        try:
+            result = self.controller.step(scan, pose)
+        except Exception as exc:  # noqa: BLE001 - brake rather than die or stay silent
+            self.warn("step", "control step at %.3f s failed, braking: %r", key * 1e-9, exc)
+            self.publish_command(key, (0.0, 0.0))
+            return
+        command = safe_command(result.command)
+        if command != tuple(result.command):
+            self.warn("nan", "controller returned a non-finite command %s: braking", result.command)
+        self.publish_command(key, command)
+        self.steps += 1
+        try:
+            self.plan_pub.put(encode(plan_msg(key, result.plan, self.dt), PATH))
+            self.diag_pub.put(encode(diagnostics_msg(key, result.diagnostics), DIAGNOSTICS))
+            if key * 1e-9 - self.last_barrier_t >= self.settings.barrier_period_s:
+                self.last_barrier_t = key * 1e-9
+                self.barrier_pub.put(encode(barrier_msg(self.controller.barrier_snapshot()), BARRIER))
+        except Exception as exc:  # noqa: BLE001 - the command is out; telemetry must not kill the loop
+            self.warn("telemetry", "could not publish plan/diagnostics/barrier: %r", exc)
+
+    def publish_command(self, key: int, command: tuple[float, float]) -> None:
+        self.cmd_pub.put(encode(cmd_vel_msg(self.settings.robot, key, command), TWIST_STAMPED))
+
+    # -- shutdown ------------------------------------------------------------------------------
+    def shutdown(self, join_timeout: float = 1.0) -> None:
+        """Stop the worker, send (0, 0) answering the newest observation seen, drop the token."""
+        self.stop.set()
+        self.pairer.close()
+        self.worker.join(join_timeout)
+        for sub in self.subs:
+            sub.undeclare()
+        key = max(self.pairer.newest_seen, 0)
+        try:
+            self.publish_command(key, (0.0, 0.0))
+        except Exception as exc:  # noqa: BLE001
+            log.warning("could not send the final zero command: %r", exc)
+        if self.token is not None:
+            self.token.undeclare()
+            self.token = None
+
+
+# ---- command line ----------------------------------------------------------------------------
+
+
+def parse_goal(values: list[str]) -> tuple[float, ...]:
+    try:
+        goal = tuple(float(v) for v in values)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--goal takes numbers X Y [THETA], got {' '.join(values)}") from None
+    if len(goal) not in (2, 3) or not _finite(*goal):
+        raise argparse.ArgumentTypeError(f"--goal takes 2 or 3 finite numbers X Y [THETA], got {' '.join(values)}")
+    return goal
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from robot_agent.settings import add_settings_arguments
+
+    parser = argparse.ArgumentParser(
+        prog="nmpc-lbf agent", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--robot", required=True, help="robot name: the agent uses only the keys under NAME/")
+    parser.add_argument("--goal", nargs="+", metavar="X Y [THETA]",
+                        help="goal of the axle centre in the odometry frame (also settable on NAME/goal_pose)")
+    parser.add_argument("--connect", default=DEFAULT_ENDPOINT, help="router endpoint (default %(default)s)")
+    d = NodeSettings(robot="x")
+    parser.add_argument("--stale-after", type=float, default=d.stale_after_s,
+                        help="skip observations older than this behind `clock`, s (default %(default)s)")
+    add_settings_arguments(parser)
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        goal = parse_goal(args.goal) if args.goal else None
+        RobotKeys(args.robot)
+    except (argparse.ArgumentTypeError, ValueError) as exc:
+        parser.error(str(exc))
+    from robot_agent.settings import SettingsError, settings_from_args
+
+    try:
+        controller_settings = settings_from_args(args)
+    except SettingsError as exc:
+        parser.error(str(exc))
+    settings = NodeSettings(robot=args.robot, goal=goal, connect=args.connect, stale_after_s=args.stale_after)
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+
+    import torch
+
+    torch.set_num_threads(1)
+    from robot_agent.controller import Controller
+
+    t0 = time.perf_counter()
+    controller = Controller(controller_settings, goal=goal)
+    log.info("%s: controller built in %.2f s (goal %s)", args.robot, time.perf_counter() - t0, goal)
+    if stop.is_set():
+        controller.close()
+        return 0
+    try:
+        with open_session(settings.connect) as session:
+            node = AgentNode(session, controller, settings)
+            node.start()
+            print("agent ready", flush=True)
+            log.info("%s: session %s connected to %s", args.robot, session.zid(), settings.connect)
+            try:
+                while not stop.wait(5.0):
+                    pass
+            finally:
+                node.shutdown()
+                log.info("%s: stopped after %d control steps", args.robot, node.steps)
+    finally:
+        controller.close()
+    return 0
