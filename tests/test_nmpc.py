@@ -1,0 +1,136 @@
+"""The NMPC-LBF problem: batched barrier equals the exported one, the barrier condition holds along
+the plan for the barrier used, and failures never reach the robot."""
+
+from __future__ import annotations
+
+import math
+
+import casadi
+import numpy as np
+import pytest
+import torch
+
+from robot_agent import barrier_export
+from robot_agent.barrier import BarrierLearner, BarrierSettings
+from robot_agent.nmpc import FALLBACK_BRAKE, FALLBACK_SHIFTED, Nmpc, barrier_condition_values, batched_barrier, lookahead_state, rollout
+from robot_agent.observation import Pose, Scan
+from robot_agent.sampling import sample_scan
+from robot_agent.settings import NmpcSettings
+
+SIZES = barrier_export.PAPER_LAYER_SIZES
+
+
+def wall_scan(distance: float, rays: int = 360) -> Scan:
+    """A straight wall at x = distance in front of a robot at the origin facing +x."""
+    angles = 2 * math.pi * np.arange(rays) / rays
+    with np.errstate(divide="ignore"):
+        ranges = np.where(np.cos(angles) > 1e-6, distance / np.cos(angles), np.inf)
+    ranges = np.where(ranges > 3.5, np.inf, ranges).astype(np.float32)
+    return Scan(ranges, 0.0, 2 * math.pi / rays, 0.12, 3.5, 0.0)
+
+
+@pytest.fixture(scope="module")
+def wall_barrier() -> np.ndarray:
+    """Barrier parameters learned (until trusted) from a wall 0.6 m ahead of the robot."""
+    torch.set_num_threads(1)
+    learner = BarrierLearner(BarrierSettings())
+    samples = sample_scan(wall_scan(0.6), Pose(0.0, 0.0, 0.0))
+    for _ in range(200):
+        learner.update(samples, 0.0)
+        if learner.trusted:
+            break
+    assert learner.trusted, "the learner never trusted a plain wall"
+    return barrier_export.barrier_parameters(learner.snapshot())
+
+
+def test_batched_barrier_equals_exported_function():
+    rng = np.random.default_rng(3)
+    params = np.concatenate([rng.normal(0, 0.5, barrier_export.n_weights(SIZES)), [0.3, -0.2], [0.7]])
+    points = rng.uniform(-2, 2, (7, 2))
+    p = casadi.MX.sym("p", 2, 7)
+    w = casadi.MX.sym("w", params.size)
+    batched = casadi.Function("b", [p, w], [batched_barrier(SIZES, p, w)])
+    expected = barrier_export.evaluate_parameters(SIZES, params, points)
+    np.testing.assert_allclose(np.asarray(batched(points.T, params)).ravel(), expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+def test_barrier_condition_holds_along_plan_toward_a_wall(solver, wall_barrier):
+    settings = NmpcSettings(solver=solver)
+    nmpc = Nmpc(settings, SIZES)
+    state = lookahead_state(0.0, 0.0, 0.0, settings.lookahead)
+    goal_behind_wall = np.array([2.0, 0.0, 0.0])
+    for _ in range(5):  # a few warm-started steps driving at the wall
+        result = nmpc.solve(state, goal_behind_wall, wall_barrier)
+        assert result.success and result.fallback == ""
+        h = barrier_export.evaluate_parameters(SIZES, wall_barrier, result.states[:, :2])
+        condition = barrier_condition_values(h, settings.gamma)
+        assert np.all(condition >= -max(result.max_slack, 0.0) - 1e-6)
+        assert result.max_slack < 1e-2
+        # the plan is a trajectory of the model with the planned inputs
+        np.testing.assert_allclose(rollout(state, result.inputs, settings.dt, settings.lookahead), result.states, atol=1e-6)
+        state = result.states[1]
+    # ... so the plan stops short of the unsafe band in front of the wall
+    assert result.states[:, 0].max() < 0.6 - 0.1
+
+
+def test_without_condition_the_plan_goes_through_the_wall(wall_barrier):
+    settings = NmpcSettings(barrier_condition=False)
+    nmpc = Nmpc(settings, SIZES)
+    state = lookahead_state(0.0, 0.0, 0.0, settings.lookahead)
+    for _ in range(60):
+        result = nmpc.solve(state, np.array([2.0, 0.0, 0.0]), None)
+        state = result.states[1]
+    assert state[0] > 0.6
+
+
+def test_failed_solve_falls_back_to_shifted_plan_then_brakes(wall_barrier):
+    settings = NmpcSettings()
+    nmpc = Nmpc(settings, SIZES)
+    state = lookahead_state(0.0, 0.0, 0.0, settings.lookahead)
+    good = nmpc.solve(state, np.array([2.0, 0.0, 0.0]), wall_barrier)
+    assert good.success
+
+    def broken_solver(**_):
+        raise RuntimeError("simulated solver crash")
+
+    nmpc._solver = broken_solver
+    shifted = nmpc.solve(good.states[1], np.array([2.0, 0.0, 0.0]), wall_barrier)
+    assert shifted.fallback == FALLBACK_SHIFTED and not shifted.success
+    np.testing.assert_allclose(shifted.command, good.inputs[1], atol=1e-9)
+    assert nmpc.fallbacks == 1 and nmpc.solver_failures == 1
+
+    # a barrier that calls everything unsafe: the shifted plan no longer satisfies the condition
+    unsafe = wall_barrier.copy()
+    unsafe[barrier_export.n_weights(SIZES) - 1] -= 100.0  # output bias
+    braked = nmpc.solve(shifted.states[1], np.array([2.0, 0.0, 0.0]), unsafe)
+    assert braked.fallback == FALLBACK_BRAKE and braked.command == (0.0, 0.0)
+    assert nmpc.fallbacks == 2
+
+
+def test_unusable_iterate_is_rejected(wall_barrier):
+    nmpc = Nmpc(NmpcSettings(), SIZES)
+    real = nmpc._solver
+
+    class HugeIterate:
+        def __call__(self, **kwargs):
+            out = real(**kwargs)
+            return {**out, "x": out["x"] * 0 + 1e9}
+
+        def stats(self):
+            return {"success": True, "return_status": "Solve_Succeeded", "iter_count": 3}
+
+    nmpc._solver = HugeIterate()
+    result = nmpc.solve(lookahead_state(0, 0, 0, 0.05), np.array([2.0, 0.0, 0.0]), wall_barrier)
+    assert result.fallback == FALLBACK_BRAKE and all(map(math.isfinite, result.command))
+    assert np.all(np.isfinite(result.states))
+
+
+def test_non_finite_inputs_are_rejected_clearly(wall_barrier):
+    nmpc = Nmpc(NmpcSettings(), SIZES)
+    with pytest.raises(ValueError, match="finite"):
+        nmpc.solve(np.array([np.nan, 0, 0]), np.zeros(3), wall_barrier)
+    with pytest.raises(ValueError, match="barrier_params"):
+        nmpc.solve(np.zeros(3), np.ones(3), np.full_like(wall_barrier, np.inf))
+    with pytest.raises(ValueError, match="required"):
+        nmpc.solve(np.zeros(3), np.ones(3), None)
