@@ -21,7 +21,7 @@ import struct
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -242,11 +242,17 @@ def _raw(schema: Schema | None, channel: Channel, message: Message) -> RawMessag
     return RawMessage(key_of_topic(channel.topic), typename, message.log_time, message.publish_time, bytes(message.data))
 
 
-def iter_messages(path: str | Path, log_time_order: bool = True) -> Iterator[RawMessage]:
-    """Every message of a run file. Uses the index when the file is complete; else scans up to the cut."""
+def iter_messages(path: str | Path, log_time_order: bool = True,
+                  keys: Iterable[str] | None = None) -> Iterator[RawMessage]:
+    """Every message of a run file (only those on `keys`, if given). Uses the index when the file is
+    complete (in log-time order, or file order when `log_time_order` is False, which is faster);
+    a file cut short is scanned in file order up to its last complete chunk."""
+    wanted = None if keys is None else {topic_of_key(k) for k in keys}
     if _has_index(path):
         with open(path, "rb") as stream:
-            for schema, channel, message in make_reader(stream).iter_messages(log_time_order=log_time_order):
+            reader = make_reader(stream)
+            topics = None if wanted is None else sorted(wanted)
+            for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=log_time_order):
                 yield _raw(schema, channel, message)
         return
     schemas: dict[int, Schema] = {}
@@ -255,7 +261,8 @@ def iter_messages(path: str | Path, log_time_order: bool = True) -> Iterator[Raw
         if isinstance(record, Schema):
             schemas[record.id] = record
         elif isinstance(record, Channel):
-            channels[record.id] = record
+            if wanted is None or record.topic in wanted:
+                channels[record.id] = record
         elif record.channel_id in channels:
             channel = channels[record.channel_id]
             yield _raw(schemas.get(channel.schema_id), channel, record)

@@ -150,7 +150,7 @@ def load_run(path: str | Path) -> RunData:
     fallbacks: dict[str, Counter] = defaultdict(Counter)
     marker_arrays = []
     sim_max = -math.inf
-    for m in iter_messages(path):
+    for m in iter_messages(path, log_time_order=False):
         run.messages += 1
         run.log_start = m.log_time if run.log_start is None else min(run.log_start, m.log_time)
         run.log_end = m.log_time if run.log_end is None else max(run.log_end, m.log_time)
