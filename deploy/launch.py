@@ -1,0 +1,382 @@
+"""`nmpc-lbf run SCENARIO --out DIR`: one run of a scenario, every component its own OS process.
+
+Order: validate the scenario and its [agent] overrides (nothing is started if they are bad),
+pick a free 127.0.0.1 port, then start the router, the recorder (DIR/run.mcap), one agent per
+robot (its name, its goal and the [agent] overrides as flags; never the scenario file) and last
+the world (--wait-agents), waiting for each one's "<name> ready" line. Logs: DIR/logs/<name>.log.
+
+While it runs, one progress line (simulation time, robots at goal, collisions, steps/s) from the
+launcher's own subscription to `clock` and `world/events`. The run ends when the world reports
+run_finished (or exits), on --timeout-wall, when a child process dies, or on Ctrl-C. Then the
+agents and the world are stopped, the recorder last (so the MCAP has the end), each by PID with
+SIGTERM and SIGKILL after a grace period; the report (DIR/summary.json, DIR/plots/) is computed
+from DIR/run.mcap and a table printed.
+
+exit codes (the first that applies):
+  0    every robot reached its goal, no collision
+  130  interrupted (Ctrl-C / SIGTERM)
+  5    a process crashed (exited unasked, or never became ready); the tail of its log is printed
+  3    a collision
+  4    timeout: simulation duration (world.duration) or --timeout-wall passed before every goal
+  1    any other failure (for example a robot not at its goal when the world stopped)
+  2    bad arguments or an invalid scenario (nothing was started)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from nmpc_lbf.processes import endpoint, free_port, kill_group, nmpc_lbf_command, spawn, stop_all
+from nmpc_lbf.wire.session import open_session
+from nmpc_lbf_deploy.progress import RunMonitor, progress_line
+
+log = logging.getLogger("launch")
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+EXIT_COLLISION = 3
+EXIT_TIMEOUT = 4
+EXIT_CRASH = 5
+EXIT_INTERRUPTED = 130
+
+
+class LaunchError(Exception):
+    """A problem found before anything was started; the message says what to fix."""
+
+
+@dataclass(frozen=True)
+class LaunchSettings:
+    scenario: Path
+    out: Path
+    mode: str | None = None  # None: the scenario's world.mode
+    timeout_wall: float | None = None  # s; None: 20 x world.duration + 60
+    quiet: bool = False
+    step_timeout: float = 1.0  # lockstep: s the world waits for live agents' commands per step
+    ready_timeout: float = 180.0  # s a process may take to print its ready line
+    stop_grace: float = 3.0  # s between SIGTERM and SIGKILL when the run ended normally
+    interrupt_grace: float = 0.8  # s between SIGTERM and SIGKILL after Ctrl-C (all must stop within 2 s)
+    progress_period: float = 5.0  # s between plain progress lines when stdout is not a terminal
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What will be started: the validated scenario and each agent's command-line flags."""
+
+    scenario: object  # world_server.scenario.Scenario
+    mode: str
+    agent_args: dict  # robot name -> list of flags
+
+
+def setting_value(value) -> str:
+    """A scenario [agent] value as the agent's command line takes it."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if value is None:
+        return "none"
+    if isinstance(value, (list, tuple)):
+        return ",".join(setting_value(v) for v in value)
+    return str(value)
+
+
+def agent_flags(overrides: dict) -> list[str]:
+    flags = []
+    for key, value in overrides.items():
+        flags += ["--" + key.replace("_", "-"), setting_value(value)]
+    return flags
+
+
+def plan_run(scenario_path: Path, mode: str | None) -> Plan:
+    """Validate everything that can be checked before starting a process; LaunchError if bad."""
+    from robot_agent.settings import SettingsError, settings_from_overrides
+    from world_server.scenario import ScenarioError, load_scenario
+
+    if not scenario_path.is_file():
+        raise LaunchError(f"scenario file {scenario_path} does not exist")
+    try:
+        scenario = load_scenario(scenario_path)
+    except ScenarioError as exc:
+        raise LaunchError(str(exc)) from None
+    overrides = dict(scenario.agent)
+    world_dt = scenario.world.dt
+    if "dt" in overrides and abs(float(overrides["dt"]) - world_dt) > 1e-12:
+        raise LaunchError(f"{scenario_path}: [agent] dt = {overrides['dt']} must equal [world] dt = {world_dt}")
+    overrides.setdefault("dt", world_dt)
+    try:
+        settings_from_overrides(overrides)
+    except (SettingsError, ValueError) as exc:
+        raise LaunchError(f"{scenario_path}: [agent]: {exc}") from None
+    flags = agent_flags(overrides)
+    agent_args = {}
+    for robot in scenario.robots:
+        agent_args[robot.name] = ["--robot", robot.name, "--goal", *(repr(float(g)) for g in robot.goal), *flags]
+    return Plan(scenario=scenario, mode=mode or scenario.world.mode, agent_args=agent_args)
+
+
+@dataclass
+class Child:
+    name: str
+    role: str  # router | recorder | agent | world
+    proc: subprocess.Popen
+    log: Path
+
+    def tail(self, lines: int = 15) -> str:
+        text = self.log.read_text(errors="replace") if self.log.exists() else ""
+        return "\n".join("    " + line for line in text.splitlines()[-lines:])
+
+
+class Launch:
+    """One run: start, watch, stop, report."""
+
+    def __init__(self, plan: Plan, settings: LaunchSettings, interrupted: threading.Event):
+        self.plan = plan
+        self.settings = settings
+        self.interrupted = interrupted
+        self.out = settings.out
+        self.logs = self.out / "logs"
+        self.mcap = self.out / "run.mcap"
+        self.children: list[Child] = []
+        self.endpoint = endpoint(free_port())
+        self.monitor = RunMonitor([r.name for r in plan.scenario.robots])
+        self.session = None
+        self.crashed: list[Child] = []
+        self.end_reason = ""
+        self.wall_start = time.monotonic()
+        self.tty = sys.stdout.isatty()
+
+    # -- starting ------------------------------------------------------------------------------
+    def prepare_out(self) -> None:
+        self.logs.mkdir(parents=True, exist_ok=True)
+        for old in [self.mcap, self.out / "summary.json", *self.logs.glob("*.log")]:
+            old.unlink(missing_ok=True)
+        shutil.copyfile(self.settings.scenario, self.out / "scenario.toml")
+
+    def spawn(self, name: str, role: str, *args: str) -> Child:
+        log_path = self.logs / f"{name}.log"
+        child = Child(name, role, spawn(nmpc_lbf_command(*args), log_path), log_path)
+        self.children.append(child)
+        return child
+
+    def wait_ready(self, children: list[Child], text: str) -> bool:
+        """Wait for each child's ready line; False (and self.crashed set) if one dies or is late."""
+        deadline = time.monotonic() + self.settings.ready_timeout
+        waiting = list(children)
+        while waiting:
+            if self.interrupted.is_set():
+                return False
+            for child in list(waiting):
+                if child.log.exists() and text in child.log.read_text(errors="replace"):
+                    waiting.remove(child)
+                elif child.proc.poll() is not None:
+                    self.crashed.append(child)
+                    return False
+            if time.monotonic() > deadline:
+                self.crashed.extend(waiting)
+                log.error("%s not ready within %.0f s", ", ".join(c.name for c in waiting), self.settings.ready_timeout)
+                return False
+            time.sleep(0.05)
+        return True
+
+    def start(self) -> bool:
+        s, scenario = self.settings, self.plan.scenario
+        self.say(f"run {scenario.world.name}: {len(scenario.robots)} robots, {self.plan.mode}, "
+                 f"router {self.endpoint}, output {self.out}")
+        router = self.spawn("router", "router", "router", "--listen", self.endpoint)
+        if not self.wait_ready([router], "router ready"):
+            return False
+        self.session = open_session(self.endpoint)
+        self.monitor.attach(self.session)
+        recorder = self.spawn("recorder", "recorder", "record", "--out", str(self.mcap), "--connect", self.endpoint)
+        if not self.wait_ready([recorder], "recorder ready"):
+            return False
+        agents = [
+            self.spawn(name, "agent", "agent", *args, "--connect", self.endpoint)
+            for name, args in self.plan.agent_args.items()
+        ]
+        if not self.wait_ready(agents, "agent ready"):
+            return False
+        world = self.spawn(
+            "world", "world", "world", str(s.scenario), "--connect", self.endpoint, "--mode", self.plan.mode,
+            "--wait-agents", str(s.ready_timeout), "--step-timeout", str(s.step_timeout),
+        )
+        self.world = world
+        return self.wait_ready([world], "world ready")
+
+    # -- watching ------------------------------------------------------------------------------
+    def watch(self) -> None:
+        duration = self.plan.scenario.world.duration
+        timeout = self.settings.timeout_wall or (20 * duration + 60)
+        dt = self.plan.scenario.world.dt
+        next_line = 0.0
+        while True:
+            now = time.monotonic()
+            if self.interrupted.is_set():
+                self.end_reason = "interrupted"
+                break
+            if self.monitor.finished.is_set():
+                self.end_reason = "finished"
+                try:
+                    self.world.proc.wait(5.0)  # it lingers so the recorder gets the end
+                except subprocess.TimeoutExpired:
+                    pass
+                break
+            dead = [c for c in self.children if c.proc.poll() is not None]
+            if any(c is self.world and c.proc.returncode == 0 for c in dead):
+                self.end_reason = "world exited"
+                break
+            if dead:
+                self.crashed.extend(dead)
+                self.end_reason = "crash"
+                break
+            if now - self.wall_start > timeout:
+                self.end_reason = "wall timeout"
+                break
+            if not self.settings.quiet:
+                if self.tty:
+                    self.progress("\r" + progress_line(self.monitor, dt, duration, now - self.wall_start) + "  ")
+                elif now >= next_line:
+                    self.progress(progress_line(self.monitor, dt, duration, now - self.wall_start) + "\n")
+                    next_line = now + self.settings.progress_period
+            time.sleep(0.2)
+        if not self.settings.quiet:
+            line = progress_line(self.monitor, dt, duration, time.monotonic() - self.wall_start)
+            self.progress(("\r" if self.tty else "") + line + "\n")
+
+    def progress(self, text: str) -> None:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+
+    def say(self, text: str) -> None:
+        if not self.settings.quiet:
+            print(text, flush=True)
+
+    # -- stopping ------------------------------------------------------------------------------
+    def stop(self) -> None:
+        """Agents and world first, then the recorder (so the MCAP gets the end), then the router."""
+        grace = self.settings.interrupt_grace if self.interrupted.is_set() else self.settings.stop_grace
+        by_role = {role: [c.proc for c in self.children if c.role == role] for role in ("agent", "world", "recorder", "router")}
+        unexpected = {id(c.proc) for c in self.crashed}
+        stop_all(by_role["agent"] + by_role["world"], timeout=grace)
+        stop_all(by_role["recorder"], timeout=max(grace, 1.0) if self.interrupted.is_set() else 10.0)
+        if self.session is not None:
+            self.monitor.detach()
+            self.session.close()
+            self.session = None
+        stop_all(by_role["router"], timeout=0.3 if self.interrupted.is_set() else grace)
+        for child in self.children:
+            if id(child.proc) not in unexpected and child.proc.returncode not in (0, None):
+                log.warning("%s did not stop cleanly (exit %s)", child.name, child.proc.returncode)
+
+    def kill_everything(self) -> None:
+        for child in self.children:
+            kill_group(child.proc)
+
+    # -- result --------------------------------------------------------------------------------
+    def report(self) -> dict | None:
+        from nmpc_log.report import result_table, write_report
+
+        if not self.mcap.exists():
+            print(f"no recording at {self.mcap}", file=sys.stderr)
+            return None
+        try:
+            summary = write_report(self.mcap, self.out)
+        except Exception as exc:  # noqa: BLE001 - report what we can
+            log.exception("report failed: %s", exc)
+            return None
+        print(result_table(summary), flush=True)
+        print(f"wrote {self.mcap}, {self.out / 'summary.json'}, {self.out / 'plots'}/, logs in {self.logs}/", flush=True)
+        return summary
+
+    def exit_code(self, summary: dict | None) -> int:
+        state = self.monitor.snapshot()
+        if self.end_reason == "interrupted":
+            return EXIT_INTERRUPTED
+        if self.crashed:
+            return EXIT_CRASH
+        collisions = summary["collisions"] if summary else 0
+        if collisions or state.collisions:
+            return EXIT_COLLISION
+        if summary and summary["success"] and self.end_reason in ("finished", "world exited"):
+            return EXIT_OK
+        if state.finished == "timeout" or self.end_reason == "wall timeout":
+            return EXIT_TIMEOUT
+        return EXIT_FAILED
+
+    def explain(self, code: int) -> None:
+        for child in self.crashed:
+            rc = child.proc.returncode
+            status = f"exited with {rc}" if rc is not None else "never became ready"
+            print(f"{child.role} {child.name} {status}; last lines of {child.log}:\n{child.tail()}", file=sys.stderr)
+        text = {
+            EXIT_OK: "success: every robot at its goal, no collision",
+            EXIT_INTERRUPTED: "interrupted",
+            EXIT_CRASH: "failed: a process crashed",
+            EXIT_COLLISION: "failed: collision",
+            EXIT_TIMEOUT: f"failed: timeout ({self.end_reason if self.end_reason == 'wall timeout' else 'simulation duration'})",
+            EXIT_FAILED: f"failed ({self.end_reason or 'did not start'})",
+        }[code]
+        print(f"result: {text} (exit {code})", flush=True)
+
+
+def parse_args(argv: list[str]) -> LaunchSettings:
+    parser = argparse.ArgumentParser(prog="nmpc-lbf run", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("scenario", type=Path, help="scenario file (TOML), e.g. deploy/scenarios/scenario2_four_robots.toml")
+    parser.add_argument("--out", type=Path, required=True, help="output folder: run.mcap, summary.json, plots/, logs/")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
+                        help="clock mode (default: the scenario's world.mode)")
+    parser.add_argument("--timeout-wall", type=float, default=None, metavar="S",
+                        help="stop after S s of wall time (default: 20 x world.duration + 60)")
+    parser.add_argument("--step-timeout", type=float, default=LaunchSettings.step_timeout, metavar="S",
+                        help="lockstep: s the world waits for each live agent's command (default %(default)s)")
+    parser.add_argument("--quiet", action="store_true", help="no progress line, only the result")
+    args = parser.parse_args(argv)
+    if args.timeout_wall is not None and args.timeout_wall <= 0:
+        parser.error("--timeout-wall must be > 0")
+    if args.step_timeout <= 0:
+        parser.error("--step-timeout must be > 0")
+    return LaunchSettings(scenario=args.scenario, out=args.out, mode=args.mode, timeout_wall=args.timeout_wall,
+                          quiet=args.quiet, step_timeout=args.step_timeout)
+
+
+def main(argv: list[str]) -> int:
+    settings = parse_args(argv)
+    try:
+        plan = plan_run(settings.scenario, settings.mode)
+    except LaunchError as exc:
+        print(f"nmpc-lbf run: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    interrupted = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: interrupted.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    launch = Launch(plan, settings, interrupted)
+    try:
+        launch.prepare_out()
+        if launch.start():
+            launch.watch()
+        elif interrupted.is_set():
+            launch.end_reason = "interrupted"
+        else:
+            launch.end_reason = "start failed"
+    except BaseException:
+        launch.kill_everything()
+        raise
+    finally:
+        t_stop = time.monotonic()
+        launch.stop()
+        log.info("stopped every process in %.2f s", time.monotonic() - t_stop)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    summary = launch.report()
+    code = launch.exit_code(summary)
+    launch.explain(code)
+    return code
