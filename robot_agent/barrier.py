@@ -1,6 +1,48 @@
 """The barrier network h_hat(x, y) and its online (incremental) training from labelled samples.
 
-(decisions and measured numbers: see the block at the end of this docstring, filled by measurement)
+Sign convention: h >= 0 safe, h < 0 unsafe (labels from robot_agent.sampling).
+
+Decisions (numbers measured on this 2-core machine, torch.set_num_threads(1), 360 rays x 50
+samples, while other engineers' jobs kept the load at 3-4; CPU = thread time, less inflated by
+that contention than wall time):
+- The paper's network (2-32-32-16-16-8-1, tanh, linear output), float32, Adam lr 0.01 (fused),
+  warm-started across calls: one learner per agent, `update` once per scan.
+- Batching "minibatch" (default): an update is `epochs` = 20 Adam steps, each on 512 samples drawn
+  from the newest `replay_scans` = 4 scans (~72k samples). Fewer, larger steps measured worse
+  (10 x 1024 and 8 x 2048: 4-8x more deep false safes), 256-sample steps saved ~3 ms but raised
+  the worst near-robot false-safe rate 5-10x. "full" is the paper's (20 full-batch steps on the
+  newest scan, ~300 ms per update).
+- Inputs centred on the robot: offset = robot position at the newest scan, scale 1/d_max, so the
+  samples fill the unit disc wherever the robot is. Re-centring is exact (the first layer's bias
+  absorbs the shift), so h_hat does not jump between updates; the offset and scale are exported
+  with the weights (robot_agent.barrier_export).
+- Trust is judged on the newest scan after each update by false-safe rates, not sign accuracy
+  (an untrained network calls every point safe at 87-91% accuracy). Two versions are reported:
+  the plain rate (label < 0 but h_hat >= 0) and the "deep" one (label < -trust_margin = 5 cm),
+  which trust uses. Measured on a robot driving past three circles between walls (250 scans,
+  3 seeds), a converged network: plain rate median 0.04, p95 0.13-0.16; near the robot (0.5 m)
+  max 0.3-1.0, because there are few near unsafe samples and every near false safe lay within
+  1-4 cm of h = 0 -- a plain threshold would flicker on harmless boundary error. Deep rate:
+  median 0.000, p95 0.02-0.04, max 0.07-0.12; deep near: p95 0.000, max 0.006-0.017. Thresholds
+  5 % overall and 2 % near keep a converged network trusted on 97-99 % of scans while an
+  untrained one (rate 1.0; still 0.16 after 160 epochs) is far from them. With the paper's
+  labeling the network cannot fit its own labels (deep rate median 0.12, trusted on 20 % of
+  scans): they are not a function of position.
+- Start-up: `ready` becomes true after `ready_after` = 3 consecutive trusted updates; the robot
+  must not move before. Each start-up call runs `startup_epochs_per_call` = 20 steps, so it costs
+  what a normal update costs and the agent stays responsive. Epochs to ready from a cold start,
+  8 random scenes (4 circles, walls): 180-560, median ~310, i.e. 9-28 scans (0.45-1.4 s at Ts 0.05).
+  `trusted` afterwards says whether the newest update met the thresholds (the controller decides
+  what to do when it does not).
+- Cost per update at 360 rays (CPU median/p95, loaded machine): sample_scan 3.0/3.8 ms, update
+  (train + judge) 19.6/27.9 ms, together 22.5/31 ms (wall 33/56 under that load). Unloaded
+  estimate: 20 steps x ~0.85 ms + judge 1.4 ms + sampling 3 ms = ~21 ms. The judge looks at ~2048
+  samples (every unsafe one, exact false-safe rates; a strided share of the safe ones, weighted).
+- No background training thread: with a stand-in IPOPT solve using h_hat, a training thread
+  beside the solver doubled the solve time here (GIL and 2 shared cores). Recommended order, in
+  one thread: solve with the snapshot of the previous scan, publish the command, then sample and
+  update on the new scan. Training is off the latency path, the barrier in use is 1 Ts old
+  (<= 2 Ts), and lockstep runs stay deterministic (seeded weights and mini-batch draws).
 """
 
 from __future__ import annotations
@@ -140,8 +182,9 @@ class BarrierLearner:
         self.settings = settings
         self._generator = torch.Generator().manual_seed(settings.seed)
         self._eval_rng = np.random.default_rng(settings.seed)
-        torch.manual_seed(settings.seed)
-        self.net = BarrierNet(settings.layer_sizes)
+        with torch.random.fork_rng(devices=[]):  # seeded weights without touching the global RNG
+            torch.manual_seed(settings.seed)
+            self.net = BarrierNet(settings.layer_sizes)
         self._optimizer = torch.optim.Adam(self.net.parameters(), lr=settings.learning_rate, fused=True)
         self._offset = np.zeros(2)
         self._replay: list[torch.Tensor] = []  # per scan an (N, 4) table: global x, y, label, weight

@@ -27,10 +27,10 @@ Decisions on readings (REP-117):
   out; the interior of an obstacle farther than delta from its seen face is never reachable
   without crossing that band).
 
-Speed (one thread, 360 rays x 50 samples = 18,000 samples, this machine): nearest_return labels
-~2.5-3.5 ms median with a chunked |a|^2 + |b|^2 - 2ab distance in float64 (naive numpy
-broadcasting 9-10 ms, scipy cKDTree 4-5 ms, torch.cdist 12 ms, so no new dependency); the whole
-`sample_scan` ~3-4 ms; paper labels ~0.4 ms.
+Speed (one thread, 360 rays x 50 samples = 18,000 samples, this machine, loaded): nearest_return
+labels by a chunked float32 |a|^2 + |b|^2 - 2ab distance (error < 2e-4 m): sample_scan 3.0 ms
+median, 3.8 ms p95 (CPU); naive numpy broadcasting 9-10 ms, scipy's cKDTree 4-5 ms (and scipy
+is not a dependency), torch.cdist 12 ms. Paper labels: sample_scan 0.4 ms.
 """
 
 from __future__ import annotations
