@@ -16,6 +16,8 @@ Decisions the paper leaves open:
   given, is taken modulo 2 pi nearest the current heading, and its weight is 0 otherwise.
 - Failures never reach the robot: the command is always finite and within bounds (see Nmpc).
 - The barrier in use is the one trained on this step's scan (age 0); diagnostics report its age.
+  A scan with no valid ray (all NaN, say) trains nothing; if the barrier is then older than
+  2 Ts the robot brakes (fallback "brake") rather than trust it.
 
 The plan returned is the predicted AXLE trajectory (x, y, theta), Np + 1 rows, first row now.
 """
@@ -92,6 +94,9 @@ class Controller:
         self._reached = False
         self._step = 0
         self._theta: float | None = None
+        #: a barrier older than this (s of scan time) is not used: the robot brakes instead
+        self.max_barrier_age_s = 2 * self.settings.nmpc.dt + 1e-9
+        self.stale_brakes = 0
         if goal is not None:
             self.set_goal(goal)
 
@@ -129,7 +134,8 @@ class Controller:
         t0 = time.perf_counter()
         samples = sample_scan(scan, pose, self.settings.sampling)
         t1 = time.perf_counter()
-        stats = self.learner.update(samples, scan.stamp)
+        # A scan without one valid ray teaches nothing: keep the previous barrier (it ages).
+        stats = self.learner.update(samples, scan.stamp) if len(samples) else None
         t2 = time.perf_counter()
         sample_ms, train_ms = 1000 * (t1 - t0), 1000 * (t2 - t1)
 
@@ -142,8 +148,14 @@ class Controller:
         goal_distance = self._goal_distance(axle)
 
         phase = self._phase(goal_distance, ready)
+        age = scan.stamp - snapshot.stamp if math.isfinite(snapshot.stamp) else math.inf
+        stale = age > self.max_barrier_age_s
         solve = None
-        if phase == PHASE_NAVIGATING:
+        if phase == PHASE_NAVIGATING and stale:
+            command, plan = (0.0, 0.0), np.tile(axle, (self.settings.nmpc.horizon + 1, 1))
+            self.nmpc.reset_warm_start()
+            self.stale_brakes += 1
+        elif phase == PHASE_NAVIGATING:
             reference, heading_weight = self._reference(theta)
             solve = self.nmpc.solve(state, reference, params, heading_weight, self._position_scale(goal_distance))
             command = solve.command
@@ -175,10 +187,10 @@ class Controller:
             false_safe_rate=_finite(getattr(stats, "false_safe_rate", 0.0)),
             false_safe_rate_near=_finite(getattr(stats, "false_safe_rate_near", 0.0)),
             barrier_trusted=trusted,
-            barrier_age_s=_finite(max(0.0, scan.stamp - snapshot.stamp)),
+            barrier_age_s=_finite(max(0.0, age)),
             min_predicted_h=_finite(min_h),
             max_slack=_finite(solve.max_slack) if solve else 0.0,
-            fallback=solve.fallback if solve else "",
+            fallback=solve.fallback if solve else ("brake" if phase == PHASE_NAVIGATING and stale else ""),
             fallbacks_total=self.nmpc.fallbacks,
             solver_failures_total=self.nmpc.solver_failures,
             goal_distance_m=_finite(goal_distance),

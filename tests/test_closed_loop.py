@@ -1,0 +1,60 @@
+"""Closed loop in one process (World + Controller in lockstep, no Zenoh): the learned barrier
+condition is what keeps the robot safe."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from closed_loop import run_closed_loop
+
+torch.set_num_threads(1)
+
+# One robot, two circular obstacles each overlapping the straight line start -> goal.
+TWO_CIRCLES = """
+[world]
+name = "two_circles"
+bounds = [-2.0, -1.2, 2.0, 1.2]
+dt = 0.05
+duration = 40.0
+seed = 0
+mode = "lockstep"
+
+[[obstacles]]
+shape = "circle"
+center = [-0.45, 0.08]
+radius = 0.2
+
+[[obstacles]]
+shape = "circle"
+center = [0.55, -0.08]
+radius = 0.2
+
+[[robots]]
+name = "tb3_1"
+start = [-1.5, 0.0, 0.0]
+goal = [1.5, 0.0]
+"""
+
+
+@pytest.fixture
+def two_circles(tmp_path):
+    path = tmp_path / "two_circles.toml"
+    path.write_text(TWO_CIRCLES)
+    return path
+
+
+def test_robot_passes_two_circles_and_reaches_goal_with_positive_clearance(two_circles):
+    outcome = run_closed_loop(two_circles)
+    robot = outcome.robots["tb3_1"]
+    assert robot.reached and not robot.collided, outcome.table()
+    assert robot.min_clearance_obstacle_m > 0.0, outcome.table()
+    assert robot.final_error_m <= 0.1
+    assert robot.started_moving_s is not None and robot.started_moving_s > 0.0  # held still while learning
+
+
+def test_same_run_without_the_barrier_condition_collides(two_circles):
+    outcome = run_closed_loop(two_circles, {"barrier_condition": False})
+    robot = outcome.robots["tb3_1"]
+    assert robot.collided, outcome.table()
+    assert robot.min_clearance_obstacle_m < 0.0

@@ -1,0 +1,111 @@
+"""The Controller's contract: start-up hold, finite commands under garbage, diagnostics that fit
+the wire message, and settings that come from one place (dataclasses -> CLI and overrides)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from nmpc_lbf.wire import codec
+from robot_agent.controller import Controller, Diagnostics
+from robot_agent.observation import Pose, Scan
+from robot_agent.settings import (
+    ControllerSettings,
+    SettingsError,
+    add_settings_arguments,
+    settings_from_args,
+    settings_from_overrides,
+)
+
+torch.set_num_threads(1)
+
+
+def scan_with(ranges, stamp=0.0) -> Scan:
+    ranges = np.asarray(ranges, dtype=np.float32)
+    return Scan(ranges, 0.0, 2 * math.pi / len(ranges), 0.12, 3.5, stamp)
+
+
+def ring_scan(radius=1.0, rays=360, stamp=0.0) -> Scan:
+    return scan_with(np.full(rays, radius), stamp)
+
+
+def test_diagnostics_fields_are_the_wire_message_fields():
+    cls = codec.msg_class("nmpc_lbf_msgs/msg/NmpcDiagnostics")
+    wire = [f.name for f in dataclasses.fields(cls) if f.name not in ("header", "__msgtype__")]
+    assert [f.name for f in dataclasses.fields(Diagnostics)] == wire
+
+
+def test_robot_holds_still_while_learning_then_moves_and_encodes():
+    controller = Controller(ControllerSettings(), goal=(0.4, 0.0))
+    phases, commands = [], []
+    for k in range(60):
+        result = controller.step(ring_scan(stamp=0.05 * k), Pose(0.0, 0.0, 0.0, 0.05 * k))
+        phases.append(result.diagnostics.phase)
+        commands.append(result.command)
+        assert result.plan.shape == (21, 3) and np.all(np.isfinite(result.plan))
+        if result.diagnostics.phase == "navigating":
+            break
+    assert phases[0] == "learning" and commands[0] == (0.0, 0.0)
+    assert all(c == (0.0, 0.0) for p, c in zip(phases, commands) if p == "learning")
+    assert phases[-1] == "navigating", f"never trusted the barrier: {phases[-3:]}"
+    assert commands[-1][0] > 0.0  # towards the goal, free space ahead
+    d = result.diagnostics
+    cls = codec.msg_class("nmpc_lbf_msgs/msg/NmpcDiagnostics")
+    msg = cls(header=codec.header(0.05 * k, "tb3_1/base_link"), **dataclasses.asdict(d))
+    decoded = codec.decode(codec.encode(msg, "nmpc_lbf_msgs/msg/NmpcDiagnostics"), "nmpc_lbf_msgs/msg/NmpcDiagnostics")
+    assert decoded.phase == "navigating" and decoded.barrier_trusted
+    assert all(math.isfinite(v) for v in dataclasses.asdict(d).values() if isinstance(v, float))
+    controller.close()
+
+
+@pytest.mark.parametrize(
+    "ranges",
+    [np.full(360, np.inf), np.full(360, -np.inf), np.full(360, np.nan), np.zeros(360), np.full(7, 0.5)],
+    ids=["all_inf", "all_too_close", "all_nan", "all_zero", "seven_rays"],
+)
+def test_garbage_scans_give_finite_commands(ranges):
+    controller = Controller(ControllerSettings(), goal=(1.0, 1.0))
+    for k in range(5):
+        result = controller.step(scan_with(ranges, 0.05 * k), Pose(0.0, 0.0, 0.0, 0.05 * k))
+        v, w = result.command
+        assert math.isfinite(v) and math.isfinite(w) and abs(v) <= 0.22 and abs(w) <= 2.84
+        assert np.all(np.isfinite(result.plan))
+
+
+def test_nan_pose_and_bad_goal_are_rejected_clearly():
+    controller = Controller(ControllerSettings())
+    with pytest.raises(ValueError, match="pose must be finite"):
+        controller.step(ring_scan(), Pose(float("nan"), 0.0, 0.0))
+    with pytest.raises(ValueError, match="goal"):
+        controller.set_goal((1.0, float("inf")))
+    result = controller.step(ring_scan(), Pose(0.0, 0.0, 0.0))
+    assert result.diagnostics.phase == "idle" and result.command == (0.0, 0.0)
+
+
+def test_settings_overrides_and_command_line_share_the_defaults():
+    settings = settings_from_overrides({"horizon": 15, "gamma": "0.2", "labeling": "paper", "epochs": 10})
+    assert settings.nmpc.horizon == 15 and settings.nmpc.gamma == 0.2
+    assert settings.sampling.labeling == "paper" and settings.barrier.epochs == 10
+    assert settings_from_overrides({}) == ControllerSettings()
+
+    with pytest.raises(SettingsError, match="horizn"):
+        settings_from_overrides({"horizn": 20})
+    with pytest.raises(SettingsError, match="horizon"):
+        settings_from_overrides({"horizon": "many"})
+    with pytest.raises(SettingsError, match="gamma"):
+        settings_from_overrides({"gamma": 3.0})
+    with pytest.raises(SettingsError, match="q_weights"):
+        settings_from_overrides({"q_weights": [1.0, 2.0]})
+
+    parser = argparse.ArgumentParser()
+    add_settings_arguments(parser)
+    args = parser.parse_args(["--horizon", "12", "--q-weights", "1,2,3", "--barrier-condition", "false"])
+    parsed = settings_from_args(args)
+    assert parsed.nmpc.horizon == 12 and parsed.nmpc.q_weights == (1.0, 2.0, 3.0)
+    assert parsed.nmpc.barrier_condition is False
+    assert settings_from_args(parser.parse_args([])) == ControllerSettings()
