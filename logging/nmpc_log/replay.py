@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session
@@ -70,8 +71,11 @@ def play(
     publishers: dict[str, zenoh.Publisher],
     settings: ReplaySettings,
     stop: threading.Event,
+    stats: list[float] | None = None,
 ) -> int:
-    """Publish once with the recorded spacing; returns how many were sent before the end or `stop`."""
+    """Publish once with the recorded spacing; returns how many were sent before the end or `stop`.
+
+    `stats` receives each message's lateness (s after its target time, put included)."""
     if not messages:
         return 0
     t0 = messages[0][0]
@@ -79,6 +83,7 @@ def play(
     start = time.monotonic()
     next_progress = start + settings.progress_period_s
     scale = 1e-9 / settings.speed
+    lateness = stats if stats is not None else []
     for sent, (log_time, key, data) in enumerate(messages):
         target = start + (log_time - t0) * scale
         delay = target - time.monotonic()
@@ -88,6 +93,7 @@ def play(
             return sent
         publishers[key].put(data)
         now = time.monotonic()
+        lateness.append(now - target)
         if now >= next_progress:
             print(f"replay: {sent + 1}/{len(messages)} messages, "
                   f"{(log_time - t0) * 1e-9:.1f}/{span:.1f} s of the recording", flush=True)
@@ -115,9 +121,12 @@ def replay(settings: ReplaySettings, stop: threading.Event) -> int:
             return 0
         while not stop.is_set():
             t = time.monotonic()
-            sent = play(messages, publishers, settings, stop)
+            lateness: list[float] = []
+            sent = play(messages, publishers, settings, stop, lateness)
             total += sent
-            print(f"replay: sent {sent}/{len(messages)} messages in {time.monotonic() - t:.2f} s", flush=True)
+            late = np.percentile(np.asarray(lateness) * 1e3, [50, 95, 100]) if lateness else [0.0] * 3
+            print(f"replay: sent {sent}/{len(messages)} messages in {time.monotonic() - t:.2f} s; lateness after "
+                  f"the recorded time p50 {late[0]:.2f} ms, p95 {late[1]:.2f} ms, max {late[2]:.2f} ms", flush=True)
             if not settings.loop or not messages:
                 break
         for publisher in publishers.values():
