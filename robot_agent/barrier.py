@@ -200,6 +200,8 @@ class BarrierLearner:
 
     def update(self, samples: Samples, stamp: float | None = None) -> TrainStats:
         """Train on a new scan's samples; returns how well h_hat fits them afterwards."""
+        if len(samples) == 0:
+            raise ValueError("no samples to learn from (a scan without one valid ray)")
         start = time.perf_counter()
         s = self.settings
         if s.center_inputs:

@@ -119,6 +119,12 @@ def test_full_batch_mode_trains_on_the_newest_scan():
     assert first.epochs == 5 and second.loss < first.loss
 
 
+def test_an_empty_scan_is_an_error_not_a_crash():
+    empty = sample_scan(Scan(np.full(8, np.nan), 0.0, np.pi / 4, 0.12, 3.5, stamp=0.0), POSE)
+    with pytest.raises(ValueError, match="no samples"):
+        BarrierLearner().update(empty)
+
+
 def test_bad_settings_are_errors():
     with pytest.raises(ValueError, match="batching"):
         BarrierSettings(batching="stochastic")
