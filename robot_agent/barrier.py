@@ -73,7 +73,7 @@ class BarrierSettings:
     learning_rate: float = 0.01
     """Adam's learning rate (the paper's)."""
     epochs: int = 20
-    """Adam steps per update once trusted (the paper's 20 epochs). "full": each step is the whole
+    """Adam steps per update once `ready` (the paper's 20 epochs). "full": each step is the whole
     newest scan; "minibatch": each step is batch_size samples from the replay buffer."""
     batching: Batching = "minibatch"
     """"minibatch" (replay of recent scans) or "full" (the paper: full batch of the newest scan)."""
@@ -82,15 +82,17 @@ class BarrierSettings:
     replay_scans: int = 4
     """"minibatch": the newest scans whose samples are drawn from (1 = the newest only)."""
     unsafe_weight: float = 1.0
-    """Weight of the squared error on unsafe samples (label < 0) relative to safe ones."""
+    """Weight of the squared error on unsafe samples (label < 0) relative to safe ones (3 and 5
+    measured no better than 1)."""
     near_weight: float = 1.0
-    """Weight of the squared error on samples within near_radius of their scan's origin (multiplies)."""
+    """Weight of the squared error on samples within near_radius of their scan's origin, multiplying
+    unsafe_weight (4 measured no better than 1)."""
     input_scale: float = 1.0 / 1.5
     """The network's input is (p - offset) * input_scale: 1 / d_max maps the samples to the unit disc."""
     center_inputs: bool = True
     """offset = robot position at the newest scan (re-centred exactly: the first bias absorbs the shift)."""
     startup_epochs_per_call: int = 20
-    """Adam steps per update while not trusted: bounds each call's time while the robot waits."""
+    """Adam steps per update before `ready` (start-up): bounds each call's time while the robot waits."""
     trust_margin: float = 0.05
     """Metres. Trust counts a false safe only on samples deeper than this in the unsafe band
     (label < -trust_margin): shallower ones still leave the body (radius 0.105 < delta = 0.2)
