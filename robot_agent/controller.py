@@ -1,8 +1,12 @@
 """One robot's NMPC-LBF controller as a plain object: scan + pose in, command + plan + diagnostics out.
 
-Data flow of `Controller.step` (the paper's Algorithm 1, one loop iteration):
+Data flow (the paper's Algorithm 1, one loop iteration):
     scan, pose -> sampling.sample_scan -> samples -> BarrierLearner.update -> barrier snapshot
                -> Nmpc.solve (barrier condition with the snapshot's weights) -> command (v, w)
+By default `step` solves with the barrier of the previous scan and `learn` (after the command is
+out) trains on this one: the control latency is the solve alone, the barrier is Ts old (the bar
+is 2 Ts), and everything stays in one thread (a training thread beside the solver measured
+slower here: GIL and two shared cores). `train_before_solve` gives the paper's order.
 
 Decisions the paper leaves open:
 - Start-up: the robot is held still (command (0, 0), phase "learning") until the learner says its
@@ -15,7 +19,7 @@ Decisions the paper leaves open:
 - Heading: theta is unwrapped across steps so warm starts never jump by 2 pi; a goal heading, if
   given, is taken modulo 2 pi nearest the current heading, and its weight is 0 otherwise.
 - Failures never reach the robot: the command is always finite and within bounds (see Nmpc).
-- The barrier in use is the one trained on this step's scan (age 0); diagnostics report its age.
+- Diagnostics report the barrier's age and the timings of the update that produced it.
   A scan with no valid ray (all NaN, say) trains nothing; if the barrier is then older than
   2 Ts the robot brakes (fallback "brake") rather than trust it.
 
@@ -97,6 +101,8 @@ class Controller:
         #: a barrier older than this (s of scan time) is not used: the robot brakes instead
         self.max_barrier_age_s = 2 * self.settings.nmpc.dt + 1e-9
         self.stale_brakes = 0
+        self._pending: tuple[Scan, Pose] | None = None
+        self._last_update: tuple[object, float, float] = (None, 0.0, 0.0)
         if goal is not None:
             self.set_goal(goal)
 
@@ -117,6 +123,21 @@ class Controller:
         """The barrier network now (layer sizes, weights, input transform, training scan stamp)."""
         return self.learner.snapshot()
 
+    def learn(self) -> None:
+        """Sample and train on the scan of the last `step` (no-op if already done). Call it after
+        publishing that step's command."""
+        if self._pending is None:
+            return
+        scan, pose = self._pending
+        self._pending = None
+        t0 = time.perf_counter()
+        samples = sample_scan(scan, pose, self.settings.sampling)
+        t1 = time.perf_counter()
+        # A scan without one valid ray teaches nothing: keep the previous barrier (it ages).
+        stats = self.learner.update(samples, scan.stamp) if len(samples) else None
+        t2 = time.perf_counter()
+        self._last_update = (stats, 1000 * (t1 - t0), 1000 * (t2 - t1))
+
     def close(self) -> None:
         """Release the learner's resources (a background thread, if any)."""
         close = getattr(self.learner, "close", None)
@@ -124,20 +145,24 @@ class Controller:
             close()
 
     def step(self, scan: Scan, pose: Pose) -> StepResult:
-        """One control step: learn from the scan, solve the NMPC, return the command to apply now."""
+        """One control step: solve the NMPC with the newest barrier and return the command to apply.
+
+        Default order (ControllerSettings.train_before_solve false): the barrier used is the one
+        trained on the previous scan (age Ts), and this scan is kept for `learn()`, which the
+        caller runs after publishing the command, so training is off the latency path. If the
+        caller does not, the next `step` runs it first. With train_before_solve (the paper's
+        Algorithm 1) this scan is learned first and then the NMPC is solved (age 0).
+        """
         t_start = time.perf_counter()
         if not all(math.isfinite(v) for v in (pose.x, pose.y, pose.theta)):
             raise ValueError(f"pose must be finite, got ({pose.x}, {pose.y}, {pose.theta})")
+        self.learn()
+        if self.settings.train_before_solve:
+            self._pending = (scan, pose)
+            self.learn()
         theta = self._unwrap(pose.theta)
         axle = np.array([pose.x, pose.y, theta])
-
-        t0 = time.perf_counter()
-        samples = sample_scan(scan, pose, self.settings.sampling)
-        t1 = time.perf_counter()
-        # A scan without one valid ray teaches nothing: keep the previous barrier (it ages).
-        stats = self.learner.update(samples, scan.stamp) if len(samples) else None
-        t2 = time.perf_counter()
-        sample_ms, train_ms = 1000 * (t1 - t0), 1000 * (t2 - t1)
+        stats, sample_ms, train_ms = self._last_update
 
         trusted = bool(self.learner.trusted)
         ready = bool(getattr(self.learner, "ready", trusted))  # trusted once: start-up is over
@@ -172,6 +197,8 @@ class Controller:
             min_h = float(barrier_export.evaluate_parameters(snapshot.layer_sizes, params, state[None, :2])[0])
         else:
             min_h = 0.0
+        if not self.settings.train_before_solve:
+            self._pending = (scan, pose)
         diagnostics = Diagnostics(
             step=self._step,
             phase=phase,

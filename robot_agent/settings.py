@@ -117,8 +117,10 @@ class ControllerSettings:
     robot arriving sideways stalled 0.1-0.2 m from its goal (measured). 0 disables."""
     goal_gain_max: float = 16.0
     """Upper bound of that scale."""
-    background_training: bool = False
-    """Train the barrier in a background thread while the solver runs (if the learner offers it)."""
+    train_before_solve: bool = False
+    """The paper's order: sample and train on the new scan, then solve (barrier age 0, latency =
+    update + solve). Default false: solve with the barrier of the previous scan (age Ts) and train
+    after the command is out (Controller.learn), so the latency is the solve alone."""
 
 
 _GROUPS = ("nmpc", "sampling", "barrier")

@@ -116,6 +116,7 @@ def run_closed_loop(
                 out.max_slack = max(out.max_slack, d.max_slack)
                 if out.started_moving_s is None and abs(result.command[0]) > 1e-3:
                     out.started_moving_s = world.t
+                controller.learn()
                 if on_step is not None:
                     on_step(world, name, result)
             new_events = world.step(commands)
