@@ -81,6 +81,8 @@ def test_a_file_cut_at_any_byte_recovers_a_prefix_of_its_messages(tmp_path):
         assert len(got) >= previous, "a longer file never recovers fewer messages"
         previous = len(got)
         assert result.messages == len(got)
+        direct = [(m.key, m.log_time, m.data) for m in iter_messages(part, log_time_order=False)]
+        assert direct == got, f"cut at {cut}: the tolerant reader differs from recovery"
     assert recover(full, tmp_path / "again.mcap").messages == len(expected)
 
 

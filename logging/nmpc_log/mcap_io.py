@@ -233,7 +233,7 @@ def _has_index(path: str | Path) -> bool:
         with open(path, "rb") as stream:
             summary = make_reader(stream).get_summary()
             return summary is not None and len(summary.chunk_indexes) > 0
-    except (McapError, struct.error, ValueError, OSError):
+    except Exception:  # no footer or a torn summary: whatever mcap raises, the file is not indexed
         return False
 
 
