@@ -134,24 +134,48 @@ class Nmpc:
         us = [casadi.MX.sym(f"u{k}", NU) for k in range(n)]
         ss = [casadi.MX.sym(f"s{k}", self.ns) for k in range(n)]
 
-        def f_step(x, u):
-            th = x[2]
-            return x + dt * casadi.vertcat(
-                u[0] * casadi.cos(th) - a * u[1] * casadi.sin(th),
-                u[0] * casadi.sin(th) + a * u[1] * casadi.cos(th),
-                u[1],
-            )
-
         qx, qy, _ = s.q_weights
         rv, rw = s.r_weights
+        # The stage's dynamics and cost as SX functions mapped over the horizon: one MX call node
+        # each instead of thousands of scalar MX nodes (measured 2-3x faster derivatives).
+        xk, uk, x1 = casadi.SX.sym("x", NX), casadi.SX.sym("u", NU), casadi.SX.sym("x1", NX)
+        sk, hk, ref = casadi.SX.sym("s"), casadi.SX.sym("h"), casadi.SX.sym("ref", NX)
+        qt, qs = casadi.SX.sym("qt"), casadi.SX.sym("qs")
+        th = xk[2]
+        x_next_expr = xk + dt * casadi.vertcat(
+            uk[0] * casadi.cos(th) - a * uk[1] * casadi.sin(th),
+            uk[0] * casadi.sin(th) + a * uk[1] * casadi.cos(th),
+            uk[1],
+        )
+        dynamics = casadi.Function("dynamics", [xk, uk], [x_next_expr])
+        e = x1 - ref
+        stage_cost_expr = rv * uk[0] ** 2 + rw * uk[1] ** 2 + qs * (qx * e[0] ** 2 + qy * e[1] ** 2) + qt * e[2] ** 2
+        if with_cbc:
+            stage_cost_expr += s.slack_weight * sk
+            if s.side_bias > 0:
+                # deadlock breaking: prefer w < 0 (turn right) where the barrier is nearly active
+                active = 1.0 / (1.0 + casadi.exp((hk - s.side_bias_h_on) / s.side_bias_h_width))
+                stage_cost_expr += s.side_bias * uk[1] * active
+        stage_cost = casadi.Function("stage_cost", [x1, uk, sk, hk, ref, qt, qs], [stage_cost_expr])
 
-        def state_cost(x):
-            e = x - x_ref
-            return q_scale * (qx * e[0] ** 2 + qy * e[1] ** 2) + q_theta * e[2] ** 2
+        x_mat = casadi.horzcat(*xs[:n])
+        u_mat = casadi.horzcat(*us)
+        x_next_mat = dynamics.map(n)(x_mat, u_mat)
+        x_nexts = [x_next_mat[:, k] for k in range(n)]
+        if with_cbc:
+            # One batched network over all 2 Np points: a few dense matrix nodes instead of 2 Np
+            # calls, which makes the MX Hessian about an order of magnitude cheaper. Column k of
+            # the result depends on stage k only, so fatrop still sees a stage-wise structure.
+            h_all = batched_barrier(self.layer_sizes, casadi.horzcat(x_mat[:2, :], x_next_mat[:2, :]), wb)
+            h_now, h_next = h_all[:n], h_all[n:]
+            s_mat = casadi.horzcat(*ss)
+        else:
+            h_now = s_mat = casadi.DM.zeros(1, n)
+        cost = casadi.sum2(stage_cost.map(n)(casadi.horzcat(*xs[1:]), u_mat, s_mat, casadi.reshape(h_now, 1, n),
+                                             x_ref, q_theta, q_scale))
 
         variables, lbx, ubx = [], [], []
         constraints, lbg, ubg, equality = [], [], [], []
-        cost = 0
         inf = float("inf")
         bx_lo = [-inf, -inf, -inf] if s.state_bounds is None else [s.state_bounds[0], s.state_bounds[1], -inf]
         bx_hi = [inf, inf, inf] if s.state_bounds is None else [s.state_bounds[2], s.state_bounds[3], inf]
@@ -164,15 +188,6 @@ class Nmpc:
             ubg.extend([hi] * size)
             equality.extend([eq] * size)
 
-        x_nexts = [f_step(xs[k], us[k]) for k in range(n)]
-        if with_cbc:
-            # One batched network over all 2 Np points: a few dense matrix nodes instead of 2 Np
-            # calls, which makes the MX Hessian about an order of magnitude cheaper. Column k of
-            # the result depends on stage k only, so fatrop still sees a stage-wise structure.
-            points = casadi.horzcat(*[x[:2] for x in xs[:n]], *[x[:2] for x in x_nexts])
-            h_all = batched_barrier(self.layer_sizes, points, wb)
-            h_now, h_next = h_all[:n], h_all[n:]
-
         for k in range(n):
             x, u = xs[k], us[k]
             variables += [x, u] + ([ss[k]] if with_cbc else [])
@@ -182,13 +197,8 @@ class Nmpc:
             add_constraint(xs[k + 1] - x_nexts[k], 0.0, 0.0, True)
             if k == 0:
                 add_constraint(x - x_c, 0.0, 0.0, True)
-            cost += rv * u[0] ** 2 + rw * u[1] ** 2 + state_cost(xs[k + 1])
             if with_cbc:
                 add_constraint(h_next[k] - (1.0 - s.gamma) * h_now[k] + ss[k], 0.0, inf, False)
-                cost += s.slack_weight * ss[k]
-                if s.side_bias > 0:
-                    active = 1.0 / (1.0 + casadi.exp((h_now[k] - s.side_bias_h_on) / s.side_bias_h_width))
-                    cost += s.side_bias * u[1] * active
         variables.append(xs[n])
         lbx += bx_lo
         ubx += bx_hi

@@ -1,0 +1,246 @@
+"""`nmpc-lbf bench controller`: latency and memory of one agent's controller, one thread.
+
+A fixed, seeded sequence of scans and poses is generated here (no world server: the robot_agent
+package never imports it): a robot driving along a gently weaving path through a field of
+seeded circular obstacles between four walls, its 360-ray LiDAR ray-cast analytically. The same
+sequence is fed to every configuration, so their ratios compare like with like. Per step the
+benchmark calls `Controller.step` (observation in -> command out: the control latency) and then
+`Controller.learn` (sampling + barrier update), as the agent node does.
+
+Latency figures are over the steps where the robot navigates (after start-up learning).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import platform
+import resource
+import sys
+import time
+
+import numpy as np
+
+from robot_agent.observation import Pose, Scan
+from robot_agent.settings import ControllerSettings, add_settings_arguments, settings_from_args, settings_from_overrides
+
+BOUNDS = (-2.5, -1.5, 2.5, 1.5)
+RAYS = 360
+DT = 0.05
+SPEED = 0.2
+RANGE_MIN, RANGE_MAX = 0.12, 3.5
+PAPER_OVERRIDES = {"batching": "full", "epochs": 20, "train_before_solve": True}
+
+
+@dataclasses.dataclass(frozen=True)
+class Sequence:
+    scans: list[Scan]
+    poses: list[Pose]
+    goal: tuple[float, float]
+
+
+def _path_pose(k: int, steps: int) -> tuple[float, float, float]:
+    x0 = -2.0
+    s = SPEED * DT * k
+    x = x0 + s
+    y = 0.25 * math.sin(1.5 * s)
+    theta = math.atan2(0.25 * 1.5 * math.cos(1.5 * s), 1.0)
+    return x, y, theta
+
+
+def _ray_cast(x: float, y: float, theta: float, circles: np.ndarray) -> np.ndarray:
+    angles = theta + 2 * math.pi * np.arange(RAYS) / RAYS
+    d = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    ranges = np.full(RAYS, np.inf)
+    # walls of the box
+    xmin, ymin, xmax, ymax = BOUNDS
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for bound, axis, origin in ((xmin, 0, x), (xmax, 0, x), (ymin, 1, y), (ymax, 1, y)):
+            t = (bound - origin) / d[:, axis]
+            ranges = np.where((t > 0) & (t < ranges), t, ranges)
+    # circles: |o + t d - c|^2 = r^2
+    for cx, cy, r in circles:
+        oc = np.array([x - cx, y - cy])
+        b = d @ oc
+        c = oc @ oc - r * r
+        disc = b * b - c
+        with np.errstate(invalid="ignore"):
+            t = -b - np.sqrt(disc)
+        hit = (disc >= 0) & (t > 0)
+        ranges = np.where(hit & (t < ranges), t, ranges)
+    ranges = np.where(ranges > RANGE_MAX, np.inf, ranges)
+    ranges = np.where(ranges < RANGE_MIN, -np.inf, ranges)
+    return ranges.astype(np.float32)
+
+
+def generate_sequence(steps: int, seed: int = 0) -> Sequence:
+    """Scans and poses of a robot weaving through seeded circles; obstacles 0.3-0.7 m off its path."""
+    rng = np.random.default_rng(seed)
+    path = np.array([_path_pose(k, steps) for k in range(steps)])
+    circles = []
+    while len(circles) < 10:
+        cx, cy = rng.uniform(BOUNDS[0] + 0.3, BOUNDS[2] - 0.3), rng.uniform(BOUNDS[1] + 0.3, BOUNDS[3] - 0.3)
+        r = rng.uniform(0.1, 0.25)
+        clearance = np.min(np.hypot(path[:, 0] - cx, path[:, 1] - cy)) - r
+        if 0.3 <= clearance <= 0.7:
+            circles.append((cx, cy, r))
+    circles = np.array(circles)
+    scans, poses = [], []
+    for k, (x, y, theta) in enumerate(path):
+        stamp = round(k * DT, 6)
+        scans.append(Scan(_ray_cast(x, y, theta, circles), 0.0, 2 * math.pi / RAYS, RANGE_MIN, RANGE_MAX, stamp))
+        poses.append(Pose(float(x), float(y), float(theta), stamp))
+    x_end, y_end, _ = _path_pose(steps + 40, steps)
+    return Sequence(scans, poses, (x_end, y_end))
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": 0.0, "p95": 0.0, "max": 0.0}
+    a = np.asarray(values)
+    return {"p50": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+
+
+def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
+    """Feed the sequence through a fresh Controller; timings in ms over the navigating steps."""
+    import psutil
+
+    from robot_agent.controller import Controller
+
+    controller = Controller(settings, sequence.goal)
+    control, update, sample, solve, iterations = [], [], [], [], []
+    fallbacks = failures = navigating = 0
+    try:
+        for scan, pose in zip(sequence.scans, sequence.poses):
+            t0 = time.perf_counter()
+            result = controller.step(scan, pose)
+            t1 = time.perf_counter()
+            controller.learn()
+            t2 = time.perf_counter()
+            d = result.diagnostics
+            if not all(map(math.isfinite, result.command)):
+                raise RuntimeError(f"non-finite command {result.command}")
+            if settings.train_before_solve:
+                update_ms, sample_ms = d.sample_ms + d.train_ms, d.sample_ms
+            else:
+                update_ms, sample_ms = 1000 * (t2 - t1), controller._last_update[1]
+            if d.phase == "navigating":
+                navigating += 1
+                control.append(1000 * (t1 - t0))
+                solve.append(d.solve_ms)
+                iterations.append(d.solver_iterations)
+            update.append(update_ms)
+            sample.append(sample_ms)
+            fallbacks, failures = d.fallbacks_total, d.solver_failures_total
+        memory = psutil.Process().memory_full_info()
+    finally:
+        controller.close()
+    return {
+        "control_latency_ms": _stats(control),
+        "update_ms": _stats(update),
+        "solve_ms": _stats(solve),
+        "sample_ms": _stats(sample),
+        "iterations": _stats(iterations),
+        "rss_mb": memory.rss / 2**20,
+        "pss_mb": getattr(memory, "pss", memory.rss) / 2**20,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "fallbacks": int(fallbacks),
+        "solver_failures": int(failures),
+        "steps": len(sequence.scans),
+        "navigating_steps": navigating,
+        "config": _config_dict(settings),
+    }
+
+
+def _config_dict(settings: ControllerSettings) -> dict:
+    def plain(v):
+        return list(v) if isinstance(v, tuple) else v
+
+    flat = {}
+    for group in ("nmpc", "sampling", "barrier"):
+        flat.update({k: plain(v) for k, v in dataclasses.asdict(getattr(settings, group)).items()})
+    flat.update({f.name: getattr(settings, f.name) for f in dataclasses.fields(settings) if f.name not in ("nmpc", "sampling", "barrier")})
+    return flat
+
+
+def machine() -> dict:
+    model = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+    except OSError:
+        pass
+    return {"cpu": model, "cores": os.cpu_count(), "load_avg": [round(x, 2) for x in os.getloadavg()],
+            "python": platform.python_version(), "platform": platform.platform()}
+
+
+def _table(results: dict[str, dict]) -> str:
+    names = list(results)
+    rows = [
+        ("control latency p50 ms", lambda r: r["control_latency_ms"]["p50"]),
+        ("control latency p95 ms", lambda r: r["control_latency_ms"]["p95"]),
+        ("solve p50 ms", lambda r: r["solve_ms"]["p50"]),
+        ("solve p95 ms", lambda r: r["solve_ms"]["p95"]),
+        ("barrier update p50 ms", lambda r: r["update_ms"]["p50"]),
+        ("barrier update p95 ms", lambda r: r["update_ms"]["p95"]),
+        ("sampling p50 ms", lambda r: r["sample_ms"]["p50"]),
+        ("sampling p95 ms", lambda r: r["sample_ms"]["p95"]),
+        ("iterations p50", lambda r: r["iterations"]["p50"]),
+        ("fallbacks", lambda r: r["fallbacks"]),
+        ("navigating steps", lambda r: r["navigating_steps"]),
+        ("rss MB", lambda r: r["rss_mb"]),
+        ("pss MB", lambda r: r["pss_mb"]),
+    ]
+    header = f"{'':<26}" + "".join(f"{n:>14}" for n in names)
+    if len(names) == 2:
+        header += f"{'ratio':>10}"
+    lines = [header]
+    for label, get in rows:
+        values = [get(results[n]) for n in names]
+        line = f"{label:<26}" + "".join(f"{v:>14.2f}" for v in values)
+        if len(names) == 2:
+            line += f"{(values[1] / values[0] if values[0] else float('nan')):>10.2f}"
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="nmpc-lbf bench controller", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
+    parser.add_argument("--steps", type=int, default=300, help="control steps to feed (default 300 = 15 s)")
+    parser.add_argument("--scene-seed", type=int, default=0, help="seed of the generated obstacle field")
+    parser.add_argument("--compare-paper", action="store_true",
+                        help="also run the paper's configuration (full batch, 20 epochs, train then solve) and print ratios")
+    add_settings_arguments(parser)
+    args = parser.parse_args(argv)
+
+    import torch
+
+    torch.set_num_threads(1)
+    settings = settings_from_args(args)
+    sequence = generate_sequence(args.steps, args.scene_seed)
+    print(f"bench controller: {args.steps} steps, {RAYS} rays, Np={settings.nmpc.horizon}, "
+          f"solver={settings.nmpc.solver}, one thread", flush=True)
+    results = {"default": run_config(settings, sequence)}
+    if args.compare_paper:
+        results["paper"] = run_config(settings_from_overrides(PAPER_OVERRIDES, settings), sequence)
+    info = machine()
+    print(_table(results))
+    print(f"machine: {info['cpu']}, {info['cores']} cores, load {info['load_avg']}")
+    bars = results["default"]
+    print(f"bars: control p95 {bars['control_latency_ms']['p95']:.1f} ms (<= 10), "
+          f"update p95 {bars['update_ms']['p95']:.1f} ms (<= 25), rss {bars['rss_mb']:.0f} MB (<= 450)")
+    if args.json:
+        out = {**results["default"], "machine": info}
+        if args.compare_paper:
+            out["paper"] = results["paper"]
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
