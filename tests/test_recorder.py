@@ -23,6 +23,7 @@ pytestmark = pytest.mark.integration
 
 ROBOTS = ("tb3_1", "tb3_2")
 OUTSIDE_KEY = "probe/not/in/the/contract"
+JUNK_KEY, JUNK = "tb3_2/goal_pose", b"\xffnot CDR at all"
 PER_KEY = 12
 
 
@@ -60,6 +61,8 @@ def publish_burst(endpoint: str) -> Counter:
             raw.put(b"\x00raw bytes %d" % i)
             sent[OUTSIDE_KEY] += 1
             time.sleep(0.01)
+        publishers[JUNK_KEY].put(JUNK)  # bytes on a contract key that are not CDR: kept, apart
+        sent[JUNK_KEY] += 1
         time.sleep(0.3)
         token.undeclare()
         time.sleep(0.5)
@@ -80,13 +83,15 @@ def test_every_message_deserializes_with_rosbags_and_counts_match(recording):
     got = Counter()
     with AnyReader([path]) as reader:
         for connection in reader.connections:
-            if connection.topic != "/" + OUTSIDE_KEY:
+            if connection.msgtype != "__schemaless__":
                 assert connection.ext.offered_qos_profiles, connection.topic
         for connection, _t, raw in reader.messages():
             key = connection.topic[1:]
             got[key] += 1
             if key == OUTSIDE_KEY:
-                assert raw.startswith(b"\x00raw bytes")
+                assert raw.startswith(b"\x00raw bytes") and connection.msgtype == "__schemaless__"
+            elif connection.msgtype == "__schemaless__":
+                assert (key, raw) == (JUNK_KEY, JUNK)
             else:
                 assert connection.msgtype == type_of_key(key)
                 msg = reader.deserialize(raw, connection.msgtype)
@@ -102,10 +107,12 @@ def test_mcap_ros2_decodes_every_typed_message_and_the_outside_key_is_schemaless
     path, sent, _log = recording
     decoded = Counter()
     with open(path, "rb") as stream:
-        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        reader = make_reader(stream)
         summary = reader.get_summary()
         assert reader.get_header().profile == "ros2"
-        channels = {ch.topic: ch for ch in summary.channels.values()}
+        channels = {ch.topic: ch for ch in summary.channels.values() if ch.schema_id or ch.topic != "/" + JUNK_KEY}
+        junk = [ch for ch in summary.channels.values() if ch.topic == "/" + JUNK_KEY and not ch.schema_id]
+        assert len(junk) == 1 and junk[0].message_encoding == RAW_ENCODING
         outside = channels["/" + OUTSIDE_KEY]
         assert outside.schema_id == 0 and outside.message_encoding == RAW_ENCODING
         for topic, channel in channels.items():
@@ -115,8 +122,13 @@ def test_mcap_ros2_decodes_every_typed_message_and_the_outside_key_is_schemaless
                 assert schema.name == type_of_key(topic[1:])
                 assert channel.metadata["offered_qos_profiles"] == OFFERED_QOS_PROFILES
         assert len({s.name for s in summary.schemas.values()}) == len(summary.schemas)  # one schema per type
-        typed = [t for t, ch in channels.items() if ch.schema_id]
-        for _schema, channel, message, ros_msg in reader.iter_decoded_messages(topics=typed):
+        factory, decoders = DecoderFactory(), {}
+        for schema, channel, message in reader.iter_messages():
+            if not channel.schema_id:
+                continue
+            if channel.id not in decoders:
+                decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
+            ros_msg = decoders[channel.id](message.data)
             decoded[channel.topic[1:]] += 1
             stamp = header_stamp_ns(message.data, type_of_key(channel.topic[1:]))
             if stamp is not None:
@@ -124,7 +136,8 @@ def test_mcap_ros2_decodes_every_typed_message_and_the_outside_key_is_schemaless
             if channel.topic == "/world/events" and ros_msg.kind in ("agent_up", "agent_down"):
                 assert ros_msg.robot == "tb3_1"
     assert decoded["tb3_1/scan"] == sent["tb3_1/scan"] == PER_KEY
-    assert sum(decoded.values()) == sum(sent.values()) - sent[OUTSIDE_KEY] + 2
+    assert decoded[JUNK_KEY] == PER_KEY  # the junk message is not on the typed channel
+    assert sum(decoded.values()) == sum(sent.values()) - sent[OUTSIDE_KEY] - 1 + 2
 
 
 def test_own_reader_sees_the_same_messages_in_log_time_order(recording):

@@ -6,7 +6,8 @@ File layout (MCAP profile "ros2", so ROS 2 tools, Foxglove and rosbags open it):
 - one channel per Zenoh key: topic "/" + key, message encoding "cdr", metadata
   "offered_qos_profiles" (the YAML rosbag2 writes: reliable, volatile);
 - a key outside the wire contract gets a schemaless channel (schema id 0, message encoding
-  "application/octet-stream") and its bytes are kept as they came;
+  "application/octet-stream") and its bytes are kept as they came; so do bytes on a contract key
+  that are not CDR at all (a second, schemaless channel of the same topic);
 - log_time = receive time (ns since the Unix epoch); publish_time = the message's header stamp
   (simulation time) for types whose first field is a std_msgs/Header or a Time, else log_time;
 - chunked, zstd, with message indexes and a summary when the file is finished properly.
@@ -97,6 +98,11 @@ def header_stamp_ns(data: bytes, typename: str | None) -> int | None:
     return sec * 1_000_000_000 + nanosec
 
 
+def looks_like_cdr(data: bytes) -> bool:
+    """A CDR payload starts with its encapsulation: 0x00, then 0x00 (big) or 0x01 (little endian)."""
+    return len(data) >= 4 and data[0] == 0 and data[1] in (0, 1)
+
+
 def topic_of_key(key: str) -> str:
     return "/" + key
 
@@ -117,8 +123,9 @@ class RunWriter:
         )
         self._writer.start(profile=PROFILE, library=LIBRARY)
         self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
-        self.counts: dict[str, int] = {}
+        self._channels: dict[tuple[str, bool], int] = {}
+        self.counts: dict[str, int] = {}  # messages per key
+        self.not_cdr: dict[str, int] = {}  # of which on a contract key but not CDR (kept raw)
         self.closed = False
 
     def schema_id(self, typename: str) -> int:
@@ -128,10 +135,11 @@ class RunWriter:
             )
         return self._schemas[typename]
 
-    def channel_id(self, key: str, typename: str | None = None) -> int:
-        """Channel of `key`, typed by the wire contract (or `typename`); schemaless outside it."""
-        if key not in self._channels:
-            typename = typename or type_of_key(key)
+    def channel_id(self, key: str, raw: bool = False) -> int:
+        """Channel of `key`: typed by the wire contract, schemaless outside it or when `raw`."""
+        slot = (key, raw)
+        if slot not in self._channels:
+            typename = None if raw else type_of_key(key)
             if typename is None:
                 cid = self._writer.register_channel(topic_of_key(key), RAW_ENCODING, 0, {})
             else:
@@ -139,15 +147,22 @@ class RunWriter:
                     topic_of_key(key), MESSAGE_ENCODING, self.schema_id(typename),
                     {"offered_qos_profiles": OFFERED_QOS_PROFILES},
                 )
-            self._channels[key] = cid
-            self.counts[key] = 0
-        return self._channels[key]
+            self._channels[slot] = cid
+            self.counts.setdefault(key, 0)
+        return self._channels[slot]
 
     def write(self, key: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        """Append one message; publish time defaults to its header stamp, else the log time."""
-        cid = self.channel_id(key)
+        """Append one message; publish time defaults to its header stamp, else the log time.
+
+        Bytes on a contract key that do not even start like CDR go to a schemaless channel of the
+        same topic, so they are kept without breaking the typed channel's decoders."""
+        typename = type_of_key(key)
+        raw = typename is not None and not looks_like_cdr(data)
+        if raw:
+            self.not_cdr[key] = self.not_cdr.get(key, 0) + 1
+        cid = self.channel_id(key, raw)
         if publish_time_ns is None:
-            publish_time_ns = header_stamp_ns(data, type_of_key(key))
+            publish_time_ns = None if raw else header_stamp_ns(data, typename)
             if publish_time_ns is None:
                 publish_time_ns = log_time_ns
         count = self.counts[key]

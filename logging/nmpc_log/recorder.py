@@ -37,6 +37,7 @@ from nmpc_log.mcap_io import RunWriter, WriterSettings, header_stamp_ns
 log = logging.getLogger("recorder")
 
 AGENT_TOKENS = "*/agent"
+_DELETED = object()
 EVENT_TYPE = "nmpc_lbf_msgs/msg/WorldEvent"
 
 
@@ -61,6 +62,11 @@ def agent_event(kind: str, robot: str, sim_time_ns: int) -> bytes:
     return encode(event, EVENT_TYPE)
 
 
+def _worth_logging(count: int) -> bool:
+    """Log the 1st, 10th, 100th... occurrence of a repeated problem."""
+    return count in (1, 10, 100) or count % 1000 == 0
+
+
 class Recorder:
     """Queue fed by Zenoh callbacks, drained into a RunWriter by `run` (the writer thread)."""
 
@@ -73,9 +79,13 @@ class Recorder:
         self.record_events = zenoh.KeyExpr(settings.keys).intersects(zenoh.KeyExpr(WORLD_EVENTS))
         self.sim_time_ns = 0  # newest clock seen
         self.written = 0
+        self.deletes: dict[str, int] = {}
 
     # --- Zenoh callbacks: as little work as possible
     def on_sample(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:  # a key deleted: no message to record
+            self.queue.put((str(sample.key_expr), _DELETED, time.time_ns()))
+            return
         self.queue.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
     def on_liveliness(self, sample: zenoh.Sample) -> None:
@@ -90,6 +100,11 @@ class Recorder:
     # --- the writer thread
     def _write(self, item) -> None:
         key, payload, t_ns = item
+        if payload is _DELETED:
+            self.deletes[key] = self.deletes.get(key, 0) + 1
+            if _worth_logging(self.deletes[key]):
+                log.warning("zenoh DELETE of %s: not a message, not recorded (%d so far)", key, self.deletes[key])
+            return
         if key is None:
             if not self.record_events:
                 return
@@ -100,7 +115,10 @@ class Recorder:
             self.sim_time_ns = header_stamp_ns(payload, "rosgraph_msgs/msg/Clock") or self.sim_time_ns
         if key not in self.writer.counts:
             log.info("new key %s", key)
+        not_cdr = self.writer.not_cdr.get(key, 0)
         self.writer.write(key, payload, t_ns)
+        if self.writer.not_cdr.get(key, 0) > not_cdr and _worth_logging(not_cdr + 1):
+            log.warning("bytes on %s are not CDR: kept on a schemaless channel (%d so far)", key, not_cdr + 1)
         self.written += 1
 
     def run(self) -> None:
@@ -160,6 +178,8 @@ def record(settings: RecorderSettings, stop: threading.Event) -> dict[str, int]:
         recorder.stop()
         writer_thread.join()
     print(f"recorder: finished {settings.out}\n{counts_table(recorder.writer.counts)}", flush=True)
+    if recorder.writer.not_cdr:
+        print(f"recorder: not CDR, kept raw: {recorder.writer.not_cdr}", flush=True)
     return dict(recorder.writer.counts)
 
 
