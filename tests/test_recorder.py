@@ -156,3 +156,22 @@ def test_logging_is_still_the_standard_library():
 
     assert callable(logging.getLogger)
     assert "site-packages" not in logging.__file__ and "nmpc_log" not in logging.__file__
+
+
+def test_sigint_finishes_the_file_and_tokens_already_up_are_recorded(router, processes, tmp_path):
+    import signal
+
+    out = tmp_path / "early.mcap"
+    with open_session(router) as session:
+        token = session.liveliness().declare_token(RobotKeys("tb3_9").agent_token)
+        time.sleep(0.3)
+        proc = processes.start("recorder", "record", "--out", str(out), "--connect", router, ready="recorder ready")
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(10) == 0, processes.log("recorder")
+        token.undeclare()
+    with open(out, "rb") as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        assert reader.get_summary() is not None  # finished: summary and index written
+        events = [m.kind + " " + m.robot for _, _, _, m in reader.iter_decoded_messages(topics=["/world/events"])]
+    assert events == ["agent_up tb3_9"]
