@@ -10,7 +10,8 @@ launcher's own subscription to `clock` and `world/events`. The run ends when the
 run_finished (or exits), on --timeout-wall, when a child process dies, or on Ctrl-C. Then the
 agents and the world are stopped, the recorder last (so the MCAP has the end), each by PID with
 SIGTERM and SIGKILL after a grace period; the report (DIR/summary.json, DIR/plots/) is computed
-from DIR/run.mcap and a table printed.
+from DIR/run.mcap and a table printed. Ctrl-C stops every process within about 1 s and skips
+the report (the MCAP is complete; `nmpc-lbf report DIR/run.mcap --out DIR` makes it later).
 
 exit codes (the first that applies):
   0    every robot reached its goal, no collision
@@ -27,6 +28,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 import shutil
 import signal
 import subprocess
@@ -288,6 +290,10 @@ class Launch:
         if not self.mcap.exists():
             print(f"no recording at {self.mcap}", file=sys.stderr)
             return None
+        if self.interrupted.is_set():  # a user who pressed Ctrl-C wants out now
+            print(f"interrupted: recording in {self.mcap}; `nmpc-lbf report {self.mcap} --out {self.out}` "
+                  "gives its summary and plots", flush=True)
+            return None
         try:
             summary = write_report(self.mcap, self.out)
         except Exception as exc:  # noqa: BLE001 - report what we can
@@ -379,4 +385,14 @@ def main(argv: list[str]) -> int:
     summary = launch.report()
     code = launch.exit_code(summary)
     launch.explain(code)
+    exit_now(code)
     return code
+
+
+def exit_now(code: int) -> None:
+    """Leave without the interpreter's teardown: collecting torch's and matplotlib's module graph
+    takes seconds on a loaded machine, and every child is already stopped."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -35,6 +35,7 @@ import dataclasses  # noqa: E402
 import logging  # noqa: E402
 import math  # noqa: E402
 import signal  # noqa: E402
+import sys  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
@@ -356,7 +357,8 @@ class AgentNode:
             try:
                 handler(sample.payload.to_bytes())
             except Exception as exc:  # noqa: BLE001 - bad input must never kill the agent
-                self.warn(what, "%s: skipping a bad message: %s", what, str(exc)[:200] or type(exc).__name__)
+                self.warn(f"{what}:{type(exc).__name__}", "%s: skipping a bad message: %s", what,
+                          str(exc)[:200] or type(exc).__name__)
         return callback
 
     def on_scan(self, payload: bytes) -> None:
@@ -542,4 +544,14 @@ def main(argv: list[str]) -> int:
                 log.info("%s: stopped after %d control steps", args.robot, node.steps)
     finally:
         controller.close()
+    exit_now(0)
     return 0
+
+
+def exit_now(code: int) -> None:
+    """Leave without the interpreter's teardown: destroying the CasADi solver takes about 1 s,
+    which would blow the launcher's 2 s Ctrl-C budget, and nothing is left to clean up here."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -1,0 +1,314 @@
+"""The agent node: decoding and pairing without a network, then its Zenoh plumbing with a stand-in
+controller in-process, then the real `nmpc-lbf agent` process fed garbage, NaN and stale inputs."""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from nmpc_lbf.wire.codec import decode, encode, header, msg_class, stamp_key
+from nmpc_lbf.wire.keys import CLOCK, RobotKeys
+from nmpc_lbf.wire.session import open_session
+from nmpc_log import synthetic
+from robot_agent import node
+from robot_agent.node import (
+    AgentNode, BadInput, NodeSettings, ObservationPairer, cmd_vel_msg, pose_from_odom, scan_from_msg,
+    yaw_from_quaternion,
+)
+from robot_agent.observation import Pose, Scan
+
+SCAN, ODOM, TWIST = "sensor_msgs/msg/LaserScan", "nav_msgs/msg/Odometry", "geometry_msgs/msg/TwistStamped"
+
+
+def quaternion(yaw: float, scale: float = 1.0):
+    return msg_class("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=scale * math.sin(yaw / 2), w=scale * math.cos(yaw / 2))
+
+
+# ---- transport-free ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.5, 2.0, 3.0, -2.5, -0.1])
+def test_yaw_from_quaternion_is_atan2_for_every_heading_and_any_norm(yaw):
+    # 2 * asin(qz) (the authors' code) is wrong beyond +-pi/2 and for an unnormalized quaternion
+    for scale in (1.0, 0.3, 7.0):
+        assert yaw_from_quaternion(quaternion(yaw, scale)) == pytest.approx(yaw, abs=1e-9)
+
+
+def test_yaw_from_a_zero_or_nan_quaternion_is_rejected():
+    for q in (quaternion(0.0, 0.0), msg_class("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=math.nan, w=1.0)):
+        with pytest.raises(BadInput):
+            yaw_from_quaternion(q)
+
+
+def test_scan_keeps_rep117_infinities_and_rejects_nan_and_bad_geometry():
+    ranges = np.full(360, np.inf)
+    ranges[10] = 1.0
+    ranges[20] = -np.inf
+    scan = scan_from_msg(synthetic.laser_scan(1.25, ranges))
+    assert scan.stamp == pytest.approx(1.25) and scan.ranges[10] == 1.0 and np.isneginf(scan.ranges[20])
+    nan = ranges.copy()
+    nan[5] = np.nan
+    with pytest.raises(BadInput, match="NaN"):
+        scan_from_msg(synthetic.laser_scan(1.0, nan))
+    short = synthetic.laser_scan(1.0, ranges)
+    short.ranges = short.ranges[:100]
+    with pytest.raises(BadInput, match="rays"):
+        scan_from_msg(short)
+    flat = synthetic.laser_scan(1.0, ranges)
+    flat.angle_increment = 0.0
+    with pytest.raises(BadInput):
+        scan_from_msg(flat)
+
+
+def test_odometry_pose_and_its_rejections():
+    pose = pose_from_odom(synthetic.odometry(2.0, 1.0, -0.5, 2.9))
+    assert (pose.x, pose.y, pose.theta, pose.stamp) == pytest.approx((1.0, -0.5, 2.9, 2.0))
+    with pytest.raises(BadInput):
+        pose_from_odom(synthetic.odometry(2.0, math.nan, 0.0, 0.0))
+
+
+def test_command_message_answers_the_exact_stamp_and_is_never_nan():
+    key = stamp_key(header(12.35).stamp)
+    msg = decode(encode(cmd_vel_msg("tb3_1", key, (math.nan, 1.0)), TWIST), TWIST)
+    assert stamp_key(msg.header.stamp) == key and msg.header.frame_id == "tb3_1/base_footprint"
+    assert (msg.twist.linear.x, msg.twist.angular.z) == (0.0, 0.0)
+    msg = decode(encode(cmd_vel_msg("tb3_1", key, (0.1, -0.2)), TWIST), TWIST)
+    assert (msg.twist.linear.x, msg.twist.angular.z) == (0.1, -0.2)
+
+
+def _scan(t):
+    return Scan(np.ones(4), 0.0, 1.0, 0.1, 3.5, t)
+
+
+def test_pairer_pairs_equal_stamps_hands_out_only_the_newest_and_each_stamp_once():
+    p = ObservationPairer()
+    p.add_scan(1, _scan(1e-9))
+    p.add_scan(2, _scan(2e-9))
+    assert p.wait_newest(0) is None  # no odometry yet
+    p.add_odom(1, Pose(0, 0, 0, 1e-9))
+    p.add_odom(2, Pose(1, 0, 0, 2e-9))
+    key, scan, pose = p.wait_newest(0)
+    assert key == 2 and pose.x == 1  # pair 1 was overtaken by pair 2 before the worker took it
+    assert p.wait_newest(0) is None
+    # the world re-publishes step 2 while it waits, and an old step arrives late: both skipped
+    assert not p.add_scan(2, _scan(2e-9)) and not p.add_odom(2, Pose(1, 0, 0))
+    assert not p.add_scan(1, _scan(1e-9))
+    assert p.wait_newest(0) is None
+    # odometry first works too
+    p.add_odom(3, Pose(3, 0, 0))
+    p.add_scan(3, _scan(3e-9))
+    assert p.wait_newest(0)[0] == 3
+    p.forget()  # a new world starting at t = 0
+    p.add_scan(1, _scan(1e-9))
+    p.add_odom(1, Pose(0, 0, 0))
+    assert p.wait_newest(0)[0] == 1
+
+
+# ---- the Zenoh shell with a stand-in controller, in-process ------------------------------------
+
+
+@dataclass(frozen=True)
+class StandInDiagnostics:
+    step: int = 0
+    phase: str = "navigating"
+    sample_ms: float = 0.0
+    train_ms: float = 0.0
+    solve_ms: float = 0.0
+    step_ms: float = 0.0
+    solver_status: str = "ok"
+    solver_success: bool = True
+    solver_iterations: int = 1
+    barrier_loss: float = 0.0
+    barrier_accuracy: float = 1.0
+    false_safe_rate: float = 0.0
+    false_safe_rate_near: float = 0.0
+    barrier_trusted: bool = True
+    barrier_age_s: float = 0.0
+    min_predicted_h: float = math.nan  # a NaN diagnostic must not reach the wire either
+    max_slack: float = 0.0
+    fallback: str = ""
+    fallbacks_total: int = 0
+    solver_failures_total: int = 0
+    goal_distance_m: float = 0.0
+
+
+@dataclass(frozen=True)
+class StandInResult:
+    command: tuple
+    plan: np.ndarray
+    diagnostics: StandInDiagnostics
+
+
+class StandInController:
+    """Drives at the goal's x as v; returns NaN for a goal x of 99 to prove the node brakes."""
+
+    def __init__(self):
+        self.goal = (0.1, 0.0)
+        self.threads = set()
+        self.steps = []
+
+    def set_goal(self, goal):
+        self.goal = goal
+
+    def step(self, scan, pose):
+        self.threads.add(threading.current_thread().name)
+        self.steps.append(scan.stamp)
+        v = math.nan if self.goal[0] == 99 else self.goal[0]
+        plan = np.array([[pose.x + 0.01 * i, pose.y, pose.theta] for i in range(4)])
+        return StandInResult((v, 0.0), plan, StandInDiagnostics(step=len(self.steps)))
+
+    def barrier_snapshot(self):
+        from robot_agent.barrier_export import BarrierSnapshot
+
+        return BarrierSnapshot((2, 1), np.array([0.5, -0.5, 0.1]), np.zeros(2), 1.0, self.steps[-1] if self.steps else 0.0)
+
+
+class Inbox:
+    def __init__(self, session, keys):
+        self.queues = {k: queue.Queue() for k in keys}
+        self.subs = [session.declare_subscriber(k, lambda s, k=k: self.queues[k].put(s.payload.to_bytes())) for k in keys]
+
+    def get(self, key, typename, timeout=5.0):
+        return decode(self.queues[key].get(timeout=timeout), typename)
+
+    def empty(self, key, wait=0.3):
+        time.sleep(wait)
+        return self.queues[key].empty()
+
+
+def publish_observation(session, keys, t, x=0.0, yaw=0.0, ranges=None):
+    ranges = np.full(360, 2.0) if ranges is None else ranges
+    session.put(keys.scan, encode(synthetic.laser_scan(t, ranges), SCAN))
+    session.put(keys.odom, encode(synthetic.odometry(t, x, 0.0, yaw), ODOM))
+
+
+@pytest.mark.integration
+def test_node_answers_each_stamp_once_off_the_callback_thread_and_takes_new_goals(router):
+    keys = RobotKeys("tb3_9")
+    controller = StandInController()
+    with open_session(router) as agent_session, open_session(router) as world:
+        tokens = queue.Queue()
+        world.liveliness().declare_subscriber(keys.agent_token, lambda s: tokens.put(s.kind), history=True)
+        inbox = Inbox(world, [keys.cmd_vel, keys.plan, keys.diagnostics, keys.barrier])
+        agent = AgentNode(agent_session, controller, NodeSettings(robot="tb3_9"))
+        with pytest.raises(queue.Empty):
+            tokens.get(timeout=0.3)  # no token before start()
+        agent.start()
+        assert tokens.get(timeout=5) is not None
+        time.sleep(0.2)
+
+        publish_observation(world, keys, 0.05)
+        cmd = inbox.get(keys.cmd_vel, TWIST)
+        assert stamp_key(cmd.header.stamp) == stamp_key(header(0.05).stamp)
+        assert cmd.twist.linear.x == pytest.approx(0.1)
+        plan = inbox.get(keys.plan, "nav_msgs/msg/Path")
+        assert len(plan.poses) == 4 and stamp_key(plan.header.stamp) == stamp_key(header(0.05).stamp)
+        diag = inbox.get(keys.diagnostics, "nmpc_lbf_msgs/msg/NmpcDiagnostics")
+        assert diag.min_predicted_h == 0.0 and diag.step == 1
+        barrier = inbox.get(keys.barrier, "nmpc_lbf_msgs/msg/BarrierWeights")
+        assert list(barrier.layer_sizes) == [2, 1] and barrier.activation == "tanh"
+
+        publish_observation(world, keys, 0.05)  # the world re-publishing the step it waits for
+        assert inbox.empty(keys.cmd_vel)
+
+        goal = msg_class("geometry_msgs/msg/PoseStamped")(
+            header=header(0.0, "odom"),
+            pose=msg_class("geometry_msgs/msg/Pose")(
+                position=msg_class("geometry_msgs/msg/Point")(x=0.2, y=1.0, z=0.0), orientation=quaternion(1.0)))
+        world.put(keys.goal_pose, encode(goal, "geometry_msgs/msg/PoseStamped"))
+        time.sleep(0.3)
+        publish_observation(world, keys, 0.10)
+        assert inbox.get(keys.cmd_vel, TWIST).twist.linear.x == pytest.approx(0.2)
+        assert controller.goal == pytest.approx((0.2, 1.0, 1.0))
+
+        goal.pose.position.x = 99.0  # the stand-in now returns a NaN command
+        world.put(keys.goal_pose, encode(goal, "geometry_msgs/msg/PoseStamped"))
+        time.sleep(0.3)
+        publish_observation(world, keys, 0.15)
+        cmd = inbox.get(keys.cmd_vel, TWIST)
+        assert (cmd.twist.linear.x, cmd.twist.angular.z) == (0.0, 0.0)
+
+        assert controller.threads == {"tb3_9-control"}
+        assert controller.steps == pytest.approx([0.05, 0.10, 0.15])
+
+        agent.shutdown()
+        final = inbox.get(keys.cmd_vel, TWIST)
+        assert (final.twist.linear.x, final.twist.angular.z) == (0.0, 0.0)
+        assert tokens.get(timeout=5) is not None  # the DELETE of the token
+
+
+@pytest.mark.integration
+def test_node_skips_stale_observations_and_starts_over_when_the_clock_goes_back(router):
+    keys = RobotKeys("tb3_8")
+    controller = StandInController()
+    with open_session(router) as agent_session, open_session(router) as world:
+        inbox = Inbox(world, [keys.cmd_vel])
+        agent = AgentNode(agent_session, controller, NodeSettings(robot="tb3_8"))
+        agent.start()
+        time.sleep(0.2)
+        clock = lambda t: world.put(CLOCK, encode(msg_class("rosgraph_msgs/msg/Clock")(clock=header(t).stamp),
+                                                  "rosgraph_msgs/msg/Clock"))
+        clock(10.0)
+        time.sleep(0.2)
+        publish_observation(world, keys, 9.0)  # 1 s behind the clock: stale
+        assert inbox.empty(keys.cmd_vel)
+        publish_observation(world, keys, 10.0)
+        assert stamp_key(inbox.get(keys.cmd_vel, TWIST).header.stamp) == stamp_key(header(10.0).stamp)
+        clock(0.0)  # a new world
+        time.sleep(0.2)
+        publish_observation(world, keys, 0.0)
+        assert stamp_key(inbox.get(keys.cmd_vel, TWIST).header.stamp) == 0
+        agent.shutdown()
+
+
+# ---- the real agent process ------------------------------------------------------------------
+
+
+@pytest.mark.integration
+def test_agent_process_survives_garbage_and_nan_and_never_publishes_nan(processes, router):
+    keys = RobotKeys("tb3_1")
+    with open_session(router) as world:
+        commands = queue.Queue()
+        world.declare_subscriber(keys.cmd_vel, lambda s: commands.put(s.payload.to_bytes()))
+        agent = processes.start("agent", "agent", "--robot", "tb3_1", "--goal", "1.0", "0.0", "--connect", router,
+                                ready="agent ready", timeout=120)
+        time.sleep(0.3)
+        ranges = np.full(360, np.inf)
+        ranges[170:190] = 1.2  # a wall behind
+        nan_ranges = ranges.copy()
+        nan_ranges[3] = np.nan
+        bad_pose = synthetic.odometry(0.05, math.nan, 0.0, 0.0)
+        bad_quat = synthetic.odometry(0.10, 0.0, 0.0, 0.0)
+        bad_quat.pose.pose.orientation = quaternion(0.0, 0.0)
+        inputs = [
+            (keys.scan, b"\x00\x01\x00garbage"), (keys.odom, b"\xff" * 7), (keys.goal_pose, b"nope"), (CLOCK, b""),
+            (keys.scan, encode(synthetic.laser_scan(0.05, ranges), SCAN)), (keys.odom, encode(bad_pose, ODOM)),
+            (keys.scan, encode(synthetic.laser_scan(0.10, ranges), SCAN)), (keys.odom, encode(bad_quat, ODOM)),
+            (keys.scan, encode(synthetic.laser_scan(0.15, nan_ranges), SCAN)),
+            (keys.odom, encode(synthetic.odometry(0.15, 0.0, 0.0, 0.0), ODOM)),
+        ]
+        for key, payload in inputs:
+            world.put(key, payload)
+        with pytest.raises(queue.Empty):
+            commands.get(timeout=1.0)  # none of those is a usable observation
+        assert agent.poll() is None
+        answered = []
+        for k in range(4, 44):  # 2 s of valid observations: the agent learns and answers each
+            t = 0.05 * k
+            world.put(keys.scan, encode(synthetic.laser_scan(t, ranges), SCAN))
+            world.put(keys.odom, encode(synthetic.odometry(t, 0.0, 0.0, 0.0), ODOM))
+            cmd = decode(commands.get(timeout=20), TWIST)
+            answered.append(stamp_key(cmd.header.stamp))
+            values = (cmd.twist.linear.x, cmd.twist.linear.y, cmd.twist.angular.z)
+            assert all(math.isfinite(v) for v in values)
+            assert abs(cmd.twist.linear.x) <= 0.22 + 1e-9 and abs(cmd.twist.angular.z) <= 2.84 + 1e-9
+        assert answered == [stamp_key(header(0.05 * k).stamp) for k in range(4, 44)]
+        assert agent.poll() is None
+        log = processes.log("agent")
+        assert "NaN" in log and "skipping a bad message" in log
