@@ -8,7 +8,10 @@ global frame; h >= 0 means safe, h < 0 unsafe. Two labelings (`SamplingSettings.
   beside it, and near the robot the rays contradict each other. Kept for comparison.
 - "nearest_return" (default): h = (distance from the sample to the nearest LiDAR return) - delta,
   a function of position (the distance field of the returns), so the rays agree. The issue's
-  probe found it safe where "paper" collided.
+  probe found it safe where "paper" collided; so did the closed loop here (tests/closed_loop.py on
+  deploy/scenarios/scenario1_static.toml, default controller): nearest_return reached the goal
+  in 24.6 s, least clearance 0.087 m, no fallback; paper collided after 4.7 s. The network also
+  cannot fit the paper's labels (see robot_agent.barrier).
 
 Decisions on readings (REP-117):
 - +inf, or finite above range_max: no return, the ray is free up to d_max. Its samples are
