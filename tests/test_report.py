@@ -152,3 +152,19 @@ def test_a_recording_without_markers_or_diagnostics_still_gives_the_design_shape
     assert robot["min_clearance_obstacle_m"] is None and robot["final_error_m"] is None
     assert not robot["reached"] and not summary["success"] and summary["scenario"] == "unknown"
     assert summary["wall_time_s"] == pytest.approx(1.0) and summary["sim_time_s"] == pytest.approx(1.0)
+
+
+def test_a_moving_obstacle_is_compared_at_the_marker_snapshot_nearest_in_time(tmp_path):
+    from nmpc_lbf.wire import encode
+    from nmpc_log.mcap_io import RunWriter
+    from nmpc_log.synthetic import circle_marker, odometry
+
+    with RunWriter(tmp_path / "moving.mcap") as writer:
+        for k, cx in enumerate((0.0, 1.0)):  # the circle jumps from x=0 to x=1 between snapshots at t=0 and t=1
+            writer.write("world/markers", encode(marker_array([circle_marker(float(k), 0, cx, 0.0, 0.2)]),
+                                                 "visualization_msgs/msg/MarkerArray"), 10 + k)
+        for t in (0.2, 0.9):  # at t=0.2 near the first snapshot, at t=0.9 near the second
+            writer.write("r1/ground_truth", encode(odometry(t, 1.0, 0.5, 0.0), "nav_msgs/msg/Odometry"), 20 + int(t * 10))
+    summary = write_report(tmp_path / "moving.mcap", tmp_path / "out", plots=False)
+    # nearest snapshot at t=0.9 has the circle right below: 0.5 - 0.2 - 0.105
+    assert summary["robots"]["r1"]["min_clearance_obstacle_m"] == pytest.approx(0.5 - 0.2 - 0.105)

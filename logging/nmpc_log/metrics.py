@@ -10,8 +10,9 @@ Decisions (each is what the summary means):
 - collisions per robot: collision events naming it as `robot`; the run's total counts a
   robot-robot collision once even when both robots report it at the same stamp.
 - min_clearance_obstacle_m: over all ground-truth samples, true-surface distance to the nearest
-  obstacle or wall known from world/markers at that time (null when the recording has no
-  obstacle markers); min_clearance_robot_m: to the other robots at the same stamp (null alone).
+  obstacle or wall of the world/markers array nearest in simulation time (the world sends it at
+  2 Hz, so a moving obstacle's position is off by at most its speed x 0.25 s; null when the
+  recording has no obstacle markers); min_clearance_robot_m: to the other robots at the same stamp (null alone).
 - steps: diagnostics messages; fallbacks / solver_failures: the agent's running totals (at least
   the count of messages reporting one). step_ms over every step; solve_ms and train_ms over the
   steps where that stage ran (> 0 ms); 0.0 where there is none.
@@ -87,8 +88,7 @@ def obstacle_clearance(run: RunData, robot: str, settings: MetricSettings) -> np
     out = np.full(traj.t.size, np.inf)
     if not run.scenes:
         return out
-    starts = np.array([s for s, _ in run.scenes])
-    which = np.clip(np.searchsorted(starts, traj.t, side="right") - 1, 0, len(starts) - 1)
+    which = run.scene_indices(traj.t)
     for i in np.unique(which):
         sel = which == i
         out[sel] = run.scenes[i][1].clearances(traj.xy[sel], settings.robot_radius)

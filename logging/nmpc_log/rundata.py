@@ -68,7 +68,7 @@ class RunData:
     fallback_kinds: dict[str, Counter] = field(default_factory=dict)
     barriers: dict[str, list[Barrier]] = field(default_factory=dict)
     events: list[Event] = field(default_factory=list)
-    scenes: list[tuple[float, Scene]] = field(default_factory=list)  # scene from that time on
+    scenes: list[tuple[float, Scene]] = field(default_factory=list)  # (stamp, scene), stamps ascending
     goal_poses: dict[str, tuple[float, float]] = field(default_factory=dict)
     sim_time_max: float | None = None
     log_start: int | None = None
@@ -81,14 +81,18 @@ class RunData:
         """The last known scene (obstacles and goals), empty without markers."""
         return self.scenes[-1][1] if self.scenes else Scene()
 
+    def scene_indices(self, t: np.ndarray) -> np.ndarray:
+        """Index into `scenes` of the marker array nearest in time to each of the times `t`."""
+        stamps = np.array([s for s, _ in self.scenes])
+        after = np.clip(np.searchsorted(stamps, t), 0, len(stamps) - 1)
+        before = np.clip(after - 1, 0, len(stamps) - 1)
+        return np.where(np.abs(stamps[before] - t) <= np.abs(stamps[after] - t), before, after)
+
     def scene_at(self, t: float) -> Scene:
-        current = self.scenes[0][1] if self.scenes else Scene()
-        for start, scene in self.scenes:
-            if start <= t:
-                current = scene
-            else:
-                break
-        return current
+        """The scene of the marker array nearest in time to t (empty without markers)."""
+        if not self.scenes:
+            return Scene()
+        return self.scenes[int(self.scene_indices(np.array([t]))[0])][1]
 
     def world_started(self) -> dict:
         """Fields of the world_started event's detail: a JSON object, `k=v` pairs, or a bare scenario name."""

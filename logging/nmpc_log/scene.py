@@ -10,8 +10,9 @@ Marker encoding read here (what world_server.messages publishes; frame "map", po
 - ns "walls": LINE_STRIP / LINE_LIST, always segments (the closed boundary is not a filled polygon).
 - ns "goals": one marker per robot, position = the goal, text = the robot's name.
 - Any other ns (robots, labels, text) is drawing only and ignored. Actions: 0 ADD/MODIFY,
-  2 DELETE (ns, id), 3 DELETEALL. A marker array republished later (moving obstacles) updates
-  the scene from its stamp (the first marker's header stamp, simulation time) on.
+  2 DELETE (ns, id), 3 DELETEALL. Each marker array republished later (moving obstacles; the
+  world sends one at 2 Hz) is a snapshot of the scene at its stamp (the first marker's header
+  stamp, simulation time); a ground-truth sample is compared with the snapshot nearest in time.
 
 Clearance is the distance between true surfaces: centre distance to the obstacle's surface minus
 the robot radius (negative = overlap), or between two robots' centres minus both radii.
