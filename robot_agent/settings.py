@@ -72,8 +72,10 @@ class NmpcSettings:
     """Barrier value below which the side bias is (smoothly) switched on."""
     side_bias_h_width: float = 0.05
     """Width of the smooth switch of the side bias, in barrier units."""
-    solver: str = "fatrop"
-    """"fatrop" (stage-wise structure, measured fastest here) or "ipopt"."""
+    solver: str = "ipopt"
+    """"ipopt" (default: warm-started primal and dual, 3 iterations a step) or "fatrop" (stage-wise
+    structure, but it does not warm start its duals: 8-9 iterations). Measured on the bench
+    sequence, same load: ipopt solve p50/p95 8.4/10.1 ms, fatrop 14.8/20.6 ms."""
     max_iterations: int = 50
     """Iteration cap per solve; an unfinished solve is a failure and falls back."""
     tolerance: float = 1e-4
