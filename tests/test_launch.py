@@ -1,0 +1,145 @@
+"""`nmpc-lbf run`: validation before anything starts, the [agent] overrides reaching the agents
+as flags, a crashed agent detected and reported, Ctrl-C stopping every process with a valid MCAP."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import time
+
+import psutil
+import pytest
+from mcap.reader import make_reader
+
+from conftest import REPO
+from nmpc_lbf.processes import nmpc_lbf_command
+from nmpc_lbf_deploy.launch import (
+    EXIT_COLLISION, EXIT_CRASH, EXIT_INTERRUPTED, EXIT_OK, EXIT_TIMEOUT, EXIT_USAGE, agent_flags, plan_run,
+)
+
+SCENARIO = REPO / "tests" / "data" / "two_robots.toml"
+
+
+def run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run(nmpc_lbf_command("run", *args), capture_output=True, text=True, timeout=timeout)
+
+
+def scenario_with(tmp_path, extra: str, name: str = "bad.toml"):
+    path = tmp_path / name
+    path.write_text(SCENARIO.read_text() + "\n" + extra + "\n")
+    return path
+
+
+def test_exit_codes_are_distinct_and_documented():
+    codes = [EXIT_OK, EXIT_USAGE, EXIT_COLLISION, EXIT_TIMEOUT, EXIT_CRASH, EXIT_INTERRUPTED]
+    assert len(set(codes)) == len(codes)
+    text = subprocess.run(nmpc_lbf_command("run", "--help"), capture_output=True, text=True).stdout
+    for code in codes:
+        assert f"\n  {code} " in text, f"exit code {code} is not documented in --help"
+
+
+@pytest.mark.parametrize("extra, named", [
+    ("[lidar]\nrays = 360\nspam = 1", "spam"),  # unknown key in the scenario itself
+    ("[agent]\nhorizn = 12", "horizn"),  # unknown controller setting
+    ("[agent]\nhorizon = \"long\"", "horizon"),  # bad value of a known one
+    ("[agent]\ndt = 0.1", "dt"),  # the controller's period must be the world's
+])
+def test_a_bad_scenario_exits_2_naming_the_key_before_starting_anything(tmp_path, extra, named):
+    out = tmp_path / "out"
+    done = run(str(scenario_with(tmp_path, extra)), "--out", str(out))
+    assert done.returncode == EXIT_USAGE, done.stderr
+    assert named in done.stderr and "bad.toml" in done.stderr
+    assert not out.exists(), "nothing may be started (or written) for a bad scenario"
+
+
+def test_a_missing_scenario_exits_2(tmp_path):
+    done = run(str(tmp_path / "nope.toml"), "--out", str(tmp_path / "out"))
+    assert done.returncode == EXIT_USAGE and "nope.toml" in done.stderr
+
+
+def test_agent_overrides_become_flags_that_give_the_same_settings(tmp_path):
+    from robot_agent.node import build_parser
+    from robot_agent.settings import settings_from_args, settings_from_overrides
+
+    overrides = {"horizon": 15, "q_weights": [5.0, 5.0, 0.1], "allow_reverse": True, "state_bounds": None,
+                 "labeling": "paper", "gamma": 0.2}
+    args = build_parser().parse_args(["--robot", "tb3_1", *agent_flags(overrides)])
+    assert settings_from_args(args) == settings_from_overrides(overrides)
+
+    table = "\n".join(f"{k} = {v}" for k, v in
+                      {"horizon": 15, "q_weights": "[5.0, 5.0, 0.1]", "allow_reverse": "true", "gamma": 0.2}.items())
+    plan = plan_run(scenario_with(tmp_path, "[agent]\n" + table, "ok.toml"), None)
+    flags = plan.agent_args["tb3_2"]
+    assert flags[:6] == ["--robot", "tb3_2", "--goal", "1.0", "-0.5", "--horizon"]
+    parsed = build_parser().parse_args(flags)
+    settings = settings_from_args(parsed)
+    assert (settings.nmpc.horizon, settings.nmpc.q_weights, settings.nmpc.allow_reverse, settings.nmpc.gamma,
+            settings.nmpc.dt) == (15, (5.0, 5.0, 0.1), True, 0.2, 0.05)
+
+
+class Launcher:
+    """`nmpc-lbf run` in the background; its children's PIDs are collected so they can always be killed."""
+
+    def __init__(self, tmp_path):
+        self.out = tmp_path / "run"
+        self.proc = subprocess.Popen(nmpc_lbf_command("run", str(SCENARIO), "--out", str(self.out)),
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.pids: set[int] = set()
+
+    def children(self) -> list[psutil.Process]:
+        kids = psutil.Process(self.proc.pid).children(recursive=True)
+        self.pids |= {k.pid for k in kids}
+        return kids
+
+    def wait_for_world(self, timeout: float = 180) -> None:
+        log = self.out / "logs" / "world.log"
+        deadline = time.monotonic() + timeout
+        while not (log.exists() and "world ready" in log.read_text()):
+            assert self.proc.poll() is None, self.proc.stdout.read()
+            assert time.monotonic() < deadline, "the world never became ready"
+            time.sleep(0.1)
+        time.sleep(1.0)  # a few steps
+        assert len(self.children()) == 5  # router, recorder, 2 agents, world
+
+    def alive_children(self) -> list[int]:
+        return [pid for pid in self.pids if psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE]
+
+    def kill_all(self) -> None:
+        for pid in [*self.pids, self.proc.pid]:
+            try:
+                psutil.Process(pid).kill()
+            except psutil.Error:
+                pass
+
+
+@pytest.fixture
+def launcher(tmp_path):
+    launch = Launcher(tmp_path)
+    try:
+        yield launch
+    finally:
+        launch.kill_all()
+
+
+@pytest.mark.integration
+def test_a_crashed_agent_is_detected_and_reported_with_its_log(launcher):
+    launcher.wait_for_world()
+    (victim,) = [p for p in launcher.children() if "tb3_2" in p.cmdline()]
+    victim.kill()
+    out, _ = launcher.proc.communicate(timeout=120)
+    assert launcher.proc.returncode == EXIT_CRASH, out
+    assert "agent tb3_2 exited with -9" in out and "tb3_2.log" in out and "agent ready" in out  # its log's tail
+    assert launcher.alive_children() == []
+
+
+@pytest.mark.integration
+def test_ctrl_c_stops_every_process_and_leaves_a_valid_mcap(launcher):
+    launcher.wait_for_world()
+    launcher.proc.send_signal(signal.SIGINT)
+    out, _ = launcher.proc.communicate(timeout=60)
+    assert launcher.proc.returncode == EXIT_INTERRUPTED, out
+    assert launcher.alive_children() == []
+    with open(launcher.out / "run.mcap", "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None and summary.statistics.message_count > 0
+    assert "interrupted" in out
