@@ -102,6 +102,7 @@ class Controller:
         self.max_barrier_age_s = 2 * self.settings.nmpc.dt + 1e-9
         self.stale_brakes = 0
         self._pending: tuple[Scan, Pose] | None = None
+        self.detour = 0.0  # 0..1, share of detour_angle applied now
         self._last_update: tuple[object, float, float] = (None, 0.0, 0.0)
         if goal is not None:
             self.set_goal(goal)
@@ -182,6 +183,7 @@ class Controller:
             self.stale_brakes += 1
         elif phase == PHASE_NAVIGATING:
             reference, heading_weight = self._reference(theta)
+            reference = self._detour(reference, state, params, snapshot.layer_sizes, goal_distance)
             solve = self.nmpc.solve(state, reference, params, heading_weight, self._position_scale(goal_distance))
             command = solve.command
             plan = self._axle_plan(solve.states)
@@ -261,6 +263,28 @@ class Controller:
         else:
             goal_theta, weight = theta, 0.0
         return np.array([self.goal[0] + a * math.cos(goal_theta), self.goal[1] + a * math.sin(goal_theta), goal_theta]), weight
+
+    def _detour(self, reference, state, params, layer_sizes, goal_distance) -> np.ndarray:
+        """The right-hand rule: rotate the reference clockwise about the robot while the straight
+        path to the goal is blocked in the barrier (see ControllerSettings.detour_angle)."""
+        s = self.settings
+        if s.detour_angle <= 0 or params is None:
+            return reference
+        to_goal = reference[:2] - state[:2]
+        distance = float(np.hypot(*to_goal))
+        blocked = 0.0
+        if distance > 1e-6 and goal_distance > 2 * s.nmpc.e_ref:
+            reach = min(distance, s.detour_probe)
+            probes = state[:2] + np.outer(np.linspace(0.1, 1.0, 8) * reach, to_goal / distance)
+            h_min = float(np.min(barrier_export.evaluate_parameters(layer_sizes, params, probes)))
+            blocked = float(np.clip((s.detour_h_on - h_min) / s.detour_h_on, 0.0, 1.0))
+        self.detour = max(blocked, self.detour - s.detour_release)
+        if self.detour <= 0.0:
+            return reference
+        angle = -s.detour_angle * self.detour  # clockwise: pass on the right
+        c, si = math.cos(angle), math.sin(angle)
+        rotated = state[:2] + np.array([c * to_goal[0] - si * to_goal[1], si * to_goal[0] + c * to_goal[1]])
+        return np.array([rotated[0], rotated[1], reference[2]])
 
     def _position_scale(self, goal_distance: float) -> float:
         s = self.settings

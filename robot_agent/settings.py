@@ -15,7 +15,11 @@ Leaf field names are unique across the three dataclasses, so a flat key names on
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
+import functools
+import inspect
+import textwrap
 import typing
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -119,6 +123,19 @@ class ControllerSettings:
     robot arriving sideways stalled 0.1-0.2 m from its goal (measured). 0 disables."""
     goal_gain_max: float = 16.0
     """Upper bound of that scale."""
+    detour_angle: float = 0.9
+    """Deadlock breaking without communication, the right-hand rule (as in Zhou et al., buffered
+    Voronoi cells, RA-L 2017): when the straight line to the goal is blocked in the learned
+    barrier (h_hat below detour_h_on within detour_probe m ahead), the goal direction is rotated
+    clockwise by up to this angle, rad, so every robot passes every obstacle and every other
+    robot on its right; robots meeting head-on or at a crossing then circulate instead of
+    stopping nose to nose. 0 gives the paper's behaviour."""
+    detour_h_on: float = 0.15
+    """Barrier value on the straight path below which the detour starts (full at h <= 0)."""
+    detour_probe: float = 0.8
+    """How far ahead along the straight path to the goal the barrier is probed, m."""
+    detour_release: float = 0.02
+    """Per step decay of the detour once the path clears, so it does not chatter (0.02: 2.5 s)."""
     train_before_solve: bool = False
     """The paper's order: sample and train on the new scan, then solve (barrier age 0, latency =
     update + solve). Default false: solve with the barrier of the previous scan (age Ts) and train
@@ -143,6 +160,22 @@ def _leaf_fields() -> dict[str, tuple[str | None, dataclasses.Field, Any]]:
         else:
             leaves[f.name] = (None, f, top_hints[f.name])
     return leaves
+
+
+@functools.lru_cache(maxsize=None)
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring written under each field of a dataclass (for --help), first sentence."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError, SyntaxError):
+        return {}
+    docs: dict[str, str] = {}
+    body = tree.body[0].body
+    for node, after in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)):
+            docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
 
 
 def _default(f: dataclasses.Field) -> Any:
@@ -223,9 +256,10 @@ def settings_from_overrides(overrides: Mapping[str, Any], base: ControllerSettin
 def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
     """One `--field-name` option per leaf setting; unset options keep the dataclass default."""
     group = parser.add_argument_group("controller settings (defaults are the paper's)")
-    for name, (_, f, kind) in _leaf_fields().items():
+    top = typing.get_type_hints(ControllerSettings)
+    for name, (owner, f, kind) in _leaf_fields().items():
         default = _default(f)
-        doc = (f.metadata.get("doc") if f.metadata else None) or ""
+        doc = field_docs(top[owner] if owner else ControllerSettings).get(name, "").replace("%", "%%")
         group.add_argument(
             "--" + name.replace("_", "-"),
             dest="setting_" + name,
