@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 from conftest import REPO
 from nmpc_lbf.processes import nmpc_lbf_command
 from nmpc_lbf_deploy.launch import (
-    EXIT_COLLISION, EXIT_CRASH, EXIT_INTERRUPTED, EXIT_OK, EXIT_TIMEOUT, EXIT_USAGE, agent_flags, plan_run,
+    EXIT_COLLISION, EXIT_CRASH, EXIT_INTERRUPTED, EXIT_OK, EXIT_TIMEOUT, EXIT_USAGE, LaunchError, agent_flags, plan_run,
 )
 
 SCENARIO = REPO / "tests" / "data" / "two_robots.toml"
@@ -44,11 +44,17 @@ def test_exit_codes_are_distinct_and_documented():
     ("[agent]\nhorizon = \"long\"", "horizon"),  # bad value of a known one
     ("[agent]\ndt = 0.1", "dt"),  # the controller's period must be the world's
 ])
-def test_a_bad_scenario_exits_2_naming_the_key_before_starting_anything(tmp_path, extra, named):
+def test_a_bad_scenario_is_refused_naming_the_file_and_the_key(tmp_path, extra, named):
+    with pytest.raises(LaunchError) as error:
+        plan_run(scenario_with(tmp_path, extra), None)
+    assert named in str(error.value) and "bad.toml" in str(error.value)
+
+
+def test_a_bad_scenario_exits_2_before_starting_anything(tmp_path):
     out = tmp_path / "out"
-    done = run(str(scenario_with(tmp_path, extra)), "--out", str(out))
+    done = run(str(scenario_with(tmp_path, "[agent]\nhorizn = 12")), "--out", str(out))
     assert done.returncode == EXIT_USAGE, done.stderr
-    assert named in done.stderr and "bad.toml" in done.stderr
+    assert "horizn" in done.stderr and "bad.toml" in done.stderr
     assert not out.exists(), "nothing may be started (or written) for a bad scenario"
 
 
