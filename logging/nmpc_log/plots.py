@@ -252,6 +252,11 @@ def plot_barrier(run: RunData, robot: str, path: Path, settings: PlotSettings) -
         if h.min() < 0 < h.max():
             ax.contour(gx, gy, h, levels=[0.0], colors="black", linewidths=1.5)
         draw_scene(ax, run.scene_at(barrier.t), filled=False)
+        for other, other_traj in run.ground_truth.items():  # the other robots are obstacles to this one
+            if other != robot and other_traj.t.size:
+                j = int(np.argmin(np.abs(other_traj.t - barrier.t)))
+                ax.add_patch(CirclePatch((other_traj.x[j], other_traj.y[j]), ROBOT_RADIUS, facecolor="none", edgecolor="0.2",
+                                         linestyle="--", linewidth=1.2, zorder=5))
         if k is not None:
             ax.plot(traj.x[: k + 1], traj.y[: k + 1], color="0.15", linewidth=1, linestyle="--")
         ax.add_patch(CirclePatch((cx, cy), ROBOT_RADIUS, facecolor="gold", edgecolor="black", zorder=5))
@@ -264,8 +269,9 @@ def plot_barrier(run: RunData, robot: str, path: Path, settings: PlotSettings) -
     handles = [Line2D([], [], color="black", linewidth=1.5, label="h\u0302 = 0"),
                Line2D([], [], color="0.25", linewidth=1.0, label="true obstacles"),
                Line2D([], [], marker="o", color="black", markerfacecolor="gold", linestyle="none", label=robot),
+               Line2D([], [], marker="o", color="0.2", markerfacecolor="none", linestyle="none", label="other robots"),
                Line2D([], [], color="0.15", linestyle="--", label="path so far")]
-    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=9, frameon=False)
+    fig.legend(handles=handles, loc="lower center", ncol=5, fontsize=9, frameon=False)
     fig.suptitle(f"Learned barrier h\u0302(x, y) around {robot} (blue safe h > 0, red unsafe h < 0)")
     fig.tight_layout(rect=(0, 0.07, 1, 1))
     if mesh is not None:
