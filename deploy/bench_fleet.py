@@ -1,0 +1,271 @@
+"""`nmpc-lbf bench fleet`: how many agents this machine runs in realtime with no missed deadline.
+
+For each fleet size (1, 2, 4, 8 by default) it generates an open scenario (robots in parallel
+lanes 0.8 m apart, each driving 3 m along its lane, so every agent solves a full NMPC the whole
+time and no robot meets another), runs it with the launcher's machinery in realtime mode
+(Ts = 0.05 s) for a few seconds, and measures from the recording:
+
+- missed deadline: the world steps at the publication of scan k+1; the step from k is on time if
+  the command answering scan k (cmd_vel header.stamp == scan k's stamp) was received before
+  scan k+1 was, i.e. the command in force is not older than Ts. An unanswered scan (the agent
+  skips to the newest one when it falls behind) is a miss too.
+- end-to-end latency: command received - scan published, both as the recorder (a third session
+  on the same router) saw them, p50 / p95 / max.
+- the agents' own step time (diagnostics step_ms) p95, and each agent process's RSS and PSS.
+
+The first `warmup_s` of simulation time (start-up, barrier learning with the robot held still)
+are not counted. The machine is shared: compare runs made side by side, not across days.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import signal
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("bench.fleet")
+
+TS = 0.05
+
+
+@dataclass(frozen=True)
+class FleetBenchSettings:
+    counts: tuple[int, ...] = (1, 2, 4, 8)
+    duration_s: float = 8.0  # simulation (= wall, realtime) seconds per fleet size
+    warmup_s: float = 2.0  # first seconds of simulation time not counted
+    lane_spacing_m: float = 0.8
+    lane_length_m: float = 3.0
+
+
+@dataclass(frozen=True)
+class FleetResult:
+    agents: int
+    steps: int  # (robot, step) pairs counted
+    missed: int
+    missed_fraction: float
+    latency_ms_p50: float
+    latency_ms_p95: float
+    latency_ms_max: float
+    agent_step_ms_p95: float
+    rss_mb_per_agent: float
+    pss_mb_per_agent: float | None
+    robots_moving: int  # robots that actually drove (so the agents were solving, not idling)
+
+
+def open_scenario(n: int, settings: FleetBenchSettings) -> str:
+    """TOML of n robots in parallel lanes, no obstacles, realtime."""
+    half = settings.lane_length_m / 2
+    ys = [(i - (n - 1) / 2) * settings.lane_spacing_m for i in range(n)]
+    ymax = max(1.2, max(abs(y) for y in ys) + 0.6)
+    lines = [
+        "[world]", f'name = "fleet_{n}"', f"bounds = [{-half - 0.7}, {-ymax}, {half + 0.7}, {ymax}]",
+        f"dt = {TS}", f"duration = {settings.duration_s}", "seed = 0", 'mode = "realtime"', "",
+    ]
+    for i, y in enumerate(ys, start=1):
+        lines += ["[[robots]]", f'name = "tb3_{i}"', f"start = [{-half}, {y:.3f}, 0.0]", f"goal = [{half}, {y:.3f}]", ""]
+    return "\n".join(lines)
+
+
+def percentile(values, q: float) -> float:
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
+    """Deadlines, latency and step times of every robot from a recording."""
+    from nmpc_lbf.wire.codec import decode
+    from nmpc_log.mcap_io import header_stamp_ns, iter_messages
+
+    scans: dict[str, dict[int, int]] = {r: {} for r in robots}  # stamp -> first receive time (ns)
+    cmds: dict[str, dict[int, int]] = {r: {} for r in robots}
+    step_ms: list[float] = []
+    start: dict[str, tuple[float, float]] = {}
+    last: dict[str, tuple[float, float]] = {}
+    keys = [f"{r}/{k}" for r in robots for k in ("scan", "cmd_vel", "nmpc/diagnostics", "ground_truth")]
+    warmup_ns = int(warmup_s * 1e9)
+    for m in iter_messages(mcap, log_time_order=False, keys=keys):
+        robot, _, kind = m.key.partition("/")
+        stamp = header_stamp_ns(m.data, m.typename)
+        if stamp is None:
+            continue
+        if kind == "scan":
+            scans[robot].setdefault(stamp, m.log_time)
+        elif kind == "cmd_vel":
+            cmds[robot].setdefault(stamp, m.log_time)
+        elif kind == "nmpc/diagnostics" and stamp >= warmup_ns:
+            step_ms.append(decode(m.data, m.typename).step_ms)
+        elif kind == "ground_truth":
+            p = decode(m.data, m.typename).pose.pose.position
+            start.setdefault(robot, (p.x, p.y))
+            last[robot] = (p.x, p.y)
+    steps = missed = 0
+    latency_ms: list[float] = []
+    for robot in robots:
+        stamps = sorted(scans[robot])
+        for k, stamp in enumerate(stamps[:-1]):
+            if stamp < warmup_ns:
+                continue
+            steps += 1
+            answered = cmds[robot].get(stamp)
+            if answered is None or answered > scans[robot][stamps[k + 1]]:
+                missed += 1
+            if answered is not None:
+                latency_ms.append((answered - scans[robot][stamp]) * 1e-6)
+    moving = sum(1 for r in robots if r in start and np.hypot(*np.subtract(last[r], start[r])) > 0.2)
+    return dict(steps=steps, missed=missed, latency_ms=latency_ms, step_ms=step_ms, moving=moving)
+
+
+def agent_memory(launch) -> tuple[float, float | None]:
+    """Mean RSS and PSS (MB) of the running agent processes."""
+    import psutil
+
+    rss, pss = [], []
+    for child in launch.children:
+        if child.role != "agent":
+            continue
+        try:
+            info = psutil.Process(child.proc.pid).memory_full_info()
+        except psutil.Error:
+            continue
+        rss.append(info.rss / 2**20)
+        if getattr(info, "pss", None) is not None:
+            pss.append(info.pss / 2**20)
+    return (float(np.mean(rss)) if rss else float("nan")), (float(np.mean(pss)) if pss else None)
+
+
+def run_fleet(n: int, settings: FleetBenchSettings, workdir: Path, interrupted: threading.Event) -> FleetResult | None:
+    from nmpc_lbf_deploy.launch import Launch, LaunchSettings, plan_run
+
+    scenario = workdir / f"fleet_{n}.toml"
+    scenario.write_text(open_scenario(n, settings))
+    plan = plan_run(scenario, "realtime")
+    launch = Launch(plan, LaunchSettings(scenario=scenario, out=workdir / f"fleet_{n}", mode="realtime",
+                                         quiet=True, timeout_wall=settings.duration_s * 4 + 120), interrupted)
+    memory = (float("nan"), None)
+    try:
+        launch.prepare_out()
+        if not launch.start():
+            log.error("fleet of %d did not start: %s", n, ", ".join(c.name for c in launch.crashed))
+            return None
+        memory_box: list = []
+        sampler = threading.Timer(settings.duration_s / 2, lambda: memory_box.append(agent_memory(launch)))
+        sampler.start()
+        launch.watch()
+        sampler.cancel()
+        if memory_box:
+            memory = memory_box[0]
+    finally:
+        launch.stop()
+    if launch.crashed or interrupted.is_set():
+        return None
+    robots = [r.name for r in plan.scenario.robots]
+    a = analyse(launch.mcap, robots, settings.warmup_s)
+    return FleetResult(
+        agents=n, steps=a["steps"], missed=a["missed"],
+        missed_fraction=round(a["missed"] / a["steps"], 4) if a["steps"] else float("nan"),
+        latency_ms_p50=round(percentile(a["latency_ms"], 50), 2),
+        latency_ms_p95=round(percentile(a["latency_ms"], 95), 2),
+        latency_ms_max=round(max(a["latency_ms"], default=float("nan")), 2),
+        agent_step_ms_p95=round(percentile(a["step_ms"], 95), 2),
+        rss_mb_per_agent=round(memory[0], 1), pss_mb_per_agent=None if memory[1] is None else round(memory[1], 1),
+        robots_moving=a["moving"],
+    )
+
+
+def machine() -> dict:
+    model = ""
+    try:
+        model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"platform": platform.platform(), "cpu": model or platform.processor(), "cpu_count": os.cpu_count(),
+            "load_average_at_start": [round(x, 2) for x in os.getloadavg()], "python": platform.python_version()}
+
+
+def table(results: list[FleetResult]) -> str:
+    lines = [f"{'agents':>6} {'steps':>6} {'missed':>6} {'missed %':>8} {'lat p50 ms':>10} {'lat p95 ms':>10} "
+             f"{'lat max ms':>10} {'step p95 ms':>11} {'RSS MB':>7} {'PSS MB':>7} {'moving':>6}"]
+    for r in results:
+        pss = "-" if r.pss_mb_per_agent is None else f"{r.pss_mb_per_agent:.0f}"
+        lines.append(f"{r.agents:>6} {r.steps:>6} {r.missed:>6} {100 * r.missed_fraction:>8.2f} {r.latency_ms_p50:>10.1f} "
+                     f"{r.latency_ms_p95:>10.1f} {r.latency_ms_max:>10.1f} {r.agent_step_ms_p95:>11.1f} "
+                     f"{r.rss_mb_per_agent:>7.0f} {pss:>7} {r.robots_moving:>6}")
+    return "\n".join(lines)
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    d = FleetBenchSettings()
+    parser = argparse.ArgumentParser(prog="nmpc-lbf bench fleet", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
+    parser.add_argument("--max-agents", type=int, default=max(d.counts), help="largest fleet (default %(default)s)")
+    parser.add_argument("--counts", default=None,
+                        help="fleet sizes, comma separated (default 1,2,4,8 up to --max-agents, then doubling)")
+    parser.add_argument("--duration", type=float, default=d.duration_s, help="s per fleet size (default %(default)s)")
+    parser.add_argument("--keep", type=Path, default=None, help="keep the runs (MCAP, logs) in this folder")
+    args = parser.parse_args(argv)
+    if args.max_agents < 1 or args.duration <= d.warmup_s + 1:
+        parser.error(f"--max-agents must be >= 1 and --duration > {d.warmup_s + 1}")
+    return args
+
+
+def fleet_sizes(args: argparse.Namespace) -> tuple[int, ...]:
+    if args.counts:
+        return tuple(sorted({int(c) for c in args.counts.split(",") if int(c) >= 1}))
+    sizes, n = [], 1
+    while n <= args.max_agents:
+        sizes.append(n)
+        n *= 2
+    if sizes[-1] != args.max_agents:
+        sizes.append(args.max_agents)
+    return tuple(sizes)
+
+
+def main(argv: list[str]) -> int:
+    args = parse_args(argv)
+    settings = FleetBenchSettings(counts=fleet_sizes(args), duration_s=args.duration)
+    interrupted = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: interrupted.set())
+    info = machine()
+    print(f"machine: {info['platform']}, {info['cpu']}, {info['cpu_count']} cpus, load {info['load_average_at_start']}")
+    print(f"fleet sizes {settings.counts}, realtime Ts = {TS} s, {settings.duration_s} s each "
+          f"(first {settings.warmup_s} s not counted)", flush=True)
+    results: list[FleetResult] = []
+    with tempfile.TemporaryDirectory(prefix="bench_fleet_") as tmp:
+        workdir = args.keep or Path(tmp)
+        workdir.mkdir(parents=True, exist_ok=True)
+        for n in settings.counts:
+            if interrupted.is_set():
+                break
+            t0 = time.monotonic()
+            result = run_fleet(n, settings, workdir, interrupted)
+            if result is None:
+                print(f"{n} agents: run failed (see logs in {workdir / f'fleet_{n}' / 'logs'})", flush=True)
+                if not args.keep:
+                    break
+                continue
+            results.append(result)
+            print(f"{n} agents: {result.missed}/{result.steps} missed, latency p95 {result.latency_ms_p95:.1f} ms "
+                  f"({time.monotonic() - t0:.0f} s)", flush=True)
+    print(table(results))
+    ok = [r.agents for r in results if r.missed == 0]
+    best = max(ok, default=0)
+    print(f"agents with no missed deadline: {best} (largest fleet size tried with zero misses)")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"machine": info, "settings": asdict(settings),
+                                         "results": [asdict(r) for r in results],
+                                         "max_agents_no_missed_deadline": best}, indent=2) + "\n")
+    sys.stdout.flush()
+    return 0 if results else 1
