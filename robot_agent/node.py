@@ -522,6 +522,10 @@ def main(argv: list[str]) -> int:
     import torch
 
     torch.set_num_threads(1)
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:  # already fixed by an earlier parallel call: harmless
+        pass
     from robot_agent.controller import Controller
 
     t0 = time.perf_counter()
