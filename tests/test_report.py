@@ -168,3 +168,12 @@ def test_a_moving_obstacle_is_compared_at_the_marker_snapshot_nearest_in_time(tm
     summary = write_report(tmp_path / "moving.mcap", tmp_path / "out", plots=False)
     # nearest snapshot at t=0.9 has the circle right below: 0.5 - 0.2 - 0.105
     assert summary["robots"]["r1"]["min_clearance_obstacle_m"] == pytest.approx(0.5 - 0.2 - 0.105)
+
+
+def test_world_started_detail_forms():
+    from nmpc_log.rundata import parse_detail
+
+    assert parse_detail("scenario2_four_robots lockstep") == {"scenario": "scenario2_four_robots", "mode": "lockstep"}
+    assert parse_detail("s1 realtime e_ref=0.15") == {"scenario": "s1", "mode": "realtime", "e_ref": "0.15"}
+    assert parse_detail('{"scenario": "a", "mode": "lockstep"}') == {"scenario": "a", "mode": "lockstep"}
+    assert parse_detail("") == {}

@@ -116,7 +116,7 @@ MODES = ("lockstep", "realtime")
 
 def parse_detail(detail: str) -> dict:
     """world_started's detail as a dict. The world sends "<scenario> <mode>" (world_server.server);
-    a JSON object or `key=value` pairs are read too."""
+    `key=value` words (e.g. `e_ref=0.1`) may be mixed in, and a JSON object is read too."""
     detail = detail.strip()
     if not detail:
         return {}
@@ -126,13 +126,19 @@ def parse_detail(detail: str) -> dict:
             return value if isinstance(value, dict) else {}
         except json.JSONDecodeError:
             return {}
-    if "=" in detail:
-        pairs = (item.partition("=") for item in detail.replace(",", " ").split())
-        return {k: v for k, _, v in pairs if k}
-    words = detail.split()
-    info = {"scenario": words[0]}
-    modes = [w for w in words[1:] if w in MODES]
-    if modes:
+    info: dict = {}
+    positional = []
+    for word in detail.replace(",", " ").split():
+        key, eq, value = word.partition("=")
+        if eq and key:
+            info[key] = value
+        else:
+            positional.append(word)
+    modes = [w for w in positional if w in MODES]
+    names = [w for w in positional if w not in MODES]
+    if names and "scenario" not in info:
+        info["scenario"] = names[0]
+    if modes and "mode" not in info:
         info["mode"] = modes[0]
     return info
 
