@@ -16,6 +16,11 @@ Decisions the paper leaves open:
   goal shifted by a along the current heading, so the axle (not p) converges to the goal. Within
   `reached_radius` (< e_ref) of the goal the robot stops and holds (phase "reached"); it resumes
   only if it is pushed out beyond e_ref.
+- Deadlocks (robots nose to nose, symmetric crossings): the right-hand rule, without any
+  communication. While the straight path to the goal is blocked in the learned barrier, the goal
+  direction is rotated clockwise (ControllerSettings.detour_angle), and the NMPC cost prefers
+  w < 0 where the barrier is nearly active (NmpcSettings.side_bias). Every robot thus passes on
+  the right and head-on pairs or crossings circulate. detour_angle = side_bias = 0 is the paper.
 - Heading: theta is unwrapped across steps so warm starts never jump by 2 pi; a goal heading, if
   given, is taken modulo 2 pi nearest the current heading, and its weight is 0 otherwise.
 - Failures never reach the robot: the command is always finite and within bounds (see Nmpc).

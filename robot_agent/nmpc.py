@@ -17,6 +17,13 @@ deadlock-breaking side bias (see NmpcSettings.side_bias) that prefers turning ri
 barrier is close to active. The state cost runs over x(1)..x(Np) (x(0) is fixed, so the paper's
 k = 0 term is a constant; the terminal state is added so the last input is not free).
 
+Speed (measured): the network is evaluated once, batched over all 2 Np points (a few dense MX
+matrix nodes; 2 Np separate calls made the Hessian ~5x slower, 50 ms a solve), and the stage
+dynamics and cost are SX functions mapped over the horizon. SX for the whole problem (expand)
+was 3-5x slower, jit compilation took 15 s for no gain. IPOPT warm-started with the previous
+primal-dual solution needs ~3 iterations a step and beat fatrop (which restarts its duals, ~9
+iterations) on the bench sequence: solve p50/p95 8.4/10.1 ms vs 14.8/20.6 ms.
+
 Parameters: current state, reference, heading weight and the barrier network's weights, so the
 solver is never rebuilt. Failures never reach the robot: a failed or unusable solve resets the
 warm start and falls back to the shifted previous plan if it still satisfies the condition under
