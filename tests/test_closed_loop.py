@@ -37,6 +37,11 @@ goal = [1.5, 0.0]
 """
 
 
+# The right-hand-rule detour also reads the learned barrier; it is off in both runs so that the
+# barrier condition is the only difference between them.
+NO_DETOUR = {"detour_angle": 0.0}
+
+
 @pytest.fixture
 def two_circles(tmp_path):
     path = tmp_path / "two_circles.toml"
@@ -45,7 +50,7 @@ def two_circles(tmp_path):
 
 
 def test_robot_passes_two_circles_and_reaches_goal_with_positive_clearance(two_circles):
-    outcome = run_closed_loop(two_circles)
+    outcome = run_closed_loop(two_circles, NO_DETOUR)
     robot = outcome.robots["tb3_1"]
     assert robot.reached and not robot.collided, outcome.table()
     assert robot.min_clearance_obstacle_m > 0.0, outcome.table()
@@ -54,7 +59,7 @@ def test_robot_passes_two_circles_and_reaches_goal_with_positive_clearance(two_c
 
 
 def test_same_run_without_the_barrier_condition_collides(two_circles):
-    outcome = run_closed_loop(two_circles, {"barrier_condition": False})
+    outcome = run_closed_loop(two_circles, {**NO_DETOUR, "barrier_condition": False})
     robot = outcome.robots["tb3_1"]
     assert robot.collided, outcome.table()
     assert robot.min_clearance_obstacle_m < 0.0
