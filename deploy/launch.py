@@ -191,7 +191,7 @@ class Launch:
 
     def start(self) -> bool:
         s, scenario = self.settings, self.plan.scenario
-        self.say(f"run {scenario.world.name}: {len(scenario.robots)} robots, {self.plan.mode}, "
+        self.say(f"run {scenario.world.name}: {len(scenario.robots)} robot(s), {self.plan.mode}, "
                  f"router {self.endpoint}, output {self.out}")
         router = self.spawn("router", "router", "router", "--listen", self.endpoint)
         if not self.wait_ready([router], "router ready"):

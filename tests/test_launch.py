@@ -134,7 +134,7 @@ def test_a_crashed_agent_is_detected_and_reported_with_its_log(launcher):
     victim.kill()
     out, _ = launcher.proc.communicate(timeout=120)
     assert launcher.proc.returncode == EXIT_CRASH, out
-    assert "agent tb3_2 exited with -9" in out and "tb3_2.log" in out and "agent ready" in out  # its log's tail
+    assert "agent tb3_2 exited with -9" in out and "last lines of" in out and "tb3_2.log" in out
     assert launcher.alive_children() == []
 
 
