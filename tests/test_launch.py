@@ -149,3 +149,44 @@ def test_ctrl_c_stops_every_process_and_leaves_a_valid_mcap(launcher):
         summary = make_reader(stream).get_summary()
     assert summary is not None and summary.statistics.message_count > 0
     assert "interrupted" in out
+
+
+ONE_ROBOT = """
+[world]
+name = "{name}"
+bounds = [-1.5, -1.0, 1.5, 1.0]
+dt = 0.05
+duration = {duration}
+mode = "lockstep"
+{agent}
+[[obstacles]]
+shape = "circle"
+center = [0.0, 0.0]
+radius = 0.2
+
+[[robots]]
+name = "tb3_1"
+start = [-0.8, 0.0, 0.0]
+goal = [0.8, 0.0]
+"""
+
+
+@pytest.mark.integration
+def test_timeout_exits_4(tmp_path):
+    path = tmp_path / "short.toml"
+    path.write_text(ONE_ROBOT.format(name="too_short", duration=1.0, agent=""))
+    done = run(str(path), "--out", str(tmp_path / "out"), "--quiet", timeout=180)
+    assert done.returncode == EXIT_TIMEOUT, done.stdout + done.stderr
+    assert "timeout" in done.stdout
+
+
+@pytest.mark.integration
+def test_collision_exits_3_and_the_agent_overrides_reach_the_agent(tmp_path):
+    # without the barrier condition, the detour and the side bias the NMPC is the paper's plain
+    # NMPC: it drives straight into the obstacle it does not know; only the [agent] table says so
+    path = tmp_path / "blind.toml"
+    blind = "[agent]\nbarrier_condition = false\ndetour_angle = 0.0\nside_bias = 0.0\n"
+    path.write_text(ONE_ROBOT.format(name="blind", duration=30.0, agent=blind))
+    done = run(str(path), "--out", str(tmp_path / "out"), "--quiet", timeout=300)
+    assert done.returncode == EXIT_COLLISION, done.stdout + done.stderr
+    assert "collision" in done.stdout
