@@ -171,10 +171,16 @@ class Nmpc:
         x_nexts = [x_next_mat[:, k] for k in range(n)]
         if with_cbc:
             # One batched network over all 2 Np points: a few dense matrix nodes instead of 2 Np
-            # calls, which makes the MX Hessian about an order of magnitude cheaper. Column k of
-            # the result depends on stage k only, so fatrop still sees a stage-wise structure.
-            h_all = batched_barrier(self.layer_sizes, casadi.horzcat(x_mat[:2, :], x_next_mat[:2, :]), wb)
-            h_now, h_next = h_all[:n], h_all[n:]
+            # calls, which makes the MX Hessian about an order of magnitude cheaper.
+            if s.solver == "fatrop":
+                # p(k+1) as the function of stage k it is: column k depends on stage k only, so
+                # fatrop sees a stage-wise structure (2 Np network points).
+                h_all = batched_barrier(self.layer_sizes, casadi.horzcat(x_mat[:2, :], x_next_mat[:2, :]), wb)
+                h_now, h_next = h_all[:n], h_all[n:]
+            else:
+                # IPOPT needs no stage locality: the network at the Np + 1 states alone (half the work).
+                h_all = batched_barrier(self.layer_sizes, casadi.horzcat(x_mat, xs[n])[:2, :], wb)
+                h_now, h_next = h_all[:n], h_all[1:]
             s_mat = casadi.horzcat(*ss)
         else:
             h_now = s_mat = casadi.DM.zeros(1, n)
