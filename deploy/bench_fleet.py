@@ -46,6 +46,7 @@ class FleetBenchSettings:
     warmup_s: float = 2.0  # first seconds of simulation time not counted
     lane_spacing_m: float = 0.8
     lane_length_m: float = 3.0
+    agent: tuple[tuple[str, str], ...] = ()  # controller overrides (TOML values) for every agent
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,8 @@ def open_scenario(n: int, settings: FleetBenchSettings) -> str:
         "[world]", f'name = "fleet_{n}"', f"bounds = [{-half - 0.7}, {-ymax}, {half + 0.7}, {ymax}]",
         f"dt = {TS}", f"duration = {settings.duration_s}", "seed = 0", 'mode = "realtime"', "",
     ]
+    if settings.agent:
+        lines += ["[agent]", *(f"{key} = {value}" for key, value in settings.agent), ""]
     for i, y in enumerate(ys, start=1):
         lines += ["[[robots]]", f'name = "tb3_{i}"', f"start = [{-half}, {y:.3f}, 0.0]", f"goal = [{half}, {y:.3f}]", ""]
     return "\n".join(lines)
@@ -212,10 +215,16 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--counts", default=None,
                         help="fleet sizes, comma separated (default 1,2,4,8 up to --max-agents, then doubling)")
     parser.add_argument("--duration", type=float, default=d.duration_s, help="s per fleet size (default %(default)s)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="controller setting for every agent, as in a scenario's [agent] table "
+                             "(TOML value, e.g. --set background_training=true); repeatable")
     parser.add_argument("--keep", type=Path, default=None, help="keep the runs (MCAP, logs) in this folder")
     args = parser.parse_args(argv)
     if args.max_agents < 1 or args.duration <= d.warmup_s + 1:
         parser.error(f"--max-agents must be >= 1 and --duration > {d.warmup_s + 1}")
+    if any("=" not in item for item in args.set):
+        parser.error("--set takes KEY=VALUE")
+    args.agent = tuple(tuple(part.strip() for part in item.split("=", 1)) for item in args.set)
     return args
 
 
@@ -232,15 +241,17 @@ def fleet_sizes(args: argparse.Namespace) -> tuple[int, ...]:
 
 
 def main(argv: list[str]) -> int:
+    from nmpc_lbf_deploy.launch import LaunchError
+
     args = parse_args(argv)
-    settings = FleetBenchSettings(counts=fleet_sizes(args), duration_s=args.duration)
+    settings = FleetBenchSettings(counts=fleet_sizes(args), duration_s=args.duration, agent=args.agent)
     interrupted = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: interrupted.set())
     info = machine()
     print(f"machine: {info['platform']}, {info['cpu']}, {info['cpu_count']} cpus, load {info['load_average_at_start']}")
     print(f"fleet sizes {settings.counts}, realtime Ts = {TS} s, {settings.duration_s} s each "
-          f"(first {settings.warmup_s} s not counted)", flush=True)
+          f"(first {settings.warmup_s} s not counted), agent settings {dict(settings.agent) or 'defaults'}", flush=True)
     results: list[FleetResult] = []
     with tempfile.TemporaryDirectory(prefix="bench_fleet_") as tmp:
         workdir = args.keep or Path(tmp)
@@ -249,7 +260,11 @@ def main(argv: list[str]) -> int:
             if interrupted.is_set():
                 break
             t0 = time.monotonic()
-            result = run_fleet(n, settings, workdir, interrupted)
+            try:
+                result = run_fleet(n, settings, workdir, interrupted)
+            except LaunchError as exc:
+                print(f"nmpc-lbf bench fleet: {exc}", file=sys.stderr)
+                return 2
             if result is None:
                 print(f"{n} agents: run failed (see logs in {workdir / f'fleet_{n}' / 'logs'})", flush=True)
                 if not args.keep:

@@ -10,7 +10,8 @@ A thin shell around `robot_agent.controller.Controller`. It sees only its own ro
 Decisions:
 - Zenoh callbacks only decode, validate and file the message; the control step runs on one
   worker thread, always on the NEWEST complete observation (scan and odom with equal stamps);
-  older pending observations are dropped.
+  older pending observations are dropped. After the command (and the plan and diagnostics) is
+  out, the same thread runs `controller.learn()`: the barrier update is off the latency path.
 - Each observation stamp is answered at most once: the world's re-publications of a step it is
   waiting for, and anything older than the last answer, are skipped. If the clock jumps back by
   more than `restart_jump_s` (a new world), the agent forgets its last answer and starts over.
@@ -318,8 +319,9 @@ class ObservationPairer:
 class AgentNode:
     """Zenoh subscriptions and publications of one robot around a controller.
 
-    `controller` needs step(scan, pose) -> StepResult, set_goal(goal), barrier_snapshot(), and
-    `controller.settings.nmpc.dt` is read if present (for plan stamps).
+    `controller` needs step(scan, pose) -> StepResult, set_goal(goal), barrier_snapshot(); learn()
+    is called after each answer if it exists, and `controller.settings.nmpc.dt` is read if present
+    (for plan stamps).
     """
 
     def __init__(self, session, controller, settings: NodeSettings):
@@ -447,6 +449,17 @@ class AgentNode:
                 self.barrier_pub.put(encode(barrier_msg(self.controller.barrier_snapshot()), BARRIER))
         except Exception as exc:  # noqa: BLE001 - the command is out; telemetry must not kill the loop
             self.warn("telemetry", "could not publish plan/diagnostics/barrier: %r", exc)
+        self.learn()
+
+    def learn(self) -> None:
+        """Train on the scan just answered, now that its command is out (off the latency path)."""
+        learn = getattr(self.controller, "learn", None)
+        if learn is None:
+            return
+        try:
+            learn()
+        except Exception as exc:  # noqa: BLE001
+            self.warn("learn", "barrier update failed: %r", exc)
 
     def publish_command(self, key: int, command: tuple[float, float]) -> None:
         self.cmd_pub.put(encode(cmd_vel_msg(self.settings.robot, key, command), TWIST_STAMPED))

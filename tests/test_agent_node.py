@@ -152,9 +152,14 @@ class StandInController:
         self.goal = (0.1, 0.0)
         self.threads = set()
         self.steps = []
+        self.learned = []
 
     def set_goal(self, goal):
         self.goal = goal
+
+    def learn(self):  # the node calls it after each answer, on the control thread
+        self.threads.add(threading.current_thread().name)
+        self.learned.append(self.steps[-1])
 
     def step(self, scan, pose):
         self.threads.add(threading.current_thread().name)
@@ -236,6 +241,7 @@ def test_node_answers_each_stamp_once_off_the_callback_thread_and_takes_new_goal
 
         assert controller.threads == {"tb3_9-control"}
         assert controller.steps == pytest.approx([0.05, 0.10, 0.15])
+        assert controller.learned == controller.steps
 
         agent.shutdown()
         final = inbox.get(keys.cmd_vel, TWIST)
