@@ -107,6 +107,8 @@ class Controller:
         self.max_barrier_age_s = 2 * self.settings.nmpc.dt + 1e-9
         self.stale_brakes = 0
         self._pending: tuple[Scan, Pose] | None = None
+        self._snapshot = self.learner.snapshot()
+        self._params = barrier_export.barrier_parameters(self._snapshot)
         self.detour = 0.0  # 0..1, share of detour_angle applied now
         self._last_update: tuple[object, float, float] = (None, 0.0, 0.0)
         if goal is not None:
@@ -126,8 +128,9 @@ class Controller:
             self.nmpc.reset_warm_start()
 
     def barrier_snapshot(self) -> barrier_export.BarrierSnapshot:
-        """The barrier network now (layer sizes, weights, input transform, training scan stamp)."""
-        return self.learner.snapshot()
+        """The barrier network the next step will use (layer sizes, weights, input transform, and
+        the stamp of the scan it was trained on)."""
+        return self._snapshot
 
     def learn(self) -> None:
         """Sample and train on the scan of the last `step` (no-op if already done). Call it after
@@ -143,6 +146,8 @@ class Controller:
         stats = self.learner.update(samples, scan.stamp) if len(samples) else None
         t2 = time.perf_counter()
         self._last_update = (stats, 1000 * (t1 - t0), 1000 * (t2 - t1))
+        self._snapshot = self.learner.snapshot()  # exported here, off the latency path
+        self._params = barrier_export.barrier_parameters(self._snapshot)
 
     def close(self) -> None:
         """Release the learner's resources (a background thread, if any)."""
@@ -172,8 +177,8 @@ class Controller:
 
         trusted = bool(self.learner.trusted)
         ready = bool(getattr(self.learner, "ready", trusted))  # trusted once: start-up is over
-        snapshot = self.learner.snapshot()
-        params = barrier_export.barrier_parameters(snapshot) if ready else None
+        snapshot = self._snapshot
+        params = self._params if ready else None
         a = self.settings.nmpc.lookahead
         state = lookahead_state(pose.x, pose.y, theta, a)
         goal_distance = self._goal_distance(axle)

@@ -109,3 +109,15 @@ def test_settings_overrides_and_command_line_share_the_defaults():
     assert parsed.nmpc.horizon == 12 and parsed.nmpc.q_weights == (1.0, 2.0, 3.0)
     assert parsed.nmpc.barrier_condition is False
     assert settings_from_args(parser.parse_args([])) == ControllerSettings()
+
+
+def test_axle_within_reached_radius_holds_still():
+    controller = Controller(ControllerSettings(), goal=(0.03, 0.0))
+    for k in range(60):
+        result = controller.step(ring_scan(stamp=0.05 * k), Pose(0.0, 0.0, 1.0, 0.05 * k))
+        controller.learn()
+        if result.diagnostics.phase != "learning":
+            break
+    assert result.diagnostics.phase == "reached" and result.command == (0.0, 0.0)
+    assert result.diagnostics.goal_distance_m == pytest.approx(0.03)
+    assert 0.0 < result.diagnostics.barrier_age_s <= 0.1 + 1e-9  # the previous scan's barrier
