@@ -241,9 +241,9 @@ def test_node_answers_each_stamp_once_off_the_callback_thread_and_takes_new_goal
 
         assert controller.threads == {"tb3_9-control"}
         assert controller.steps == pytest.approx([0.05, 0.10, 0.15])
-        assert controller.learned == controller.steps
 
-        agent.shutdown()
+        agent.shutdown()  # joins the control thread: every learn() has run
+        assert controller.learned == controller.steps
         final = inbox.get(keys.cmd_vel, TWIST)
         assert (final.twist.linear.x, final.twist.angular.z) == (0.0, 0.0)
         assert tokens.get(timeout=5) is not None  # the DELETE of the token
