@@ -62,6 +62,7 @@ class FleetResult:
     rss_mb_per_agent: float
     pss_mb_per_agent: float | None
     robots_moving: int  # robots that actually drove (so the agents were solving, not idling)
+    cpu_cores: dict  # role -> CPU seconds per wall second (agents: all of them); "machine": every process's
 
 
 def open_scenario(n: int, settings: FleetBenchSettings) -> str:
@@ -146,6 +147,28 @@ def agent_memory(launch) -> tuple[float, float | None]:
     return (float(np.mean(rss)) if rss else float("nan")), (float(np.mean(pss)) if pss else None)
 
 
+def cpu_seconds(launch) -> dict[str, float]:
+    """CPU time (user + system) used so far by the launcher's children, summed per role."""
+    import psutil
+
+    used: dict[str, float] = {}
+    for child in launch.children:
+        try:
+            t = psutil.Process(child.proc.pid).cpu_times()
+        except psutil.Error:
+            continue
+        used[child.role] = used.get(child.role, 0.0) + t.user + t.system
+    return used
+
+
+def machine_busy_seconds() -> float:
+    """CPU seconds all cores spent not idle, since boot (every process on the machine)."""
+    import psutil
+
+    t = psutil.cpu_times()
+    return sum(t) - t.idle - getattr(t, "iowait", 0.0)
+
+
 def run_fleet(n: int, settings: FleetBenchSettings, workdir: Path, interrupted: threading.Event) -> FleetResult | None:
     from nmpc_lbf_deploy.launch import Launch, LaunchSettings, plan_run
 
@@ -155,16 +178,32 @@ def run_fleet(n: int, settings: FleetBenchSettings, workdir: Path, interrupted: 
     launch = Launch(plan, LaunchSettings(scenario=scenario, out=workdir / f"fleet_{n}", mode="realtime",
                                          quiet=True, timeout_wall=settings.duration_s * 4 + 120), interrupted)
     memory = (float("nan"), None)
+    cores: dict = {}
     try:
         launch.prepare_out()
         if not launch.start():
             log.error("fleet of %d did not start: %s", n, ", ".join(c.name for c in launch.crashed))
             return None
         memory_box: list = []
-        sampler = threading.Timer(settings.duration_s / 2, lambda: memory_box.append(agent_memory(launch)))
-        sampler.start()
+        cpu_box: list = []
+        machine_start = machine_busy_seconds()
+        cpu_start, wall_start = cpu_seconds(launch), time.monotonic()
+        # sampled while every process still runs (the realtime world exits at the end of the run)
+        samplers = [
+            threading.Timer(settings.duration_s / 2, lambda: memory_box.append(agent_memory(launch))),
+            threading.Timer(settings.duration_s * 0.8, lambda: cpu_box.append(
+                (cpu_seconds(launch), time.monotonic(), machine_busy_seconds()))),
+        ]
+        for sampler in samplers:
+            sampler.start()
         launch.watch()
-        sampler.cancel()
+        for sampler in samplers:
+            sampler.cancel()
+        if cpu_box:
+            cpu_end, t_end, machine_end = cpu_box[0]
+            cores = {role: round((cpu_end[role] - cpu_start.get(role, 0.0)) / (t_end - wall_start), 2)
+                     for role in cpu_end}
+            cores["machine"] = round((machine_end - machine_start) / (t_end - wall_start), 2)  # everyone's
         if memory_box:
             memory = memory_box[0]
     finally:
@@ -181,7 +220,7 @@ def run_fleet(n: int, settings: FleetBenchSettings, workdir: Path, interrupted: 
         latency_ms_max=round(max(a["latency_ms"], default=float("nan")), 2),
         agent_step_ms_p95=round(percentile(a["step_ms"], 95), 2),
         rss_mb_per_agent=round(memory[0], 1), pss_mb_per_agent=None if memory[1] is None else round(memory[1], 1),
-        robots_moving=a["moving"],
+        robots_moving=a["moving"], cpu_cores=cores,
     )
 
 
@@ -197,12 +236,13 @@ def machine() -> dict:
 
 def table(results: list[FleetResult]) -> str:
     lines = [f"{'agents':>6} {'steps':>6} {'missed':>6} {'missed %':>8} {'lat p50 ms':>10} {'lat p95 ms':>10} "
-             f"{'lat max ms':>10} {'step p95 ms':>11} {'RSS MB':>7} {'PSS MB':>7} {'moving':>6}"]
+             f"{'lat max ms':>10} {'step p95 ms':>11} {'RSS MB':>7} {'PSS MB':>7} {'moving':>6}  cores used"]
     for r in results:
         pss = "-" if r.pss_mb_per_agent is None else f"{r.pss_mb_per_agent:.0f}"
         lines.append(f"{r.agents:>6} {r.steps:>6} {r.missed:>6} {100 * r.missed_fraction:>8.2f} {r.latency_ms_p50:>10.1f} "
                      f"{r.latency_ms_p95:>10.1f} {r.latency_ms_max:>10.1f} {r.agent_step_ms_p95:>11.1f} "
-                     f"{r.rss_mb_per_agent:>7.0f} {pss:>7} {r.robots_moving:>6}")
+                     f"{r.rss_mb_per_agent:>7.0f} {pss:>7} {r.robots_moving:>6}  "
+                     + " ".join(f"{role} {c:.2f}" for role, c in sorted(r.cpu_cores.items())))
     return "\n".join(lines)
 
 
