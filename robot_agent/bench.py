@@ -112,14 +112,15 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
 
     controller = Controller(settings, sequence.goal)
     control, update, sample, solve, iterations = [], [], [], [], []
+    control_cpu, update_cpu = [], []
     fallbacks = failures = navigating = 0
     try:
         for scan, pose in zip(sequence.scans, sequence.poses):
-            t0 = time.perf_counter()
+            c0, t0 = time.thread_time(), time.perf_counter()
             result = controller.step(scan, pose)
-            t1 = time.perf_counter()
+            c1, t1 = time.thread_time(), time.perf_counter()
             controller.learn()
-            t2 = time.perf_counter()
+            c2, t2 = time.thread_time(), time.perf_counter()
             d = result.diagnostics
             if not all(map(math.isfinite, result.command)):
                 raise RuntimeError(f"non-finite command {result.command}")
@@ -130,9 +131,11 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
             if d.phase == "navigating":
                 navigating += 1
                 control.append(1000 * (t1 - t0))
+                control_cpu.append(1000 * (c1 - c0))
                 solve.append(d.solve_ms)
                 iterations.append(d.solver_iterations)
             update.append(update_ms)
+            update_cpu.append(1000 * ((c1 - c0) if settings.train_before_solve else (c2 - c1)))
             sample.append(sample_ms)
             fallbacks, failures = d.fallbacks_total, d.solver_failures_total
         memory = psutil.Process().memory_full_info()
@@ -141,6 +144,10 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
     return {
         "control_latency_ms": _stats(control),
         "update_ms": _stats(update),
+        # CPU time of this thread: less inflated than wall time when other jobs share the cores
+        # (for train_before_solve, update_cpu_ms is the whole step's CPU time)
+        "control_latency_cpu_ms": _stats(control_cpu),
+        "update_cpu_ms": _stats(update_cpu),
         "solve_ms": _stats(solve),
         "sample_ms": _stats(sample),
         "iterations": _stats(iterations),
@@ -182,10 +189,14 @@ def _table(results: dict[str, dict]) -> str:
     rows = [
         ("control latency p50 ms", lambda r: r["control_latency_ms"]["p50"]),
         ("control latency p95 ms", lambda r: r["control_latency_ms"]["p95"]),
+        ("control CPU p50 ms", lambda r: r["control_latency_cpu_ms"]["p50"]),
+        ("control CPU p95 ms", lambda r: r["control_latency_cpu_ms"]["p95"]),
         ("solve p50 ms", lambda r: r["solve_ms"]["p50"]),
         ("solve p95 ms", lambda r: r["solve_ms"]["p95"]),
         ("barrier update p50 ms", lambda r: r["update_ms"]["p50"]),
         ("barrier update p95 ms", lambda r: r["update_ms"]["p95"]),
+        ("update CPU p50 ms", lambda r: r["update_cpu_ms"]["p50"]),
+        ("update CPU p95 ms", lambda r: r["update_cpu_ms"]["p95"]),
         ("sampling p50 ms", lambda r: r["sample_ms"]["p50"]),
         ("sampling p95 ms", lambda r: r["sample_ms"]["p95"]),
         ("iterations p50", lambda r: r["iterations"]["p50"]),
