@@ -28,5 +28,5 @@ float64 max_slack
 string fallback
 uint32 fallbacks_total
 uint32 solver_failures_total
-# distance of the controlled point to the goal, metres
+# distance of the axle centre (what the world judges) to the goal, metres
 float64 goal_distance_m
