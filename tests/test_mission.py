@@ -119,8 +119,8 @@ def test_killed_agent_stops_its_robot_the_other_reaches_and_a_restarted_agent_re
         recorder = processes.start("recorder", "record", "--out", str(mcap), "--connect", router, ready="recorder ready")
         victim = processes.start("tb3_1", *agent("tb3_1"), ready="agent ready", timeout=120)
         processes.start("tb3_2", *agent("tb3_2"), ready="agent ready", timeout=120)
-        processes.start("world", "world", str(SCENARIO), "--connect", router, "--wait-agents", "60",
-                        ready="world ready")
+        world = processes.start("world", "world", str(SCENARIO), "--connect", router, "--wait-agents", "60",
+                                ready="world ready")
         watch.wait_moved("tb3_1", -1.0, 0.4)
         victim.send_signal(signal.SIGKILL)
         victim.wait(5)
@@ -129,6 +129,7 @@ def test_killed_agent_stops_its_robot_the_other_reaches_and_a_restarted_agent_re
         processes.start("tb3_1_restarted", *agent("tb3_1"), ready="agent ready", timeout=120)
         finished = watch.wait_event("run_finished")
         assert finished.detail == "all_reached"
+        assert world.wait(15) == 0  # after run_finished it publishes the final state, then exits
     recorder.send_signal(signal.SIGINT)
     recorder.wait(15)
 
