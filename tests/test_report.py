@@ -46,6 +46,7 @@ def test_straight_past_a_circle_gives_the_known_numbers(tmp_path):
     assert robot["final_error_m"] == pytest.approx(0.0, abs=1e-6)
     assert robot["min_clearance_robot_m"] is None
     assert robot["steps"] == known["steps"] and robot["collisions"] == 0
+    assert robot["solver_failures"] == 0 and robot["fallbacks"] == 0  # holding at the goal is no failure
     assert robot["step_ms"] == {"p50": 6.0, "p95": 8.0, "max": 8.0}  # 4 + (k % 5) ms
     assert summary["success"] and summary["collisions"] == 0
     assert summary["makespan_s"] == pytest.approx(known["time_to_goal_s"])

@@ -14,7 +14,8 @@ Decisions (each is what the summary means):
   2 Hz, so a moving obstacle's position is off by at most its speed x 0.25 s; null when the
   recording has no obstacle markers); min_clearance_robot_m: to the other robots at the same stamp (null alone).
 - steps: diagnostics messages; fallbacks / solver_failures: the agent's running totals (at least
-  the count of messages reporting one). step_ms over every step; solve_ms and train_ms over the
+  the count of messages reporting one; a failed solve is one with solve_ms > 0 and
+  solver_success false, since steps that solve nothing report false too). step_ms over every step; solve_ms and train_ms over the
   steps where that stage ran (> 0 ms); 0.0 where there is none.
 - sim_time_s: the newest simulation stamp (clock, ground truth, events) minus the run start;
   wall_time_s: last minus first receive time; makespan_s: the largest time to goal when every
@@ -158,7 +159,9 @@ def robot_summary(run: RunData, robot: str, settings: MetricSettings, e_ref: flo
     if diag:
         counted_fallbacks = int(sum(run.fallback_kinds.get(robot, {}).values()))
         fallbacks = max(int(diag["fallbacks_total"].max()), counted_fallbacks)
-        solver_failures = max(int(diag["solver_failures_total"].max()), int((diag["solver_success"] == 0).sum()))
+        # steps without a solve (learning, holding at the goal) report solver_success false too
+        failed_solves = (diag["solver_success"] == 0) & (diag["solve_ms"] > 0)
+        solver_failures = max(int(diag["solver_failures_total"].max()), int(failed_solves.sum()))
     empty = np.zeros(0)
     return {
         "reached": reached,

@@ -222,7 +222,9 @@ def write_straight_past_circle(
             put(keys.ground_truth, odometry(t, x, y, yaw, speed if moving else 0.0), "nav_msgs/msg/Odometry", t)
             put(keys.odom, odometry(t, x, y, yaw, speed if moving else 0.0), "nav_msgs/msg/Odometry", t)
             put(keys.cmd_vel, twist_stamped(t, speed if moving else 0.0, 0.0), "geometry_msgs/msg/TwistStamped", t + 0.002)
-            put(keys.diagnostics, diagnostics(t, k, step_ms=4.0 + (k % 5), solve_ms=3.0 + (k % 3), train_ms=1.0,
+            # at the goal the agent holds without solving: solve_ms 0 and solver_success false, as the real one
+            put(keys.diagnostics, diagnostics(t, k, step_ms=4.0 + (k % 5), solve_ms=3.0 + (k % 3) if moving else 0.0,
+                                              train_ms=1.0, solver_success=moving, phase="navigating" if moving else "reached",
                                               goal_distance_m=math.hypot(gx - x, gy - y)),
                 "nmpc_lbf_msgs/msg/NmpcDiagnostics", t + 0.003)
             if k == n_drive and reached_at is None:
