@@ -24,6 +24,11 @@ Decisions the paper leaves open:
 - Heading: theta is unwrapped across steps so warm starts never jump by 2 pi; a goal heading, if
   given, is taken modulo 2 pi nearest the current heading, and its weight is 0 otherwise.
 - Failures never reach the robot: the command is always finite and within bounds (see Nmpc).
+- The garbage collector: after the solver and the network are built, the heap is frozen
+  (gc.freeze): the collector's older generations no longer rescan torch's and CasADi's
+  long-lived objects, which cost pauses of up to 9 ms in the loop (gen 2 up to 290 ms).
+  Measured on the bench sequence (300 steps, construction included): 295 gen-0, 27 gen-1 (43 ms
+  in all, up to 9 ms each) and 3 gen-2 collections (up to 290 ms) before; after, 6 gen-0 (0.5 ms).
 - Diagnostics report the barrier's age and the timings of the update that produced it.
   A scan with no valid ray (all NaN, say) trains nothing; if the barrier is then older than
   2 Ts the robot brakes (fallback "brake") rather than trust it.
@@ -33,6 +38,7 @@ The plan returned is the predicted AXLE trajectory (x, y, theta), Np + 1 rows, f
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 from dataclasses import dataclass
@@ -113,6 +119,11 @@ class Controller:
         self._last_update: tuple[object, float, float] = (None, 0.0, 0.0)
         if goal is not None:
             self.set_goal(goal)
+        # The solver and torch leave a large heap of long-lived objects; the collector's older
+        # generations rescanned it every few steps (pauses up to 9 ms in the loop, gen 2 up to
+        # 290 ms). Frozen, they are never scanned again: only what the steps allocate is.
+        gc.collect()
+        gc.freeze()
 
     # ---- public API ----------------------------------------------------------------------------
 
