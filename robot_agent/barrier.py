@@ -34,10 +34,18 @@ that contention than wall time):
   8 random scenes (4 circles, walls): 180-560, median ~310, i.e. 9-28 scans (0.45-1.4 s at Ts 0.05).
   `trusted` afterwards says whether the newest update met the thresholds (the controller decides
   what to do when it does not).
-- Cost per update at 360 rays (CPU median/p95, loaded machine): sample_scan 3.0/3.8 ms, update
-  (train + judge) 19.6/27.9 ms, together 22.5/31 ms (wall 33/56 under that load). Unloaded
-  estimate: 20 steps x ~0.85 ms + judge 1.4 ms + sampling 3 ms = ~21 ms. The judge looks at ~2048
+- Cost per update at 360 rays, before the hand-written training below (CPU median/p95, loaded
+  machine): sample_scan 3.0/3.8 ms, update (train + judge) 19.6/27.9 ms. Now, unloaded: 20 steps
+  x ~0.4 ms (gradient 0.39, Adam 0.04) + gather 0.2 + judge 1.5 ms + sampling 3.7 ms. The judge looks at ~2048
   samples (every unsafe one, exact false-safe rates; a strided share of the safe ones, weighted).
+- Training by hand, measured on the bench sequence (`nmpc-lbf bench controller`, unloaded, CPU):
+  the gradient of the weighted squared error is computed directly (no autograd graph; every
+  product writes into a view of one flat gradient vector), tanh is evaluated as 2 sigmoid(2z) - 1
+  (torch's CPU tanh was 5x slower than its sigmoid on 512 x 32), and one fused Adam step updates
+  the flat parameter vector that every layer's weight and bias is a view of. Same numbers as
+  autograd and per-layer Adam (weights agree to 1e-4 after 120 updates, identical trust
+  figures), train + judge 22.3/32.5 -> 12.8/15.6 ms (p50/p95) per update; bench barrier update
+  (sample + train + judge) p50/p95 24.1/29.0 -> 15.9/19-24 ms.
 - No background training thread: with a stand-in IPOPT solve using h_hat, a training thread
   beside the solver doubled the solve time here (GIL and 2 shared cores). Recommended order, in
   one thread: solve with the snapshot of the previous scan, publish the command, then sample and
@@ -161,7 +169,7 @@ class BarrierNet(torch.nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # addmm rather than calling the modules: ~10% less per Adam step on this tiny network
         for linear in self.linears[:-1]:
-            x = torch.tanh(torch.addmm(linear.bias, x, linear.weight.t()))
+            x = _tanh_layer(linear, x)
         last = self.linears[-1]
         return torch.addmm(last.bias, x, last.weight.t())[:, 0]
 
@@ -187,7 +195,9 @@ class BarrierLearner:
         with torch.random.fork_rng(devices=[]):  # seeded weights without touching the global RNG
             torch.manual_seed(settings.seed)
             self.net = BarrierNet(settings.layer_sizes)
-        self._optimizer = torch.optim.Adam(self.net.parameters(), lr=settings.learning_rate, fused=True)
+        self._flat, self._grad = _flatten_parameters(self.net)
+        # Adam is elementwise: one fused step over the flat vector is the per-layer Adam, cheaper.
+        self._optimizer = torch.optim.Adam([self._flat], lr=settings.learning_rate, fused=True)
         self._offset = np.zeros(2)
         self._replay: list[torch.Tensor] = []  # per scan an (N, 4) table: global x, y, label, weight
         self._stamp = float("nan")
@@ -277,12 +287,11 @@ class BarrierLearner:
         else:
             batches = table[None].expand(epochs, *table.shape)
             inputs = self._inputs(table[:, :2])[None].expand(epochs, len(table), 2)
-        for epoch in range(epochs):
-            batch = batches[epoch]
-            self._optimizer.zero_grad(set_to_none=True)
-            loss = (batch[:, 3] * (self.net(inputs[epoch]) - batch[:, 2]).square()).mean()
-            loss.backward()
-            self._optimizer.step()
+        with torch.no_grad():
+            for epoch in range(epochs):
+                batch = batches[epoch]
+                _weighted_mse_gradient(self.net, inputs[epoch], batch[:, 2], batch[:, 3], self._grad)
+                self._optimizer.step()
 
     def _judge(self, samples: Samples, epochs: int) -> TrainStats:
         s = self.settings
@@ -325,6 +334,54 @@ class BarrierLearner:
         idx = np.concatenate([np.flatnonzero(unsafe), chosen])
         share = np.concatenate([np.ones(int(unsafe.sum())), np.full(len(chosen), len(safe) / max(len(chosen), 1))])
         return idx, share
+
+
+def _tanh_layer(linear: torch.nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """tanh(x W^T + b) as 2 sigmoid(2 (x W^T + b)) - 1: torch's CPU tanh measured 5x slower than
+    its sigmoid here (48 vs 9 us on 512 x 32); the absolute difference is below 1e-7."""
+    return torch.sigmoid(torch.addmm(linear.bias, x, linear.weight.t(), beta=2.0, alpha=2.0)).mul_(2.0).sub_(1.0)
+
+
+def _flatten_parameters(net: BarrierNet) -> tuple[torch.nn.Parameter, torch.Tensor]:
+    """Re-seat every weight and bias of net as a view into one flat parameter (export order), and
+    return it with a gradient buffer of the same layout, whose views are each layer's gradients."""
+    params = [t for lin in net.linears for t in (lin.weight, lin.bias)]
+    flat = torch.nn.Parameter(torch.cat([t.detach().reshape(-1) for t in params]))
+    flat.grad = torch.zeros_like(flat)
+    k = 0
+    for lin in net.linears:
+        for name in ("weight", "bias"):
+            t = getattr(lin, name)
+            view = flat.data[k:k + t.numel()].view(t.shape)
+            setattr(lin, name, torch.nn.Parameter(view))
+            lin._flat_grad_views = getattr(lin, "_flat_grad_views", {})
+            lin._flat_grad_views[name] = flat.grad[k:k + t.numel()].view(t.shape)
+            k += t.numel()
+    return flat, flat.grad
+
+
+def _weighted_mse_gradient(net: BarrierNet, x: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor,
+                           grad: torch.Tensor) -> None:
+    """Gradient of mean(weights * (net(x) - labels)^2) into the flat buffer grad, by hand.
+
+    The same numbers as autograd (tests compare them) at about half the per-step cost on this tiny
+    network: no graph is recorded, and every product writes straight into its gradient view.
+    """
+    linears = net.linears
+    activations = [x]
+    for linear in linears[:-1]:
+        x = _tanh_layer(linear, x)
+        activations.append(x)
+    last = linears[-1]
+    out = torch.addmm(last.bias, x, last.weight.t())
+    delta = (out[:, 0] - labels).mul_(weights).mul_(2.0 / len(labels))[:, None]  # d loss / d out
+    for layer in range(len(linears) - 1, -1, -1):
+        linear, a_in = linears[layer], activations[layer]
+        views = linear._flat_grad_views
+        torch.mm(delta.t(), a_in, out=views["weight"])
+        torch.sum(delta, 0, out=views["bias"])
+        if layer:
+            delta = torch.ops.aten.tanh_backward(torch.mm(delta, linear.weight), a_in)  # * (1 - a^2)
 
 
 def _false_safe_rate(h: np.ndarray, unsafe: np.ndarray) -> float:
