@@ -21,8 +21,12 @@ Speed (measured): the network is evaluated once, batched over all 2 Np points (a
 matrix nodes; 2 Np separate calls made the Hessian ~5x slower, 50 ms a solve), and the stage
 dynamics and cost are SX functions mapped over the horizon. SX for the whole problem (expand)
 was 3-5x slower, jit compilation took 15 s for no gain. IPOPT warm-started with the previous
-primal-dual solution needs ~3 iterations a step and beat fatrop (which restarts its duals, ~9
-iterations) on the bench sequence: solve p50/p95 8.4/10.1 ms vs 14.8/20.6 ms.
+primal-dual solution beat fatrop (which restarts its duals, ~9 iterations) on the bench sequence:
+solve p50/p95 8.4/10.1 ms vs 14.8/20.6 ms. Each IPOPT iteration costs ~1 ms, so the tail is the
+iteration count: with the monotone barrier parameter 4 iterations median, 10 at p95 (15 max);
+the adaptive one (mu_strategy) and stopping at the first acceptable iterate that is feasible to
+1e-6 take 2 median, 5 at p95 (9 max): bench solve p50/p95 7.1/13.5 -> 5.2/8.1 ms, no fallback,
+the four closed-loop scenarios unchanged (all reached, no collision, no fallback).
 
 Parameters: current state, reference, heading weight and the barrier network's weights, so the
 solver is never rebuilt. Failures never reach the robot: a failed or unusable solve resets the
@@ -240,6 +244,12 @@ class Nmpc:
                     "warm_start_bound_push": 1e-6,
                     "warm_start_mult_bound_push": 1e-6,
                     "mu_init": 1e-3,
+                    # Warm-started, the adaptive barrier parameter needs 2 iterations where the
+                    # monotone one needed 4 (p95 5 vs 10), and one acceptable iterate ends the
+                    # solve, but only one that is feasible to 1e-6 (dynamics and barrier condition).
+                    "mu_strategy": "adaptive",
+                    "acceptable_iter": 1,
+                    "acceptable_constr_viol_tol": 1e-6,
                 },
             }
         self._solver = casadi.nlpsol("nmpc_lbf", s.solver, nlp, options)

@@ -77,7 +77,7 @@ class NmpcSettings:
     side_bias_h_width: float = 0.05
     """Width of the smooth switch of the side bias, in barrier units."""
     solver: str = "ipopt"
-    """"ipopt" (default: warm-started primal and dual, 3 iterations a step) or "fatrop" (stage-wise
+    """"ipopt" (default: warm-started primal and dual, 2 iterations a step) or "fatrop" (stage-wise
     structure, but it does not warm start its duals: 8-9 iterations). Measured on the bench
     sequence, same load: ipopt solve p50/p95 8.4/10.1 ms, fatrop 14.8/20.6 ms."""
     max_iterations: int = 50
