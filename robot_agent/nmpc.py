@@ -83,10 +83,14 @@ def model_step(state: np.ndarray, u: np.ndarray, dt: float, a: float) -> np.ndar
 
 
 def rollout(state: np.ndarray, inputs: np.ndarray, dt: float, a: float) -> np.ndarray:
-    """States (N+1, 3) from a start state and inputs (N, 2)."""
-    states = [np.asarray(state, dtype=float)]
-    for u in inputs:
-        states.append(model_step(states[-1], u, dt, a))
+    """States (N+1, 3) from a start state and inputs (N, 2): model_step in plain floats (a numpy
+    call per step cost ~8 us each, a tenth of a millisecond per solve)."""
+    x, y, th = (float(v) for v in np.asarray(state, dtype=float).reshape(NX))
+    states = [(x, y, th)]
+    for v, w in np.asarray(inputs, dtype=float).reshape(-1, NU).tolist():
+        c, s = math.cos(th), math.sin(th)
+        x, y, th = x + dt * (v * c - a * w * s), y + dt * (v * s + a * w * c), th + dt * w
+        states.append((x, y, th))
     return np.array(states)
 
 
