@@ -45,7 +45,11 @@ that contention than wall time):
   the flat parameter vector that every layer's weight and bias is a view of. Same numbers as
   autograd and per-layer Adam (weights agree to 1e-4 after 120 updates, identical trust
   figures), train + judge 22.3/32.5 -> 12.8/15.6 ms (p50/p95) per update; bench barrier update
-  (sample + train + judge) p50/p95 24.1/29.0 -> 15.9/19-24 ms.
+  (sample + train + judge), two runs each, interleaved: p50 24.0-24.1 -> 16.0-16.3 ms, p95
+  29.0-36.8 -> 21.8-24.0 ms (the p95 moves with whatever else runs on the machine).
+  Batch size 384 or 256 instead of 512 (3-6 ms less) raised the worst deep near-robot false-safe
+  rate on the bench sequence to 0.024 (above the 2 % threshold) and 0.007 (vs 0.003), and 256
+  needed 500 instead of 340 epochs to `ready`: 512 stays.
 - No background training thread: with a stand-in IPOPT solve using h_hat, a training thread
   beside the solver doubled the solve time here (GIL and 2 shared cores). Recommended order, in
   one thread: solve with the snapshot of the previous scan, publish the command, then sample and

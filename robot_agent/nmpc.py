@@ -25,8 +25,11 @@ primal-dual solution beat fatrop (which restarts its duals, ~9 iterations) on th
 solve p50/p95 8.4/10.1 ms vs 14.8/20.6 ms. Each IPOPT iteration costs ~1 ms, so the tail is the
 iteration count: with the monotone barrier parameter 4 iterations median, 10 at p95 (15 max);
 the adaptive one (mu_strategy) and stopping at the first acceptable iterate that is feasible to
-1e-6 take 2 median, 5 at p95 (9 max): bench solve p50/p95 7.1/13.5 -> 5.2/8.1 ms, no fallback,
-the four closed-loop scenarios unchanged (all reached, no collision, no fallback).
+1e-6 take 2 median, 5 at p95 (9 max): bench solve p50/p95 7.1-7.3/13.5-14.9 -> 5.0/7.9-8.1 ms,
+no fallback; the four closed-loop scenarios unchanged (all reached, no collision, no fallback).
+Tried and dropped (more iterations in the tail): duals shifted one stage like the primal guess,
+nlp_scaling_method none, mu_oracle loqo or probing; mu_init 1e-2 and acceptable_tol 1e-2 gained
+nothing.
 
 Parameters: current state, reference, heading weight and the barrier network's weights, so the
 solver is never rebuilt. Failures never reach the robot: a failed or unusable solve resets the
