@@ -24,7 +24,6 @@ import json
 import logging
 import os
 import platform
-import signal
 import sys
 import tempfile
 import threading
@@ -33,6 +32,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
+from nmpc_lbf.processes import stop_event_on_signals
 
 log = logging.getLogger("bench.fleet")
 
@@ -87,8 +88,9 @@ def percentile(values, q: float) -> float:
 
 def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
     """Deadlines, latency and step times of every robot from a recording."""
-    from nmpc_lbf.wire.codec import decode
     from nmpc_log.mcap_io import header_stamp_ns, iter_messages
+
+    from nmpc_lbf.wire.codec import decode
 
     scans: dict[str, dict[int, int]] = {r: {} for r in robots}  # stamp -> first receive time (ns)
     cmds: dict[str, dict[int, int]] = {r: {} for r in robots}
@@ -285,9 +287,7 @@ def main(argv: list[str]) -> int:
 
     args = parse_args(argv)
     settings = FleetBenchSettings(counts=fleet_sizes(args), duration_s=args.duration, agent=args.agent)
-    interrupted = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: interrupted.set())
+    interrupted = stop_event_on_signals()
     info = machine()
     print(f"machine: {info['platform']}, {info['cpu']}, {info['cpu_count']} cpus, load {info['load_average_at_start']}")
     print(f"fleet sizes {settings.counts}, realtime Ts = {TS} s, {settings.duration_s} s each "

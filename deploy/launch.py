@@ -26,7 +26,6 @@ exit codes (the first that applies):
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import os
 import shutil

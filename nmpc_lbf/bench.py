@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib
-import sys
 
 BENCHMARKS = {
     "world": ("world_server.bench", "world step time for 1, 8 and 64 robots x 360 rays"),

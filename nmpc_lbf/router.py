@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import threading
 
 import zenoh
 
+from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, config_file, session_config
 
 log = logging.getLogger("router")
@@ -27,9 +26,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 def main(argv: list[str]) -> int:
     args = parse_args(argv)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_event_on_signals()
     conf = session_config(args.connect, mode="router", listen=args.listen, file=args.config)
     with zenoh.open(conf) as session:
         log.info("router %s listening on %s", session.zid(), args.listen)

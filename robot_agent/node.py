@@ -35,7 +35,6 @@ import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import logging  # noqa: E402
 import math  # noqa: E402
-import signal  # noqa: E402
 import sys  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
@@ -48,6 +47,7 @@ from nmpc_lbf.wire.codec import decode, encode, header, msg_class, seconds_from_
 from nmpc_lbf.wire.keys import CLOCK, RobotKeys  # noqa: E402
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session  # noqa: E402
 from robot_agent.observation import Pose, Scan  # noqa: E402
+from nmpc_lbf.processes import stop_event_on_signals  # noqa: E402
 
 log = logging.getLogger("agent")
 
@@ -528,9 +528,7 @@ def main(argv: list[str]) -> int:
         parser.error(str(exc))
     settings = NodeSettings(robot=args.robot, goal=goal, connect=args.connect, stale_after_s=args.stale_after)
 
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_event_on_signals()
 
     import torch
 

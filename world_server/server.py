@@ -21,14 +21,14 @@ import argparse
 import dataclasses
 import logging
 import math
-import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
+from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.codec import decode, encode, header, stamp_key
 from nmpc_lbf.wire.keys import CLOCK, TF, WORLD_EVENTS, WORLD_MARKERS, WORLD_SERVER_TOKEN, RobotKeys
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session
@@ -341,9 +341,7 @@ def main(argv: list[str]) -> int:
         return 2
     settings = ServerSettings(mode=scenario.world.mode, step_timeout=args.step_timeout, wait_agents=args.wait_agents)
     world = World(scenario)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_event_on_signals()
     with open_session(args.connect) as session:
         if stop.is_set():
             return 0

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import signal
 import sys
 import threading
 import time
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import zenoh
 
+from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.codec import encode, msg_class, stamp_from_seconds
 from nmpc_lbf.wire.keys import CLOCK, WORLD_EVENTS
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session
@@ -218,9 +218,7 @@ def main(argv: list[str]) -> int:
         out=args.out, connect=args.connect, keys=args.keys, flush_period_s=args.flush_period,
         writer=WriterSettings(compression=args.compression),
     )
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_event_on_signals()
     record(settings, stop)
     return 0
 

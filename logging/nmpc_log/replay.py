@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 import time
@@ -26,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session
 from nmpc_log.mcap_io import iter_messages, list_channels
 
@@ -159,9 +159,7 @@ def main(argv: list[str]) -> int:
     settings = ReplaySettings(
         path=args.mcap, connect=args.connect, speed=args.speed, keys=tuple(args.keys or ["**"]), loop=args.loop
     )
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_event_on_signals()
     replay(settings, stop)
     return 0
 
