@@ -45,7 +45,7 @@ import numpy as np  # noqa: E402
 
 from nmpc_lbf.wire.codec import decode, encode, header, msg_class, seconds_from_stamp, stamp_key  # noqa: E402
 from nmpc_lbf.wire.keys import CLOCK, RobotKeys  # noqa: E402
-from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session  # noqa: E402
+from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, declare_publisher, open_session  # noqa: E402
 from robot_agent.observation import Pose, Scan  # noqa: E402
 from nmpc_lbf.processes import stop_event_on_signals  # noqa: E402
 
@@ -341,10 +341,10 @@ class AgentNode:
         self.token = None
         fast = dict(express=True)
         keys = self.keys
-        self.cmd_pub = session.declare_publisher(keys.cmd_vel, **fast)
-        self.plan_pub = session.declare_publisher(keys.plan)
-        self.diag_pub = session.declare_publisher(keys.diagnostics)
-        self.barrier_pub = session.declare_publisher(keys.barrier)
+        self.cmd_pub = declare_publisher(session, keys.cmd_vel, **fast)
+        self.plan_pub = declare_publisher(session, keys.plan)
+        self.diag_pub = declare_publisher(session, keys.diagnostics)
+        self.barrier_pub = declare_publisher(session, keys.barrier)
         self.subs = [
             session.declare_subscriber(keys.scan, self._guarded("scan", self.on_scan)),
             session.declare_subscriber(keys.odom, self._guarded("odom", self.on_odom)),

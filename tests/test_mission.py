@@ -80,6 +80,17 @@ def test_run_reaches_every_goal_without_collision_checked_from_the_mcap(tmp_path
         x, y = pose(run[f"{robot}/ground_truth"][-1])
         assert math.hypot(x - goal[0], y - goal[1]) <= E_REF, f"{robot} ended at ({x:.3f}, {y:.3f}), goal {goal}"
         assert_commands_finite(run[f"{robot}/cmd_vel"])
+        assert_nothing_lost(run[f"{robot}/ground_truth"], run[f"{robot}/cmd_vel"], robot)
+    assert "step timeout" not in (out / "logs" / "world.log").read_text()
+
+
+def assert_nothing_lost(ground_truth, commands, robot: str, dt: float = 0.05) -> None:
+    """Every simulation step is in the recording, and every step but the final one has its command."""
+    steps = [round(seconds_from_stamp(m.header.stamp) / dt) for m in ground_truth]
+    assert steps == list(range(steps[0], steps[-1] + 1)), f"{robot}: steps missing from the recording"
+    answered = {round(seconds_from_stamp(c.header.stamp) / dt) for c in commands}
+    unanswered = sorted(set(steps) - answered - {steps[-1]})
+    assert not unanswered, f"{robot}: no command recorded for steps {unanswered[:10]}"
 
 
 class GroundTruth:

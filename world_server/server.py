@@ -31,7 +31,7 @@ import zenoh
 from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.codec import decode, encode, header, stamp_key
 from nmpc_lbf.wire.keys import CLOCK, TF, WORLD_EVENTS, WORLD_MARKERS, WORLD_SERVER_TOKEN, RobotKeys
-from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session
+from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, declare_publisher, open_session
 from world_server import messages as msgs
 from world_server.scenario import Scenario, ScenarioError, load_scenario
 from world_server.sim import RUN_FINISHED, Event, World
@@ -142,16 +142,14 @@ class WorldServer:
         self.keys = {name: RobotKeys(name) for name in world.names}
         fast = dict(express=True)
         self.pub = {
-            (name, kind): session.declare_publisher(getattr(keys, kind), **fast)
+            (name, kind): declare_publisher(session, getattr(keys, kind), **fast)
             for name, keys in self.keys.items()
             for kind in ("scan", "odom", "ground_truth")
         }
-        self.clock_pub = session.declare_publisher(CLOCK, **fast)
-        self.tf_pub = session.declare_publisher(TF)
-        self.markers_pub = session.declare_publisher(WORLD_MARKERS)
-        self.events_pub = session.declare_publisher(
-            WORLD_EVENTS, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
-        )
+        self.clock_pub = declare_publisher(session, CLOCK, **fast)
+        self.tf_pub = declare_publisher(session, TF)
+        self.markers_pub = declare_publisher(session, WORLD_MARKERS)
+        self.events_pub = declare_publisher(session, WORLD_EVENTS)
         self.token = session.liveliness().declare_token(WORLD_SERVER_TOKEN)
         self.cmd_sub = session.declare_subscriber("*/cmd_vel", self.inbox.on_cmd_vel)
         self.agent_sub = session.liveliness().declare_subscriber("*/agent", self.inbox.on_agent_token, history=True)

@@ -26,7 +26,7 @@ import numpy as np
 import zenoh
 
 from nmpc_lbf.processes import stop_event_on_signals
-from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session
+from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, declare_publisher, open_session
 from nmpc_log.mcap_io import iter_messages, list_channels
 
 log = logging.getLogger("replay")
@@ -110,9 +110,7 @@ def replay(settings: ReplaySettings, stop: threading.Event) -> int:
     total = 0
     with open_session(settings.connect) as session:
         publishers = {
-            key: session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, express=True
-            )
+            key: declare_publisher(session, key, express=True)
             for key in keys
         }
         messages = load_messages(settings.path, keys)

@@ -42,3 +42,18 @@ def session_config(
 def open_session(connect: str | None = DEFAULT_ENDPOINT, **kwargs) -> zenoh.Session:
     """Open a session; use as `with open_session(endpoint) as session:`."""
     return zenoh.open(session_config(connect, **kwargs))
+
+
+def declare_publisher(session: zenoh.Session, key: str, *, express: bool = False) -> zenoh.Publisher:
+    """A reliable publisher that blocks rather than drops when a queue is full.
+
+    Zenoh's default congestion control drops: on 2 loaded cores a 4-robot run lost 2-4 % of its
+    messages on the way to the recorder, and one dropped cmd_vel stalled a lockstep step for the
+    whole step timeout. Nothing on this wire may be lost, so every project publisher blocks.
+    """
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+        express=express,
+    )
