@@ -9,12 +9,12 @@ import sys
 import numpy as np
 import pytest
 
-from nmpc_log.barrier_net import evaluate
 from nmpc_log.mcap_io import WriterSettings
+from nmpc_log.plots import barrier_values
 from nmpc_log.report import write_report
 from nmpc_log.scene import Scene
 from nmpc_log.synthetic import (
-    fitted_barrier, marker, marker_array, polygon_marker, write_straight_past_circle, write_two_robots_passing,
+    barrier_weights, fitted_barrier, marker, marker_array, polygon_marker, write_straight_past_circle, write_two_robots_passing,
 )
 
 TOP_KEYS = ["scenario", "mode", "sim_time_s", "wall_time_s", "success", "collisions", "makespan_s", "robots"]
@@ -115,14 +115,19 @@ def test_closed_walls_are_segments_and_polygons_are_filled():
     assert scene.clearances(np.array([[0.5, 0.0]]), robot_radius=0.105)[0] == pytest.approx(0.3 - 0.105)
 
 
-def test_numpy_barrier_equals_the_agents_export():
-    export = pytest.importorskip("robot_agent.barrier_export")
+def test_the_reports_barrier_from_a_wire_message_equals_the_agents_export():
+    from robot_agent import barrier_export as export
+    from nmpc_lbf.wire import decode, encode
+
     rng = np.random.default_rng(3)
     sizes = export.PAPER_LAYER_SIZES
     snapshot = export.BarrierSnapshot(sizes, rng.normal(0, 0.5, export.n_weights(sizes)),
                                       np.array([0.3, -0.2]), 0.7, 1.0)
     points = rng.uniform(-2, 2, size=(50, 2))
-    ours = evaluate(sizes, np.asarray(snapshot.weights, np.float32), snapshot.input_offset, snapshot.input_scale, points)
+    typename = "nmpc_lbf_msgs/msg/BarrierWeights"
+    msg = decode(encode(barrier_weights(1.0, sizes, snapshot.weights, snapshot.input_offset, snapshot.input_scale),
+                        typename), typename)
+    ours = barrier_values(msg, points)
     theirs = export.evaluate_snapshot(
         export.BarrierSnapshot(sizes, np.asarray(snapshot.weights, np.float32).astype(np.float64),
                                snapshot.input_offset, snapshot.input_scale, 1.0), points)
@@ -133,7 +138,7 @@ def test_fitted_synthetic_barrier_is_negative_inside_an_obstacle():
     scene = Scene()
     scene.apply(marker_array([polygon_marker(0.0, 0, [(0.5, -0.3), (1.0, -0.3), (1.0, 0.3), (0.5, 0.3)])]))
     msg = fitted_barrier(0.0, (0.0, 0.0), scene)
-    h = evaluate(msg.layer_sizes, msg.weights, msg.input_offset, msg.input_scale, np.array([[0.75, 0.0], [-0.8, 0.0]]))
+    h = barrier_values(msg, np.array([[0.75, 0.0], [-0.8, 0.0]]))
     assert h[0] < 0 < h[1]
 
 

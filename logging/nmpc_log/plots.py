@@ -25,7 +25,7 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Circle as CirclePatch  # noqa: E402
 from matplotlib.patches import Polygon as PolygonPatch  # noqa: E402
 
-from nmpc_log.barrier_net import evaluate_barrier  # noqa: E402
+from robot_agent.barrier_export import BarrierSnapshot, evaluate_snapshot  # noqa: E402
 from nmpc_log.metrics import goal_distance  # noqa: E402
 from nmpc_log.rundata import RunData  # noqa: E402
 from nmpc_log.scene import ROBOT_RADIUS, WALL_NS, Circle, Polygon, Scene, Segments  # noqa: E402
@@ -44,6 +44,18 @@ class PlotSettings:
     barrier_half_width: float = 1.5  # m around the robot (the agent's sampling range d_max)
     barrier_grid: int = 161  # points per side
 
+
+
+def barrier_values(barrier, points: np.ndarray) -> np.ndarray:
+    """h_hat of a recorded barrier (rundata.Barrier or a BarrierWeights message) at points (N, 2).
+
+    Evaluated by the agent's own export code, so the heat map is the network the agent used.
+    """
+    snapshot = BarrierSnapshot(
+        tuple(int(n) for n in barrier.layer_sizes), barrier.weights, barrier.input_offset,
+        float(barrier.input_scale), float(getattr(barrier, "t", 0.0)),
+    )
+    return evaluate_snapshot(snapshot, points)
 
 def robot_colors(robots: list[str]) -> dict[str, tuple]:
     cmap = matplotlib.colormaps["tab10" if len(robots) <= 10 else "tab20"]
@@ -235,7 +247,7 @@ def plot_barrier(run: RunData, robot: str, path: Path, settings: PlotSettings) -
             k, (cx, cy), yaw = None, barrier.input_offset[:2], 0.0
         gx, gy = np.meshgrid(np.linspace(cx - half, cx + half, n), np.linspace(cy - half, cy + half, n))
         try:
-            h = evaluate_barrier(barrier, np.stack([gx.ravel(), gy.ravel()], axis=1)).reshape(gx.shape)
+            h = barrier_values(barrier, np.stack([gx.ravel(), gy.ravel()], axis=1)).reshape(gx.shape)
         except ValueError as exc:
             log.warning("barrier of %s at %.2f s not drawn: %s", robot, barrier.t, exc)
             h = None
