@@ -31,8 +31,14 @@ Tried and dropped (more iterations in the tail): duals shifted one stage like th
 nlp_scaling_method none, mu_oracle loqo or probing; mu_init 1e-2 and acceptable_tol 1e-2 gained
 nothing.
 
-Parameters: current state, reference, heading weight and the barrier network's weights, so the
-solver is never rebuilt. Failures never reach the robot: a failed or unusable solve resets the
+The barrier is pluggable (`BarrierModel`): anything that writes h for a 2 x N batch of points as a
+CasADi expression of an NLP parameter vector, and evaluates the same h in numpy. The learned
+network (`NetworkBarrier`, the default) is one; robot_agent.scan_barrier's smooth distance to the
+scan's returns is another. The solver is built once per model; each step only the parameter
+vector changes.
+
+Parameters: current state, reference, heading weight and the barrier's parameters (the network's
+weights, or the scan's returns), so the solver is never rebuilt. Failures never reach the robot: a failed or unusable solve resets the
 warm start and falls back to the shifted previous plan if it still satisfies the condition under
 the current barrier, else brakes.
 """
@@ -42,7 +48,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Protocol, Sequence, runtime_checkable
 
 import casadi
 import numpy as np
@@ -121,13 +127,58 @@ def batched_barrier(layer_sizes: Sequence[int], points: casadi.MX, params: casad
     return a
 
 
-class Nmpc:
-    """The NMPC-LBF solver for one robot. Build once; call `solve` every step."""
+@runtime_checkable
+class BarrierModel(Protocol):
+    """A barrier h(p) (h >= 0 safe) that the NMPC can constrain: h as a CasADi expression whose
+    parameters are NLP parameters (so the solver is built once), and the same h in numpy (for the
+    fallback's check, diagnostics and tests)."""
 
-    def __init__(self, settings: NmpcSettings, layer_sizes: Sequence[int] = barrier_export.PAPER_LAYER_SIZES):
+    @property
+    def n_params(self) -> int:
+        """Length of the parameter vector."""
+
+    def casadi_batch(self, points: casadi.MX, params: casadi.MX) -> casadi.MX:
+        """h at the columns of points (2 x N) as a 1 x N row; params an n_params x 1 symbol."""
+
+    def evaluate(self, params: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """h at points (N, 2) in numpy float64 for a parameter vector: (N,)."""
+
+
+@dataclass(frozen=True)
+class NetworkBarrier:
+    """The learned barrier network h_hat (the paper's), parameters in barrier_export's layout."""
+
+    layer_sizes: tuple[int, ...] = barrier_export.PAPER_LAYER_SIZES
+
+    @property
+    def n_params(self) -> int:
+        return barrier_export.n_parameters(self.layer_sizes)
+
+    def casadi_batch(self, points: casadi.MX, params: casadi.MX) -> casadi.MX:
+        return batched_barrier(self.layer_sizes, points, params)
+
+    def evaluate(self, params: np.ndarray, points: np.ndarray) -> np.ndarray:
+        return barrier_export.evaluate_parameters(self.layer_sizes, params, points)
+
+
+class Nmpc:
+    """The NMPC-LBF solver for one robot. Build once; call `solve` every step.
+
+    barrier: a BarrierModel, or the layer sizes of a learned network (NetworkBarrier).
+    """
+
+    def __init__(
+        self,
+        settings: NmpcSettings,
+        barrier: BarrierModel | Sequence[int] = barrier_export.PAPER_LAYER_SIZES,
+    ):
         self.settings = settings
-        self.layer_sizes = tuple(layer_sizes)
-        self.n_barrier_params = barrier_export.n_parameters(self.layer_sizes)
+        if not isinstance(barrier, BarrierModel):
+            barrier = NetworkBarrier(tuple(int(n) for n in barrier))
+        self.barrier = barrier
+        #: the network's layer sizes for the learned barrier, None for another model
+        self.layer_sizes: tuple[int, ...] | None = getattr(barrier, "layer_sizes", None)
+        self.n_barrier_params = int(barrier.n_params)
         self.fallbacks = 0
         self.solver_failures = 0
         self._build()
@@ -186,11 +237,11 @@ class Nmpc:
             if s.solver == "fatrop":
                 # p(k+1) as the function of stage k it is: column k depends on stage k only, so
                 # fatrop sees a stage-wise structure (2 Np network points).
-                h_all = batched_barrier(self.layer_sizes, casadi.horzcat(x_mat[:2, :], x_next_mat[:2, :]), wb)
+                h_all = self.barrier.casadi_batch(casadi.horzcat(x_mat[:2, :], x_next_mat[:2, :]), wb)
                 h_now, h_next = h_all[:n], h_all[n:]
             else:
                 # IPOPT needs no stage locality: the network at the Np + 1 states alone (half the work).
-                h_all = batched_barrier(self.layer_sizes, casadi.horzcat(x_mat, xs[n])[:2, :], wb)
+                h_all = self.barrier.casadi_batch(casadi.horzcat(x_mat, xs[n])[:2, :], wb)
                 h_now, h_next = h_all[:n], h_all[1:]
             s_mat = casadi.horzcat(*ss)
         else:
@@ -303,8 +354,8 @@ class Nmpc:
         return rollout(state, inputs, self.settings.dt, self.settings.lookahead), inputs
 
     def barrier_along(self, states: np.ndarray, barrier_params: np.ndarray) -> np.ndarray:
-        """h_hat at every state's (px, py) with the given network parameters."""
-        return barrier_export.evaluate_parameters(self.layer_sizes, barrier_params, states[:, :2])
+        """h at every state's (px, py) with the given barrier parameters."""
+        return self.barrier.evaluate(barrier_params, states[:, :2])
 
     def _plan_satisfies_condition(self, states: np.ndarray, barrier_params: np.ndarray | None) -> bool:
         if not self.settings.barrier_condition or barrier_params is None:
