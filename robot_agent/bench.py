@@ -25,7 +25,9 @@ import time
 import numpy as np
 
 from robot_agent.observation import Pose, Scan
-from robot_agent.settings import ControllerSettings, add_settings_arguments, settings_from_args, settings_from_overrides
+from robot_agent.settings import (
+    GROUPS, ControllerSettings, add_settings_arguments, settings_from_args, settings_from_overrides,
+)
 
 BOUNDS = (-2.5, -1.5, 2.5, 1.5)
 RAYS = 360
@@ -167,9 +169,9 @@ def _config_dict(settings: ControllerSettings) -> dict:
         return list(v) if isinstance(v, tuple) else v
 
     flat = {}
-    for group in ("nmpc", "sampling", "barrier"):
+    for group in GROUPS:
         flat.update({k: plain(v) for k, v in dataclasses.asdict(getattr(settings, group)).items()})
-    flat.update({f.name: getattr(settings, f.name) for f in dataclasses.fields(settings) if f.name not in ("nmpc", "sampling", "barrier")})
+    flat.update({f.name: getattr(settings, f.name) for f in dataclasses.fields(settings) if f.name not in GROUPS})
     return flat
 
 

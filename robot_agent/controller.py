@@ -1,12 +1,18 @@
 """One robot's NMPC-LBF controller as a plain object: scan + pose in, command + plan + diagnostics out.
 
-Data flow (the paper's Algorithm 1, one loop iteration):
+Data flow (the paper's Algorithm 1, one loop iteration), for the learned barrier:
     scan, pose -> sampling.sample_scan -> samples -> BarrierLearner.update -> barrier snapshot
                -> Nmpc.solve (barrier condition with the snapshot's weights) -> command (v, w)
 By default `step` solves with the barrier of the previous scan and `learn` (after the command is
 out) trains on this one: the control latency is the solve alone, the barrier is Ts old (the bar
 is 2 Ts), and everything stays in one thread (a training thread beside the solver measured
 slower here: GIL and two shared cores). `train_before_solve` gives the paper's order.
+
+The same NMPC serves the evaluation's other barrier sources (ControllerSettings.barrier_source,
+chosen by robot_agent.methods): "scan" solves with robot_agent.scan_barrier's h computed from
+this very scan (age 0, nothing to learn, no start-up hold), "none" solves without any barrier
+(barrier_condition false; no detour, no start-up hold). For both, learn() does nothing and
+barrier_snapshot() is None.
 
 Decisions the paper leaves open:
 - Start-up: the robot is held still (command (0, 0), phase "learning") until the learner says its
@@ -47,9 +53,10 @@ import numpy as np
 
 from robot_agent import barrier_export
 from robot_agent.barrier import BarrierLearner
-from robot_agent.nmpc import Nmpc, lookahead_state
+from robot_agent.nmpc import BarrierModel, NetworkBarrier, Nmpc, lookahead_state
 from robot_agent.observation import Pose, Scan
 from robot_agent.sampling import sample_scan
+from robot_agent.scan_barrier import ScanBarrier
 from robot_agent.settings import ControllerSettings
 
 PHASE_IDLE, PHASE_LEARNING, PHASE_NAVIGATING, PHASE_REACHED = "idle", "learning", "navigating", "reached"
@@ -103,8 +110,15 @@ class Controller:
 
     def __init__(self, settings: ControllerSettings | None = None, goal: tuple[float, ...] | None = None):
         self.settings = settings or ControllerSettings()
-        self.learner = BarrierLearner(self.settings.barrier)
-        self.nmpc = Nmpc(self.settings.nmpc, self.learner.snapshot().layer_sizes)
+        self.source = self.settings.barrier_source
+        #: the online learner of the barrier network, None unless barrier_source is "learned"
+        self.learner = BarrierLearner(self.settings.barrier) if self.source == "learned" else None
+        self.barrier_model: BarrierModel
+        if self.source == "scan":
+            self.barrier_model = ScanBarrier(self.settings.scan_barrier, self.settings.sampling.delta)
+        else:
+            self.barrier_model = NetworkBarrier(tuple(self.settings.barrier.layer_sizes))
+        self.nmpc = Nmpc(self.settings.nmpc, self.barrier_model)
         self.goal: tuple[float, ...] | None = None
         self._reached = False
         self._step = 0
@@ -113,8 +127,8 @@ class Controller:
         self.max_barrier_age_s = 2 * self.settings.nmpc.dt + 1e-9
         self.stale_brakes = 0
         self._pending: tuple[Scan, Pose] | None = None
-        self._snapshot = self.learner.snapshot()
-        self._params = barrier_export.barrier_parameters(self._snapshot)
+        self._snapshot = self.learner.snapshot() if self.learner is not None else None
+        self._params = barrier_export.barrier_parameters(self._snapshot) if self._snapshot is not None else None
         self.detour = 0.0  # 0..1, share of detour_angle applied now
         self._last_update: tuple[object, float, float] = (None, 0.0, 0.0)
         if goal is not None:
@@ -138,9 +152,9 @@ class Controller:
             self._reached = False
             self.nmpc.reset_warm_start()
 
-    def barrier_snapshot(self) -> barrier_export.BarrierSnapshot:
+    def barrier_snapshot(self) -> barrier_export.BarrierSnapshot | None:
         """The barrier network the next step will use (layer sizes, weights, input transform, and
-        the stamp of the scan it was trained on)."""
+        the stamp of the scan it was trained on); None without a learned barrier."""
         return self._snapshot
 
     def learn(self) -> None:
@@ -150,6 +164,8 @@ class Controller:
             return
         scan, pose = self._pending
         self._pending = None
+        if self.learner is None:
+            return
         t0 = time.perf_counter()
         samples = sample_scan(scan, pose, self.settings.sampling)
         t1 = time.perf_counter()
@@ -162,7 +178,7 @@ class Controller:
 
     def close(self) -> None:
         """Release the learner's resources (a background thread, if any)."""
-        close = getattr(self.learner, "close", None)
+        close = getattr(self.learner, "close", None) if self.learner is not None else None
         if close is not None:
             close()
 
@@ -186,16 +202,25 @@ class Controller:
         axle = np.array([pose.x, pose.y, theta])
         stats, sample_ms, train_ms = self._last_update
 
-        trusted = bool(self.learner.trusted)
-        ready = bool(getattr(self.learner, "ready", trusted))  # trusted once: start-up is over
-        snapshot = self._snapshot
-        params = self._params if ready else None
+        if self.learner is not None:
+            trusted = bool(self.learner.trusted)
+            ready = bool(getattr(self.learner, "ready", trusted))  # trusted once: start-up is over
+            snapshot = self._snapshot
+            params = self._params if ready else None
+            age = scan.stamp - snapshot.stamp if math.isfinite(snapshot.stamp) else math.inf
+        elif self.source == "scan":  # this scan's returns are the barrier: nothing to wait for
+            t_sample = time.perf_counter()
+            params = self.barrier_model.parameters(scan, pose)
+            stats, sample_ms, train_ms = None, 1000 * (time.perf_counter() - t_sample), 0.0
+            trusted = ready = True
+            age = 0.0
+        else:  # no barrier at all
+            params, trusted, ready, age = None, False, True, 0.0
         a = self.settings.nmpc.lookahead
         state = lookahead_state(pose.x, pose.y, theta, a)
         goal_distance = self._goal_distance(axle)
 
         phase = self._phase(goal_distance, ready)
-        age = scan.stamp - snapshot.stamp if math.isfinite(snapshot.stamp) else math.inf
         stale = age > self.max_barrier_age_s
         solve = None
         if phase == PHASE_NAVIGATING and stale:
@@ -204,7 +229,7 @@ class Controller:
             self.stale_brakes += 1
         elif phase == PHASE_NAVIGATING:
             reference, heading_weight = self._reference(theta)
-            reference = self._detour(reference, state, params, snapshot.layer_sizes, goal_distance)
+            reference = self._detour(reference, state, params, goal_distance)
             solve = self.nmpc.solve(state, reference, params, heading_weight, self._position_scale(goal_distance))
             command = solve.command
             plan = self._axle_plan(solve.states)
@@ -217,7 +242,7 @@ class Controller:
         if solve is not None:
             min_h = solve.min_predicted_h
         elif params is not None:
-            min_h = float(barrier_export.evaluate_parameters(snapshot.layer_sizes, params, state[None, :2])[0])
+            min_h = float(self.barrier_model.evaluate(params, state[None, :2])[0])
         else:
             min_h = 0.0
         if not self.settings.train_before_solve:
@@ -285,7 +310,7 @@ class Controller:
             goal_theta, weight = theta, 0.0
         return np.array([self.goal[0] + a * math.cos(goal_theta), self.goal[1] + a * math.sin(goal_theta), goal_theta]), weight
 
-    def _detour(self, reference, state, params, layer_sizes, goal_distance) -> np.ndarray:
+    def _detour(self, reference, state, params, goal_distance) -> np.ndarray:
         """The right-hand rule: rotate the reference clockwise about the robot while the straight
         path to the goal is blocked in the barrier (see ControllerSettings.detour_angle)."""
         s = self.settings
@@ -297,7 +322,7 @@ class Controller:
         if distance > 1e-6 and goal_distance > 2 * s.nmpc.e_ref:
             reach = min(distance, s.detour_probe)
             probes = state[:2] + np.outer(np.linspace(0.1, 1.0, 8) * reach, to_goal / distance)
-            h_min = float(np.min(barrier_export.evaluate_parameters(layer_sizes, params, probes)))
+            h_min = float(np.min(self.barrier_model.evaluate(params, probes)))
             blocked = float(np.clip((s.detour_h_on - h_min) / s.detour_h_on, 0.0, 1.0))
         self.detour = max(blocked, self.detour - s.detour_release)
         if self.detour <= 0.0:

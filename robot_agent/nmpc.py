@@ -38,9 +38,9 @@ scan's returns is another. The solver is built once per model; each step only th
 vector changes.
 
 Parameters: current state, reference, heading weight and the barrier's parameters (the network's
-weights, or the scan's returns), so the solver is never rebuilt. Failures never reach the robot: a failed or unusable solve resets the
-warm start and falls back to the shifted previous plan if it still satisfies the condition under
-the current barrier, else brakes.
+weights, or the scan's returns), so the solver is never rebuilt. Failures never reach the robot:
+a failed or unusable solve resets the warm start and falls back to the shifted previous plan if
+it still satisfies the condition under the current barrier, else brakes.
 """
 
 from __future__ import annotations

@@ -1,15 +1,18 @@
 """Controller settings as frozen dataclasses, with the paper's defaults written once.
 
 `NmpcSettings` holds the optimal-control problem; `ControllerSettings` composes it with the
-learning engineer's `SamplingSettings` and `BarrierSettings`. The command line and the scenario's
-[agent] table are both derived from these dataclasses:
+learning engineer's `SamplingSettings` and `BarrierSettings`, and with the settings of the
+evaluation's other methods (robot_agent.methods): `ScanBarrierSettings` (scan_cbf) and
+`DwaSettings` (dwa). The command line and the scenario's [agent] table are both derived from
+these dataclasses:
 
 - `add_settings_arguments(parser)` adds one `--name` option per leaf field (defaults shown);
 - `settings_from_args(args)` builds `ControllerSettings` back from the parsed namespace;
 - `settings_from_overrides({"horizon": 20, ...})` applies a flat table of overrides and raises
   `SettingsError` naming any unknown key or bad value.
 
-Leaf field names are unique across the three dataclasses, so a flat key names one field.
+Leaf field names are unique across the groups, so a flat key names one field (the method groups'
+names carry their prefix, scan_ and dwa_, for that reason).
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import inspect
 import textwrap
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Literal, Mapping
 
 from robot_agent.barrier import BarrierSettings
 from robot_agent.sampling import SamplingSettings
@@ -107,12 +110,117 @@ class NmpcSettings:
 
 
 @dataclass(frozen=True)
+class ScanBarrierSettings:
+    """The scan_cbf method's barrier, computed from the scan's returns (robot_agent.scan_barrier):
+    h(p) = -1/k log(exp(-k scan_cap) + sum_i exp(-k |p - r_i|)) - delta, delta the sampling's."""
+
+    scan_sharpness: float = 50.0
+    """k, 1/m. The smooth minimum is never above the nearest distance and at most log(n) / k below
+    it for n returns about equally near (2.2 cm for 3 at k = 50), so h errs on the safe side. On
+    deploy/scenarios/scenario1_static.toml k = 25 and 40 stalled at the narrow gap between two
+    boxes (the right-hand-rule detour into a barrier read 2-4 cm too low); 50 and 60 passed."""
+    scan_max_returns: int = 64
+    """Returns kept (the nearest, after thinning), a fixed count so the NLP is built once; unused
+    slots are padded with far points that contribute exactly 0."""
+    scan_spacing: float = 0.05
+    """Thinning, m: at most one return (the nearest) per square cell of this size, so a wall seen by
+    many rays does not weigh as many points (that would make the smooth minimum more conservative)."""
+    scan_range: float = 1.5
+    """Only returns within this distance of the robot are used, m (the learned method's d_max)."""
+    scan_cap: float = 0.95
+    """Distance cap c, m: h <= c - delta (0.75 with delta 0.2, the learned labels' clip), so free
+    space reads as "safe" with the same value as the learned barrier."""
+
+    def __post_init__(self) -> None:
+        if not (self.scan_sharpness > 0 and self.scan_spacing >= 0 and self.scan_range > 0 and self.scan_cap > 0):
+            raise SettingsError("scan_sharpness, scan_range and scan_cap must be > 0, scan_spacing >= 0")
+        if self.scan_max_returns < 1:
+            raise SettingsError("scan_max_returns must be >= 1")
+
+
+@dataclass(frozen=True)
+class DwaSettings:
+    """The dwa method (robot_agent.dwa): Nav2 DWB's dynamic window with the TurtleBot3 Burger's
+    published defaults (turtlebot3_navigation2 param/burger.yaml) where they apply."""
+
+    dwa_sim_time: float = 1.7
+    """Time each sampled (v, w) is rolled out, s (DWB sim_time)."""
+    dwa_vx_samples: int = 20
+    """Samples of v in the dynamic window (DWB vx_samples)."""
+    dwa_vtheta_samples: int = 40
+    """Samples of w in the dynamic window (DWB vtheta_samples)."""
+    dwa_acc_lim_x: float = 2.5
+    """Linear acceleration and deceleration limit, m/s^2 (DWB acc_lim_x, -decel_lim_x)."""
+    dwa_acc_lim_theta: float = 3.2
+    """Angular acceleration and deceleration limit, rad/s^2 (DWB acc_lim_theta, -decel_lim_theta)."""
+    dwa_min_vel_x: float = 0.0
+    """Lowest v, m/s (DWB min_vel_x: forward only)."""
+    dwa_max_vel_x: float = 0.22
+    """Highest v, m/s (DWB max_vel_x, the Burger's top speed)."""
+    dwa_max_vel_theta: float = 1.0
+    """Highest |w|, rad/s (DWB max_vel_theta; the Burger itself can turn at 2.84)."""
+    dwa_linear_granularity: float = 0.05
+    """Largest distance between two checked poses of a rollout at top speed, m (DWB linear_granularity)."""
+    dwa_robot_radius: float = 0.105
+    """Robot radius, m (the costmap's robot_radius)."""
+    dwa_safety_margin: float = 0.02
+    """A rollout is admissible only if every pose keeps this much more than the radius from every
+    return, m (plus the distance a disc between two checked poses can lose, computed)."""
+    dwa_obstacle_scale: float = 0.02
+    """BaseObstacle.scale: weight of the largest inflation cost (0..252) along the rollout."""
+    dwa_inflation_radius: float = 0.55
+    """Inflation: the cost is 0 farther than this from every return, m (costmap default)."""
+    dwa_cost_scaling_factor: float = 3.0
+    """Inflation: cost 252 exp(-factor (d - radius)), 1/m (burger.yaml's local costmap)."""
+    dwa_goal_dist_scale: float = 24.0
+    """GoalDist.scale: weight of the rollout end's distance to the goal, in dwa_resolution cells."""
+    dwa_goal_align_scale: float = 24.0
+    """GoalAlign.scale: weight of the goal distance of a point forward_point_distance ahead of the end."""
+    dwa_forward_point_distance: float = 0.1
+    """GoalAlign.forward_point_distance, m."""
+    dwa_speed_scale: float = 30.0
+    """Weight of the speed term (max_vel_x - v) / max_vel_x (Fox et al. 1997's velocity objective;
+    not a DWB critic). With 10 the robot stalled facing the box of scenario1_static (turning away
+    costs GoalAlign more than standing still costs); 30-100 reached the goal in 16-17 s."""
+    dwa_resolution: float = 0.05
+    """Cell size, m, that turns distances into DWB's units (its critics count costmap cells)."""
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.dwa_sim_time > 0, "dwa_sim_time must be > 0"),
+            (self.dwa_vx_samples >= 1 and self.dwa_vtheta_samples >= 1, "dwa_vx_samples, dwa_vtheta_samples >= 1"),
+            (self.dwa_acc_lim_x > 0 and self.dwa_acc_lim_theta > 0, "dwa_acc_lim_x, dwa_acc_lim_theta must be > 0"),
+            (0 <= self.dwa_min_vel_x <= self.dwa_max_vel_x and self.dwa_max_vel_x > 0,
+             "0 <= dwa_min_vel_x <= dwa_max_vel_x, dwa_max_vel_x > 0"),
+            (self.dwa_max_vel_theta > 0, "dwa_max_vel_theta must be > 0"),
+            (self.dwa_linear_granularity > 0 and self.dwa_resolution > 0, "dwa_linear_granularity, dwa_resolution > 0"),
+            (self.dwa_robot_radius > 0 and self.dwa_safety_margin >= 0, "dwa_robot_radius > 0, dwa_safety_margin >= 0"),
+            (self.dwa_inflation_radius >= self.dwa_robot_radius, "dwa_inflation_radius must be >= dwa_robot_radius"),
+            (min(self.dwa_obstacle_scale, self.dwa_goal_dist_scale, self.dwa_goal_align_scale, self.dwa_speed_scale,
+                 self.dwa_cost_scaling_factor, self.dwa_forward_point_distance) >= 0, "dwa scales must be >= 0"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise SettingsError(message)
+
+
+BarrierSource = Literal["learned", "scan", "none"]
+
+
+@dataclass(frozen=True)
 class ControllerSettings:
     """Everything one agent's controller needs: the NMPC, the sampling and the barrier learning."""
 
     nmpc: NmpcSettings = field(default_factory=NmpcSettings)
     sampling: SamplingSettings = field(default_factory=SamplingSettings)
     barrier: BarrierSettings = field(default_factory=BarrierSettings)
+    scan_barrier: ScanBarrierSettings = field(default_factory=ScanBarrierSettings)
+    dwa: DwaSettings = field(default_factory=DwaSettings)
+    barrier_source: BarrierSource = "learned"
+    """Where the NMPC's barrier comes from: "learned" (NMPC-LBF: the network trained online on the
+    scans), "scan" (the scan_cbf method: h computed from this scan's returns, no learning, see
+    scan_barrier's settings) or "none" (no barrier at all: needs barrier_condition false, and the
+    robot starts at once)."""
     reached_radius: float = 0.05
     """Axle distance to the goal, m, below which the robot stops and holds ("reached"); below
     e_ref so the world's e_ref test passes with margin."""
@@ -141,8 +249,16 @@ class ControllerSettings:
     update + solve). Default false: solve with the barrier of the previous scan (age Ts) and train
     after the command is out (Controller.learn), so the latency is the solve alone."""
 
+    def __post_init__(self) -> None:
+        if self.barrier_source not in ("learned", "scan", "none"):
+            raise SettingsError(f"barrier_source must be 'learned', 'scan' or 'none', got {self.barrier_source!r}")
+        if self.barrier_source == "none" and self.nmpc.barrier_condition:
+            raise SettingsError("barrier_source 'none' needs barrier_condition false (there is no barrier to keep)")
 
-_GROUPS = ("nmpc", "sampling", "barrier")
+
+#: The dataclass groups of ControllerSettings; their leaf fields are flat settings too.
+GROUPS = ("nmpc", "sampling", "barrier", "scan_barrier", "dwa")
+_GROUPS = GROUPS
 
 
 def _leaf_fields() -> dict[str, tuple[str | None, dataclasses.Field, Any]]:
@@ -269,11 +385,15 @@ def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
         )
 
 
-def settings_from_args(args: argparse.Namespace, base: ControllerSettings | None = None) -> ControllerSettings:
-    """ControllerSettings from a namespace parsed with `add_settings_arguments` (over `base`)."""
-    overrides = {
+def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The flat overrides {name: text} given on a command line built with `add_settings_arguments`."""
+    return {
         key[len("setting_"):]: value
         for key, value in vars(args).items()
         if key.startswith("setting_") and value is not None
     }
-    return settings_from_overrides(overrides, base)
+
+
+def settings_from_args(args: argparse.Namespace, base: ControllerSettings | None = None) -> ControllerSettings:
+    """ControllerSettings from a namespace parsed with `add_settings_arguments` (over `base`)."""
+    return settings_from_overrides(overrides_from_args(args), base)
