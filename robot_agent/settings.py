@@ -181,7 +181,7 @@ class DwaSettings:
     dwa_speed_scale: float = 30.0
     """Weight of the speed term (max_vel_x - v) / max_vel_x (Fox et al. 1997's velocity objective;
     not a DWB critic). With 10 the robot stalled facing the box of scenario1_static (turning away
-    costs GoalAlign more than standing still costs); 30-100 reached the goal in 16-17 s."""
+    costs GoalAlign more than standing still costs); 30, 60 and 100 reached it in 16.7, 16.3 and 15.9 s."""
     dwa_resolution: float = 0.05
     """Cell size, m, that turns distances into DWB's units (its critics count costmap cells)."""
 

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from robot_agent.controller import Controller, StepResult
+from robot_agent.controller import StepResult
+from robot_agent.methods import DEFAULT_METHOD, build_controller
 from robot_agent.observation import Pose, Scan
-from robot_agent.settings import ControllerSettings, settings_from_overrides
 from world_server.scenario import load_scenario
 from world_server.sim import World
 
@@ -87,12 +87,14 @@ def run_closed_loop(
     max_time_s: float | None = None,
     stop_on_collision: bool = True,
     on_step=None,
+    method: str = DEFAULT_METHOD,
 ) -> Outcome:
-    """Run a scenario to its end (all reached, collision, timeout or max_time_s)."""
+    """Run a scenario to its end (all reached, collision, timeout or max_time_s) with one of
+    robot_agent.methods.METHODS, the scenario's [agent] table and `overrides` on top of it."""
     scenario = load_scenario(scenario_path)
-    settings = settings_from_overrides({**scenario.agent, **(overrides or {})})
+    agent = {**scenario.agent, **(overrides or {})}
     world = World(scenario)
-    controllers = {spec.name: Controller(settings, spec.goal) for spec in scenario.robots}
+    controllers = {spec.name: build_controller(method, agent, spec.goal) for spec in scenario.robots}
     outcomes = {name: RobotOutcome() for name in controllers}
     events = []
     limit = min(scenario.world.duration, max_time_s or math.inf)

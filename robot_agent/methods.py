@@ -1,0 +1,75 @@
+"""The evaluation's methods (DESIGN section 9) by name, each a controller with the Controller interface.
+
+Every method is decentralized (its own scan and odometry only) and answers
+`step(scan, pose) -> StepResult`, `learn()`, `set_goal(goal)`, `close()`, `barrier_snapshot()`
+(None without a learned barrier) and has `settings` (a ControllerSettings; `.nmpc.dt` is the
+control period). A method is a base configuration; flat overrides (the scenario's [agent] table,
+the agent's --flags) go on top of it.
+
+- nmpc_lbf: the project's defaults, ControllerSettings().
+- paper: the paper's configuration, everything else as nmpc_lbf: its labeling
+  |d_rs - d_lidar| - delta along each ray ("paper"), its training (20 full-batch Adam steps on
+  the newest scan), its order (train on the scan, then solve: Algorithm 1) and its cost without
+  the project's deadlock breaking (detour_angle 0, side_bias 0). The paper's Np, Ts, Q, R, gamma,
+  delta, S, network, learning rate and epochs are already the defaults. Kept from the project,
+  because the paper leaves them open or DESIGN requires them: the start-up hold until the barrier
+  is trusted, the fallback when a solve fails, the slack on the barrier condition, the modified
+  unicycle's a = 0.05 m, and goal_gain_radius (the paper's loop stops within e_ref of the
+  controlled point and does not say what its fixed Q does there; without the gain the axle
+  stalled 0.1-0.2 m short of the world's e_ref test, which would measure that artefact rather
+  than the barrier).
+- scan_cbf: the same NMPC, detour and side bias as nmpc_lbf with the barrier computed from the
+  scan's returns (robot_agent.scan_barrier), nothing learned, moving from the first scan.
+- dwa: a dynamic window approach on the scan (robot_agent.dwa), Nav2 DWB's TurtleBot3 defaults.
+- no_barrier: the NMPC without the barrier condition and without a barrier (so no detour either);
+  nothing to learn, so it starts at once. It shows what the barrier is for.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+from robot_agent.settings import ControllerSettings, SettingsError, settings_from_overrides
+
+METHODS: tuple[str, ...] = ("nmpc_lbf", "paper", "scan_cbf", "dwa", "no_barrier")
+DEFAULT_METHOD = "nmpc_lbf"
+
+#: Each method's base configuration as flat overrides of ControllerSettings().
+_BASE: dict[str, dict[str, Any]] = {
+    "nmpc_lbf": {},
+    "paper": {"labeling": "paper", "batching": "full", "train_before_solve": True, "detour_angle": 0.0,
+              "side_bias": 0.0},
+    "scan_cbf": {"barrier_source": "scan"},
+    "dwa": {},
+    "no_barrier": {"barrier_source": "none", "barrier_condition": False, "detour_angle": 0.0},
+}
+assert tuple(_BASE) == METHODS
+
+
+def check_method(method: str) -> str:
+    """The method's name if it is one of METHODS, else SettingsError listing them."""
+    if method not in METHODS:
+        raise SettingsError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
+    return method
+
+
+def method_settings(method: str, overrides: Mapping[str, Any] | None = None) -> ControllerSettings:
+    """The method's base settings with flat overrides (settings_from_overrides) on top.
+
+    SettingsError for an unknown method (listing METHODS), an unknown setting or a bad value.
+    """
+    base = settings_from_overrides(_BASE[check_method(method)])
+    return settings_from_overrides(dict(overrides or {}), base)
+
+
+def build_controller(method: str, overrides: Mapping[str, Any] | None = None,
+                     goal: tuple[float, ...] | None = None):
+    """A controller for the method (Controller, or DwaController for dwa), built once per robot."""
+    settings = method_settings(method, overrides)
+    if method == "dwa":
+        from robot_agent.dwa import DwaController
+
+        return DwaController(settings, goal)
+    from robot_agent.controller import Controller
+
+    return Controller(settings, goal)
