@@ -1,9 +1,10 @@
-"""`nmpc-lbf run SCENARIO --out DIR`: one run of a scenario, every component its own OS process.
+"""`nmpc-lbf run SCENARIO --out DIR [--method NAME]`: one run of a scenario, every component its own OS process.
 
 Order: validate the scenario and its [agent] overrides (nothing is started if they are bad),
 pick a free 127.0.0.1 port, then start the router, the recorder (DIR/run.mcap), one agent per
-robot (its name, its goal and the [agent] overrides as flags; never the scenario file) and last
-the world (--wait-agents), waiting for each one's "<name> ready" line. Logs: DIR/logs/<name>.log.
+robot (its name, its goal, the [agent] overrides and --method as flags; never the scenario file)
+and last the world (--wait-agents), waiting for each one's "<name> ready" line. Logs:
+DIR/logs/<name>.log.
 
 While it runs, one progress line (simulation time, robots at goal, collisions, steps/s) from the
 launcher's own subscription to `clock` and `world/events`. The run ends when the world reports
@@ -68,6 +69,7 @@ class LaunchSettings:
     stop_grace: float = 3.0  # s between SIGTERM and SIGKILL when the run ended normally
     interrupt_grace: float = 0.8  # s between SIGTERM and SIGKILL after Ctrl-C (all must stop within 2 s)
     progress_period: float = 5.0  # s between plain progress lines when stdout is not a terminal
+    method: str = "nmpc_lbf"  # every agent's controller (robot_agent.methods.METHODS)
 
 
 @dataclass(frozen=True)
@@ -97,9 +99,11 @@ def agent_flags(overrides: dict) -> list[str]:
     return flags
 
 
-def plan_run(scenario_path: Path, mode: str | None) -> Plan:
-    """Validate everything that can be checked before starting a process; LaunchError if bad."""
-    from robot_agent.settings import SettingsError, settings_from_overrides
+def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf") -> Plan:
+    """Validate everything that can be checked before starting a process; LaunchError if bad.
+    `method` (robot_agent.methods) is passed to every agent, the [agent] overrides on top of it."""
+    from robot_agent.methods import method_settings
+    from robot_agent.settings import SettingsError
     from world_server.scenario import ScenarioError, load_scenario
 
     if not scenario_path.is_file():
@@ -114,10 +118,10 @@ def plan_run(scenario_path: Path, mode: str | None) -> Plan:
         raise LaunchError(f"{scenario_path}: [agent] dt = {overrides['dt']} must equal [world] dt = {world_dt}")
     overrides.setdefault("dt", world_dt)
     try:
-        settings_from_overrides(overrides)
+        method_settings(method, overrides)
     except (SettingsError, ValueError) as exc:
         raise LaunchError(f"{scenario_path}: [agent]: {exc}") from None
-    flags = agent_flags(overrides)
+    flags = [*agent_flags(overrides), "--method", method]
     agent_args = {}
     for robot in scenario.robots:
         agent_args[robot.name] = ["--robot", robot.name, "--goal", *(repr(float(g)) for g in robot.goal), *flags]
@@ -334,6 +338,8 @@ class Launch:
 
 
 def parse_args(argv: list[str]) -> LaunchSettings:
+    from robot_agent.methods import DEFAULT_METHOD, METHODS
+
     parser = argparse.ArgumentParser(prog="nmpc-lbf run", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("scenario", type=Path, help="scenario file (TOML), e.g. deploy/scenarios/scenario2_four_robots.toml")
@@ -345,19 +351,21 @@ def parse_args(argv: list[str]) -> LaunchSettings:
     parser.add_argument("--step-timeout", type=float, default=LaunchSettings.step_timeout, metavar="S",
                         help="lockstep: s the world waits for each live agent's command (default %(default)s)")
     parser.add_argument("--quiet", action="store_true", help="no progress line, only the result")
+    parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
+                        help="every agent's controller (default %(default)s)")
     args = parser.parse_args(argv)
     if args.timeout_wall is not None and args.timeout_wall <= 0:
         parser.error("--timeout-wall must be > 0")
     if args.step_timeout <= 0:
         parser.error("--step-timeout must be > 0")
     return LaunchSettings(scenario=args.scenario, out=args.out, mode=args.mode, timeout_wall=args.timeout_wall,
-                          quiet=args.quiet, step_timeout=args.step_timeout)
+                          quiet=args.quiet, step_timeout=args.step_timeout, method=args.method)
 
 
 def main(argv: list[str]) -> int:
     settings = parse_args(argv)
     try:
-        plan = plan_run(settings.scenario, settings.mode)
+        plan = plan_run(settings.scenario, settings.mode, settings.method)
     except LaunchError as exc:
         print(f"nmpc-lbf run: {exc}", file=sys.stderr)
         return EXIT_USAGE

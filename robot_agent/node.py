@@ -1,10 +1,12 @@
-"""`nmpc-lbf agent --robot NAME --goal X Y [THETA]`: one robot's NMPC-LBF loop over Zenoh.
+"""`nmpc-lbf agent --robot NAME --goal X Y [THETA] [--method NAME]`: one robot's control loop over Zenoh.
 
-A thin shell around `robot_agent.controller.Controller`. It sees only its own robot:
+A thin shell around a controller of robot_agent.methods (`--method`, default nmpc_lbf: the
+NMPC-LBF `robot_agent.controller.Controller`). It sees only its own robot:
 
     subscribes  <robot>/scan, <robot>/odom, <robot>/goal_pose, clock
     publishes   <robot>/cmd_vel (TwistStamped, header.stamp = the scan stamp it answers),
-                <robot>/nmpc/plan (Path), <robot>/nmpc/diagnostics, <robot>/nmpc/barrier (~1 Hz)
+                <robot>/nmpc/plan (Path), <robot>/nmpc/diagnostics, <robot>/nmpc/barrier (~1 Hz,
+                only for methods with a learned barrier: nmpc_lbf and paper)
     declares    the liveliness token <robot>/agent, once the solver is built ("agent ready")
 
 Decisions:
@@ -319,9 +321,9 @@ class ObservationPairer:
 class AgentNode:
     """Zenoh subscriptions and publications of one robot around a controller.
 
-    `controller` needs step(scan, pose) -> StepResult, set_goal(goal), barrier_snapshot(); learn()
-    is called after each answer if it exists, and `controller.settings.nmpc.dt` is read if present
-    (for plan stamps).
+    `controller` needs step(scan, pose) -> StepResult, set_goal(goal), barrier_snapshot() (None:
+    no learned barrier, nothing published on nmpc/barrier); learn() is called after each answer
+    if it exists, and `controller.settings.nmpc.dt` is read if present (for plan stamps).
     """
 
     def __init__(self, session, controller, settings: NodeSettings):
@@ -446,7 +448,9 @@ class AgentNode:
             self.diag_pub.put(encode(diagnostics_msg(key, result.diagnostics), DIAGNOSTICS))
             if key * 1e-9 - self.last_barrier_t >= self.settings.barrier_period_s:
                 self.last_barrier_t = key * 1e-9
-                self.barrier_pub.put(encode(barrier_msg(self.controller.barrier_snapshot()), BARRIER))
+                snapshot = self.controller.barrier_snapshot()
+                if snapshot is not None:
+                    self.barrier_pub.put(encode(barrier_msg(snapshot), BARRIER))
         except Exception as exc:  # noqa: BLE001 - the command is out; telemetry must not kill the loop
             self.warn("telemetry", "could not publish plan/diagnostics/barrier: %r", exc)
         self.learn()
@@ -496,6 +500,7 @@ def parse_goal(values: list[str]) -> tuple[float, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from robot_agent.methods import DEFAULT_METHOD, METHODS
     from robot_agent.settings import add_settings_arguments
 
     parser = argparse.ArgumentParser(
@@ -505,6 +510,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--goal", nargs="+", metavar="X Y [THETA]",
                         help="goal of the axle centre in the odometry frame (also settable on NAME/goal_pose)")
     parser.add_argument("--connect", default=DEFAULT_ENDPOINT, help="router endpoint (default %(default)s)")
+    parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
+                        help="the controller (robot_agent.methods); the settings below go on top of its own "
+                             "(default %(default)s)")
     d = NodeSettings(robot="x")
     parser.add_argument("--stale-after", type=float, default=d.stale_after_s,
                         help="skip observations older than this behind `clock`, s (default %(default)s)")
@@ -520,10 +528,12 @@ def main(argv: list[str]) -> int:
         RobotKeys(args.robot)
     except (argparse.ArgumentTypeError, ValueError) as exc:
         parser.error(str(exc))
-    from robot_agent.settings import SettingsError, settings_from_args
+    from robot_agent.methods import build_controller, method_settings
+    from robot_agent.settings import SettingsError, overrides_from_args
 
+    overrides = overrides_from_args(args)
     try:
-        controller_settings = settings_from_args(args)
+        method_settings(args.method, overrides)
     except SettingsError as exc:
         parser.error(str(exc))
     settings = NodeSettings(robot=args.robot, goal=goal, connect=args.connect, stale_after_s=args.stale_after)
@@ -537,11 +547,9 @@ def main(argv: list[str]) -> int:
         torch.set_num_interop_threads(1)
     except RuntimeError:  # already fixed by an earlier parallel call: harmless
         pass
-    from robot_agent.controller import Controller
-
     t0 = time.perf_counter()
-    controller = Controller(controller_settings, goal=goal)
-    log.info("%s: controller built in %.2f s (goal %s)", args.robot, time.perf_counter() - t0, goal)
+    controller = build_controller(args.method, overrides, goal=goal)
+    log.info("%s: %s controller built in %.2f s (goal %s)", args.robot, args.method, time.perf_counter() - t0, goal)
     if stop.is_set():
         controller.close()
         return 0
