@@ -16,6 +16,7 @@ SUBCOMMANDS = {
     "replay": ("nmpc_log.replay", "republish an MCAP recording with its timing"),
     "report": ("nmpc_log.report", "summary.json and plots from an MCAP recording"),
     "run": ("nmpc_lbf_deploy.launch", "launch router, world, recorder and one agent per robot"),
+    "eval": ("evaluation.cli", "evaluation suite: seeded scenario families x methods, results table"),
     "bench": ("nmpc_lbf.bench", "benchmarks: world, controller, fleet"),
 }
 

@@ -1,0 +1,281 @@
+"""`nmpc-lbf eval SUITE.toml --out DIR`: every episode of a suite with every method, side by side.
+
+Writes DIR/results.jsonl (a row per episode and method, appended as each finishes), results.csv,
+summary.json, table.md, plots/, logs/ (tracebacks of error rows) and failures/ (each failed
+episode's scenario, runnable with `nmpc-lbf run`, and for the default method its run through the
+real runtime: run.mcap, summary.json, plots). `--report DIR` redraws everything from results.jsonl.
+
+Exit codes: 0 every task ran (whatever the methods' outcomes), 1 some task is an error row,
+2 bad suite or arguments (nothing ran), 130 interrupted (finished rows are kept: --resume).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from evaluation.episode import EpisodeSettings
+from evaluation.outcomes import ERROR, SUCCESS
+from evaluation.runner import (TRANSPORTS, ResultsFile, RunOptions, execute, launcher_run, pending_tasks, read_rows,
+                               tasks_of)
+
+EXIT_OK, EXIT_ERRORS, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="nmpc-lbf eval", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("suite", type=Path, nargs="?", help="suite file (TOML), e.g. deploy/suites/quick.toml")
+    parser.add_argument("--out", type=Path, help="output folder (required unless --export or --report)")
+    parser.add_argument("--methods", help="comma-separated methods (default: the suite's); "
+                        "nmpc_lbf, paper, scan_cbf, dwa, no_barrier")
+    parser.add_argument("--families", help="comma-separated family names: run only these")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                        help="local worker processes (default: the core count, %(default)s)")
+    parser.add_argument("--dask", metavar="ADDRESS", help="run on this Dask scheduler (needs the [cluster] extra)")
+    parser.add_argument("--transport", choices=TRANSPORTS, default="inprocess",
+                        help="inprocess (default: world step function + controllers, no transport) or zenoh "
+                             "(every episode through `nmpc-lbf run`)")
+    parser.add_argument("--resume", action="store_true", help="keep DIR/results.jsonl and run only what is missing")
+    parser.add_argument("--export", type=Path, metavar="DIR", help="write the generated scenarios to DIR, run nothing")
+    parser.add_argument("--report", type=Path, metavar="DIR", help="redraw table, summary and plots of DIR from "
+                        "its results.jsonl, run nothing")
+    parser.add_argument("--rerun-failures", type=int, default=5, metavar="N",
+                        help="re-run up to N failed episodes of the default method through the real runtime into "
+                             "failures/ (fewest robots first; -1 all, 0 none; default %(default)s)")
+    parser.add_argument("--stall-s", type=float, default=EpisodeSettings.stall_s, metavar="S",
+                        help="end an episode early when every unfinished robot stood still S s in a static "
+                             "scene (a deadlock; 0 never; default %(default)s)")
+    parser.add_argument("--quiet", action="store_true", help="no progress, only the table at the end")
+    args = parser.parse_args(argv)
+    if args.report is None and args.suite is None:
+        parser.error("a suite file is required (or --report DIR)")
+    if args.report is None and args.export is None and args.out is None:
+        parser.error("--out DIR is required")
+    if args.workers < 1:
+        parser.error("--workers must be >= 1")
+    return args
+
+
+def _split(text: str | None) -> tuple[str, ...] | None:
+    return tuple(t.strip() for t in text.split(",") if t.strip()) if text else None
+
+
+def load_tasks(args: argparse.Namespace):
+    """(suite, methods, episodes) from the arguments; ValueError with a user-facing message."""
+    from evaluation.suite import SuiteError, load_suite
+    from robot_agent.methods import METHODS
+
+    try:
+        suite = load_suite(args.suite)
+    except (SuiteError, OSError) as exc:
+        raise ValueError(str(exc)) from None
+    methods = _split(args.methods) or tuple(suite.methods)
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
+    episodes = suite.episodes()
+    families = _split(args.families)
+    if families:
+        missing = sorted(set(families) - {e.family for e in episodes})
+        if missing:
+            raise ValueError(f"{args.suite}: no family named {', '.join(missing)}")
+        episodes = [e for e in episodes if e.family in families]
+    return suite, methods, episodes
+
+
+class Progress:
+    """Episodes done, failures so far and an ETA: a tqdm bar on a terminal, a line per task otherwise."""
+
+    def __init__(self, total: int, quiet: bool):
+        self.total, self.quiet = total, quiet
+        self.done = self.failed = self.errors = 0
+        self.started = time.monotonic()
+        self.bar = None
+        if not quiet and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit="episode", dynamic_ncols=True)
+
+    def update(self, row: dict) -> None:
+        self.done += 1
+        self.failed += row["outcome"] != SUCCESS
+        self.errors += row["outcome"] == ERROR
+        if self.quiet:
+            return
+        if self.bar is not None:
+            self.bar.set_postfix(failed=self.failed, errors=self.errors, refresh=False)
+            self.bar.update(1)
+            return
+        elapsed = time.monotonic() - self.started
+        eta = elapsed / self.done * (self.total - self.done)
+        print(f"[{self.done}/{self.total}] {row['episode']} {row['method']}: {row['outcome']} "
+              f"({row.get('reached', 0)}/{row.get('robots', '?')} reached, {row.get('wall_s') or 0:.0f} s) "
+              f"| failed {self.failed}, errors {self.errors}, elapsed {elapsed / 60:.1f} min, "
+              f"ETA {eta / 60:.1f} min", flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def export(episodes, out: Path) -> int:
+    from evaluation.suite import write_episode
+
+    for episode in episodes:
+        write_episode(episode, out)
+    print(f"wrote {len(episodes)} scenarios to {out}/<family>/<index>.toml")
+    return EXIT_OK
+
+
+def failed_episodes(rows: list[dict], out: Path) -> list[tuple[dict, object]]:
+    """(row, Scenario or None) for every failed row, whose scenario is in out/failures/."""
+    from world_server.scenario import ScenarioError, load_scenario
+
+    failed = []
+    for row in rows:
+        if row["outcome"] == SUCCESS:
+            continue
+        path = out / "failures" / row["family"] / f"{row['index']:03d}" / "scenario.toml"
+        try:
+            scenario = load_scenario(path) if path.exists() else None
+        except ScenarioError:
+            scenario = None
+        failed.append((row, scenario))
+    return failed
+
+
+def write_failures(rows: list[dict], episodes_by_id: dict, out: Path) -> list[dict]:
+    """failures/<family>/<index>/scenario.toml and methods.txt for every episode some method failed."""
+    failed = {}
+    for row in rows:
+        if row["outcome"] != SUCCESS and row["episode"] in episodes_by_id:
+            failed.setdefault(row["episode"], []).append(f"{row['method']}: {row['outcome']}")
+    for episode_id, lines in failed.items():
+        episode = episodes_by_id[episode_id]
+        folder = out / "failures" / episode.family / f"{episode.index:03d}"
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "scenario.toml").write_text(episode.to_toml())
+        (folder / "methods.txt").write_text("\n".join(lines) + f"\n\nreproduce: nmpc-lbf run {folder}/scenario.toml "
+                                            f"--out runs/{episode.family}_{episode.index:03d} --method METHOD\n")
+    return [r for r in rows if r["episode"] in failed]
+
+
+def rerun_default_failures(rows: list[dict], episodes_by_id: dict, out: Path, method: str, limit: int,
+                           quiet: bool) -> list[str]:
+    """The default method's failed episodes through `nmpc-lbf run` into failures/.../<method>/."""
+    failed = [r for r in rows if r["method"] == method and r["outcome"] not in (SUCCESS, ERROR)
+              and r["episode"] in episodes_by_id]
+    failed.sort(key=lambda r: (r.get("robots") or 0, r["episode"]))
+    if limit >= 0:
+        failed = failed[:limit]
+    done = []
+    for i, row in enumerate(failed, 1):
+        episode = episodes_by_id[row["episode"]]
+        folder = out / "failures" / episode.family / f"{episode.index:03d}"
+        if not quiet:
+            print(f"failure {i}/{len(failed)}: {row['episode']} {method} through nmpc-lbf run ...", flush=True)
+        code = launcher_run(folder / "scenario.toml", folder / method, method)
+        done.append(f"{row['episode']}: exit {code}")
+    return done
+
+
+def report(out: Path, suite_name: str | None = None, methods: tuple = (), families: tuple = ()) -> dict:
+    """Table, summary, csv and plots of out/ from out/results.jsonl."""
+    from evaluation.plots import write_plots
+    from evaluation.results import write_outputs
+
+    rows = read_rows(out / "results.jsonl")
+    if not rows:
+        raise ValueError(f"{out / 'results.jsonl'} has no rows")
+    manifest = out / "eval.json"
+    if manifest.exists() and not methods:  # the sweep's own order of methods and families
+        saved = json.loads(manifest.read_text())
+        suite_name, methods, families = saved.get("suite"), tuple(saved["methods"]), tuple(saved.get("families", ()))
+    summary = write_outputs(rows, out, suite_name, methods, families)
+    write_plots(rows, summary, out, failed_episodes(rows, out))
+    return summary
+
+
+def write_manifest(out: Path, args: argparse.Namespace, suite, methods, families, tasks: int) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(suite.path, out / "suite.toml")
+    manifest = {"suite": suite.name, "suite_file": str(suite.path), "methods": list(methods),
+                "families": list(families), "tasks": tasks,
+                "transport": args.transport, "workers": args.workers, "dask": args.dask,
+                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "machine": platform.platform(),
+                "cpus": os.cpu_count(), "python": platform.python_version()}
+    (out / "eval.json").write_text(json.dumps(manifest, indent=2) + "\n")
+
+
+def run_suite(args: argparse.Namespace) -> int:
+    try:
+        suite, methods, episodes = load_tasks(args)
+    except ValueError as exc:
+        print(f"nmpc-lbf eval: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.export:
+        return export(episodes, args.export)
+    from robot_agent.methods import DEFAULT_METHOD
+
+    out = args.out
+    tasks = tasks_of(episodes, methods)
+    families = tuple(dict.fromkeys(e.family for e in episodes))
+    write_manifest(out, args, suite, methods, families, len(tasks))
+    results = ResultsFile(out / "results.jsonl", resume=args.resume)
+    todo = pending_tasks(tasks, read_rows(results.path)) if args.resume else tasks
+    if not args.quiet:
+        print(f"suite {suite.name}: {len(episodes)} episodes x methods {', '.join(methods)} = {len(tasks)} tasks"
+              f"{f', {len(tasks) - len(todo)} already done' if args.resume else ''}; {args.transport}, "
+              f"{'dask ' + args.dask if args.dask else f'{args.workers} workers'}", flush=True)
+    options = RunOptions(out=out, transport=args.transport, episode=EpisodeSettings(stall_s=args.stall_s))
+    progress = Progress(len(todo), args.quiet)
+    started = time.monotonic()
+
+    def on_row(row: dict) -> None:
+        results.append(row)
+        progress.update(row)
+
+    try:
+        execute(todo, options, args.workers, args.dask, on_row)
+    except KeyboardInterrupt:
+        progress.close()
+        results.close()
+        print(f"\ninterrupted: {progress.done} rows kept in {results.path}; continue with --resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    progress.close()
+    results.close()
+    sweep_s = time.monotonic() - started
+
+    rows = [r for r in read_rows(results.path) if (r["episode"], r["method"]) in {t.key for t in tasks}]
+    by_id = {e.id: e for e in episodes}
+    write_failures(rows, by_id, out)
+    if args.rerun_failures and DEFAULT_METHOD in methods:
+        rerun_default_failures(rows, by_id, out, DEFAULT_METHOD, args.rerun_failures, args.quiet)
+    summary = report(out, suite.name, methods, families)
+    print((out / "table.md").read_text())
+    print(f"sweep: {len(todo)} tasks in {sweep_s / 60:.1f} min wall; outputs in {out}")
+    errors = sum(r["outcome"] == ERROR for r in rows)
+    if not args.quiet:
+        total = summary["results"]
+        print("success (total): " + ", ".join(f"{m} {100 * total[m]['total']['success_rate']:.0f} %" for m in total))
+    return EXIT_ERRORS if errors else EXIT_OK
+
+
+def main(argv: list[str]) -> int:
+    args = parse_args(argv)
+    if args.report is not None:
+        try:
+            report(args.report)
+        except ValueError as exc:
+            print(f"nmpc-lbf eval: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        print((args.report / "table.md").read_text())
+        return EXIT_OK
+    return run_suite(args)

@@ -1,0 +1,213 @@
+"""One evaluation episode in-process: the world's step function and one controller per robot, lockstep.
+
+No transport, but the same data path as `nmpc-lbf run`: each observation is built as the world
+server's LaserScan and Odometry, serialized to CDR and decoded by the agent node's own functions,
+so a controller sees exactly the bytes an agent process would (float32 angles and ranges,
+quaternion yaw). The command goes back through the node's `safe_command`. That is what makes an
+in-process episode and the same scenario through the real launcher agree (tests check 1e-6 m).
+
+Per step: observe -> every live robot's controller.step -> learn (after the command, as the node
+does) -> world.step. The episode ends when the world does (every robot reached or collided, or the
+scenario's duration), or early when every unfinished robot has stood still for `stall_s` in a
+static scene (a deadlock; reported as a timeout with those robots deadlocked).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from nmpc_lbf.wire.codec import decode, encode
+from evaluation.outcomes import COLLIDED, SUCCESS, TIMEOUT
+from robot_agent.node import pose_from_odom, safe_command, scan_from_msg
+from world_server import messages
+from world_server.scenario import Scenario
+from world_server.sim import COLLISION, GOAL_REACHED, World
+
+
+@dataclass(frozen=True)
+class EpisodeSettings:
+    """How an episode is run and judged (not how the robots are controlled)."""
+
+    stall_s: float = 20.0
+    """End early when every unfinished robot moved less than stall_distance_m over this many s of
+    simulation time in a scene without moving obstacles (0 disables)."""
+    stall_distance_m: float = 0.05
+    """Displacement below which a robot counts as standing still."""
+    deadlock_window_s: float = 10.0
+    """A robot neither at its goal nor collided at the end is deadlocked if it moved less than
+    stall_distance_m over the last this many seconds."""
+
+
+@dataclass
+class RobotTrack:
+    """What one robot did during an episode."""
+
+    start: np.ndarray
+    goal: np.ndarray
+    poses: list = field(default_factory=list)  # (x, y, theta) at every step, the start first
+    reached_t: float | None = None
+    collisions: int = 0
+    min_clearance_obstacle: float = math.inf
+    min_clearance_robot: float = math.inf
+    step_ms: list = field(default_factory=list)
+    compute_ms: list = field(default_factory=list)
+    fallbacks: int = 0
+    solver_failures: int = 0
+
+    def path_length(self) -> float:
+        p = np.asarray(self.poses)[:, :2]
+        return float(np.sum(np.hypot(*np.diff(p, axis=0).T))) if len(p) > 1 else 0.0
+
+    def moved_over(self, steps: int) -> float:
+        if len(self.poses) <= steps:
+            return math.inf
+        return math.dist(self.poses[-1][:2], self.poses[-1 - steps][:2])
+
+
+@dataclass
+class EpisodeRun:
+    """The outcome of one episode: the result row's metrics and every robot's trajectory."""
+
+    metrics: dict
+    tracks: dict[str, RobotTrack]
+
+    def trajectories(self) -> dict[str, np.ndarray]:
+        return {name: np.asarray(track.poses) for name, track in self.tracks.items()}
+
+
+def wire_observation(robot: str, observation, scenario: Scenario):
+    """(Scan, Pose) exactly as an agent decodes them from the world server's messages."""
+    scan_msg = messages.laser_scan(robot, observation, scenario.lidar, scenario.world.dt)
+    odom_msg = messages.odometry(robot, observation, "odom")
+    scan = scan_from_msg(decode(encode(scan_msg, messages.LASER_SCAN), messages.LASER_SCAN))
+    pose = pose_from_odom(decode(encode(odom_msg, messages.ODOMETRY), messages.ODOMETRY))
+    return scan, pose
+
+
+def controller_overrides(scenario: Scenario) -> dict:
+    """The scenario's [agent] table with dt set to the world's, as the launcher passes it."""
+    overrides = dict(scenario.agent)
+    overrides.setdefault("dt", scenario.world.dt)
+    return overrides
+
+
+def run_episode(scenario: Scenario, method: str, settings: EpisodeSettings = EpisodeSettings()) -> EpisodeRun:
+    """Run `scenario` with every robot driven by `method` until the world finishes (or stalls)."""
+    from robot_agent.methods import build_controller
+
+    world = World(scenario)
+    overrides = controller_overrides(scenario)
+    controllers = {spec.name: build_controller(method, overrides, spec.goal) for spec in scenario.robots}
+    tracks = {
+        spec.name: RobotTrack(np.array(spec.start, float), np.array(spec.goal[:2], float), [tuple(spec.start)])
+        for spec in scenario.robots
+    }
+    stall_steps = int(round(settings.stall_s / world.dt)) if settings.stall_s > 0 else 0
+    stalled = False
+    wall0 = time.perf_counter()
+    try:
+        while not world.finished:
+            commands = _control_step(world, scenario, controllers, tracks)
+            events = world.step(commands)
+            _record_step(world, events, tracks)
+            if stall_steps and not world.scene.has_moving and _stalled(world, tracks, stall_steps, settings):
+                stalled = True
+                break
+    finally:
+        for controller in controllers.values():
+            controller.close()
+    metrics = episode_metrics(world, tracks, settings, time.perf_counter() - wall0, stalled)
+    return EpisodeRun(metrics, tracks)
+
+
+def _control_step(world: World, scenario: Scenario, controllers: dict, tracks: dict) -> dict:
+    observations = world.observe()
+    commands = {}
+    for name, controller in controllers.items():
+        if world.has_collided(name):
+            continue
+        scan, pose = wire_observation(name, observations[name], scenario)
+        t0 = time.perf_counter()
+        result = controller.step(scan, pose)
+        commands[name] = safe_command(result.command)
+        controller.learn()
+        track = tracks[name]
+        track.compute_ms.append(1000 * (time.perf_counter() - t0))
+        d = result.diagnostics
+        track.step_ms.append(d.step_ms)
+        track.fallbacks = d.fallbacks_total
+        track.solver_failures = d.solver_failures_total
+    return commands
+
+
+def _record_step(world: World, events: list, tracks: dict) -> None:
+    for name, clearance in world.clearances().items():
+        track = tracks[name]
+        track.poses.append(world.pose(name))
+        track.min_clearance_obstacle = min(track.min_clearance_obstacle, clearance.obstacle)
+        if clearance.robot is not None:
+            track.min_clearance_robot = min(track.min_clearance_robot, clearance.robot)
+    for event in events:
+        if event.kind == GOAL_REACHED:
+            tracks[event.robot].reached_t = round(event.t, 3)
+        elif event.kind == COLLISION:
+            tracks[event.robot].collisions += 1
+
+
+def _stalled(world: World, tracks: dict, steps: int, settings: EpisodeSettings) -> bool:
+    moving = [n for n in tracks if not (world.has_reached(n) or world.has_collided(n))]
+    return bool(moving) and all(tracks[n].moved_over(steps) < settings.stall_distance_m for n in moving)
+
+
+def _percentile(values: list, q: float) -> float | None:
+    return round(float(np.percentile(values, q)), 3) if values else None
+
+
+def _finite_or_none(value: float, digits: int = 4) -> float | None:
+    return round(float(value), digits) if math.isfinite(value) else None
+
+
+def episode_metrics(world: World, tracks: dict, settings: EpisodeSettings, wall_s: float, stalled: bool) -> dict:
+    """The result row's metrics (DESIGN section 9) from the robots' tracks."""
+    names = list(tracks)
+    reached = [n for n in names if tracks[n].reached_t is not None and not world.has_collided(n)]
+    collisions = sum(t.collisions for t in tracks.values())
+    if collisions:
+        outcome = COLLIDED
+    elif len(reached) == len(names):
+        outcome = SUCCESS
+    else:
+        outcome = TIMEOUT
+    window = int(round(settings.deadlock_window_s / world.dt))
+    deadlocked = [n for n in names if n not in reached and not world.has_collided(n)
+                  and tracks[n].moved_over(window) < settings.stall_distance_m]
+    times = [tracks[n].reached_t for n in reached]
+    ratios = [tracks[n].path_length() / max(float(np.hypot(*(tracks[n].goal - tracks[n].start[:2]))), 1e-6)
+              for n in reached]
+    step_ms = [v for t in tracks.values() for v in t.step_ms]
+    compute_ms = [v for t in tracks.values() for v in t.compute_ms]
+    robot_clearance = min((t.min_clearance_robot for t in tracks.values()), default=math.inf)
+    return {
+        "outcome": outcome,
+        "robots": len(names),
+        "reached": len(reached),
+        "collisions": collisions,
+        "makespan_s": max(times) if outcome == SUCCESS else None,
+        "mean_time_to_goal_s": round(float(np.mean(times)), 3) if times else None,
+        "path_length_ratio": round(float(np.mean(ratios)), 4) if ratios else None,
+        "min_clearance_obstacle_m": _finite_or_none(min(t.min_clearance_obstacle for t in tracks.values())),
+        "min_clearance_robot_m": _finite_or_none(robot_clearance),
+        "deadlocked_robots": len(deadlocked),
+        "step_ms_p95": _percentile(step_ms, 95),
+        "compute_ms_p50": _percentile(compute_ms, 50),
+        "compute_ms_p95": _percentile(compute_ms, 95),
+        "solver_failures": sum(t.solver_failures for t in tracks.values()),
+        "fallbacks": sum(t.fallbacks for t in tracks.values()),
+        "sim_time_s": round(world.t, 3),
+        "ended": "stalled" if stalled else (world.finish_reason or "stopped"),
+        "wall_s": round(wall_s, 3),
+    }

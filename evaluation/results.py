@@ -1,0 +1,157 @@
+"""Result rows -> results.csv, summary.json (rates with Wilson 95 % intervals) and table.md.
+
+Everything here is a function of the rows alone (results.jsonl), so `nmpc-lbf eval --report DIR`
+redraws it without running anything. Rates are fractions of the episodes a method ran in a family;
+success + collision + timeout + error = 1. The "total" family pools every row of a method.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from evaluation.outcomes import COLLIDED, ERROR, SUCCESS, TIMEOUT
+
+TOTAL = "total"
+CSV_COLUMNS = (
+    "suite", "family", "kind", "episode", "index", "seed", "method", "outcome", "robots", "reached",
+    "collisions", "makespan_s", "mean_time_to_goal_s", "path_length_ratio", "min_clearance_obstacle_m",
+    "min_clearance_robot_m", "deadlocked_robots", "step_ms_p95", "compute_ms_p50", "compute_ms_p95",
+    "solver_failures", "fallbacks", "sim_time_s", "ended", "wall_s", "error",
+)
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95 % by default); (0, 1) when n = 0."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denominator = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denominator
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denominator
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _median(values: list) -> float | None:
+    values = [v for v in values if v is not None]
+    return round(float(np.median(values)), 3) if values else None
+
+
+def cell(rows: list[dict]) -> dict:
+    """One (method, family) cell of summary.json."""
+    n = len(rows)
+    counts = {k: sum(r["outcome"] == k for r in rows) for k in (SUCCESS, COLLIDED, TIMEOUT, ERROR)}
+    rate = (lambda k: counts[k] / n) if n else (lambda k: 0.0)
+    clearances = [r.get("min_clearance_obstacle_m") for r in rows if r.get("min_clearance_obstacle_m") is not None]
+    robot_clearances = [r.get("min_clearance_robot_m") for r in rows if r.get("min_clearance_robot_m") is not None]
+    return {
+        "episodes": n,
+        "success_rate": rate(SUCCESS),
+        "collision_rate": rate(COLLIDED),
+        "timeout_rate": rate(TIMEOUT),
+        "error_rate": rate(ERROR),
+        "success_ci95": list(wilson_interval(counts[SUCCESS], n)),
+        "median_makespan_s": _median([r.get("makespan_s") for r in rows if r["outcome"] == SUCCESS]),
+        "median_path_length_ratio": _median([r.get("path_length_ratio") for r in rows]),
+        "min_clearance_obstacle_m": min(clearances) if clearances else None,
+        "min_clearance_robot_m": min(robot_clearances) if robot_clearances else None,
+        "deadlocked_robots": sum(r.get("deadlocked_robots") or 0 for r in rows),
+        "median_step_ms_p95": _median([r.get("step_ms_p95") for r in rows]),
+    }
+
+
+def ordered(values: list[str], preferred: list[str] | tuple[str, ...] = ()) -> list[str]:
+    """Unique values, `preferred` ones first in that order, the rest in first-seen order."""
+    seen = [v for v in preferred if v in values]
+    return seen + [v for v in dict.fromkeys(values) if v not in seen]
+
+
+def summarize(rows: list[dict], suite: str | None = None, methods: tuple[str, ...] = (),
+              families: tuple[str, ...] = ()) -> dict:
+    """summary.json of DESIGN section 9 from the rows."""
+    method_names = ordered([r["method"] for r in rows], methods)
+    family_names = ordered([r["family"] for r in rows], families)
+    results = {}
+    for method in method_names:
+        mine = [r for r in rows if r["method"] == method]
+        per_family = {f: cell([r for r in mine if r["family"] == f]) for f in family_names
+                      if any(r["family"] == f for r in mine)}
+        per_family[TOTAL] = cell(mine)
+        results[method] = per_family
+    return {
+        "suite": suite or (rows[0]["suite"] if rows else ""),
+        "methods": method_names,
+        "families": family_names,
+        "episodes": len({r["episode"] for r in rows}),
+        "results": results,
+    }
+
+
+def write_csv(rows: list[dict], path: Path) -> Path:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in CSV_COLUMNS})
+    return path
+
+
+def _percent(value: float) -> str:
+    return f"{100 * value:.0f} %"
+
+
+def table_markdown(summary: dict) -> str:
+    """The table a paper would print: methods as rows, families as columns.
+
+    Each cell: success rate [95 % interval] and, below it in the second table, collision / timeout.
+    """
+    families = summary["families"] + [TOTAL]
+    header = "| method | " + " | ".join(families) + " |"
+    rule = "|---|" + "---|" * len(families)
+
+    def row(method: str, render) -> str:
+        cells = []
+        for family in families:
+            c = summary["results"][method].get(family)
+            cells.append("-" if c is None else render(c))
+        return f"| {method} | " + " | ".join(cells) + " |"
+
+    def success(c):
+        lo, hi = c["success_ci95"]
+        return f"{_percent(c['success_rate'])} [{100 * lo:.0f}-{100 * hi:.0f}] (n={c['episodes']})"
+
+    def failures(c):
+        text = f"{_percent(c['collision_rate'])} / {_percent(c['timeout_rate'])}"
+        return text + (f" / {_percent(c['error_rate'])} err" if c["error_rate"] else "")
+
+    def clearance(c):
+        def number(value, spec):
+            return "-" if value is None else format(value, spec)
+
+        return (f"{number(c['median_makespan_s'], '.1f')} s; {number(c['min_clearance_obstacle_m'], '.3f')}"
+                f" / {number(c['min_clearance_robot_m'], '.3f')} m")
+
+    methods = summary["methods"]
+    lines = [f"# Suite {summary['suite']}: {summary['episodes']} episodes", "",
+             "Success rate [Wilson 95 % interval] (episodes):", "", header, rule]
+    lines += [row(m, success) for m in methods]
+    lines += ["", "Collision rate / timeout rate:", "", header, rule]
+    lines += [row(m, failures) for m in methods]
+    lines += ["", "Median makespan of successful episodes; least clearance to obstacles / to robots:", "",
+              header, rule]
+    lines += [row(m, clearance) for m in methods]
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(rows: list[dict], out: Path, suite: str | None = None, methods: tuple[str, ...] = (),
+                  families: tuple[str, ...] = ()) -> dict:
+    """results.csv, summary.json and table.md in `out` from the rows; returns the summary."""
+    summary = summarize(rows, suite, methods, families)
+    write_csv(rows, out / "results.csv")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "table.md").write_text(table_markdown(summary))
+    return summary

@@ -1,0 +1,221 @@
+"""`nmpc-lbf eval` end to end: a tiny suite through the real command, in-process vs the real runtime,
+resume, report, export and a local Dask cluster.
+
+The tiny suite is built so each outcome shows up: an obstacle straight ahead (no_barrier must
+collide: the suite detects unsafety; nmpc_lbf must reach), a swap too short to finish (a timeout,
+re-run through `nmpc-lbf run` into failures/), and a scenario whose [agent] settings cannot build a
+controller (an error row with its traceback; the sweep goes on).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evaluation.episode import EpisodeSettings, run_episode
+from evaluation.runner import metrics_from_run, read_rows
+from evaluation.suite import load_suite
+from world_server.scenario import load_scenario
+
+REPO = Path(__file__).resolve().parents[1]
+
+OBSTACLE_AHEAD = """
+[world]
+name = "obstacle_ahead"
+bounds = [-1.6, -1.0, 1.6, 1.0]
+duration = 30.0
+
+[[obstacles]]
+shape = "circle"
+center = [0.0, 0.0]
+radius = 0.2
+
+[[robots]]
+name = "tb3_1"
+start = [-1.1, 0.0, 0.0]
+goal = [1.1, 0.0]
+"""
+
+BAD_AGENT = """
+[world]
+name = "bad_agent"
+bounds = [-1.0, -1.0, 1.0, 1.0]
+duration = 5.0
+
+[agent]
+horizon = 1
+
+[[robots]]
+name = "tb3_1"
+start = [-0.5, 0.0, 0.0]
+goal = [0.5, 0.0]
+"""
+
+SUITE = """
+[suite]
+name = "tiny"
+seed = 3
+methods = ["nmpc_lbf", "no_barrier"]
+
+[[family]]
+kind = "file"
+name = "obstacle_ahead"
+paths = ["obstacle_ahead.toml"]
+
+[[family]]
+kind = "swap"
+name = "short_swap"
+episodes = 1
+robots = 2
+radius = 0.8
+duration = 4.0
+
+[[family]]
+kind = "file"
+name = "broken"
+paths = ["bad_agent.toml"]
+"""
+
+
+def eval_command(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "nmpc_lbf.cli", "eval", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=REPO)
+
+
+@pytest.fixture
+def tiny_suite(tmp_path) -> Path:
+    (tmp_path / "obstacle_ahead.toml").write_text(OBSTACLE_AHEAD)
+    (tmp_path / "bad_agent.toml").write_text(BAD_AGENT)
+    path = tmp_path / "tiny.toml"
+    path.write_text(SUITE)
+    return path
+
+
+def expected_cells(rows: list[dict]) -> dict:
+    """Outcome counts per (method, family) computed here, independently of evaluation.results."""
+    cells = {}
+    for row in rows:
+        for family in (row["family"], "total"):
+            cells.setdefault((row["method"], family), Counter())[row["outcome"]] += 1
+    return cells
+
+
+@pytest.mark.integration
+def test_tiny_suite_end_to_end(tiny_suite, tmp_path):
+    out = tmp_path / "eval"
+    result = eval_command(str(tiny_suite), "--out", str(out), "--workers", "2", "--rerun-failures", "1")
+    assert result.returncode == 1, result.stdout + result.stderr  # 1: the broken episode is an error row
+    rows = read_rows(out / "results.jsonl")
+    assert sorted((r["episode"], r["method"]) for r in rows) == sorted(
+        (e, m) for e in ("obstacle_ahead/000", "short_swap/000", "broken/000") for m in ("nmpc_lbf", "no_barrier"))
+    by_key = {(r["episode"], r["method"]): r for r in rows}
+
+    # the suite detects unsafety, and the learned barrier is what prevents it
+    unsafe = by_key[("obstacle_ahead/000", "no_barrier")]
+    assert unsafe["outcome"] == "collision" and unsafe["collisions"] >= 1 and unsafe["min_clearance_obstacle_m"] < 0
+    safe = by_key[("obstacle_ahead/000", "nmpc_lbf")]
+    assert safe["outcome"] == "success" and safe["min_clearance_obstacle_m"] > 0 and safe["path_length_ratio"] > 1
+    assert by_key[("short_swap/000", "nmpc_lbf")]["outcome"] == "timeout"
+    broken = by_key[("broken/000", "nmpc_lbf")]
+    assert broken["outcome"] == "error" and "horizon" in Path(broken["log"]).read_text()
+
+    # summary.json agrees with the rows
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["suite"] == "tiny" and summary["episodes"] == 3
+    assert summary["methods"] == ["nmpc_lbf", "no_barrier"]
+    assert summary["families"] == ["obstacle_ahead", "short_swap", "broken"]
+    for (method, family), counts in expected_cells(rows).items():
+        cell = summary["results"][method][family]
+        n = sum(counts.values())
+        assert cell["episodes"] == n
+        for outcome, key in (("success", "success_rate"), ("collision", "collision_rate"),
+                             ("timeout", "timeout_rate"), ("error", "error_rate")):
+            assert cell[key] == pytest.approx(counts[outcome] / n)
+        assert cell["success_ci95"][0] <= cell["success_rate"] <= cell["success_ci95"][1]
+    table = (out / "table.md").read_text()
+    assert "| nmpc_lbf |" in table and "| no_barrier |" in table and "obstacle_ahead" in table
+    assert len((out / "results.csv").read_text().splitlines()) == 1 + len(rows)
+    for name in ("success_rate", "makespan", "clearance_obstacle", "clearance_robot", "failures"):
+        assert (out / "plots" / f"{name}.png").stat().st_size > 1000
+
+    # failures/: runnable scenarios, and the default method's failure through the real runtime
+    failed = out / "failures" / "short_swap" / "000"
+    assert load_scenario(failed / "scenario.toml").world.duration == 4.0
+    assert (failed / "nmpc_lbf" / "run.mcap").stat().st_size > 0
+    rerun = json.loads((failed / "nmpc_lbf" / "summary.json").read_text())
+    assert rerun["success"] is False and rerun["collisions"] == 0
+    assert load_scenario(out / "failures" / "obstacle_ahead" / "000" / "scenario.toml").robots[0].name == "tb3_1"
+
+    # --resume runs only the error rows again, --report redraws from results.jsonl alone
+    again = eval_command(str(tiny_suite), "--out", str(out), "--resume", "--rerun-failures", "0")
+    assert again.returncode == 1 and "4 already done" in again.stdout, again.stdout + again.stderr
+    assert len(read_rows(out / "results.jsonl")) == len(rows)
+    (out / "summary.json").unlink()
+    (out / "table.md").unlink()
+    redraw = eval_command("--report", str(out))
+    assert redraw.returncode == 0, redraw.stderr
+    assert json.loads((out / "summary.json").read_text()) == summary
+
+
+@pytest.mark.integration
+def test_in_process_episode_equals_the_real_runtime(tmp_path):
+    """Same scenario, same method: the in-process loop and `nmpc-lbf run` give the same trajectories."""
+    scenario_path = REPO / "tests" / "data" / "two_robots.toml"
+    scenario = load_scenario(scenario_path)
+    in_process = run_episode(scenario, "nmpc_lbf")
+    out = tmp_path / "run"
+    code = subprocess.run([sys.executable, "-m", "nmpc_lbf.cli", "run", str(scenario_path), "--out", str(out),
+                           "--quiet"], capture_output=True, text=True, timeout=300, cwd=REPO).returncode
+    assert code == 0
+    suite_path = tmp_path / "one.toml"
+    suite_path.write_text(f'[suite]\nname = "one"\n\n[[family]]\nkind = "file"\npaths = ["{scenario_path}"]\n')
+    episode = load_suite(suite_path).episodes()[0]
+    metrics, trajectories = metrics_from_run(episode, out, 0.0, EpisodeSettings())
+    for name, poses in in_process.trajectories().items():
+        recorded = trajectories[name]
+        assert len(recorded) == len(poses)
+        np.testing.assert_allclose(recorded[:, :2], poses[:, :2], atol=1e-6)
+    for key in ("outcome", "reached", "collisions", "makespan_s", "mean_time_to_goal_s"):
+        assert metrics[key] == in_process.metrics[key], key
+    assert metrics["path_length_ratio"] == pytest.approx(in_process.metrics["path_length_ratio"], abs=1e-3)
+
+
+@pytest.mark.integration
+def test_export_writes_runnable_scenarios(tiny_suite, tmp_path):
+    out = tmp_path / "exported"
+    result = eval_command(str(tiny_suite), "--export", str(out))
+    assert result.returncode == 0, result.stderr
+    files = sorted(out.rglob("*.toml"))
+    assert [f.relative_to(out).as_posix() for f in files] == [
+        "broken/000.toml", "obstacle_ahead/000.toml", "short_swap/000.toml"]
+    assert len(load_scenario(out / "short_swap" / "000.toml").robots) == 2
+
+
+def test_bad_suite_and_method_are_clear_errors(tiny_suite, tmp_path):
+    result = eval_command(str(tiny_suite), "--out", str(tmp_path / "x"), "--methods", "nmpc_lbf,bogus")
+    assert result.returncode == 2 and "bogus" in result.stderr and "scan_cbf" in result.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[suite]\nname = "bad"\n\n[[family]]\nkind = "swap"\nepisodes = 1\nradius = -1.0\n')
+    result = eval_command(str(bad), "--out", str(tmp_path / "y"))
+    assert result.returncode == 2 and "radius" in result.stderr and str(bad) in result.stderr
+    assert not (tmp_path / "y" / "results.jsonl").exists()
+
+
+@pytest.mark.integration
+def test_dask_local_cluster_runs_the_episodes(tiny_suite, tmp_path):
+    import distributed  # the [test] extra installs it
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        out = tmp_path / "dask"
+        result = eval_command(str(tiny_suite), "--out", str(out), "--dask", cluster.scheduler_address,
+                              "--families", "obstacle_ahead", "--methods", "no_barrier", "--rerun-failures", "0")
+        assert result.returncode == 0, result.stdout + result.stderr
+    rows = read_rows(out / "results.jsonl")
+    assert [(r["episode"], r["method"], r["outcome"]) for r in rows] == [("obstacle_ahead/000", "no_barrier",
+                                                                         "collision")]

@@ -1,0 +1,80 @@
+"""Unit tests of the evaluation's bookkeeping: Wilson intervals, summary cells, table, resume."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from evaluation.results import summarize, table_markdown, wilson_interval, write_outputs
+from evaluation.runner import ResultsFile, pending_tasks, read_rows
+
+
+def test_wilson_interval_matches_closed_form_values():
+    # Reference values: Wilson score interval, z = 1.96 (e.g. Brown, Cai, DasGupta 2001, Table 1 style)
+    assert wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+    assert wilson_interval(10, 10) == pytest.approx((0.7225, 1.0), abs=1e-4)
+    assert wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+@pytest.mark.parametrize("k,n", [(0, 1), (1, 3), (7, 9), (30, 60), (59, 60)])
+def test_wilson_interval_contains_the_estimate(k, n):
+    lo, hi = wilson_interval(k, n)
+    assert 0.0 <= lo <= k / n <= hi <= 1.0
+
+
+def _row(episode, method, outcome, family="f", **extra):
+    row = {"suite": "s", "family": family, "kind": "swap", "episode": episode, "index": 0, "seed": 1,
+           "method": method, "outcome": outcome, "robots": 2, "reached": 2 if outcome == "success" else 1,
+           "makespan_s": 10.0 if outcome == "success" else None, "min_clearance_obstacle_m": 0.1,
+           "min_clearance_robot_m": 0.2, "path_length_ratio": 1.1}
+    row.update(extra)
+    return row
+
+
+def test_summary_rates_sum_to_one_and_total_pools_families():
+    rows = [_row("a/000", "m", "success"), _row("a/001", "m", "collision", min_clearance_obstacle_m=-0.05),
+            _row("b/000", "m", "timeout", family="g"), _row("b/001", "m", "error", family="g"),
+            _row("a/000", "n", "success")]
+    summary = summarize(rows, "s", ("n", "m"))
+    assert summary["methods"] == ["n", "m"]
+    assert summary["families"] == ["f", "g"]
+    assert summary["episodes"] == 4
+    for method, families in summary["results"].items():
+        for cell in families.values():
+            total = cell["success_rate"] + cell["collision_rate"] + cell["timeout_rate"] + cell["error_rate"]
+            assert math.isclose(total, 1.0, abs_tol=1e-9)
+    m = summary["results"]["m"]
+    assert m["f"]["episodes"] == 2 and m["f"]["success_rate"] == 0.5 and m["f"]["collision_rate"] == 0.5
+    assert m["f"]["min_clearance_obstacle_m"] == -0.05
+    assert m["total"]["episodes"] == 4 and m["total"]["success_rate"] == 0.25
+    assert "g" not in summary["results"]["n"]  # n never ran family g: no cell, '-' in the table
+    table = table_markdown(summary)
+    assert "| n | 100 % [" in table and " - " in table.split("\n| n |")[1].split("\n")[0]
+
+
+def test_outputs_written_from_rows(tmp_path):
+    rows = [_row("a/000", "m", "success"), _row("a/001", "m", "timeout")]
+    summary = write_outputs(rows, tmp_path, "s")
+    assert json.loads((tmp_path / "summary.json").read_text()) == summary
+    csv_lines = (tmp_path / "results.csv").read_text().splitlines()
+    assert len(csv_lines) == 3 and csv_lines[0].startswith("suite,family,kind,episode")
+
+
+def test_results_file_resume_drops_error_rows_and_torn_lines(tmp_path):
+    path = tmp_path / "results.jsonl"
+    path.write_text(json.dumps(_row("a/000", "m", "success")) + "\n" + json.dumps(_row("a/001", "m", "error"))
+                    + "\n" + '{"episode": "a/00')
+    results = ResultsFile(path, resume=True)
+    results.close()
+    rows = read_rows(path)
+    assert [r["episode"] for r in rows] == ["a/000"]
+
+    class FakeTask:
+        def __init__(self, key):
+            self.key = key
+
+    tasks = [FakeTask(("a/000", "m")), FakeTask(("a/001", "m")), FakeTask(("a/000", "n"))]
+    assert [t.key for t in pending_tasks(tasks, rows)] == [("a/001", "m"), ("a/000", "n")]
