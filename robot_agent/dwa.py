@@ -18,8 +18,9 @@ Where this one differs, and why:
   only map a decentralized robot has), not a 5 cm grid's cost. A rollout is admissible only if
   its whole path keeps radius + safety_margin from every return: each checked pose must keep
   sqrt((radius + margin)^2 + (c/2)^2) plus the arc's sagitta (<= 1.2 mm here), c the rollout's
-  distance between two checked poses (clearance_thresholds). DWB rejects a trajectory whose
-  footprint touches a lethal or inscribed cell. If the robot is already nearer than
+  distance between two checked poses (clearance_thresholds), and the first segment, whose start
+  is the robot itself, is measured exactly. DWB rejects a trajectory whose footprint touches a
+  lethal or inscribed cell. If the robot is already nearer than
   radius + margin (a moving obstacle came to it), a rollout is admissible if it never gets nearer
   than it is now, so it can turn and leave rather than freeze.
 - BaseObstacle: the inflation cost 252 exp(-cost_scaling_factor (d - radius)) of the least
@@ -62,6 +63,9 @@ from robot_agent.scan_barrier import scan_returns
 from robot_agent.settings import ControllerSettings, DwaSettings
 
 FALLBACK_BRAKE = "brake"
+#: Bound on the float32 error of the checked poses' distances (coordinates within a few metres of
+#: the robot): they are compared with this much slack, m.
+FLOAT32_SLACK = 1e-6
 LETHAL_COST = 252.0  # the costmap's highest non-lethal cost (INSCRIBED_INFLATED_OBSTACLE - 1)
 
 
@@ -85,14 +89,31 @@ def rollout_times(settings: DwaSettings) -> np.ndarray:
     return settings.dwa_sim_time * np.arange(1, n + 1) / n
 
 
+def sagittas(v: np.ndarray, w: np.ndarray, step: float) -> np.ndarray:
+    """How far each rollout's arc between two checked poses bulges out of its chord, at most, m:
+    (v / w)(1 - cos(w step / 2)) <= v |w| step^2 / 8."""
+    return np.abs(v * w) * step * step / 8
+
+
 def clearance_thresholds(v: np.ndarray, w: np.ndarray, step: float, keep: float) -> np.ndarray:
-    """The distance from every return each rollout's checked poses must keep so that the whole
-    rollout keeps `keep`, m: a chord of length c between two poses passes within
-    sqrt(d^2 - (c/2)^2) of a point d from both ends, and the arc bulges out of its chord by its
-    sagitta (v / w)(1 - cos(w step / 2)) <= v |w| step^2 / 8. A turn in place keeps `keep` itself."""
-    chord = np.abs(v) * step
-    sagitta = np.abs(v * w) * step * step / 8
-    return np.hypot(keep, chord / 2) + sagitta
+    """The distance from every return each rollout's checked poses (after the first segment) must
+    keep so that the arcs between them keep `keep`, m: a chord of length c between two poses comes
+    within sqrt(d^2 - (c/2)^2) of a point d from both ends, and the arc leaves its chord by its
+    sagitta. A turn in place keeps `keep` itself."""
+    return np.hypot(keep, np.abs(v) * step / 2) + sagittas(v, w, step)
+
+
+def first_segment_clearance(first: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """Least distance (n,) from the segments start -> first checked pose (first: (n, 2), the start
+    at the origin) to the points `local` (M, 2), exactly (float64). The chord bound does not cover
+    this segment: its start is only as far from the returns as the robot is now."""
+    if len(local) == 0:
+        return np.full(len(first), np.inf)
+    length2 = np.einsum("ij,ij->i", first, first)[:, None]  # (n, 1)
+    dot = first @ local.T  # (n, M)
+    t = np.clip(np.divide(dot, length2, out=np.zeros_like(dot), where=length2 > 0), 0.0, 1.0)
+    d2 = np.einsum("ij,ij->i", local, local)[None, :] - 2 * t * dot + t * t * length2
+    return np.sqrt(np.maximum(d2, 0.0)).min(axis=1)
 
 
 def unicycle_arcs(v: np.ndarray, w: np.ndarray, theta: float, times: np.ndarray) -> np.ndarray:
@@ -145,9 +166,8 @@ def choose(settings: DwaSettings, pose: tuple[float, float, float], twist: tuple
     reach = s.dwa_max_vel_x * s.dwa_sim_time + limit
     local = local[np.einsum("ij,ij->i", local, local) <= reach * reach]
     least = np.full(len(v), limit)
-    current = limit
+    current = min(limit, float(np.sqrt(np.min(np.einsum("ij,ij->i", local, local))))) if len(local) else limit
     if len(local):
-        current = min(limit, float(nearest_distances(np.zeros((1, 2)), local)[0]))
         for j in range(len(times)):
             poses = arcs[:, j, :2]
             gap = np.maximum(np.maximum(poses.min(axis=0) - local, local - poses.max(axis=0)), 0.0)
@@ -155,12 +175,20 @@ def choose(settings: DwaSettings, pose: tuple[float, float, float], twist: tuple
             if len(near):
                 least = np.minimum(least, nearest_distances(poses, near))
     # from a clear start keep radius + margin; from nearer than that, never get nearer than now
-    if current < keep:
-        threshold = clearance_thresholds(v, w, times[0], current)
-    admissible = least >= threshold
+    keep = min(keep, current)
+    threshold = clearance_thresholds(v, w, times[0], keep)
+    sagitta = sagittas(v, w, times[0])
+    admissible = least >= threshold - FLOAT32_SLACK
+    # returns farther from the start than every threshold leave the first segment to the chord bound
+    start_reach = float(threshold.max())
+    near_start = local[np.einsum("ij,ij->i", local, local) < start_reach * start_reach]
+    candidates = np.flatnonzero(admissible)
+    if len(near_start) and len(candidates):
+        first = first_segment_clearance(arcs[candidates, 0, :2], near_start) - sagitta[candidates]
+        admissible[candidates] = first >= keep - FLOAT32_SLACK
     n_ok = int(admissible.sum())
     if n_ok == 0:
-        return DwaChoice((0.0, 0.0), 0, len(v), current, min(keep, current), FALLBACK_BRAKE)
+        return DwaChoice((0.0, 0.0), 0, len(v), current, keep, FALLBACK_BRAKE)
 
     end = arcs[:, -1, :]
     to_goal = np.array(goal[:2]) - np.array(pose[:2])
@@ -171,7 +199,7 @@ def choose(settings: DwaSettings, pose: tuple[float, float, float], twist: tuple
             + s.dwa_goal_align_scale * goal_align + s.dwa_speed_scale * (s.dwa_max_vel_x - v) / s.dwa_max_vel_x)
     cost = np.where(admissible, cost, np.inf)
     best = int(np.argmin(cost))  # the first of equal costs: deterministic
-    return DwaChoice((float(v[best]), float(w[best])), n_ok, len(v), float(least[best]), min(keep, current), "")
+    return DwaChoice((float(v[best]), float(w[best])), n_ok, len(v), float(least[best]), keep, "")
 
 
 class DwaController:
