@@ -20,20 +20,20 @@ Where this one differs, and why:
   sqrt((radius + margin)^2 + (c/2)^2) plus the arc's sagitta (<= 1.2 mm here), c the rollout's
   distance between two checked poses (clearance_thresholds), and the first segment, whose start
   is the robot itself, is measured exactly. DWB rejects a trajectory whose footprint touches a
-  lethal or inscribed cell. If the robot is already nearer than
-  radius + margin (a moving obstacle came to it), a rollout is admissible if it never gets nearer
-  than it is now, so it can turn and leave rather than freeze.
+  lethal or inscribed cell. If the robot is already nearer than radius + margin (a moving
+  obstacle came to it), a rollout is admissible if it never gets nearer than it is now, so it
+  can turn and leave rather than freeze.
 - BaseObstacle: the inflation cost 252 exp(-cost_scaling_factor (d - radius)) of the least
   distance d along the rollout (0 beyond inflation_radius), times its scale.
-- GoalDist and GoalAlign count costmap cells of a breadth-first wavefront from the goal through
-  free cells; here they are the straight-line distances (in cells of dwa_resolution) from the
-  rollout's end, and from a point forward_point_distance ahead of it, to the goal: without a map
-  there is no wavefront, so the DWA is greedy and a U-shaped trap holds it (as any purely local
-  method).
+- GoalDist and GoalAlign are DWB map-grid critics: costmap cells of a breadth-first wavefront
+  from the global plan's end through free cells. Here they are the straight-line distances (in
+  cells of dwa_resolution) from the rollout's end, and from a point forward_point_distance ahead
+  of it, to the goal: without a map there is no wavefront, so the DWA is greedy and a U-shaped
+  trap holds it (as any purely local method).
 - PathDist and PathAlign have no input: there is no global path (no map, no planner; the
   agent has only its goal). Dropped; GoalDist and GoalAlign carry the goal alone. A speed term
-  (max_vel_x - v) / max_vel_x (the velocity objective of Fox, Burgard and Thrun 1997) is added so
-  that progress is preferred when the goal terms tie.
+  (max_vel_x - v) / max_vel_x (the velocity objective of Fox, Burgard and Thrun 1997) is added:
+  without it the robot stood still facing an obstacle across its goal (see dwa_speed_scale).
 - RotateToGoal: not used; goals here are positions (the world judges the axle within e_ref), and
   the robot holds still within reached_radius, like the NMPC methods. Oscillation: not used; the
   window itself (0.16 rad/s of change per 0.05 s step) limits flipping.
