@@ -33,8 +33,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("suite", type=Path, nargs="?", help="suite file (TOML), e.g. deploy/suites/quick.toml")
     parser.add_argument("--out", type=Path, help="output folder (required unless --export or --report)")
-    parser.add_argument("--methods", help="comma-separated methods (default: the suite's); "
-                        "nmpc_lbf, paper, scan_cbf, dwa, no_barrier")
+    parser.add_argument("--methods", help="comma-separated methods (default: the suite's): nmpc_lbf, paper, "
+                        "scan_cbf, dwa, no_barrier; a variant NAME:key=value[:key=value] runs the method with those "
+                        "settings beside the others, e.g. nmpc_lbf,nmpc_lbf:epochs=10")
     parser.add_argument("--families", help="comma-separated family names: run only these")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                         help="local worker processes (default: the core count, %(default)s)")
@@ -77,9 +78,8 @@ def load_tasks(args: argparse.Namespace):
     except (SuiteError, OSError) as exc:
         raise ValueError(str(exc)) from None
     methods = _split(args.methods) or tuple(suite.methods)
-    unknown = [m for m in methods if m not in METHODS]
-    if unknown:
-        raise ValueError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
+    for spec in methods:
+        check_method_spec(spec, METHODS)
     episodes = suite.episodes()
     families = _split(args.families)
     if families:
@@ -88,6 +88,21 @@ def load_tasks(args: argparse.Namespace):
             raise ValueError(f"{args.suite}: no family named {', '.join(missing)}")
         episodes = [e for e in episodes if e.family in families]
     return suite, methods, episodes
+
+
+def check_method_spec(spec: str, known: tuple[str, ...]) -> None:
+    """ValueError unless spec is a known method, optionally with valid settings (NAME:key=value...)."""
+    from evaluation.episode import parse_method
+    from robot_agent.methods import method_settings
+    from robot_agent.settings import SettingsError
+
+    name, overrides = parse_method(spec)
+    if name not in known:
+        raise ValueError(f"unknown method {name!r}; known: {', '.join(known)} (a variant: NAME:key=value)")
+    try:
+        method_settings(name, overrides)
+    except SettingsError as exc:
+        raise ValueError(f"method {spec!r}: {exc}") from None
 
 
 class Progress:

@@ -95,12 +95,27 @@ def controller_overrides(scenario: Scenario) -> dict:
     return overrides
 
 
+def parse_method(spec: str) -> tuple[str, dict[str, str]]:
+    """A method spec "NAME" or "NAME:key=value:key=value" (a variant: settings over the method's,
+    so two configurations run side by side in one sweep) -> (NAME, {key: value})."""
+    name, *pairs = spec.split(":")
+    overrides = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"method {spec!r}: expected NAME:key=value[:key=value...], got {pair!r}")
+        overrides[key.strip()] = value.strip()
+    return name.strip(), overrides
+
+
 def run_episode(scenario: Scenario, method: str, settings: EpisodeSettings = EpisodeSettings()) -> EpisodeRun:
-    """Run `scenario` with every robot driven by `method` until the world finishes (or stalls)."""
+    """Run `scenario` with every robot driven by `method` (a spec, see parse_method) until the world
+    finishes (or stalls)."""
     from robot_agent.methods import build_controller
 
     world = World(scenario)
-    overrides = controller_overrides(scenario)
+    method, variant = parse_method(method)
+    overrides = {**controller_overrides(scenario), **variant}
     controllers = {spec.name: build_controller(method, overrides, spec.goal) for spec in scenario.robots}
     tracks = {
         spec.name: RobotTrack(np.array(spec.start, float), np.array(spec.goal[:2], float), [tuple(spec.start)])

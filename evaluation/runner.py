@@ -24,8 +24,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Iterable
 
 import numpy as np
+import tomli_w
 
-from evaluation.episode import EpisodeSettings
+from evaluation.episode import EpisodeSettings, parse_method
 from evaluation.outcomes import COLLIDED, ERROR, SUCCESS, TIMEOUT
 
 if TYPE_CHECKING:
@@ -47,8 +48,13 @@ class Task:
         return (self.episode.id, self.method)
 
     @property
+    def method_slug(self) -> str:
+        """The method spec as a file name (a variant's ':' and '=' become '_')."""
+        return "".join(c if c.isalnum() or c in "_-." else "_" for c in self.method)
+
+    @property
     def slug(self) -> str:
-        return f"{self.episode.family}_{self.episode.index:03d}_{self.method}"
+        return f"{self.episode.family}_{self.episode.index:03d}_{self.method_slug}"
 
     def cost(self) -> float:
         """A rough size for scheduling: robots x simulated seconds."""
@@ -136,12 +142,15 @@ def launcher_run(scenario_path: Path, out: Path, method: str, timeout_s: float |
 
 
 def _run_through_launcher(task: Task, options: RunOptions) -> tuple[dict, dict]:
-    out = options.out / "runs" / task.episode.family / f"{task.episode.index:03d}" / task.method
+    out = options.out / "runs" / task.episode.family / f"{task.episode.index:03d}" / task.method_slug
     out.mkdir(parents=True, exist_ok=True)
+    method, variant = parse_method(task.method)
+    scenario = dict(task.episode.scenario)
+    scenario["agent"] = {**scenario.get("agent", {}), **variant}  # a variant's settings reach the agents
     scenario_path = out / "scenario.toml"
-    scenario_path.write_text(task.episode.to_toml())
+    scenario_path.write_text(tomli_w.dumps(scenario))
     started = time.perf_counter()
-    code = launcher_run(scenario_path, out, task.method)
+    code = launcher_run(scenario_path, out, method)
     summary_path = out / "summary.json"
     if not summary_path.exists():
         raise RuntimeError(f"nmpc-lbf run exited {code} without a summary (see {out / 'launcher.log'})")
