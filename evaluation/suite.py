@@ -22,7 +22,7 @@ from typing import Any
 import tomli_w
 
 from evaluation.families import KINDS, GenerationError, generate
-from world_server.scenario import Scenario, ScenarioError, parse_scenario
+from world_server.scenario import Scenario, ScenarioError, parse_scenario, value_kind
 
 FILE_KIND = "file"
 ALL_KINDS = (*KINDS, FILE_KIND)
@@ -34,12 +34,8 @@ DT = 0.05  # s, the control and simulation period of generated episodes
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*\Z")  # family and suite names: table columns and folder names
 
 
-class SuiteError(ValueError):
-    """A suite file that cannot be run: `file: key: what was expected`."""
-
-    def __init__(self, source: str, key: str, message: str):
-        self.source, self.key, self.message = source, key, message
-        super().__init__(f"{source}: {key}: {message}")
+class SuiteError(ScenarioError):
+    """A suite file that cannot be run: `file: key: what was expected` (a scenario error's shape)."""
 
 
 @dataclass(frozen=True)
@@ -170,7 +166,7 @@ class _Reader:
         self.keys(data, "", ("suite", "family"))
         head = data.get("suite", {})
         if not isinstance(head, dict):
-            self.fail("suite", f"expected a table [suite], got {_kind(head)}")
+            self.fail("suite", f"expected a table [suite], got {value_kind(head)}")
         self.keys(head, "suite", ("name", "seed", "methods"))
         name = self.name(head.get("name", self.path.stem), "suite.name")
         seed = self.integer(head.get("seed", 0), "suite.seed", 0)
@@ -189,12 +185,12 @@ class _Reader:
 
     def family(self, table: Any, key: str) -> FamilySpec:
         if not isinstance(table, dict):
-            self.fail(key, f"expected a table, got {_kind(table)}")
+            self.fail(key, f"expected a table, got {value_kind(table)}")
         if "kind" not in table:
             self.fail(f"{key}.kind", f"missing: expected one of {', '.join(ALL_KINDS)}")
         kind = table["kind"]
         if kind not in ALL_KINDS:
-            self.fail(f"{key}.kind", f"expected one of {', '.join(ALL_KINDS)}, got {_kind(kind)}")
+            self.fail(f"{key}.kind", f"expected one of {', '.join(ALL_KINDS)}, got {value_kind(kind)}")
         own = FILE_KEYS if kind == FILE_KIND else GENERATED_KEYS + tuple(f.name for f in fields(KINDS[kind].params))
         self.keys(table, key, COMMON_KEYS + own, f" of kind {kind}")
         common = dict(
@@ -231,13 +227,13 @@ class _Reader:
         size = len(typing.get_args(hint))
         bound = "" if minimum is None else f" each {'>' if strict else '>='} {minimum:g}"
         if not isinstance(value, list) or len(value) != size:
-            self.fail(key, f"expected an array of {size} numbers{bound}, got {_kind(value)}")
+            self.fail(key, f"expected an array of {size} numbers{bound}, got {value_kind(value)}")
         return tuple(self.number(v, f"{key}[{i}]", minimum, strict) for i, v in enumerate(value))
 
     def files(self, table: dict, key: str) -> tuple[tuple[Path, dict], ...]:
         paths = table.get("paths")
         if not isinstance(paths, list) or not paths or not all(isinstance(p, str) for p in paths):
-            self.fail(f"{key}.paths", f"expected a non-empty array of scenario file paths, got {_kind(paths)}")
+            self.fail(f"{key}.paths", f"expected a non-empty array of scenario file paths, got {value_kind(paths)}")
         out = []
         for i, name in enumerate(paths):
             path = Path(name) if Path(name).is_absolute() else self.path.parent / name
@@ -268,14 +264,14 @@ class _Reader:
 
     def number(self, value: Any, key: str, minimum: float | None = None, strict: bool = False) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            self.fail(key, f"expected a finite number, got {_kind(value)}")
+            self.fail(key, f"expected a finite number, got {value_kind(value)}")
         if minimum is not None and (value <= minimum if strict else value < minimum):
             self.fail(key, f"expected a number {'>' if strict else '>='} {minimum:g}, got {value}")
         return float(value)
 
     def integer(self, value: Any, key: str, minimum: int | None = None) -> int:
         if isinstance(value, bool) or not isinstance(value, int):
-            self.fail(key, f"expected an integer, got {_kind(value)}")
+            self.fail(key, f"expected an integer, got {value_kind(value)}")
         if minimum is not None and value < minimum:
             self.fail(key, f"expected an integer >= {minimum}, got {value}")
         return value
@@ -283,31 +279,17 @@ class _Reader:
     def name(self, value: Any, key: str) -> str:
         if not isinstance(value, str) or not _NAME.match(value):
             self.fail(key, f"expected a name of letters, digits, '_', '.', '-' (first a letter or digit), "
-                      f"got {_kind(value)}")
+                      f"got {value_kind(value)}")
         return value
 
     def methods(self, value: Any, key: str) -> tuple[str, ...]:
         if not isinstance(value, list) or not value or not all(isinstance(m, str) and m for m in value):
-            self.fail(key, f"expected a non-empty array of method names, got {_kind(value)}")
+            self.fail(key, f"expected a non-empty array of method names, got {value_kind(value)}")
         if len(set(value)) != len(value):
             self.fail(key, f"expected distinct method names, got {value}")
         return tuple(value)
 
     def agent(self, value: Any, key: str) -> dict:
         if not isinstance(value, dict):
-            self.fail(key, f"expected a table of controller settings, got {_kind(value)}")
+            self.fail(key, f"expected a table of controller settings, got {value_kind(value)}")
         return copy.deepcopy(value)
-
-
-def _kind(value: Any) -> str:
-    if isinstance(value, bool):
-        return f"a boolean ({str(value).lower()})"
-    if isinstance(value, (int, float)):
-        return f"a number ({value})"
-    if isinstance(value, str):
-        return f"a string ({value!r})"
-    if isinstance(value, list):
-        return f"an array of {len(value)}"
-    if isinstance(value, dict):
-        return "a table"
-    return "nothing" if value is None else type(value).__name__

@@ -139,7 +139,7 @@ class _Parser:
     # -- typed fields ---------------------------------------------------------------------
     def table(self, data: Any, key: str, allowed: tuple[str, ...]) -> dict:
         if not isinstance(data, dict):
-            self.fail(key, f"expected a table, got {_kind(data)}")
+            self.fail(key, f"expected a table, got {value_kind(data)}")
         for name in data:
             if name not in allowed:
                 self.fail(f"{key}.{name}" if key else name, f"unknown key (expected one of: {', '.join(allowed)})")
@@ -147,7 +147,7 @@ class _Parser:
 
     def number(self, value: Any, key: str, *, positive=False, nonnegative=False) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            self.fail(key, f"expected a number, got {_kind(value)}")
+            self.fail(key, f"expected a number, got {value_kind(value)}")
         value = float(value)
         if not math.isfinite(value):
             self.fail(key, f"expected a finite number, got {value}")
@@ -159,32 +159,32 @@ class _Parser:
 
     def integer(self, value: Any, key: str, minimum: int | None = None) -> int:
         if isinstance(value, bool) or not isinstance(value, int):
-            self.fail(key, f"expected an integer, got {_kind(value)}")
+            self.fail(key, f"expected an integer, got {value_kind(value)}")
         if minimum is not None and value < minimum:
             self.fail(key, f"expected an integer >= {minimum}, got {value}")
         return value
 
     def string(self, value: Any, key: str, choices: tuple[str, ...] | None = None) -> str:
         if not isinstance(value, str):
-            self.fail(key, f"expected a string, got {_kind(value)}")
+            self.fail(key, f"expected a string, got {value_kind(value)}")
         if choices and value not in choices:
             self.fail(key, f"expected one of {', '.join(choices)}, got {value!r}")
         return value
 
     def boolean(self, value: Any, key: str) -> bool:
         if not isinstance(value, bool):
-            self.fail(key, f"expected true or false, got {_kind(value)}")
+            self.fail(key, f"expected true or false, got {value_kind(value)}")
         return value
 
     def vector(self, value: Any, key: str, lengths: tuple[int, ...], what: str) -> tuple[float, ...]:
         if not isinstance(value, list) or len(value) not in lengths:
-            self.fail(key, f"expected {what}, got {_kind(value)}")
+            self.fail(key, f"expected {what}, got {value_kind(value)}")
         return tuple(self.number(v, f"{key}[{i}]") for i, v in enumerate(value))
 
     def points(self, value: Any, key: str, minimum: int, maximum: int | None = None) -> tuple:
         what = f"a list of {minimum}{'' if maximum == minimum else ' or more'} [x, y] points"
         if not isinstance(value, list) or len(value) < minimum or (maximum and len(value) > maximum):
-            self.fail(key, f"expected {what}, got {_kind(value)}")
+            self.fail(key, f"expected {what}, got {value_kind(value)}")
         return tuple(self.vector(p, f"{key}[{i}]", (2,), "[x, y]") for i, p in enumerate(value))
 
     # -- sections -------------------------------------------------------------------------
@@ -204,7 +204,7 @@ class _Parser:
     def array(self, data: dict, key: str, minimum: int) -> list:
         value = data.get(key, [])
         if not isinstance(value, list):
-            self.fail(key, f"expected an array of tables [[{key}]], got {_kind(value)}")
+            self.fail(key, f"expected an array of tables [[{key}]], got {value_kind(value)}")
         if len(value) < minimum:
             self.fail(key, f"expected at least {minimum} [[{key}]] table")
         return value
@@ -247,7 +247,7 @@ class _Parser:
 
     def agent(self, data: Any) -> dict:
         if not isinstance(data, dict):
-            self.fail("agent", f"expected a table, got {_kind(data)}")
+            self.fail("agent", f"expected a table, got {value_kind(data)}")
         if "e_ref" in data:
             self.number(data["e_ref"], "agent.e_ref", positive=True)
         return dict(data)
@@ -256,7 +256,7 @@ class _Parser:
         key = f"obstacles[{index}]"
         motion_keys = ("waypoints", "speed", "motion", "spin", "name")
         if not isinstance(data, dict):
-            self.fail(key, f"expected a table, got {_kind(data)}")
+            self.fail(key, f"expected a table, got {value_kind(data)}")
         if "shape" not in data:
             self.fail(f"{key}.shape", f"missing: expected one of {', '.join(SHAPES)}")
         shape = self.string(data["shape"], f"{key}.shape", SHAPES)
@@ -353,7 +353,8 @@ def _signed_area(points) -> float:
     return 0.5 * sum(x1 * y2 - x2 * y1 for (x1, y1), (x2, y2) in zip(points, points[1:] + points[:1]))
 
 
-def _kind(value: Any) -> str:
+def value_kind(value: Any) -> str:
+    """What a TOML value is, for error messages: 'a number (3)', 'a table', 'an array of 2'."""
     if isinstance(value, bool):
         return f"a boolean ({str(value).lower()})"
     if isinstance(value, (int, float)):
@@ -364,4 +365,4 @@ def _kind(value: Any) -> str:
         return f"an array of {len(value)}"
     if isinstance(value, dict):
         return "a table"
-    return type(value).__name__
+    return "nothing" if value is None else type(value).__name__
