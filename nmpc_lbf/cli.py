@@ -13,6 +13,7 @@ SUBCOMMANDS = {
     "world": ("world_server.server", "simulate a scenario: kinematics, LiDAR, collisions, clock"),
     "agent": ("robot_agent.node", "one robot's decentralized NMPC-LBF controller"),
     "record": ("nmpc_log.recorder", "record every key on the wire to MCAP"),
+    "view": ("nmpc_lbf.view", "serve the live system to Foxglove over its WebSocket protocol"),
     "replay": ("nmpc_log.replay", "republish an MCAP recording with its timing"),
     "report": ("nmpc_log.report", "summary.json and plots from an MCAP recording"),
     "run": ("nmpc_lbf_deploy.launch", "launch router, world, recorder and one agent per robot"),

@@ -168,7 +168,7 @@ def test_scan_matches_geometry_and_a_twist_moves_the_robot_as_a_unicycle(process
     assert y == pytest.approx(v / w * (1 - math.cos(w * elapsed)), abs=1e-9)
     assert theta == pytest.approx(w * elapsed, abs=1e-9)
     assert odom.twist.twist.linear.x == pytest.approx(v) and odom.twist.twist.angular.z == pytest.approx(w)
-    assert odom.header.frame_id == "odom" and odom.child_frame_id == "tb3_1/base_footprint"
+    assert odom.header.frame_id == "tb3_1/odom" and odom.child_frame_id == "tb3_1/base_footprint"
 
 
 def test_lockstep_waits_for_a_correctly_stamped_command_from_the_live_agent(processes, router, scenario_file, client_of):
@@ -279,8 +279,9 @@ def test_clock_tf_ground_truth_and_markers_are_on_the_wire(processes, router, sc
     sub.undeclare()
     clock = [stamp_key(m.clock) for m in got["clock"][:2]]
     assert clock == [nanoseconds(0), nanoseconds(1)]  # one clock per step, from 0
-    tf = got["tf"][0].transforms[0]
-    assert tf.header.frame_id == "map" and tf.child_frame_id == "tb3_1/base_footprint"
+    edges = [(t.header.frame_id, t.child_frame_id) for t in got["tf"][0].transforms]
+    assert edges == [("map", "tb3_1/odom"), ("tb3_1/odom", "tb3_1/base_footprint"),
+                     ("tb3_1/base_footprint", "tb3_1/base_scan")], "REP 105 frames with the robot's prefix"
     truth = got["tb3_1/ground_truth"][0]
     assert truth.header.frame_id == "map" and pose_of(truth) == pytest.approx((0.0, 0.0, 0.0))
     markers = got["world/markers"][0].markers

@@ -14,6 +14,7 @@ from world_server.sim import Event, Observation
 LASER_SCAN = "sensor_msgs/msg/LaserScan"
 ODOMETRY = "nav_msgs/msg/Odometry"
 TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
+TWIST = "geometry_msgs/msg/Twist"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
@@ -84,7 +85,7 @@ def laser_scan(robot: str, obs: Observation, lidar: LidarSettings, dt: float):
 
 
 def odometry(robot: str, obs: Observation, frame_id: str):
-    """Odometry of the axle centre: `odom` frame for the agent, `map` for ground truth."""
+    """Odometry of the axle centre: frame `<robot>/odom` for the agent, `map` for ground truth."""
     x, y, yaw = obs.pose
     v, w = obs.twist
     pose = default_msg("geometry_msgs/msg/PoseWithCovariance", pose=_pose(x, y, yaw))
@@ -104,17 +105,23 @@ def clock(t: float):
 
 
 def tf_message(t: float, observations: dict[str, Observation]):
+    """REP 105 frames with each robot's prefix: map -> <robot>/odom (identity: the odometry is
+    perfect) -> <robot>/base_footprint (the pose) -> <robot>/base_scan (the LiDAR on the axle)."""
     vec = msg_class("geometry_msgs/msg/Vector3")
-    transforms = [
-        msg_class("geometry_msgs/msg/TransformStamped")(
-            header=header(t, "map"),
-            child_frame_id=f"{name}/base_footprint",
-            transform=msg_class("geometry_msgs/msg/Transform")(
-                translation=vec(x=obs.pose[0], y=obs.pose[1], z=0.0), rotation=quaternion_from_yaw(obs.pose[2])
-            ),
-        )
-        for name, obs in observations.items()
-    ]
+    transform = msg_class("geometry_msgs/msg/TransformStamped")
+
+    def edge(parent: str, child: str, x: float = 0.0, y: float = 0.0, yaw: float = 0.0):
+        translation = vec(x=float(x), y=float(y), z=0.0)
+        return transform(header=header(t, parent), child_frame_id=child, transform=msg_class(
+            "geometry_msgs/msg/Transform")(translation=translation, rotation=quaternion_from_yaw(yaw)))
+
+    transforms = []
+    for name, obs in observations.items():
+        transforms += [
+            edge("map", f"{name}/odom"),
+            edge(f"{name}/odom", f"{name}/base_footprint", *obs.pose),
+            edge(f"{name}/base_footprint", f"{name}/base_scan"),
+        ]
     return msg_class(TF_MESSAGE)(transforms=transforms)
 
 

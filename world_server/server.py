@@ -1,14 +1,20 @@
 """`nmpc-lbf world SCENARIO`: the simulation over Zenoh, a thin loop around world_server.sim.World.
 
-Per robot it publishes `<robot>/scan`, `<robot>/odom` (frame "odom", perfect odometry) and
-`<robot>/ground_truth` (frame "map"), and globally `clock`, `tf`, `world/markers` (at start and
+Per robot it publishes `<robot>/scan` (frame `<robot>/base_scan`), `<robot>/odom` (frame `<robot>/odom`,
+perfect odometry) and `<robot>/ground_truth` (frame "map"), and globally `clock`, `tf` (REP 105: map ->
+`<robot>/odom` -> `<robot>/base_footprint` -> `<robot>/base_scan`), `world/markers` (at start and
 at 2 Hz of simulation time) and `world/events`; every stamp is the simulation time of the step.
-It subscribes `<robot>/cmd_vel` (TwistStamped) and watches the `<robot>/agent` liveliness tokens.
+It subscribes `<robot>/cmd_vel` (TwistStamped, or with --cmd-vel-type twist a plain Twist as a
+TurtleBot3 base on ROS 2 Humble takes) and watches the `<robot>/agent` liveliness tokens.
 
 lockstep: publish step k, wait until every robot with a live agent token has sent a cmd_vel
 stamped with step k's stamp (or --step-timeout passes), then step; robots without a live agent
 get (0, 0). While waiting, step k's scan and odom are re-published every 0.25 s. With no live
 agent at all, the world steps at the wall-clock rate (dt per step) instead of racing.
+A Twist has no stamp, so in lockstep a Twist that arrives after step k was first published is
+taken as the answer to step k (the agent answers each observation once, and the world does not
+advance before every live agent answered or the step timed out: only an answer later than the
+step timeout can be taken for the next step).
 realtime: step every dt of wall time with each robot's latest command; a command older than
 0.5 s stops the robot (a base's watchdog).
 The run ends with a `run_finished` event (detail "all_reached", "collided", "timeout", or
@@ -31,7 +37,7 @@ import zenoh
 from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.codec import decode, encode, header, stamp_key
 from nmpc_lbf.wire.keys import CLOCK, TF, WORLD_EVENTS, WORLD_MARKERS, WORLD_SERVER_TOKEN, RobotKeys
-from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, declare_publisher, open_session
+from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, add_config_argument, declare_publisher, endpoint_of, open_session
 from world_server import messages as msgs
 from world_server.scenario import Scenario, ScenarioError, load_scenario
 from world_server.sim import RUN_FINISHED, Event, World
@@ -39,9 +45,13 @@ from world_server.sim import RUN_FINISHED, Event, World
 log = logging.getLogger("world")
 
 
+CMD_VEL_TYPES = {"twist_stamped": msgs.TWIST_STAMPED, "twist": msgs.TWIST}
+
+
 @dataclass(frozen=True)
 class ServerSettings:
     mode: str = "lockstep"  # "lockstep" or "realtime"
+    cmd_vel_type: str = "twist_stamped"  # what <robot>/cmd_vel carries: a key of CMD_VEL_TYPES
     step_timeout: float = 1.0  # s of wall time a lockstep step waits for the live agents' commands
     wait_agents: float = 0.0  # s of wall time step 0 waits for every robot's agent token (0: do not wait)
     republish_period: float = 0.25  # s, re-publish the waiting step's scan and odom this often
@@ -55,15 +65,16 @@ class ServerSettings:
 class Command:
     v: float
     w: float
-    stamp: int  # stamp_key of header.stamp: the observation it answers
+    stamp: int | None  # stamp_key of header.stamp: the observation it answers; None for a Twist
     received: float  # time.monotonic()
 
 
 class Inbox:
     """What arrives from Zenoh threads: commands and agent liveliness, guarded by one condition."""
 
-    def __init__(self, robots: list[str]):
+    def __init__(self, robots: list[str], cmd_vel_type: str = "twist_stamped"):
         self.robots = set(robots)
+        self.cmd_vel_type = CMD_VEL_TYPES[cmd_vel_type]
         self.cond = threading.Condition()
         self.latest: dict[str, Command] = {}
         self.alive: set[str] = set()
@@ -75,7 +86,7 @@ class Inbox:
         if robot not in self.robots:
             return
         try:
-            command = parse_command(sample.payload.to_bytes())
+            command = parse_command(sample.payload.to_bytes(), self.cmd_vel_type)
         except Exception as exc:  # noqa: BLE001 - any bad payload is logged and ignored
             self.reject(robot, str(exc) or type(exc).__name__)
             return
@@ -115,19 +126,23 @@ class Inbox:
         return events
 
 
-def parse_command(payload: bytes) -> Command:
-    """(v, w) and stamp of a TwistStamped; raises on anything that is not a clean one."""
-    msg = decode(payload, msgs.TWIST_STAMPED)
-    if len(encode(msg, msgs.TWIST_STAMPED)) != len(payload):
-        raise ValueError("payload length does not match a TwistStamped")
-    stamp = msg.header.stamp
-    if stamp.sec < 0 or not 0 <= stamp.nanosec < 1_000_000_000:
-        raise ValueError(f"invalid stamp {stamp.sec}.{stamp.nanosec}")
-    lin, ang = msg.twist.linear, msg.twist.angular
+def parse_command(payload: bytes, typename: str = msgs.TWIST_STAMPED) -> Command:
+    """(v, w) and stamp of a TwistStamped (or of a Twist: no stamp); raises on anything that is
+    not a clean message of `typename`."""
+    msg = decode(payload, typename)
+    if len(encode(msg, typename)) != len(payload):
+        raise ValueError(f"payload length does not match a {typename.rpartition('/')[2]}")
+    if typename == msgs.TWIST:
+        stamp, twist = None, msg
+    else:
+        stamp, twist = msg.header.stamp, msg.twist
+        if stamp.sec < 0 or not 0 <= stamp.nanosec < 1_000_000_000:
+            raise ValueError(f"invalid stamp {stamp.sec}.{stamp.nanosec}")
+    lin, ang = twist.linear, twist.angular
     values = (lin.x, lin.y, lin.z, ang.x, ang.y, ang.z)
     if not all(math.isfinite(v) for v in values):
         raise ValueError(f"non-finite twist {values}")
-    return Command(float(lin.x), float(ang.z), stamp_key(stamp), time.monotonic())
+    return Command(float(lin.x), float(ang.z), None if stamp is None else stamp_key(stamp), time.monotonic())
 
 
 class WorldServer:
@@ -137,7 +152,8 @@ class WorldServer:
         self.session = session
         self.settings = settings
         self.scenario = world.scenario
-        self.inbox = Inbox(world.names)
+        self.inbox = Inbox(world.names, settings.cmd_vel_type)
+        self.step_published = time.monotonic()  # when the current step was first published
         self.stop = stop or threading.Event()
         self.keys = {name: RobotKeys(name) for name in world.names}
         fast = dict(express=True)
@@ -164,7 +180,7 @@ class WorldServer:
         lidar, dt = self.scenario.lidar, self.world.dt
         for name, obs in self.world.observe().items():
             self.pub[name, "scan"].put(encode(msgs.laser_scan(name, obs, lidar, dt), msgs.LASER_SCAN))
-            self.pub[name, "odom"].put(encode(msgs.odometry(name, obs, "odom"), msgs.ODOMETRY))
+            self.pub[name, "odom"].put(encode(msgs.odometry(name, obs, f"{name}/odom"), msgs.ODOMETRY))
 
     def publish_step(self) -> None:
         world = self.world
@@ -195,6 +211,7 @@ class WorldServer:
                  len(world.names), world.dt, self.scenario.world.duration, self.settings.mode)
         next_tick = time.monotonic()
         while not world.finished and not self.stop.is_set():
+            self.step_published = time.monotonic()
             self.publish_step()
             self.publish_events(self.inbox.take_events())
             if self.settings.mode == "lockstep":
@@ -247,7 +264,7 @@ class WorldServer:
             now = time.monotonic()
             with inbox.cond:
                 waiting_for = {r for r in inbox.alive if not world.has_collided(r)}
-                pending = {r for r in waiting_for if r not in inbox.latest or inbox.latest[r].stamp != wanted}
+                pending = {r for r in waiting_for if not self.answers(inbox.latest.get(r), wanted)}
                 if not waiting_for:
                     # nobody drives: keep the wall-clock pace instead of racing to the timeout
                     if now >= started + world.dt:
@@ -267,8 +284,17 @@ class WorldServer:
         with inbox.cond:
             return {
                 r: (c.v, c.w) for r, c in inbox.latest.items()
-                if r in inbox.alive and c.stamp == wanted
+                if r in inbox.alive and self.answers(c, wanted)
             }
+
+    def answers(self, command: Command | None, wanted: int) -> bool:
+        """Does `command` answer the current step (stamp `wanted`)? A Twist does when it came after
+        the step was first published."""
+        if command is None:
+            return False
+        if command.stamp is None:
+            return command.received >= self.step_published
+        return command.stamp == wanted
 
     def note_timeout(self, pending: set[str]) -> None:
         self.timeouts += 1
@@ -299,7 +325,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="nmpc-lbf world", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("scenario", type=Path, help="scenario file (TOML, see deploy/scenarios)")
-    parser.add_argument("--connect", default=DEFAULT_ENDPOINT, help="router endpoint (default %(default)s)")
+    parser.add_argument("--connect", default=None,
+                        help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})")
+    add_config_argument(parser)
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
                         help="clock mode (default: the scenario's world.mode, itself lockstep by default)")
     parser.add_argument("--step-timeout", type=float, default=d.step_timeout,
@@ -308,6 +336,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         help="lockstep: hold step 0 up to S s until every robot's agent token is up (default %(default)s)")
     parser.add_argument("--duration", type=float, default=None, help="override world.duration, s of simulation time")
     parser.add_argument("--seed", type=int, default=None, help="override world.seed (LiDAR noise)")
+    parser.add_argument("--cmd-vel-type", choices=sorted(CMD_VEL_TYPES), default=d.cmd_vel_type,
+                        help="what <robot>/cmd_vel carries: geometry_msgs/msg/TwistStamped, or Twist as a "
+                             "TurtleBot3 on ROS 2 Humble takes (default %(default)s)")
     return parser.parse_args(argv)
 
 
@@ -337,10 +368,11 @@ def main(argv: list[str]) -> int:
     if args.step_timeout <= 0 or args.wait_agents < 0:
         log.error("--step-timeout must be > 0 and --wait-agents >= 0")
         return 2
-    settings = ServerSettings(mode=scenario.world.mode, step_timeout=args.step_timeout, wait_agents=args.wait_agents)
+    settings = ServerSettings(mode=scenario.world.mode, step_timeout=args.step_timeout, wait_agents=args.wait_agents,
+                              cmd_vel_type=args.cmd_vel_type)
     world = World(scenario)
     stop = stop_event_on_signals()
-    with open_session(args.connect) as session:
+    with open_session(endpoint_of(args.connect, args.config), file=args.config) as session:
         if stop.is_set():
             return 0
         code = WorldServer(world, session, settings, stop).run()

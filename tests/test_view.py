@@ -1,0 +1,136 @@
+"""`nmpc-lbf view`: a Foxglove WebSocket protocol client subscribes to every channel the viewer
+advertises during a live run (router, world, one agent, viewer: real processes) and decodes a
+message of each with a typestore built from the advertised schema alone; and the barrier heat
+map's colours and costs say which side of h = 0 a cell is on."""
+
+from __future__ import annotations
+
+import json
+import struct
+import time
+
+import numpy as np
+import pytest
+from conftest import SCENARIOS
+
+from nmpc_lbf.processes import free_port
+
+websockets_sync = pytest.importorskip("websockets.sync.client")
+pytest.importorskip("foxglove")
+
+# foxglove-sdk 0.30 serves "foxglove.sdk.v1" (the same framing as the older "foxglove.websocket.v1"
+# that earlier servers speak): offer both, as the Foxglove app does
+SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
+ROBOT = "tb3_1"
+EXPECTED = {f"/{ROBOT}/{s}" for s in ("scan", "odom", "ground_truth", "cmd_vel", "nmpc/plan", "nmpc/diagnostics",
+                                      "nmpc/barrier", "nmpc/barrier_map", "nmpc/barrier_image")}
+EXPECTED |= {"/tf", "/clock", "/world/markers", "/world/events"}
+
+
+def schema_decoder(channel: dict):
+    """A deserializer built only from what the viewer advertised (as a generic Foxglove client would)."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    assert channel["encoding"] == "cdr" and channel["schemaEncoding"] == "ros2msg", channel
+    store = get_typestore(Stores.EMPTY)
+    store.register(get_types_from_msg(channel["schema"], channel["schemaName"]))
+    return lambda data: store.deserialize_cdr(data, channel["schemaName"])
+
+
+class FoxgloveClient:
+    """Just enough of the protocol: advertise -> subscribe -> binary message data (opcode 1)."""
+
+    def __init__(self, ws):
+        self.ws = ws
+        assert ws.subprotocol in SUBPROTOCOLS
+        self.channels: dict[int, dict] = {}
+        self.subscription_of: dict[int, int] = {}  # subscription id -> channel id
+        self.decoded: dict[str, object] = {}  # topic -> first decoded message
+        self.server_info = None
+        self.times: list[int] = []
+
+    def pump(self, timeout: float) -> None:
+        try:
+            frame = self.ws.recv(timeout=timeout)
+        except TimeoutError:
+            return
+        if isinstance(frame, str):
+            message = json.loads(frame)
+            if message["op"] == "serverInfo":
+                self.server_info = message
+            elif message["op"] == "advertise":
+                subscriptions = []
+                for channel in message["channels"]:
+                    self.channels[channel["id"]] = dict(channel, decode=schema_decoder(channel))
+                    sub_id = len(self.subscription_of) + 1
+                    self.subscription_of[sub_id] = channel["id"]
+                    subscriptions.append({"id": sub_id, "channelId": channel["id"]})
+                self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
+            return
+        if frame[0] == 0x01:  # message data: sub id u32, log time u64, payload
+            sub_id, _log_time = struct.unpack_from("<IQ", frame, 1)
+            channel = self.channels[self.subscription_of[sub_id]]
+            if channel["topic"] not in self.decoded:
+                self.decoded[channel["topic"]] = channel["decode"](bytes(frame[13:]))
+        elif frame[0] == 0x02:  # time
+            self.times.append(struct.unpack_from("<Q", frame, 1)[0])
+
+    def missing(self) -> set[str]:
+        return {c["topic"] for c in self.channels.values()} - set(self.decoded)
+
+
+@pytest.mark.integration
+def test_a_foxglove_client_decodes_every_channel_of_a_live_run(router, processes):
+    port = free_port()
+    processes.start("view", "view", "--connect", router, "--port", str(port), ready="view ready")
+    with websockets_sync.connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=10) as ws:
+        client = FoxgloveClient(ws)
+        processes.start("agent", "agent", "--robot", ROBOT, "--goal", "0", "0", "--connect", router,
+                        ready="agent ready", timeout=120)
+        processes.start("world", "world", str(SCENARIOS / "scenario1_static.toml"), "--connect", router,
+                        "--wait-agents", "60", "--duration", "8", ready="world ready")
+        deadline = time.monotonic() + 150
+        while time.monotonic() < deadline and (not EXPECTED <= set(client.decoded) or client.missing()):
+            client.pump(0.5)
+    assert client.server_info is not None and "time" in client.server_info["capabilities"]
+    topics = {c["topic"] for c in client.channels.values()}
+    assert EXPECTED <= topics, f"not advertised: {EXPECTED - topics}\n{processes.log('view')}"
+    assert not client.missing(), f"advertised but nothing decoded: {client.missing()}"
+
+    d = client.decoded
+    assert len(d[f"/{ROBOT}/scan"].ranges) == 360 and d[f"/{ROBOT}/scan"].header.frame_id == f"{ROBOT}/base_scan"
+    assert d[f"/{ROBOT}/odom"].header.frame_id == f"{ROBOT}/odom"
+    assert d[f"/{ROBOT}/nmpc/plan"].header.frame_id == f"{ROBOT}/odom", "the plan is re-framed with the prefix"
+    assert np.isfinite(d[f"/{ROBOT}/nmpc/diagnostics"].solve_ms)
+    frames = {(t.header.frame_id, t.child_frame_id) for t in d["/tf"].transforms}
+    assert {("map", f"{ROBOT}/odom"), (f"{ROBOT}/odom", f"{ROBOT}/base_footprint"),
+            (f"{ROBOT}/base_footprint", f"{ROBOT}/base_scan")} <= frames
+    grid, image = d[f"/{ROBOT}/nmpc/barrier_map"], d[f"/{ROBOT}/nmpc/barrier_image"]
+    assert grid.info.width * grid.info.height == len(grid.data) and grid.header.frame_id == f"{ROBOT}/odom"
+    assert image.encoding == "rgb8" and len(image.data) == image.step * image.height
+    assert {m.ns for m in d["/world/markers"].markers} >= {"obstacles", "goals"}
+    assert client.times and max(client.times) > 0, "the server's time follows the simulation clock"
+
+
+def test_barrier_costs_and_colours_follow_the_sign_of_h():
+    from nmpc_lbf.view import heat_rgb, occupancy_from_h
+
+    h = np.array([[-2.0, -0.5, 0.0, 0.5, 2.0]])
+    assert occupancy_from_h(h, 1.0).tolist() == [[100, 75, 50, 25, 0]]
+    rgb = heat_rgb(h, 1.0)[0].astype(int)
+    assert rgb[0].tolist() == [255, 0, 0] and rgb[2].tolist() == [255, 255, 255] and rgb[4].tolist() == [0, 255, 0]
+    assert rgb[1][0] == 255 and rgb[1][1] < 255 and rgb[3][1] == 255 and rgb[3][0] < 255
+
+
+def test_barrier_grid_is_centred_on_the_robot_and_laid_out_like_an_occupancy_grid():
+    from nmpc_lbf.view import barrier_grid
+    from nmpc_lbf.wire.codec import header, msg_class
+
+    # a linear "network" h = x - cx (one layer 2 -> 1: weights [1, 0], bias 0), offset = robot
+    msg = msg_class("nmpc_lbf_msgs/msg/BarrierWeights")(
+        header=header(1.0, "odom"), layer_sizes=np.array([2, 1], np.uint32), weights=np.array([1, 0, 0], np.float32),
+        input_offset=np.array([0.5, -0.25]), input_scale=1.0, activation="tanh")
+    h, x0, y0, res = barrier_grid(msg, half_width=1.0, pixels=20)
+    assert (x0, y0, res) == pytest.approx((-0.5, -1.25, 0.1))
+    assert h[0, 0] == pytest.approx(-0.95) and h[0, -1] == pytest.approx(0.95)  # columns go along +x
+    assert np.allclose(h[0], h[-1]), "rows differ in y only"
