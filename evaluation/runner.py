@@ -147,7 +147,7 @@ def _run_through_launcher(task: Task, options: RunOptions) -> tuple[dict, dict]:
     method, variant = parse_method(task.method)
     scenario = dict(task.episode.scenario)
     scenario["agent"] = {**scenario.get("agent", {}), **variant}  # a variant's settings reach the agents
-    scenario_path = out / "scenario.toml"
+    scenario_path = out / "episode.toml"  # the launcher copies it to scenario.toml beside its outputs
     scenario_path.write_text(tomli_w.dumps(scenario))
     started = time.perf_counter()
     code = launcher_run(scenario_path, out, method)

@@ -219,3 +219,20 @@ def test_dask_local_cluster_runs_the_episodes(tiny_suite, tmp_path):
     rows = read_rows(out / "results.jsonl")
     assert [(r["episode"], r["method"], r["outcome"]) for r in rows] == [("obstacle_ahead/000", "no_barrier",
                                                                          "collision")]
+
+
+@pytest.mark.integration
+def test_zenoh_transport_gives_the_in_process_outcome(tiny_suite, tmp_path):
+    """--transport zenoh runs the episode through `nmpc-lbf run`; its row matches the in-process row."""
+    rows = {}
+    for transport in ("inprocess", "zenoh"):
+        out = tmp_path / transport
+        result = eval_command(str(tiny_suite), "--out", str(out), "--transport", transport, "--workers", "1",
+                              "--families", "obstacle_ahead", "--methods", "nmpc_lbf", "--rerun-failures", "0")
+        assert result.returncode == 0, result.stdout + result.stderr
+        (rows[transport],) = read_rows(out / "results.jsonl")
+    assert (tmp_path / "zenoh" / "runs" / "obstacle_ahead" / "000" / "nmpc_lbf" / "run.mcap").stat().st_size > 0
+    for key in ("outcome", "reached", "collisions", "makespan_s", "mean_time_to_goal_s"):
+        assert rows["zenoh"][key] == rows["inprocess"][key], key
+    assert rows["zenoh"]["min_clearance_obstacle_m"] == pytest.approx(rows["inprocess"]["min_clearance_obstacle_m"],
+                                                                      abs=0.02)
