@@ -4,14 +4,17 @@ Order: validate the scenario and its [agent] overrides (nothing is started if th
 pick a free 127.0.0.1 port, then start the router, the recorder (DIR/run.mcap), one agent per
 robot (its name, its goal, the [agent] overrides and --method as flags; never the scenario file)
 and last the world (--wait-agents), waiting for each one's "<name> ready" line. Logs:
-DIR/logs/<name>.log.
+DIR/logs/<name>.log. With --view, `nmpc-lbf view` (Foxglove WebSocket on 127.0.0.1:--view-port)
+starts after the recorder and is stopped with it. --cmd-vel-type twist makes the agents publish,
+and the world and the recorder take, geometry_msgs/msg/Twist on cmd_vel (a TurtleBot3 on Humble).
 
 While it runs, one progress line (simulation time, robots at goal, collisions, steps/s) from the
 launcher's own subscription to `clock` and `world/events`. The run ends when the world reports
 run_finished (or exits), on --timeout-wall, when a child process dies, or on Ctrl-C. Then the
 agents and the world are stopped, the recorder last (so the MCAP has the end), each by PID with
 SIGTERM and SIGKILL after a grace period; the report (DIR/summary.json, DIR/plots/) is computed
-from DIR/run.mcap and a table printed. Ctrl-C stops every process within about 1 s and skips
+from DIR/run.mcap and a table printed, and DIR/rosbag2/ (metadata.yaml beside the .mcap) is
+written for `ros2 bag info/play`. Ctrl-C stops every process within about 1 s and skips
 the report (the MCAP is complete; `nmpc-lbf report DIR/run.mcap --out DIR` makes it later).
 
 exit codes (the first that applies):
@@ -70,6 +73,9 @@ class LaunchSettings:
     interrupt_grace: float = 0.8  # s between SIGTERM and SIGKILL after Ctrl-C (all must stop within 2 s)
     progress_period: float = 5.0  # s between plain progress lines when stdout is not a terminal
     method: str = "nmpc_lbf"  # every agent's controller (robot_agent.methods.METHODS)
+    view: bool = False  # also start `nmpc-lbf view` (Foxglove WebSocket server)
+    view_port: int = 8765  # its port on 127.0.0.1
+    cmd_vel_type: str = "twist_stamped"  # or "twist": what the agents publish and the world takes on cmd_vel
 
 
 @dataclass(frozen=True)
@@ -131,7 +137,7 @@ def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf") ->
 @dataclass
 class Child:
     name: str
-    role: str  # router | recorder | agent | world
+    role: str  # router | recorder | viewer | agent | world
     proc: subprocess.Popen
     log: Path
 
@@ -201,18 +207,26 @@ class Launch:
             return False
         self.session = open_session(self.endpoint)
         self.monitor.attach(self.session)
-        recorder = self.spawn("recorder", "recorder", "record", "--out", str(self.mcap), "--connect", self.endpoint)
+        cmd_vel = ["--cmd-vel-type", s.cmd_vel_type]
+        recorder = self.spawn("recorder", "recorder", "record", "--out", str(self.mcap), "--connect", self.endpoint,
+                              *cmd_vel)
         if not self.wait_ready([recorder], "recorder ready"):
             return False
+        if s.view:
+            viewer = self.spawn("view", "viewer", "view", "--connect", self.endpoint, "--port", str(s.view_port),
+                                *cmd_vel)
+            if not self.wait_ready([viewer], "view ready"):
+                return False
+            self.say(f"live view: Foxglove, open connection ws://127.0.0.1:{s.view_port}")
         agents = [
-            self.spawn(name, "agent", "agent", *args, "--connect", self.endpoint)
+            self.spawn(name, "agent", "agent", *args, "--connect", self.endpoint, *cmd_vel)
             for name, args in self.plan.agent_args.items()
         ]
         if not self.wait_ready(agents, "agent ready"):
             return False
         world = self.spawn(
             "world", "world", "world", str(s.scenario), "--connect", self.endpoint, "--mode", self.plan.mode,
-            "--wait-agents", str(s.ready_timeout), "--step-timeout", str(s.step_timeout),
+            "--wait-agents", str(s.ready_timeout), "--step-timeout", str(s.step_timeout), *cmd_vel,
         )
         self.world = world
         return self.wait_ready([world], "world ready")
@@ -269,10 +283,11 @@ class Launch:
     def stop(self) -> None:
         """Agents and world first, then the recorder (so the MCAP gets the end), then the router."""
         grace = self.settings.interrupt_grace if self.interrupted.is_set() else self.settings.stop_grace
-        by_role = {role: [c.proc for c in self.children if c.role == role] for role in ("agent", "world", "recorder", "router")}
+        roles = ("agent", "world", "recorder", "viewer", "router")
+        by_role = {role: [c.proc for c in self.children if c.role == role] for role in roles}
         unexpected = {id(c.proc) for c in self.crashed}
         stop_all(by_role["agent"] + by_role["world"], timeout=grace)
-        stop_all(by_role["recorder"], timeout=max(grace, 1.0) if self.interrupted.is_set() else 10.0)
+        stop_all(by_role["recorder"] + by_role["viewer"], timeout=max(grace, 1.0) if self.interrupted.is_set() else 10.0)
         if self.session is not None:
             self.monitor.detach()
             self.session.close()
@@ -303,6 +318,12 @@ class Launch:
             log.exception("report failed: %s", exc)
             return None
         print(result_table(summary), flush=True)
+        try:
+            from nmpc_log.rosbag2 import FOLDER_NAME, export_rosbag2
+
+            export_rosbag2(self.mcap, self.out / FOLDER_NAME)
+        except Exception as exc:  # noqa: BLE001 - the MCAP and the summary are what matter
+            log.warning("could not write %s: %r", self.out / "rosbag2", exc)
         print(f"wrote {self.mcap}, {self.out / 'summary.json'}, {self.out / 'plots'}/, logs in {self.logs}/", flush=True)
         return summary
 
@@ -353,13 +374,21 @@ def parse_args(argv: list[str]) -> LaunchSettings:
     parser.add_argument("--quiet", action="store_true", help="no progress line, only the result")
     parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
                         help="every agent's controller (default %(default)s)")
+    parser.add_argument("--view", action="store_true",
+                        help="also start `nmpc-lbf view`: the live run in Foxglove (ws://127.0.0.1:PORT)")
+    parser.add_argument("--view-port", type=int, default=LaunchSettings.view_port, metavar="PORT",
+                        help="the viewer's WebSocket port (default %(default)s)")
+    parser.add_argument("--cmd-vel-type", choices=("twist_stamped", "twist"), default=LaunchSettings.cmd_vel_type,
+                        help="what cmd_vel carries, for agents, world and recorder: TwistStamped, or Twist as a "
+                             "TurtleBot3 on ROS 2 Humble takes (default %(default)s)")
     args = parser.parse_args(argv)
     if args.timeout_wall is not None and args.timeout_wall <= 0:
         parser.error("--timeout-wall must be > 0")
     if args.step_timeout <= 0:
         parser.error("--step-timeout must be > 0")
     return LaunchSettings(scenario=args.scenario, out=args.out, mode=args.mode, timeout_wall=args.timeout_wall,
-                          quiet=args.quiet, step_timeout=args.step_timeout, method=args.method)
+                          quiet=args.quiet, step_timeout=args.step_timeout, method=args.method, view=args.view,
+                          view_port=args.view_port, cmd_vel_type=args.cmd_vel_type)
 
 
 def main(argv: list[str]) -> int:

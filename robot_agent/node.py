@@ -4,7 +4,8 @@ A thin shell around a controller of robot_agent.methods (`--method`, default nmp
 NMPC-LBF `robot_agent.controller.Controller`). It sees only its own robot:
 
     subscribes  <robot>/scan, <robot>/odom, <robot>/goal_pose, clock
-    publishes   <robot>/cmd_vel (TwistStamped, header.stamp = the scan stamp it answers),
+    publishes   <robot>/cmd_vel (TwistStamped, header.stamp = the scan stamp it answers; or with
+                --cmd-vel-type twist a plain Twist, as a TurtleBot3 base on ROS 2 Humble takes),
                 <robot>/nmpc/plan (Path), <robot>/nmpc/diagnostics, <robot>/nmpc/barrier (~1 Hz,
                 only for methods with a learned barrier: nmpc_lbf and paper)
     declares    the liveliness token <robot>/agent, once the solver is built ("agent ready")
@@ -57,6 +58,8 @@ LASER_SCAN = "sensor_msgs/msg/LaserScan"
 ODOMETRY = "nav_msgs/msg/Odometry"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
+TWIST = "geometry_msgs/msg/Twist"
+CMD_VEL_TYPES = {"twist_stamped": TWIST_STAMPED, "twist": TWIST}
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 PATH = "nav_msgs/msg/Path"
 DIAGNOSTICS = "nmpc_lbf_msgs/msg/NmpcDiagnostics"
@@ -83,6 +86,8 @@ class NodeSettings:
     """Wall time between two log lines about the same kind of bad input."""
     pending_slots: int = 8
     """Unpaired scans (and odoms) kept while waiting for their partner."""
+    cmd_vel_type: str = "twist_stamped"
+    """What `<robot>/cmd_vel` carries: "twist_stamped" or "twist" (a key of CMD_VEL_TYPES)."""
 
 
 # ---- decoding and validation (transport-free) --------------------------------------------------
@@ -466,7 +471,11 @@ class AgentNode:
             self.warn("learn", "barrier update failed: %r", exc)
 
     def publish_command(self, key: int, command: tuple[float, float]) -> None:
-        self.cmd_pub.put(encode(cmd_vel_msg(self.settings.robot, key, command), TWIST_STAMPED))
+        msg = cmd_vel_msg(self.settings.robot, key, command)
+        if self.settings.cmd_vel_type == "twist":
+            self.cmd_pub.put(encode(msg.twist, TWIST))
+        else:
+            self.cmd_pub.put(encode(msg, TWIST_STAMPED))
 
     # -- shutdown ------------------------------------------------------------------------------
     def shutdown(self, join_timeout: float = 1.0) -> None:
@@ -516,6 +525,9 @@ def build_parser() -> argparse.ArgumentParser:
     d = NodeSettings(robot="x")
     parser.add_argument("--stale-after", type=float, default=d.stale_after_s,
                         help="skip observations older than this behind `clock`, s (default %(default)s)")
+    parser.add_argument("--cmd-vel-type", choices=sorted(CMD_VEL_TYPES), default=d.cmd_vel_type,
+                        help="what NAME/cmd_vel carries: geometry_msgs/msg/TwistStamped, or Twist as a TurtleBot3 "
+                             "on ROS 2 Humble takes (default %(default)s)")
     add_settings_arguments(parser)
     return parser
 
@@ -536,7 +548,8 @@ def main(argv: list[str]) -> int:
         method_settings(args.method, overrides)
     except SettingsError as exc:
         parser.error(str(exc))
-    settings = NodeSettings(robot=args.robot, goal=goal, connect=args.connect, stale_after_s=args.stale_after)
+    settings = NodeSettings(robot=args.robot, goal=goal, connect=args.connect, stale_after_s=args.stale_after,
+                            cmd_vel_type=args.cmd_vel_type)
 
     stop = stop_event_on_signals()
 

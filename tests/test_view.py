@@ -134,3 +134,42 @@ def test_barrier_grid_is_centred_on_the_robot_and_laid_out_like_an_occupancy_gri
     assert (x0, y0, res) == pytest.approx((-0.5, -1.25, 0.1))
     assert h[0, 0] == pytest.approx(-0.95) and h[0, -1] == pytest.approx(0.95)  # columns go along +x
     assert np.allclose(h[0], h[-1]), "rows differ in y only"
+
+
+def test_the_shipped_layout_shows_what_the_viewer_serves():
+    from conftest import REPO
+
+    from nmpc_lbf.wire.codec import TYPESTORE
+    from nmpc_lbf.wire.keys import type_of_key
+
+    layout = json.loads((REPO / "deploy" / "foxglove" / "nmpc_lbf.json").read_text())
+    panels = layout["configById"]
+    assert any(k.startswith("3D!") for k in panels) and sum(k.startswith("Plot!") for k in panels) >= 2
+    derived = ("nmpc/barrier_map", "nmpc/barrier_image")
+    served = lambda topic: type_of_key(topic[1:]) is not None or topic.endswith(derived)  # noqa: E731
+    three_d = next(v for k, v in panels.items() if k.startswith("3D!"))
+    assert all(served(t) for t in three_d["topics"]) and "/world/markers" in three_d["topics"]
+    fields = {name for name, _ in TYPESTORE.fielddefs["nmpc_lbf_msgs/msg/NmpcDiagnostics"][1]}
+    plotted = {p["value"] for k, v in panels.items() if k.startswith("Plot!") for p in v["paths"]}
+    assert {p.rpartition(".")[2] for p in plotted} == {"goal_distance_m", "solve_ms"} <= fields
+    assert all(served(p.partition(".")[0]) for p in plotted)
+
+
+@pytest.mark.integration
+def test_a_replayed_recording_reaches_a_foxglove_client_through_the_viewer(router, processes, tmp_path):
+    """`nmpc-lbf replay` republishes onto Zenoh, so the viewer needs nothing to show a recording."""
+    from nmpc_log.synthetic import write_straight_past_circle
+
+    path = tmp_path / "run.mcap"
+    write_straight_past_circle(path)
+    port = free_port()
+    processes.start("view", "view", "--connect", router, "--port", str(port), ready="view ready")
+    with websockets_sync.connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=10) as ws:
+        client = FoxgloveClient(ws)
+        client.pump(1.0)
+        processes.start("replay", "replay", str(path), "--connect", router, "--speed", "4", ready="replay ready")
+        wanted = {f"/{ROBOT}/{s}" for s in ("odom", "ground_truth", "cmd_vel", "nmpc/diagnostics")} | {"/clock"}
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not wanted <= set(client.decoded):
+            client.pump(0.5)
+    assert wanted <= set(client.decoded), f"decoded {sorted(client.decoded)}\n{processes.log('view')}"

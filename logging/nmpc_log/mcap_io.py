@@ -63,6 +63,7 @@ class WriterSettings:
 
     chunk_size: int = 1024 * 1024  # bytes of uncompressed records after which a chunk is closed
     compression: str = "zstd"  # zstd | lz4 | none
+    cmd_vel_type: str = "geometry_msgs/msg/TwistStamped"  # or geometry_msgs/msg/Twist (agents' --cmd-vel-type)
 
     def __post_init__(self) -> None:
         if self.compression not in COMPRESSIONS:
@@ -122,6 +123,7 @@ class RunWriter:
             self._file, chunk_size=settings.chunk_size, compression=COMPRESSIONS[settings.compression]
         )
         self._writer.start(profile=PROFILE, library=LIBRARY)
+        self.settings = settings
         self._schemas: dict[str, int] = {}
         self._channels: dict[tuple[str, bool], int] = {}
         self.counts: dict[str, int] = {}  # messages per key
@@ -135,11 +137,18 @@ class RunWriter:
             )
         return self._schemas[typename]
 
+    def type_of(self, key: str) -> str | None:
+        """The wire contract's type of `key`, with cmd_vel's as configured."""
+        typename = type_of_key(key)
+        if typename is not None and key.endswith("/cmd_vel"):
+            return self.settings.cmd_vel_type
+        return typename
+
     def channel_id(self, key: str, raw: bool = False) -> int:
         """Channel of `key`: typed by the wire contract, schemaless outside it or when `raw`."""
         slot = (key, raw)
         if slot not in self._channels:
-            typename = None if raw else type_of_key(key)
+            typename = None if raw else self.type_of(key)
             if typename is None:
                 cid = self._writer.register_channel(topic_of_key(key), RAW_ENCODING, 0, {})
             else:
@@ -156,7 +165,7 @@ class RunWriter:
 
         Bytes on a contract key that do not even start like CDR go to a schemaless channel of the
         same topic, so they are kept without breaking the typed channel's decoders."""
-        typename = type_of_key(key)
+        typename = self.type_of(key)
         raw = typename is not None and not looks_like_cdr(data)
         if raw:
             self.not_cdr[key] = self.not_cdr.get(key, 0) + 1

@@ -78,6 +78,7 @@ class Recorder:
         self.writer = RunWriter(settings.out, settings.writer)
         self.record_events = zenoh.KeyExpr(settings.keys).intersects(zenoh.KeyExpr(WORLD_EVENTS))
         self.sim_time_ns = 0  # newest clock seen
+        self.stampless_cmd_vel = settings.writer.cmd_vel_type == "geometry_msgs/msg/Twist"
         self.written = 0
         self.deletes: dict[str, int] = {}
 
@@ -100,6 +101,7 @@ class Recorder:
     # --- the writer thread
     def _write(self, item) -> None:
         key, payload, t_ns = item
+        publish_time = None
         if payload is _DELETED:
             self.deletes[key] = self.deletes.get(key, 0) + 1
             if _worth_logging(self.deletes[key]):
@@ -113,10 +115,12 @@ class Recorder:
             key, payload = WORLD_EVENTS, agent_event(kind, robot, self.sim_time_ns)
         elif key == CLOCK:
             self.sim_time_ns = header_stamp_ns(payload, "rosgraph_msgs/msg/Clock") or self.sim_time_ns
+        elif self.stampless_cmd_vel and key.endswith("/cmd_vel"):
+            publish_time = self.sim_time_ns  # a Twist has no stamp: the newest clock stands for it
         if key not in self.writer.counts:
             log.info("new key %s", key)
         not_cdr = self.writer.not_cdr.get(key, 0)
-        self.writer.write(key, payload, t_ns)
+        self.writer.write(key, payload, t_ns, publish_time)
         if self.writer.not_cdr.get(key, 0) > not_cdr and _worth_logging(not_cdr + 1):
             log.warning("bytes on %s are not CDR: kept on a schemaless channel (%d so far)", key, not_cdr + 1)
         self.written += 1
@@ -196,6 +200,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         help="close and write a chunk at least every this many seconds (default %(default)s)")
     parser.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd",
                         help="chunk compression (default %(default)s)")
+    parser.add_argument("--cmd-vel-type", choices=["twist_stamped", "twist"], default="twist_stamped",
+                        help="type of <robot>/cmd_vel on the wire (the agents' --cmd-vel-type); a Twist is "
+                             "recorded with the newest clock as its publish time (default %(default)s)")
     parser.add_argument("--recover", nargs=2, metavar=("IN", "OUT"), type=Path,
                         help="rebuild OUT from every complete chunk of the truncated file IN, then exit")
     args = parser.parse_args(argv)
@@ -216,7 +223,8 @@ def main(argv: list[str]) -> int:
         return 0 if result.messages > 0 else 1
     settings = RecorderSettings(
         out=args.out, connect=args.connect, keys=args.keys, flush_period_s=args.flush_period,
-        writer=WriterSettings(compression=args.compression),
+        writer=WriterSettings(compression=args.compression, cmd_vel_type={
+            "twist": "geometry_msgs/msg/Twist", "twist_stamped": "geometry_msgs/msg/TwistStamped"}[args.cmd_vel_type]),
     )
     stop = stop_event_on_signals()
     record(settings, stop)

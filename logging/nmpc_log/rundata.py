@@ -192,7 +192,10 @@ def load_run(path: str | Path) -> RunData:
             poses[robot].append((t, p.position.x, p.position.y, _yaw(p.orientation)))
             sim_max = max(sim_max, t)
         elif suffix == "cmd_vel":
-            commands[robot].append((_seconds(msg.header.stamp), msg.twist.linear.x, msg.twist.angular.z))
+            if hasattr(msg, "header"):
+                commands[robot].append((_seconds(msg.header.stamp), msg.twist.linear.x, msg.twist.angular.z))
+            else:  # a Twist (--cmd-vel-type twist): the recorder's publish time is the clock it came at
+                commands[robot].append((m.publish_time * 1e-9, msg.linear.x, msg.angular.z))
         elif suffix == "nmpc/diagnostics":
             diags[robot].append(tuple(getattr(msg, f) for f in DIAGNOSTIC_FIELDS))
             if msg.fallback:

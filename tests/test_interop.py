@@ -1,0 +1,86 @@
+"""ROS 2 interop: cmd_vel as geometry_msgs/msg/Twist (a TurtleBot3 base on Humble) end to end, and
+the run's rosbag2 folder read back by rosbags' bag reader, every topic, every message."""
+
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+import yaml
+from nmpc_log.mcap_io import iter_messages, list_channels
+
+from nmpc_lbf.processes import free_port, nmpc_lbf_command
+from nmpc_lbf.wire.codec import decode, encode, header, msg_class
+from world_server.server import parse_command
+
+TWIST, TWIST_STAMPED = "geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistStamped"
+
+ONE_ROBOT = """
+[world]
+name = "twist_base"
+bounds = [-1.5, -1.5, 1.5, 1.5]
+dt = 0.05
+duration = 40.0
+mode = "lockstep"
+
+[[robots]]
+name = "tb3_1"
+start = [-0.4, 0.0, 0.0]
+goal = [0.4, 0.0]
+"""
+
+
+def twist(v: float, w: float):
+    vec = msg_class("geometry_msgs/msg/Vector3")
+    return msg_class(TWIST)(linear=vec(x=v, y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=w))
+
+
+def test_the_world_takes_the_configured_cmd_vel_type_and_only_that():
+    plain = encode(twist(0.1, -0.5), TWIST)
+    stamped = encode(msg_class(TWIST_STAMPED)(header=header(1.25, "tb3_1/base_footprint"), twist=twist(0.1, -0.5)),
+                     TWIST_STAMPED)
+    command = parse_command(plain, TWIST)
+    assert (command.v, command.w, command.stamp) == (0.1, -0.5, None), "a Twist has no stamp"
+    assert parse_command(stamped, TWIST_STAMPED).stamp == 1_250_000_000
+    for payload, typename in ((stamped, TWIST), (plain, TWIST_STAMPED)):
+        with pytest.raises(Exception):  # noqa: B017 - whatever the CDR decoder raises on the wrong type
+            parse_command(payload, typename)
+    with pytest.raises(ValueError):
+        parse_command(encode(twist(float("nan"), 0.0), TWIST), TWIST)
+
+
+@pytest.mark.integration
+def test_a_lockstep_run_with_twist_reaches_its_goal_and_its_rosbag2_folder_reads_back(tmp_path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import Reader
+
+    scenario = tmp_path / "twist_base.toml"
+    scenario.write_text(ONE_ROBOT)
+    out = tmp_path / "out"
+    args = ["--out", str(out), "--quiet", "--cmd-vel-type", "twist", "--view", "--view-port", str(free_port())]
+    done = subprocess.run(nmpc_lbf_command("run", str(scenario), *args),
+                          capture_output=True, text=True, timeout=400)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "view ready" in (out / "logs" / "view.log").read_text(), "run --view started the viewer"
+
+    mcap = out / "run.mcap"
+    assert list_channels(mcap)["tb3_1/cmd_vel"] == TWIST
+    commands = [decode(m.data, m.typename) for m in iter_messages(mcap, keys=["tb3_1/cmd_vel"])]
+    assert len(commands) > 10 and max(c.linear.x for c in commands) > 0.05, "the robot was driven by Twists"
+
+    bag = out / "rosbag2"
+    metadata = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert metadata["storage_identifier"] == "mcap"
+    assert all((bag / f).is_file() and f.endswith(".mcap") for f in metadata["relative_file_paths"])
+    expected = {t["topic_metadata"]["name"]: t["message_count"] for t in metadata["topics_with_message_count"]}
+    assert {"/tb3_1/scan", "/tb3_1/odom", "/tb3_1/cmd_vel", "/tb3_1/nmpc/diagnostics", "/tf", "/clock"} <= set(expected)
+
+    with Reader(bag) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+    assert types["/tb3_1/cmd_vel"] == TWIST
+    counts: dict[str, int] = {}
+    with AnyReader([bag]) as reader:
+        for connection, _t, raw in reader.messages():
+            reader.deserialize(raw, connection.msgtype)
+            counts[connection.topic] = counts.get(connection.topic, 0) + 1
+    assert counts == expected, "every message of every topic decodes from the bag folder"
