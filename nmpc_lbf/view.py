@@ -53,6 +53,7 @@ CMD_VEL_TYPES = {"twist_stamped": "geometry_msgs/msg/TwistStamped", "twist": "ge
 @dataclass(frozen=True)
 class ViewSettings:
     connect: str = DEFAULT_ENDPOINT
+    config: str | None = None  # Zenoh client config file (an identity under access control, TLS)
     host: str = "127.0.0.1"
     port: int = 8765  # 0: any free port (printed in the ready line)
     cmd_vel_type: str = "twist_stamped"  # what <robot>/cmd_vel carries (the agents' --cmd-vel-type)
@@ -257,7 +258,7 @@ def view(settings: ViewSettings, stop: threading.Event) -> None:
     """Serve until `stop` is set."""
     viewer = Viewer(settings)
     try:
-        with open_session(settings.connect) as session:
+        with open_session(settings.connect, file=settings.config) as session:
             subscriber = session.declare_subscriber("**", viewer.on_sample)
             print(f"view ready: ws://{settings.host}:{viewer.port} (Foxglove: Open connection, "
                   f"Foxglove WebSocket) from {settings.connect}", flush=True)
@@ -273,6 +274,8 @@ def parse_args(argv: list[str]) -> ViewSettings:
     parser = argparse.ArgumentParser(prog="nmpc-lbf view", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--connect", default=d.connect, help="router endpoint (default %(default)s)")
+    parser.add_argument("--config", default=None, metavar="FILE",
+                        help="Zenoh client config to connect with (an identity that may subscribe to **, TLS)")
     parser.add_argument("--host", default=d.host, help="address the WebSocket server binds (default %(default)s)")
     parser.add_argument("--port", type=int, default=d.port,
                         help="WebSocket port (default %(default)s; 0 picks a free one)")
@@ -281,7 +284,8 @@ def parse_args(argv: list[str]) -> ViewSettings:
     args = parser.parse_args(argv)
     if not 0 <= args.port <= 65535:
         parser.error("--port must be 0..65535")
-    return ViewSettings(connect=args.connect, host=args.host, port=args.port, cmd_vel_type=args.cmd_vel_type)
+    return ViewSettings(connect=args.connect, config=args.config, host=args.host, port=args.port,
+                        cmd_vel_type=args.cmd_vel_type)
 
 
 def main(argv: list[str]) -> int:
