@@ -17,6 +17,12 @@ from DIR/run.mcap and a table printed, and DIR/rosbag2/ (metadata.yaml beside th
 written for `ros2 bag info/play`. Ctrl-C stops every process within about 1 s and skips
 the report (the MCAP is complete; `nmpc-lbf report DIR/run.mcap --out DIR` makes it later).
 
+Access control (unless --insecure): the router runs with user/password authentication and
+access rules (nmpc_lbf.secure); every process connects with its own identity, a Zenoh client
+config with fresh random credentials in DIR/secrets/<process>.json5 (mode 0600, passed as
+--config, never logged). A robot's agent may then publish only <robot>/cmd_vel and
+<robot>/nmpc/**, declare <robot>/agent, and subscribe only <robot>/{scan,odom,goal_pose} and clock.
+
 exit codes (the first that applies):
   0    every robot reached its goal, no collision
   130  interrupted (Ctrl-C / SIGTERM)
@@ -42,6 +48,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from nmpc_lbf.processes import endpoint, free_port, kill_group, nmpc_lbf_command, spawn, stop_all
+from nmpc_lbf.secure import RunSecrets, identities, write_run_secrets
 from nmpc_lbf.wire.session import open_session
 from nmpc_lbf_deploy.progress import RunMonitor, progress_line
 
@@ -73,6 +80,7 @@ class LaunchSettings:
     interrupt_grace: float = 0.8  # s between SIGTERM and SIGKILL after Ctrl-C (all must stop within 2 s)
     progress_period: float = 5.0  # s between plain progress lines when stdout is not a terminal
     method: str = "nmpc_lbf"  # every agent's controller (robot_agent.methods.METHODS)
+    insecure: bool = False  # True: no authentication, no access control (anyone on the router may do anything)
     view: bool = False  # also start `nmpc-lbf view` (Foxglove WebSocket server)
     view_port: int = 8765  # its port on 127.0.0.1
     cmd_vel_type: str = "twist_stamped"  # or "twist": what the agents publish and the world takes on cmd_vel
@@ -160,6 +168,7 @@ class Launch:
         self.endpoint = endpoint(free_port())
         self.monitor = RunMonitor([r.name for r in plan.scenario.robots])
         self.session = None
+        self.secrets: RunSecrets | None = None  # DIR/secrets/: each process's identity
         self.crashed: list[Child] = []
         self.end_reason = ""
         self.wall_start = time.monotonic()
@@ -172,8 +181,16 @@ class Launch:
             old.unlink(missing_ok=True)
         shutil.copyfile(self.settings.scenario, self.out / "scenario.toml")
 
+    def identity(self, name: str) -> Path | None:
+        """The Zenoh config file `name` connects with (the router's own for "router"); None if insecure."""
+        if self.secrets is None:
+            return None
+        return self.secrets.router if name == "router" else self.secrets.client(name)
+
     def spawn(self, name: str, role: str, *args: str) -> Child:
         log_path = self.logs / f"{name}.log"
+        if self.secrets is not None:
+            args = (*args, "--config", str(self.identity(name)))
         child = Child(name, role, spawn(nmpc_lbf_command(*args), log_path), log_path)
         self.children.append(child)
         return child
@@ -202,10 +219,12 @@ class Launch:
         s, scenario = self.settings, self.plan.scenario
         self.say(f"run {scenario.world.name}: {len(scenario.robots)} robot(s), {self.plan.mode}, "
                  f"router {self.endpoint}, output {self.out}")
+        if not s.insecure:
+            self.secrets = write_run_secrets(self.out / "secrets", [r.name for r in scenario.robots], self.endpoint)
         router = self.spawn("router", "router", "router", "--listen", self.endpoint)
         if not self.wait_ready([router], "router ready"):
             return False
-        self.session = open_session(self.endpoint)
+        self.session = open_session(self.endpoint, file=self.identity("launcher"))
         self.monitor.attach(self.session)
         cmd_vel = ["--cmd-vel-type", s.cmd_vel_type]
         recorder = self.spawn("recorder", "recorder", "record", "--out", str(self.mcap), "--connect", self.endpoint,
@@ -374,6 +393,9 @@ def parse_args(argv: list[str]) -> LaunchSettings:
     parser.add_argument("--quiet", action="store_true", help="no progress line, only the result")
     parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
                         help="every agent's controller (default %(default)s)")
+    parser.add_argument("--insecure", action="store_true",
+                        help="no authentication and no access control: any process reaching the router may "
+                             "publish and subscribe anything (default: an identity per process in DIR/secrets/)")
     parser.add_argument("--view", action="store_true",
                         help="also start `nmpc-lbf view`: the live run in Foxglove (ws://127.0.0.1:PORT)")
     parser.add_argument("--view-port", type=int, default=LaunchSettings.view_port, metavar="PORT",
@@ -386,7 +408,8 @@ def parse_args(argv: list[str]) -> LaunchSettings:
         parser.error("--timeout-wall must be > 0")
     if args.step_timeout <= 0:
         parser.error("--step-timeout must be > 0")
-    return LaunchSettings(scenario=args.scenario, out=args.out, mode=args.mode, timeout_wall=args.timeout_wall,
+    return LaunchSettings(insecure=args.insecure,
+                          scenario=args.scenario, out=args.out, mode=args.mode, timeout_wall=args.timeout_wall,
                           quiet=args.quiet, step_timeout=args.step_timeout, method=args.method, view=args.view,
                           view_port=args.view_port, cmd_vel_type=args.cmd_vel_type)
 
@@ -398,6 +421,12 @@ def main(argv: list[str]) -> int:
     except LaunchError as exc:
         print(f"nmpc-lbf run: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if not settings.insecure:
+        try:
+            identities([robot.name for robot in plan.scenario.robots])
+        except ValueError as exc:
+            print(f"nmpc-lbf run: {settings.scenario}: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     interrupted = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: interrupted.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     launch = Launch(plan, settings, interrupted)

@@ -19,6 +19,7 @@ SUBCOMMANDS = {
     "run": ("nmpc_lbf_deploy.launch", "launch router, world, recorder and one agent per robot"),
     "eval": ("evaluation.cli", "evaluation suite: seeded scenario families x methods, results table"),
     "bench": ("nmpc_lbf.bench", "benchmarks: world, controller, fleet"),
+    "secure": ("nmpc_lbf.secure", "secure init: CA, certificates and mTLS + access-control configs for a deployment"),
 }
 
 

@@ -1,8 +1,14 @@
-"""`nmpc-lbf router`: a Zenoh router as a Python session in router mode."""
+"""`nmpc-lbf router`: a Zenoh router as a Python session in router mode.
+
+With `--config` (for example DIR/secrets/router.json5 of `nmpc-lbf run`, or router.json5 of
+`nmpc-lbf secure init`) it runs that config's authentication, TLS and access control; `--listen`
+then replaces only its listen endpoint.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 
 import zenoh
@@ -14,23 +20,40 @@ log = logging.getLogger("router")
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="nmpc-lbf router", description=__doc__)
-    parser.add_argument("--listen", default=DEFAULT_ENDPOINT, help="endpoint to listen on (default %(default)s)")
+    parser = argparse.ArgumentParser(prog="nmpc-lbf router", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--listen", default=None,
+                        help=f"endpoint to listen on (default: the --config file's, else {DEFAULT_ENDPOINT})")
     parser.add_argument("--connect", default=None, help="another router to connect to (multi-host)")
     parser.add_argument(
-        "--config", default=None,
+        "--config", default=None, metavar="FILE",
         help=f"Zenoh config file (default {config_file('router.json5')}); --listen overrides its listen endpoints",
     )
     return parser.parse_args(argv)
+
+
+def describe(conf: zenoh.Config) -> str:
+    """Listen endpoints and the security in force, for the log (never a credential)."""
+    listen = ", ".join(json.loads(conf.get_json("listen/endpoints")) or ["nothing"])
+    acl = json.loads(conf.get_json("access_control/enabled"))
+    usrpwd = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")) is not None
+    mtls = json.loads(conf.get_json("transport/link/tls/enable_mtls"))
+    parts = ["access control" if acl else "no access control"]
+    if usrpwd:
+        parts.append("user/password authentication")
+    if mtls:
+        parts.append("mTLS")
+    return f"{listen} ({', '.join(parts)})"
 
 
 def main(argv: list[str]) -> int:
     args = parse_args(argv)
     stop = stop_event_on_signals()
     conf = session_config(args.connect, mode="router", listen=args.listen, file=args.config)
+    where = describe(conf)
     with zenoh.open(conf) as session:
-        log.info("router %s listening on %s", session.zid(), args.listen)
-        print(f"router ready on {args.listen}", flush=True)
+        log.info("router %s listening on %s", session.zid(), where)
+        print(f"router ready on {where}", flush=True)
         stop.wait()
     log.info("router stopped")
     return 0

@@ -48,7 +48,9 @@ import numpy as np  # noqa: E402
 
 from nmpc_lbf.wire.codec import decode, encode, header, msg_class, seconds_from_stamp, stamp_key  # noqa: E402
 from nmpc_lbf.wire.keys import CLOCK, RobotKeys  # noqa: E402
-from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, declare_publisher, open_session  # noqa: E402
+from nmpc_lbf.wire.session import (  # noqa: E402
+    DEFAULT_ENDPOINT, add_config_argument, declare_publisher, endpoint_of, open_session,
+)
 from robot_agent.observation import Pose, Scan  # noqa: E402
 from nmpc_lbf.processes import stop_event_on_signals  # noqa: E402
 
@@ -75,6 +77,7 @@ class NodeSettings:
     robot: str
     goal: tuple[float, ...] | None = None  # x y [theta] in the odometry frame
     connect: str = DEFAULT_ENDPOINT
+    config: str | None = None  # Zenoh client config file (identity, TLS)
     stale_after_s: float = 0.5
     """An observation this much simulation time older than the newest `clock` is skipped (the
     world's realtime watchdog would drop its answer anyway)."""
@@ -518,7 +521,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--robot", required=True, help="robot name: the agent uses only the keys under NAME/")
     parser.add_argument("--goal", nargs="+", metavar="X Y [THETA]",
                         help="goal of the axle centre in the odometry frame (also settable on NAME/goal_pose)")
-    parser.add_argument("--connect", default=DEFAULT_ENDPOINT, help="router endpoint (default %(default)s)")
+    parser.add_argument("--connect", default=None,
+                        help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})")
+    add_config_argument(parser)
     parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
                         help="the controller (robot_agent.methods); the settings below go on top of its own "
                              "(default %(default)s)")
@@ -548,7 +553,8 @@ def main(argv: list[str]) -> int:
         method_settings(args.method, overrides)
     except SettingsError as exc:
         parser.error(str(exc))
-    settings = NodeSettings(robot=args.robot, goal=goal, connect=args.connect, stale_after_s=args.stale_after,
+    settings = NodeSettings(robot=args.robot, goal=goal, connect=endpoint_of(args.connect, args.config),
+                            config=args.config, stale_after_s=args.stale_after,
                             cmd_vel_type=args.cmd_vel_type)
 
     stop = stop_event_on_signals()
@@ -567,7 +573,7 @@ def main(argv: list[str]) -> int:
         controller.close()
         return 0
     try:
-        with open_session(settings.connect) as session:
+        with open_session(settings.connect, file=settings.config) as session:
             node = AgentNode(session, controller, settings)
             node.start()
             print("agent ready", flush=True)

@@ -31,7 +31,7 @@ import zenoh
 from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.codec import encode, msg_class, stamp_from_seconds
 from nmpc_lbf.wire.keys import CLOCK, WORLD_EVENTS
-from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session
+from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, add_config_argument, endpoint_of, open_session
 from nmpc_log.mcap_io import RunWriter, WriterSettings, header_stamp_ns
 
 log = logging.getLogger("recorder")
@@ -45,6 +45,7 @@ EVENT_TYPE = "nmpc_lbf_msgs/msg/WorldEvent"
 class RecorderSettings:
     out: Path
     connect: str = DEFAULT_ENDPOINT
+    config: str | None = None  # Zenoh client config file (identity, TLS)
     keys: str = "**"  # Zenoh key expression to record
     flush_period_s: float = 0.5  # a chunk is closed and written at least this often
     report_period_s: float = 5.0  # progress line period
@@ -170,7 +171,7 @@ def record(settings: RecorderSettings, stop: threading.Event) -> dict[str, int]:
     writer_thread = threading.Thread(target=recorder.run, name="mcap-writer", daemon=True)
     writer_thread.start()
     try:
-        with open_session(settings.connect) as session:
+        with open_session(settings.connect, file=settings.config) as session:
             subscriber = session.declare_subscriber(settings.keys, recorder.on_sample)
             tokens = session.liveliness().declare_subscriber(AGENT_TOKENS, recorder.on_liveliness, history=True)
             log.info("recording %s from %s to %s", settings.keys, settings.connect, settings.out)
@@ -194,7 +195,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         "or rebuild a valid file from a truncated one with --recover.",
     )
     parser.add_argument("--out", type=Path, help="MCAP file to write (e.g. run.mcap)")
-    parser.add_argument("--connect", default=DEFAULT_ENDPOINT, help="router endpoint (default %(default)s)")
+    parser.add_argument("--connect", default=None,
+                        help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})")
+    add_config_argument(parser)
     parser.add_argument("--keys", default="**", help="Zenoh key expression to record (default %(default)s)")
     parser.add_argument("--flush-period", type=float, default=RecorderSettings.flush_period_s,
                         help="close and write a chunk at least every this many seconds (default %(default)s)")
@@ -222,7 +225,8 @@ def main(argv: list[str]) -> int:
         print(result.describe(), flush=True)
         return 0 if result.messages > 0 else 1
     settings = RecorderSettings(
-        out=args.out, connect=args.connect, keys=args.keys, flush_period_s=args.flush_period,
+        out=args.out, connect=endpoint_of(args.connect, args.config), config=args.config, keys=args.keys,
+        flush_period_s=args.flush_period,
         writer=WriterSettings(compression=args.compression, cmd_vel_type={
             "twist": "geometry_msgs/msg/Twist", "twist_stamped": "geometry_msgs/msg/TwistStamped"}[args.cmd_vel_type]),
     )

@@ -26,7 +26,7 @@ import numpy as np
 import zenoh
 
 from nmpc_lbf.processes import stop_event_on_signals
-from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, declare_publisher, open_session
+from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, add_config_argument, declare_publisher, endpoint_of, open_session
 from nmpc_log.mcap_io import iter_messages, list_channels
 
 log = logging.getLogger("replay")
@@ -36,6 +36,7 @@ log = logging.getLogger("replay")
 class ReplaySettings:
     path: Path
     connect: str = DEFAULT_ENDPOINT
+    config: str | None = None  # Zenoh client config file (identity, TLS)
     speed: float = 1.0  # 2.0 plays twice as fast
     keys: tuple[str, ...] = ("**",)  # a key is replayed when any of these expressions includes it
     loop: bool = False  # start again at the end, until stopped
@@ -108,7 +109,7 @@ def replay(settings: ReplaySettings, stop: threading.Event) -> int:
         print(f"replay: no key of {settings.path} matches {' '.join(settings.keys)}", flush=True)
         return 0
     total = 0
-    with open_session(settings.connect) as session:
+    with open_session(settings.connect, file=settings.config) as session:
         publishers = {
             key: declare_publisher(session, key, express=True)
             for key in keys
@@ -138,7 +139,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         description="Republish a recording's bytes on their original Zenoh keys with the recorded timing.",
     )
     parser.add_argument("mcap", type=Path, help="recording (a truncated one is read up to its last complete chunk)")
-    parser.add_argument("--connect", default=DEFAULT_ENDPOINT, help="router endpoint (default %(default)s)")
+    parser.add_argument("--connect", default=None,
+                        help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})")
+    add_config_argument(parser)
     parser.add_argument("--speed", type=float, default=1.0, help="playback speed factor (default %(default)s)")
     parser.add_argument("--keys", action="append", default=None, metavar="EXPR",
                         help="replay only keys this Zenoh key expression includes, e.g. '*/scan'; "
@@ -155,7 +158,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 def main(argv: list[str]) -> int:
     args = parse_args(argv)
     settings = ReplaySettings(
-        path=args.mcap, connect=args.connect, speed=args.speed, keys=tuple(args.keys or ["**"]), loop=args.loop
+        path=args.mcap, connect=endpoint_of(args.connect, args.config), config=args.config, speed=args.speed,
+        keys=tuple(args.keys or ["**"]), loop=args.loop,
     )
     stop = stop_event_on_signals()
     replay(settings, stop)

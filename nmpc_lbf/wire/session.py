@@ -23,20 +23,48 @@ def session_config(
     listen: str | None = None,
     file: str | Path | None = None,
 ) -> zenoh.Config:
-    """Config of a client of the router at `connect` (default), or of the router listening on `listen`."""
+    """Config of a client of the router at `connect` (default), or of the router listening on `listen`.
+
+    `file` is a Zenoh config (default deploy/zenoh/client.json5 or router.json5), for example a
+    process's identity from `nmpc-lbf run` (DIR/secrets/NAME.json5) or `nmpc-lbf secure init`.
+    `connect` / `listen` replace its endpoints when given; with a file and None, the file's are kept.
+    """
     if mode not in ("client", "router", "peer"):
         raise ValueError(f"zenoh mode must be client, router or peer, got {mode!r}")
     path = Path(file) if file else config_file("router.json5" if mode == "router" else "client.json5")
     conf = zenoh.Config.from_file(str(path))
     conf.insert_json5("mode", json.dumps(mode))
     if mode == "router":
-        conf.insert_json5("listen/endpoints", json.dumps([listen or DEFAULT_ENDPOINT]))
-        conf.insert_json5("connect/endpoints", json.dumps([connect] if connect else []))
+        if listen or not file:
+            conf.insert_json5("listen/endpoints", json.dumps([listen or DEFAULT_ENDPOINT]))
+        if connect or not file:
+            conf.insert_json5("connect/endpoints", json.dumps([connect] if connect else []))
     else:
-        conf.insert_json5("connect/endpoints", json.dumps([connect or DEFAULT_ENDPOINT]))
+        if connect or not file:
+            conf.insert_json5("connect/endpoints", json.dumps([connect or DEFAULT_ENDPOINT]))
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps([listen]))
     return conf
+
+
+def add_config_argument(parser) -> None:
+    """`--config FILE` of every subcommand that opens a session (and `--connect` overrides its endpoint)."""
+    parser.add_argument(
+        "--config", default=None, metavar="FILE",
+        help="Zenoh client config, e.g. an identity DIR/secrets/NAME.json5 of `nmpc-lbf run` or a client "
+             "config of `nmpc-lbf secure init` (credentials, TLS); --connect, if given, replaces its endpoint",
+    )
+
+
+def endpoint_of(connect: str | None, file: str | Path | None) -> str:
+    """The endpoint a client will use: `connect`, else the config file's first, else the default."""
+    if connect:
+        return connect
+    if file:
+        endpoints = json.loads(zenoh.Config.from_file(str(file)).get_json("connect/endpoints"))
+        if endpoints:
+            return endpoints[0]
+    return DEFAULT_ENDPOINT
 
 
 def open_session(connect: str | None = DEFAULT_ENDPOINT, **kwargs) -> zenoh.Session:
