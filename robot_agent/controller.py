@@ -27,6 +27,12 @@ Decisions the paper leaves open:
   direction is rotated clockwise (ControllerSettings.detour_angle), and the NMPC cost prefers
   w < 0 where the barrier is nearly active (NmpcSettings.side_bias). Every robot thus passes on
   the right and head-on pairs or crossings circulate. detour_angle = side_bias = 0 is the paper.
+- Local minima (a wall with a door, a cup, an obstacle across the straight line): with planner
+  "grid" (the default) robot_agent.local_planner builds an occupancy grid from this robot's own
+  scans and gives a subgoal on a path to the goal; the NMPC's reference is that subgoal instead of
+  the goal (the goal itself whenever the straight line to it is free). While it heads for a
+  subgoal off the straight line, the right-hand detour is off (the subgoal is already the way
+  around; rotating it aimed the robot at the obstacle's corner). planner "none" is the paper.
 - Heading: theta is unwrapped across steps so warm starts never jump by 2 pi; a goal heading, if
   given, is taken modulo 2 pi nearest the current heading, and its weight is 0 otherwise.
 - Failures never reach the robot: the command is always finite and within bounds (see Nmpc).
@@ -53,6 +59,7 @@ import numpy as np
 
 from robot_agent import barrier_export
 from robot_agent.barrier import BarrierLearner
+from robot_agent.local_planner import LocalPlanner
 from robot_agent.nmpc import BarrierModel, NetworkBarrier, Nmpc, lookahead_state
 from robot_agent.observation import Pose, Scan
 from robot_agent.sampling import sample_scan
@@ -98,6 +105,8 @@ class StepResult:
     command: tuple[float, float]  # (v m/s, w rad/s), always finite and within the robot's bounds
     plan: np.ndarray  # (Np + 1, 3) predicted axle poses (x, y, theta), row 0 = now
     diagnostics: Diagnostics
+    subgoal: tuple[float, float] | None = None  # where the NMPC heads (the local planner's), None = no planner
+    local_path: np.ndarray | None = None  # (N, 2) the local planner's path, robot first; None = no planner
 
 
 def _finite(value: float) -> float:
@@ -119,6 +128,10 @@ class Controller:
         else:
             self.barrier_model = NetworkBarrier(tuple(self.settings.barrier.layer_sizes))
         self.nmpc = Nmpc(self.settings.nmpc, self.barrier_model)
+        #: subgoals from the robot's own scans (robot_agent.local_planner), None with planner "none"
+        self.planner = LocalPlanner(self.settings.local_planner) if self.settings.local_planner.planner == "grid" else None
+        self.subgoal: tuple[float, float] | None = None
+        self.local_path: np.ndarray | None = None
         self.goal: tuple[float, ...] | None = None
         self._reached = False
         self._step = 0
@@ -130,6 +143,7 @@ class Controller:
         self._snapshot = self.learner.snapshot() if self.learner is not None else None
         self._params = barrier_export.barrier_parameters(self._snapshot) if self._snapshot is not None else None
         self.detour = 0.0  # 0..1, share of detour_angle applied now
+        self.plan_ms = 0.0  # wall time of the last local planner call, ms
         self._last_update: tuple[object, float, float] = (None, 0.0, 0.0)
         if goal is not None:
             self.set_goal(goal)
@@ -151,6 +165,8 @@ class Controller:
             self.goal = goal
             self._reached = False
             self.nmpc.reset_warm_start()
+            if self.planner is not None:
+                self.planner.reset()
 
     def barrier_snapshot(self) -> barrier_export.BarrierSnapshot | None:
         """The barrier network the next step will use (layer sizes, weights, input transform, and
@@ -221,6 +237,12 @@ class Controller:
         goal_distance = self._goal_distance(axle)
 
         phase = self._phase(goal_distance, ready)
+        if self.planner is not None and self.goal is not None:
+            t_plan = time.perf_counter()
+            planned = self.planner.step(scan, pose, self.goal)
+            self.plan_ms = 1000 * (time.perf_counter() - t_plan)
+            self.subgoal = None if planned.subgoal is None else (float(planned.subgoal[0]), float(planned.subgoal[1]))
+            self.local_path = planned.path
         stale = age > self.max_barrier_age_s
         solve = None
         if phase == PHASE_NAVIGATING and stale:
@@ -228,7 +250,7 @@ class Controller:
             self.nmpc.reset_warm_start()
             self.stale_brakes += 1
         elif phase == PHASE_NAVIGATING:
-            reference, heading_weight = self._reference(theta)
+            reference, heading_weight = self._reference(theta, self._heading_point())
             reference = self._detour(reference, state, params, goal_distance)
             solve = self.nmpc.solve(state, reference, params, heading_weight, self._position_scale(goal_distance))
             command = solve.command
@@ -273,7 +295,11 @@ class Controller:
         self._step += 1
         v, w = command
         command = (_finite(v), _finite(w))
-        return StepResult(command=command, plan=plan, diagnostics=diagnostics)
+        if self.planner is None:
+            return StepResult(command=command, plan=plan, diagnostics=diagnostics)
+        return StepResult(command=command, plan=plan, diagnostics=diagnostics,
+                          subgoal=self.subgoal if self.subgoal is not None else (self.goal[:2] if self.goal else None),
+                          local_path=self.local_path)
 
     # ---- helpers -------------------------------------------------------------------------------
 
@@ -300,15 +326,23 @@ class Controller:
             self._reached = True
         return PHASE_REACHED if self._reached else PHASE_NAVIGATING
 
-    def _reference(self, theta: float) -> tuple[np.ndarray, float]:
-        """Reference for the look-ahead point: the goal shifted by a along the heading it will have."""
+    def _heading_point(self) -> tuple[float, ...]:
+        """The goal, or the local planner's subgoal while that is not the goal itself."""
+        if self.subgoal is None or math.dist(self.subgoal, self.goal[:2]) < 1e-6:
+            return self.goal
+        return self.subgoal
+
+    def _reference(self, theta: float, target: tuple[float, ...] | None = None) -> tuple[np.ndarray, float]:
+        """Reference for the look-ahead point: the target (default the goal) shifted by a along the
+        heading it will have. A subgoal (2 values) carries no heading."""
+        target = self.goal if target is None else target
         a = self.settings.nmpc.lookahead
-        if len(self.goal) == 3:
-            goal_theta = theta + math.remainder(self.goal[2] - theta, 2 * math.pi)
+        if len(target) == 3:
+            goal_theta = theta + math.remainder(target[2] - theta, 2 * math.pi)
             weight = self.settings.nmpc.q_weights[2]
         else:
             goal_theta, weight = theta, 0.0
-        return np.array([self.goal[0] + a * math.cos(goal_theta), self.goal[1] + a * math.sin(goal_theta), goal_theta]), weight
+        return np.array([target[0] + a * math.cos(goal_theta), target[1] + a * math.sin(goal_theta), goal_theta]), weight
 
     def _detour(self, reference, state, params, goal_distance) -> np.ndarray:
         """The right-hand rule: rotate the reference clockwise about the robot while the straight
@@ -319,7 +353,10 @@ class Controller:
         to_goal = reference[:2] - state[:2]
         distance = float(np.hypot(*to_goal))
         blocked = 0.0
-        if distance > 1e-6 and goal_distance > 2 * s.nmpc.e_ref:
+        # A subgoal around an obstacle is already the way past it: rotating it would aim at the
+        # obstacle's corner. The rule stays for the straight line (robots meeting in the open).
+        planned = self.planner is not None and self._heading_point() is not self.goal
+        if distance > 1e-6 and goal_distance > 2 * s.nmpc.e_ref and not planned:
             reach = min(distance, s.detour_probe)
             probes = state[:2] + np.outer(np.linspace(0.1, 1.0, 8) * reach, to_goal / distance)
             h_min = float(np.min(self.barrier_model.evaluate(params, probes)))

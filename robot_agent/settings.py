@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping
 
 from robot_agent.barrier import BarrierSettings
+from robot_agent.local_planner import LocalPlannerSettings
 from robot_agent.sampling import SamplingSettings
 
 
@@ -216,6 +217,9 @@ class ControllerSettings:
     barrier: BarrierSettings = field(default_factory=BarrierSettings)
     scan_barrier: ScanBarrierSettings = field(default_factory=ScanBarrierSettings)
     dwa: DwaSettings = field(default_factory=DwaSettings)
+    local_planner: LocalPlannerSettings = field(default_factory=LocalPlannerSettings)
+    """Subgoals for the NMPC from the robot's own scans (robot_agent.local_planner); planner "none"
+    heads straight for the goal as the paper does."""
     barrier_source: BarrierSource = "learned"
     """Where the NMPC's barrier comes from: "learned" (NMPC-LBF: the network trained online on the
     scans), "scan" (the scan_cbf method: h computed from this scan's returns, no learning, see
@@ -257,7 +261,7 @@ class ControllerSettings:
 
 
 #: The dataclass groups of ControllerSettings; their leaf fields are flat settings too.
-GROUPS = ("nmpc", "sampling", "barrier", "scan_barrier", "dwa")
+GROUPS = ("nmpc", "sampling", "barrier", "scan_barrier", "dwa", "local_planner")
 _GROUPS = GROUPS
 
 

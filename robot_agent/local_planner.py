@@ -1,0 +1,382 @@
+"""Subgoals from the robot's own sensing: a rolling occupancy grid, Dijkstra, line of sight.
+
+The NMPC is a local method: its only pull toward the goal is the cost, so a wall across the
+straight line (a doorway's wall, a cup, an obstacle in a random field) is a local minimum. This
+planner gives it a subgoal on the way to the goal instead, from nothing but this robot's scans and
+odometry (no map, no communication):
+
+    scan, pose -> OccupancyGrid.integrate (rolling window in the odometry frame, evidence per cell
+               with decay) -> cost grid (lethal near occupied cells, a soft cost farther out)
+               -> Dijkstra from the robot to the goal (or, goal outside the window, to the border
+                  cell that minimizes path + straight distance to the goal: unknown is free)
+               -> subgoal: the farthest point of the path within `planner_lookahead` in line of sight
+
+Decisions a reader would otherwise question:
+- Evidence, not hit counts: +1 per hit, -planner_miss per ray passing through a cell (the last
+  cells before the hit are not cleared, so grazing rays do not erase walls), clamped, decaying
+  toward 0 with time constant planner_memory_s. A cell is occupied above planner_occupied, which
+  takes a few consecutive updates: another robot moving at 0.22 m/s does not stay in a cell long
+  enough to become a wall, and the rays that pass through its old cells clear them. A robot that
+  stands still (parked at its goal, waiting) becomes an obstacle after about a second, as it should.
+- When the straight line to the goal is free in the grid, the subgoal is the goal itself: the
+  behaviour in open scenes is unchanged, and robot-robot encounters are left to the right-hand
+  rule of the controller (robots moving toward each other are not confirmed in the grid).
+- Hysteresis: the previous path is kept while it stays free and costs at most
+  (1 + planner_hysteresis) times the new best plus 0.3 m, so the subgoal does not flip between
+  the two sides of an obstacle.
+- No path (the robot boxed in): no subgoal, the controller heads for the goal as without planner.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from robot_agent.observation import Pose, Scan
+
+PlannerKind = Literal["grid", "none"]
+_SQRT2 = math.sqrt(2.0)
+_NEIGHBOURS = ((0, 1, 1.0), (1, 0, 1.0), (1, 1, _SQRT2), (1, -1, _SQRT2))  # each undirected edge once
+
+
+@dataclass(frozen=True)
+class LocalPlannerSettings:
+    """The local planner of robot_agent.local_planner (subgoals for the NMPC from the robot's own scans)."""
+
+    planner: PlannerKind = "grid"
+    """"grid": subgoals from a rolling occupancy grid of the robot's own scans (Dijkstra, line of
+    sight); "none": the NMPC heads straight for the goal (the paper)."""
+    planner_period: int = 4
+    """Control steps between two planner updates (grid integration + search): 4 = 5 Hz at 0.05 s."""
+    planner_window: float = 8.0
+    """Side of the square rolling window, m, centred near the robot."""
+    planner_resolution: float = 0.1
+    """Cell size, m."""
+    planner_memory_s: float = 30.0
+    """Time constant, s, with which a cell's evidence decays toward unknown when it is not seen."""
+    planner_miss: float = 0.7
+    """Evidence removed from a cell a ray passes through (a hit adds 1)."""
+    planner_occupied: float = 2.5
+    """Evidence above which a cell is an obstacle for the planner (a few consecutive hits)."""
+    planner_lethal: float = 0.2
+    """Cells nearer an occupied cell than this, m (robot radius 0.105 + margin), are not traversable."""
+    planner_soft: float = 0.6
+    """Beyond planner_lethal the cost decays to 0 at this distance, m, keeping paths centred."""
+    planner_soft_weight: float = 3.0
+    """Extra cost per metre at the lethal distance (decaying linearly to 0 at planner_soft)."""
+    planner_sight: float = 0.35
+    """The straight line to a subgoal (or to the goal) must keep this far from occupied cell
+    centres, m: delta (0.2) plus the barrier's approach margin and a cell's half diagonal. With
+    0.27 a robot aimed past a door's edge stalled at that edge (measured)."""
+    planner_lookahead: float = 2.0
+    """Farthest distance along the path, m, at which the subgoal is taken."""
+    planner_hysteresis: float = 0.15
+    """Relative cost margin by which a new path must beat the kept one (plus 0.3 m)."""
+
+    def __post_init__(self) -> None:
+        if self.planner not in ("grid", "none"):
+            raise ValueError(f"planner must be 'grid' or 'none', got {self.planner!r}")
+        if self.planner_period < 1 or not (self.planner_resolution > 0 and self.planner_window >= 10 * self.planner_resolution):
+            raise ValueError("planner_period >= 1, planner_resolution > 0, planner_window >= 10 cells")
+        if not (self.planner_memory_s > 0 and self.planner_miss >= 0 and self.planner_occupied > 0):
+            raise ValueError("planner_memory_s > 0, planner_miss >= 0, planner_occupied > 0")
+        if not (0 <= self.planner_lethal <= self.planner_soft and self.planner_sight >= 0 and self.planner_lookahead > 0):
+            raise ValueError("0 <= planner_lethal <= planner_soft, planner_sight >= 0, planner_lookahead > 0")
+
+
+class OccupancyGrid:
+    """A square rolling window of evidence in the odometry frame; cell (i, j) is x index i, y index j."""
+
+    EVIDENCE_MIN, EVIDENCE_MAX = -2.0, 6.0
+
+    def __init__(self, settings: LocalPlannerSettings = LocalPlannerSettings()):
+        self.s = settings
+        self.res = settings.planner_resolution
+        self.n = int(round(settings.planner_window / self.res))
+        self.evidence = np.zeros((self.n, self.n), dtype=np.float32)
+        self.seen = np.zeros((self.n, self.n), dtype=bool)
+        self.origin_index = np.zeros(2, dtype=np.int64)  # global cell index of local cell (0, 0)
+        self.stamp: float | None = None
+
+    # -- geometry --------------------------------------------------------------------------------
+    @property
+    def origin(self) -> np.ndarray:
+        """Odometry-frame coordinates of the lower-left corner of cell (0, 0)."""
+        return self.origin_index * self.res
+
+    def cell_of(self, points: np.ndarray) -> np.ndarray:
+        """(N, 2) points -> (N, 2) local cell indices (possibly outside 0..n-1)."""
+        return np.floor(np.asarray(points, dtype=np.float64) / self.res).astype(np.int64) - self.origin_index
+
+    def centre_of(self, cells: np.ndarray) -> np.ndarray:
+        return (np.asarray(cells, dtype=np.float64) + self.origin_index + 0.5) * self.res
+
+    def inside(self, cells: np.ndarray) -> np.ndarray:
+        return np.all((cells >= 0) & (cells < self.n), axis=-1)
+
+    def recentre(self, x: float, y: float) -> None:
+        """Shift the window (whole cells, forgetting what falls out) so (x, y) is near its centre."""
+        want = np.floor(np.array([x, y]) / self.res).astype(np.int64) - self.n // 2
+        shift = want - self.origin_index
+        if self.stamp is not None and np.all(np.abs(shift) <= self.n // 8):
+            return
+        if self.stamp is None or np.any(np.abs(shift) >= self.n):
+            self.evidence[:] = 0.0
+            self.seen[:] = False
+        else:
+            self.evidence = _shifted(self.evidence, shift, 0.0)
+            self.seen = _shifted(self.seen, shift, False)
+        self.origin_index = want
+
+    # -- marking ---------------------------------------------------------------------------------
+    def integrate(self, scan: Scan, pose: Pose) -> None:
+        """Decay, then clear the cells the rays pass through and add a hit at each return."""
+        if self.stamp is None:
+            self.recentre(pose.x, pose.y)
+        elif scan.stamp > self.stamp:
+            self.evidence *= math.exp(-(scan.stamp - self.stamp) / self.s.planner_memory_s)
+        self.recentre(pose.x, pose.y)
+        self.stamp = scan.stamp if self.stamp is None else max(self.stamp, scan.stamp)
+        ranges = np.asarray(scan.ranges, dtype=np.float64)
+        angles = scan.angles + pose.theta
+        valid = ~np.isnan(ranges) & (ranges >= scan.range_min)  # -inf (too close) and NaN say nothing
+        hit = valid & np.isfinite(ranges) & (ranges <= scan.range_max)
+        reach = np.where(hit, ranges, scan.range_max)[valid]
+        directions = np.stack([np.cos(angles[valid]), np.sin(angles[valid])], axis=1)
+        origin = np.array([pose.x, pose.y])
+        # Free space: points every half cell along each ray, stopping 1.5 cells short of its return.
+        step = 0.5 * self.res
+        free_end = np.where(hit[valid], reach - 1.5 * self.res, np.minimum(reach, 0.75 * self.s.planner_window))
+        d = np.arange(step, max(float(free_end.max(initial=0.0)), step) + step, step)
+        mask = d[None, :] <= free_end[:, None]
+        points = origin + (directions[:, None, :] * d[None, :, None])[mask]
+        free = self._mask_of(points)
+        hits = self._mask_of(origin + directions[hit[valid]] * reach[hit[valid], None])
+        evidence = self.evidence.reshape(-1)  # views: the updates land in the grid
+        seen = self.seen.reshape(-1)
+        evidence[free & ~hits] -= self.s.planner_miss  # a cell with a return in this scan is not cleared by it
+        evidence[hits] += 1.0
+        seen[free | hits] = True
+        np.clip(self.evidence, self.EVIDENCE_MIN, self.EVIDENCE_MAX, out=self.evidence)
+
+    def _mask_of(self, points: np.ndarray) -> np.ndarray:
+        """Flat boolean mask of the window's cells that contain at least one of the points."""
+        cells = self.cell_of(points)
+        cells = cells[self.inside(cells)]
+        mask = np.zeros(self.n * self.n, dtype=bool)
+        mask[cells[:, 0] * self.n + cells[:, 1]] = True
+        return mask
+
+    def occupied(self) -> np.ndarray:
+        return self.evidence > self.s.planner_occupied
+
+    def clearance(self) -> np.ndarray:
+        """Distance, m, from each cell centre to the nearest occupied cell centre (inf if none)."""
+        occupied = self.occupied()
+        if not occupied.any():
+            return np.full((self.n, self.n), np.inf)
+        return ndimage.distance_transform_edt(~occupied) * self.res
+
+
+def _shifted(array: np.ndarray, shift: np.ndarray, fill) -> np.ndarray:
+    """array re-indexed so new[i, j] = old[i + shift0, j + shift1], fill where that is outside."""
+    out = np.full_like(array, fill)
+    n0, n1 = array.shape
+    s0, s1 = int(shift[0]), int(shift[1])
+    src0, dst0 = (slice(s0, n0), slice(0, n0 - s0)) if s0 >= 0 else (slice(0, n0 + s0), slice(-s0, n0))
+    src1, dst1 = (slice(s1, n1), slice(0, n1 - s1)) if s1 >= 0 else (slice(0, n1 + s1), slice(-s1, n1))
+    out[dst0, dst1] = array[src0, src1]
+    return out
+
+
+@dataclass(frozen=True)
+class Plan:
+    """One planner answer: where the NMPC should head, and the path behind it (odometry frame)."""
+
+    subgoal: np.ndarray | None  # (2,), None = no path: head for the goal
+    path: np.ndarray  # (N, 2) robot -> goal (or window border), empty without a path
+    direct: bool  # the straight line to the goal is free: subgoal is the goal
+
+
+def search(cost: np.ndarray, start: tuple[int, int], targets: np.ndarray, target_extra: np.ndarray,
+           res: float) -> tuple[np.ndarray, float] | None:
+    """Dijkstra on an 8-connected grid: cheapest path from start to any target cell, counting each
+    target's extra cost (m). cost[i, j] = multiplier per metre (inf = not traversable).
+
+    Returns (path cells (N, 2) start first, total cost in m), or None if no target is reachable.
+    """
+    n0, n1 = cost.shape
+    index = np.arange(n0 * n1).reshape(n0, n1)
+    rows, cols, weights = [], [], []
+    for di, dj, length in _NEIGHBOURS:
+        a = index[max(0, -di): n0 - max(0, di), max(0, -dj): n1 - max(0, dj)]
+        b = index[max(0, di): n0 + min(0, di), max(0, dj): n1 + min(0, dj)]
+        ca = cost.ravel()[a.ravel()]
+        cb = cost.ravel()[b.ravel()]
+        w = 0.5 * (ca + cb) * length * res
+        ok = np.isfinite(w)
+        rows.append(a.ravel()[ok])
+        cols.append(b.ravel()[ok])
+        weights.append(w[ok])
+    rows, cols, weights = np.concatenate(rows), np.concatenate(cols), np.concatenate(weights)
+    graph = csr_matrix((np.maximum(weights, 1e-9), (rows, cols)), shape=(n0 * n1, n0 * n1))
+    source = int(index[start])
+    distances, predecessors = dijkstra(graph, directed=False, indices=source, return_predecessors=True)
+    flat = index[targets[:, 0], targets[:, 1]]
+    totals = distances[flat] + target_extra
+    if not len(totals) or not np.isfinite(totals).any():
+        return None
+    best = int(np.argmin(totals))
+    node = int(flat[best])
+    path = [node]
+    while node != source:
+        node = int(predecessors[node])
+        if node < 0:
+            return None
+        path.append(node)
+    path.reverse()
+    cells = np.column_stack(np.unravel_index(np.array(path), (n0, n1)))
+    return cells, float(totals[best])
+
+
+class LocalPlanner:
+    """The grid, the search and the subgoal with hysteresis; `step(scan, pose, goal) -> Plan`."""
+
+    def __init__(self, settings: LocalPlannerSettings = LocalPlannerSettings()):
+        self.s = settings
+        self.grid = OccupancyGrid(settings)
+        self._path: np.ndarray | None = None  # kept path, odometry frame
+        self._goal: np.ndarray | None = None
+        self._count = 0
+        self.last: Plan = Plan(None, np.zeros((0, 2)), True)
+        self.clear: np.ndarray | None = None  # clearance of the last update, m
+
+    def reset(self) -> None:
+        self._path = None
+        self._count = 0
+
+    def step(self, scan: Scan, pose: Pose, goal: tuple[float, ...]) -> Plan:
+        """Every planner_period calls: integrate the scan and plan; in between: the last answer."""
+        goal_xy = np.array(goal[:2], dtype=np.float64)
+        if self._goal is None or not np.allclose(goal_xy, self._goal):
+            self._goal = goal_xy
+            self._path = None
+            self._count = 0
+        if self._count % self.s.planner_period == 0:
+            self.grid.integrate(scan, pose)
+            self.last = self.plan(np.array([pose.x, pose.y]), goal_xy)
+        self._count += 1
+        return self.last
+
+    # -- planning on the current grid ----------------------------------------------------------
+    def plan(self, robot: np.ndarray, goal: np.ndarray) -> Plan:
+        s, grid = self.s, self.grid
+        self.clear = clearance = grid.clearance()
+        if self.line_free(robot, goal, clearance):
+            self._path = None
+            return Plan(goal.copy(), np.array([robot, goal]), True)
+        cost = self._cost(clearance)
+        start = tuple(int(c) for c in grid.cell_of(robot[None])[0])
+        if not grid.inside(np.array(start)):
+            return Plan(None, np.zeros((0, 2)), False)
+        # Leaving a lethal cell is allowed (the robot may be nearer a wall than planner_lethal).
+        cost[start] = max(1.0, float(np.nan_to_num(cost[start], posinf=1.0)))
+        targets, extra = self._targets(goal, cost)
+        found = search(cost, start, targets, extra, grid.res) if len(targets) else None
+        if found is None:
+            self._path = None
+            return Plan(None, np.zeros((0, 2)), False)
+        cells, total = found
+        new_path = np.vstack([robot, grid.centre_of(cells[1:]), goal if _goal_in(grid, goal) else grid.centre_of(cells[-1:])])
+        path = new_path
+        kept = self._kept_path(robot, goal, cost, clearance)
+        if kept is not None and kept[1] <= total * (1 + s.planner_hysteresis) + 0.3:
+            path = kept[0]
+        self._path = path
+        return Plan(self._subgoal(robot, path, clearance), path, False)
+
+    def _cost(self, clearance: np.ndarray) -> np.ndarray:
+        s = self.s
+        soft = np.clip((s.planner_soft - clearance) / max(s.planner_soft - s.planner_lethal, 1e-9), 0.0, 1.0)
+        cost = 1.0 + s.planner_soft_weight * soft
+        cost[~self.grid.seen] += 0.2  # unknown: free, slightly dearer than seen free space
+        cost[clearance < s.planner_lethal] = np.inf
+        return cost
+
+    def _targets(self, goal: np.ndarray, cost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cells where a path may end and the extra cost from there to the goal (straight, m)."""
+        grid = self.grid
+        n = grid.n
+        if _goal_in(grid, goal):
+            cell = grid.cell_of(goal[None])[0]
+            r = int(math.ceil(0.3 / grid.res))
+            ii, jj = np.meshgrid(np.arange(cell[0] - r, cell[0] + r + 1), np.arange(cell[1] - r, cell[1] + r + 1),
+                                 indexing="ij")
+            cells = np.column_stack([ii.ravel(), jj.ravel()])
+        else:
+            edge = np.arange(n)
+            cells = np.unique(np.vstack([
+                np.column_stack([edge, np.zeros(n, int)]), np.column_stack([edge, np.full(n, n - 1)]),
+                np.column_stack([np.zeros(n, int), edge]), np.column_stack([np.full(n, n - 1), edge]),
+            ]), axis=0)
+        cells = cells[grid.inside(cells)]
+        cells = cells[np.isfinite(cost[cells[:, 0], cells[:, 1]])]
+        extra = np.hypot(*(grid.centre_of(cells) - goal).T) if len(cells) else np.zeros(0)
+        return cells, extra
+
+    def _kept_path(self, robot, goal, cost, clearance) -> tuple[np.ndarray, float] | None:
+        """The previous path from the point nearest the robot on, and its cost now; None if blocked."""
+        path = self._path
+        if path is None or len(path) < 2:
+            return None
+        nearest = int(np.argmin(np.hypot(*(path - robot).T)))
+        if math.dist(path[nearest], robot) > 0.5:
+            return None
+        rest = np.vstack([robot, path[nearest + 1:]]) if nearest + 1 < len(path) else np.array([robot, path[-1]])
+        cells = self.grid.cell_of(rest[1:])
+        inside = self.grid.inside(cells)
+        multipliers = np.where(inside, cost[np.clip(cells[:, 0], 0, self.grid.n - 1),
+                                            np.clip(cells[:, 1], 0, self.grid.n - 1)], 1.0)
+        if not np.all(np.isfinite(multipliers)):
+            return None
+        if not self.line_free(robot, rest[1], clearance, self.s.planner_lethal):
+            return None
+        lengths = np.hypot(*np.diff(rest, axis=0).T)
+        total = float(np.sum(lengths * multipliers)) + math.dist(rest[-1], goal)
+        return rest, total
+
+    def _subgoal(self, robot: np.ndarray, path: np.ndarray, clearance: np.ndarray) -> np.ndarray:
+        """The farthest path point within planner_lookahead (along the path) in line of sight with
+        planner_sight to spare; if that is not 0.5 m along, the farthest with planner_lethal."""
+        along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+        candidates = np.nonzero(along <= self.s.planner_lookahead)[0][1:][::-1]
+        best = min(1, len(path) - 1)
+        for keep in (self.s.planner_sight, self.s.planner_lethal):
+            visible = next((int(k) for k in candidates if self.line_free(robot, path[k], clearance, keep)), None)
+            if visible is not None and (along[visible] >= 0.5 or keep == self.s.planner_lethal):
+                best = max(best, visible)
+                break
+        return path[best].copy()
+
+    def line_free(self, a: np.ndarray, b: np.ndarray, clearance: np.ndarray, keep: float | None = None) -> bool:
+        """Whether the segment a-b keeps `keep` (default planner_sight) from every occupied cell
+        inside the window (outside it nothing is known: free). The cells within that distance of a
+        are skipped: the robot itself may be nearer a wall than that."""
+        keep = self.s.planner_sight if keep is None else keep
+        length = math.dist(a, b)
+        count = max(2, int(math.ceil(length / (0.5 * self.grid.res))) + 1)
+        points = a + np.linspace(0.0, 1.0, count)[:, None] * (np.asarray(b) - a)
+        points = points[np.hypot(*(points - a).T) > keep]
+        cells = self.grid.cell_of(points)
+        cells = cells[self.grid.inside(cells)]
+        return bool(np.all(clearance[cells[:, 0], cells[:, 1]] >= keep)) if len(cells) else True
+
+
+def _goal_in(grid: OccupancyGrid, goal: np.ndarray) -> bool:
+    return bool(grid.inside(grid.cell_of(goal[None]))[0])
