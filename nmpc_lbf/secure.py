@@ -158,9 +158,22 @@ def write_private(path: Path, data: str | bytes) -> Path:
     return path
 
 
+def config_text(value, indent: int = 0, width: int = 160) -> str:
+    """JSON (valid JSON5) with every object or list that fits on one line kept on one line."""
+    flat = json.dumps(value)
+    if len(flat) + indent <= width or not isinstance(value, (dict, list)) or not value:
+        return flat
+    pad = " " * (indent + 2)
+    if isinstance(value, dict):
+        items = [f"{pad}{json.dumps(k)}: {config_text(v, indent + 2, width)}" for k, v in value.items()]
+        return "{\n" + ",\n".join(items) + "\n" + " " * indent + "}"
+    items = [pad + config_text(v, indent + 2, width) for v in value]
+    return "[\n" + ",\n".join(items) + "\n" + " " * indent + "]"
+
+
 def write_config(path: Path, config: dict, what: str) -> Path:
     text = f"// {what}\n// Written by nmpc-lbf; contains credentials or key paths: keep it private.\n"
-    return write_private(path, text + json.dumps(config, indent=2) + "\n")
+    return write_private(path, text + config_text(config) + "\n")
 
 
 # -- one machine: user/password identities for `nmpc-lbf run` -------------------------------------

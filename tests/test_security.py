@@ -306,3 +306,14 @@ def test_a_scenario_runs_with_every_process_on_mtls(processes, tls_router, tmp_p
         del held
     finally:
         launcher.close()
+
+
+@pytest.mark.parametrize("name, subject", [("acl_example.json5", "usernames"),
+                                           ("tls_example.json5", "cert_common_names")])
+def test_the_example_router_configs_in_deploy_are_what_the_code_writes(name, subject):
+    from nmpc_lbf.secure import access_control, identities
+
+    example = zenoh.Config.from_file(str(config_file(name)))
+    assert json.loads(example.get_json("access_control")) == json.loads(
+        zenoh.Config.from_json5(json.dumps({"access_control": access_control(identities(ROBOTS), subject)}))
+        .get_json("access_control"))
