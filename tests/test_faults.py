@@ -6,7 +6,9 @@
 2. An agent frozen with SIGSTOP, then resumed with SIGCONT, in lockstep: the world steps after
    the step timeout with that robot stopped (commands (0, 0)) while the other robot goes on; the
    resumed agent rejoins and the run completes.
-The figures (outage, steps lost, distance moved while stopped) are printed with -s.
+3. A flood of 10x the normal rate on one robot's scan key: that agent's scan-to-command latency
+   stays bounded, the other agent's is unaffected.
+The figures (outage, steps lost, distance moved while stopped, latencies) are printed with -s.
 """
 
 from __future__ import annotations
@@ -148,3 +150,99 @@ def test_a_frozen_agent_is_stepped_past_and_rejoins_in_lockstep(processes, route
     run = read_mcap(mcap, {"world/events": EVENT})
     assert finished(run) == ["all_reached"], "the resumed agent rejoins and reaches its goal"
     assert "step timeout" in processes.log("world")
+
+
+class Latency:
+    """Wall time from a robot's scan (its first arrival per stamp) to the cmd_vel answering that stamp."""
+
+    def __init__(self, session):
+        self.lock = threading.Lock()
+        self.scan_at: dict[tuple[str, int], float] = {}
+        self.samples: list[tuple[float, str, float]] = []  # (when, robot, latency s)
+        self.latest_scan: dict[str, bytes] = {}
+        self.new_scan = threading.Event()
+        self.subs = [session.declare_subscriber("*/scan", self._on_scan),
+                     session.declare_subscriber("*/cmd_vel", self._on_cmd)]
+
+    def _on_scan(self, sample) -> None:
+        now, payload = time.monotonic(), sample.payload.to_bytes()
+        robot = str(sample.key_expr).split("/")[0]
+        stamp = decode(payload, "sensor_msgs/msg/LaserScan").header.stamp
+        key = (robot, stamp.sec * 10**9 + stamp.nanosec)
+        with self.lock:
+            if key not in self.scan_at:
+                self.scan_at[key] = now
+                self.latest_scan[robot] = payload
+                self.new_scan.set()
+
+    def _on_cmd(self, sample) -> None:
+        now = time.monotonic()
+        robot = str(sample.key_expr).split("/")[0]
+        stamp = decode(sample.payload.to_bytes(), "geometry_msgs/msg/TwistStamped").header.stamp
+        with self.lock:
+            sent = self.scan_at.get((robot, stamp.sec * 10**9 + stamp.nanosec))
+            if sent is not None:
+                self.samples.append((now, robot, now - sent))
+
+    def p95(self, robot: str, start: float, end: float) -> tuple[float, int]:
+        with self.lock:
+            values = sorted(v for t, r, v in self.samples if r == robot and start <= t < end)
+        assert len(values) >= 10, f"only {len(values)} answers from {robot} between the marks"
+        return values[int(0.95 * (len(values) - 1))], len(values)
+
+
+def test_a_flood_on_one_scan_key_keeps_latencies_bounded(processes, router, tmp_path):
+    """10x the normal rate on tb3_1/scan (copies of the world's latest scan, so every message is
+    valid; under access control only the world's identity may publish there, so this is a
+    misbehaving sensor driver rather than an outsider): tb3_1's scan-to-command latency stays
+    bounded, tb3_2's is unaffected, and the run completes."""
+    with open_session(router) as session:
+        latency = Latency(session)
+        for robot in ROBOTS:
+            processes.start(robot, *agent_args(robot, "--connect", router), ready="agent ready", timeout=180)
+        world = processes.start("world", "world", str(SCENARIO), "--connect", router, ready="world ready")
+        flood = threading.Event()
+        done = threading.Event()
+        sent = [0]
+
+        def flooder() -> None:
+            publisher = session.declare_publisher("tb3_1/scan")
+            while not done.is_set():
+                if not latency.new_scan.wait(0.1):
+                    continue
+                latency.new_scan.clear()
+                payload = latency.latest_scan.get("tb3_1")
+                if flood.is_set() and payload is not None:
+                    for _ in range(9):  # with the world's own: 10x
+                        publisher.put(payload)
+                        sent[0] += 1
+
+        thread = threading.Thread(target=flooder, daemon=True)
+        thread.start()
+        try:
+            time.sleep(1.0)
+            wait_answers = time.monotonic() + 60
+            while len(latency.samples) < 40:
+                assert time.monotonic() < wait_answers, "the agents never answered"
+                time.sleep(0.1)
+            t0 = time.monotonic()
+            time.sleep(3.0)
+            t1 = time.monotonic()
+            flood.set()
+            time.sleep(4.0)
+            t2 = time.monotonic()
+            flood.clear()
+        finally:
+            done.set()
+            thread.join(5)
+        assert world.wait(240) == 0, processes.log("world")
+
+    figures = {}
+    for robot in ROBOTS:
+        (before, n_before), (during, n_during) = latency.p95(robot, t0, t1), latency.p95(robot, t1, t2)
+        figures[robot] = (before, during)
+        print(f"\n{robot}: scan-to-command p95 {before * 1e3:.1f} ms before ({n_before} steps), "
+              f"{during * 1e3:.1f} ms during the flood ({n_during} steps); {sent[0]} flood messages")
+    for robot, (before, during) in figures.items():
+        assert during <= 2 * before + 0.05, f"{robot}: p95 {during * 1e3:.0f} ms under flood vs {before * 1e3:.0f} ms"
+    assert "run_finished" in processes.log("world") and "all_reached" in processes.log("world")
