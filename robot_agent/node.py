@@ -7,7 +7,9 @@ NMPC-LBF `robot_agent.controller.Controller`). It sees only its own robot:
     publishes   <robot>/cmd_vel (TwistStamped, header.stamp = the scan stamp it answers; or with
                 --cmd-vel-type twist a plain Twist, as a TurtleBot3 base on ROS 2 Humble takes),
                 <robot>/nmpc/plan (Path), <robot>/nmpc/diagnostics, <robot>/nmpc/barrier (~1 Hz,
-                only for methods with a learned barrier: nmpc_lbf and paper)
+                only for methods with a learned barrier: nmpc_lbf and paper), <robot>/nmpc/subgoal
+                (PointStamped) and <robot>/nmpc/local_path (Path), only for controllers with a
+                local planner (StepResult.subgoal not None)
     declares    the liveliness token <robot>/agent, once the solver is built ("agent ready")
 
 Decisions:
@@ -66,6 +68,7 @@ CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 PATH = "nav_msgs/msg/Path"
 DIAGNOSTICS = "nmpc_lbf_msgs/msg/NmpcDiagnostics"
 BARRIER = "nmpc_lbf_msgs/msg/BarrierWeights"
+POINT_STAMPED = "geometry_msgs/msg/PointStamped"
 
 PLAN_FRAME = "odom"  # the plan and the barrier are in the odometry frame, where the agent lives
 
@@ -212,6 +215,25 @@ def plan_msg(key: int, plan: np.ndarray, dt: float):
     return msg_class(PATH)(header=_header(key, PLAN_FRAME), poses=poses)
 
 
+def subgoal_msg(key: int, subgoal) -> object:
+    """The local planner's subgoal (x, y) as a PointStamped in the odometry frame."""
+    x, y = (float(v) for v in subgoal)
+    point = msg_class("geometry_msgs/msg/Point")(x=x, y=y, z=0.0)
+    return msg_class(POINT_STAMPED)(header=_header(key, PLAN_FRAME), point=point)
+
+
+def local_path_msg(key: int, path) -> object:
+    """The local planner's path (N, 2) as a Path, every pose stamped with the observation, headings
+    along the path."""
+    rows = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+    rows = rows[np.isfinite(rows).all(axis=1)]
+    headings = np.arctan2(*np.diff(rows, axis=0).T[::-1]) if len(rows) > 1 else np.zeros(0)
+    headings = np.append(headings, headings[-1] if len(headings) else 0.0)
+    t0 = key * 1e-9
+    poses = [_pose_stamped(t0, x, y, th) for (x, y), th in zip(rows, headings)]
+    return msg_class(PATH)(header=_header(key, PLAN_FRAME), poses=poses)
+
+
 def diagnostics_msg(key: int, diagnostics) -> object:
     fields = dataclasses.asdict(diagnostics)
     for name, value in fields.items():
@@ -346,6 +368,7 @@ class AgentNode:
         self.goal_lock = threading.Lock()
         self.pending_goal: tuple[float, ...] | None = None
         self.last_barrier_t = -math.inf
+        self.last_local_path = None
         self.steps = 0
         self.dt = float(getattr(getattr(getattr(controller, "settings", None), "nmpc", None), "dt", 0.05))
         self.token = None
@@ -355,6 +378,8 @@ class AgentNode:
         self.plan_pub = declare_publisher(session, keys.plan)
         self.diag_pub = declare_publisher(session, keys.diagnostics)
         self.barrier_pub = declare_publisher(session, keys.barrier)
+        self.subgoal_pub = declare_publisher(session, keys.subgoal)
+        self.local_path_pub = declare_publisher(session, keys.local_path)
         self.subs = [
             session.declare_subscriber(keys.scan, self._guarded("scan", self.on_scan)),
             session.declare_subscriber(keys.odom, self._guarded("odom", self.on_odom)),
@@ -454,6 +479,12 @@ class AgentNode:
         try:
             self.plan_pub.put(encode(plan_msg(key, result.plan, self.dt), PATH))
             self.diag_pub.put(encode(diagnostics_msg(key, result.diagnostics), DIAGNOSTICS))
+            if getattr(result, "subgoal", None) is not None:
+                self.subgoal_pub.put(encode(subgoal_msg(key, result.subgoal), POINT_STAMPED))
+                path = getattr(result, "local_path", None)
+                if path is not None and path is not self.last_local_path:  # new only at the planner's rate
+                    self.last_local_path = path
+                    self.local_path_pub.put(encode(local_path_msg(key, path), PATH))
             if key * 1e-9 - self.last_barrier_t >= self.settings.barrier_period_s:
                 self.last_barrier_t = key * 1e-9
                 snapshot = self.controller.barrier_snapshot()

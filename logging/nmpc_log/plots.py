@@ -1,6 +1,7 @@
 """The run's figures as PNG (matplotlib, Agg, no pyplot state): the paper's figures and timing histograms.
 
-- trajectories.png: every robot's true path over the map, obstacles, walls, goals, collisions;
+- trajectories.png: every robot's true path over the map, obstacles, walls, goals, collisions, and the
+  local planner's subgoals (dots) and last path (dashed) where the agent published them;
 - goal_distance.png: distance of each robot to its goal over simulation time, with e_ref;
 - controls.png: commanded v and w over time per robot (the paper's figs. 4 and 6), with limits;
 - timings.png: histograms of NMPC solve and barrier update (train) times with p50/p95;
@@ -136,6 +137,7 @@ def plot_trajectories(run: RunData, summary: dict, path: Path, settings: PlotSet
         if goal is not None:
             ax.plot(*goal, marker="*", color=color, markersize=14, markeredgecolor="black", zorder=5,
                     linestyle="none")
+        _draw_local_planner(ax, run, robot, goal, color)
     collisions = [e for e in run.events if e.kind == "collision"]
     if collisions:
         ax.plot([e.x for e in collisions], [e.y for e in collisions], "x", color="red", markersize=12,
@@ -156,6 +158,23 @@ def plot_trajectories(run: RunData, summary: dict, path: Path, settings: PlotSet
     ax.set_title(f"Trajectories: {summary.get('scenario', '')} ({result}, {summary.get('collisions', 0)} collisions)")
     fig.tight_layout()
     return _finish(fig, path, settings.dpi)
+
+
+def _draw_local_planner(ax, run: RunData, robot: str, goal, color) -> None:
+    """The local planner's subgoals where they were not the goal (small dots, the odometry frame
+    is the map's) and its last path (dashed), for robots whose agent published them."""
+    subgoals = run.subgoals.get(robot)
+    if subgoals is not None and len(subgoals):
+        away = subgoals[:, 1:]
+        if goal is not None:
+            away = away[np.hypot(*(away - np.asarray(goal)).T) > 1e-3]
+        if len(away):
+            ax.plot(away[:, 0], away[:, 1], ".", color=color, markersize=2.5, alpha=0.6, zorder=2)
+    paths = run.local_paths.get(robot)
+    if paths:
+        path = paths[-1][1]
+        if len(path) > 1:
+            ax.plot(path[:, 0], path[:, 1], "--", color=color, linewidth=0.8, alpha=0.7, zorder=2)
 
 
 def plot_goal_distance(run: RunData, e_ref: float, path: Path, settings: PlotSettings) -> Path:

@@ -70,6 +70,8 @@ class RunData:
     events: list[Event] = field(default_factory=list)
     scenes: list[tuple[float, Scene]] = field(default_factory=list)  # (stamp, scene), stamps ascending
     goal_poses: dict[str, tuple[float, float]] = field(default_factory=dict)
+    subgoals: dict[str, np.ndarray] = field(default_factory=dict)  # (N, 3): t, x, y of nmpc/subgoal
+    local_paths: dict[str, list[tuple[float, np.ndarray]]] = field(default_factory=dict)  # (t, (N, 2)) per nmpc/local_path
     sim_time_max: float | None = None
     log_start: int | None = None
     log_end: int | None = None
@@ -158,6 +160,7 @@ def load_run(path: str | Path) -> RunData:
     commands: dict[str, list] = defaultdict(list)
     diags: dict[str, list] = defaultdict(list)
     fallbacks: dict[str, Counter] = defaultdict(Counter)
+    subgoals: dict[str, list] = defaultdict(list)
     marker_arrays = []
     sim_max = -math.inf
     for m in iter_messages(path, log_time_order=False):
@@ -175,7 +178,8 @@ def load_run(path: str | Path) -> RunData:
         suffix = m.key.partition("/")[2] if robot else m.key
         if robot is None and m.key not in (WORLD_EVENTS, WORLD_MARKERS):
             continue
-        if robot is not None and suffix not in ("ground_truth", "cmd_vel", "nmpc/diagnostics", "nmpc/barrier", "goal_pose"):
+        if robot is not None and suffix not in ("ground_truth", "cmd_vel", "nmpc/diagnostics", "nmpc/barrier", "goal_pose",
+                                                "nmpc/subgoal", "nmpc/local_path"):
             continue
         try:
             msg = decode(m.data, m.typename)
@@ -208,11 +212,20 @@ def load_run(path: str | Path) -> RunData:
             ))
         elif suffix == "goal_pose":
             run.goal_poses[robot] = (msg.pose.position.x, msg.pose.position.y)
+        elif suffix == "nmpc/subgoal":
+            subgoals[robot].append((_seconds(msg.header.stamp), msg.point.x, msg.point.y))
+        elif suffix == "nmpc/local_path":
+            path = np.array([(p.pose.position.x, p.pose.position.y) for p in msg.poses], dtype=float).reshape(-1, 2)
+            run.local_paths.setdefault(robot, []).append((_seconds(msg.header.stamp), path))
     for robot, rows in poses.items():
         a = np.array(sorted(rows))
         run.ground_truth[robot] = Trajectory(a[:, 0], a[:, 1], a[:, 2], a[:, 3])
     for robot, rows in commands.items():
         run.commands[robot] = np.array(sorted(rows), dtype=float).reshape(-1, 3)
+    for robot, rows in subgoals.items():
+        run.subgoals[robot] = np.array(sorted(rows), dtype=float).reshape(-1, 3)
+    for robot in run.local_paths:
+        run.local_paths[robot].sort(key=lambda item: item[0])
     for robot, rows in diags.items():
         columns = list(zip(*rows))
         run.diagnostics[robot] = {f: np.asarray(c, dtype=float) for f, c in zip(DIAGNOSTIC_FIELDS, columns)}

@@ -26,6 +26,8 @@ ROBOT_TOPIC_TYPES = {
     "nmpc/plan": "nav_msgs/msg/Path",
     "nmpc/diagnostics": "nmpc_lbf_msgs/msg/NmpcDiagnostics",
     "nmpc/barrier": "nmpc_lbf_msgs/msg/BarrierWeights",
+    "nmpc/subgoal": "geometry_msgs/msg/PointStamped",
+    "nmpc/local_path": "nav_msgs/msg/Path",
 }
 
 GLOBAL_TOPIC_TYPES = {
@@ -84,6 +86,16 @@ class RobotKeys:
     @property
     def barrier(self) -> str:
         return f"{self.name}/nmpc/barrier"
+
+    @property
+    def subgoal(self) -> str:
+        """Where the agent's local planner sends the NMPC now."""
+        return f"{self.name}/nmpc/subgoal"
+
+    @property
+    def local_path(self) -> str:
+        """The agent's local planner's path, robot first."""
+        return f"{self.name}/nmpc/local_path"
 
     @property
     def agent_token(self) -> str:

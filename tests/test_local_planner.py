@@ -1,0 +1,164 @@
+"""The local planner's grid (ray marking, decay, inflation), its search (finds the door, no path when
+boxed in) and its subgoal (the goal in the open, hysteresis between two sides), on synthetic scans."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from robot_agent.local_planner import LocalPlanner, LocalPlannerSettings, OccupancyGrid, search
+from robot_agent.observation import Pose, Scan
+
+RANGE_MAX = 3.5
+
+
+def cast(pose: Pose, segments, circles=(), rays: int = 360, stamp: float = 0.0) -> Scan:
+    """A 360-ray scan at pose of line segments [(x0, y0, x1, y1)] and circles [(x, y, r)]: the
+    nearest intersection along each ray, +inf without one within RANGE_MAX."""
+    angles = -math.pi + 2 * math.pi * np.arange(rays) / rays
+    d = np.stack([np.cos(angles + pose.theta), np.sin(angles + pose.theta)], axis=1)
+    o = np.array([pose.x, pose.y])
+    best = np.full(rays, np.inf)
+    for x0, y0, x1, y1 in segments:
+        p, e = np.array([x0, y0]), np.array([x1 - x0, y1 - y0])
+        denom = d[:, 0] * (-e[1]) - d[:, 1] * (-e[0])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = p - o
+            t = (w[0] * (-e[1]) - w[1] * (-e[0])) / denom
+            s = (d[:, 0] * w[1] - d[:, 1] * w[0]) / denom
+        ok = (np.abs(denom) > 1e-12) & (t > 0) & (s >= 0) & (s <= 1)
+        best = np.where(ok & (t < best), t, best)
+    for cx, cy, r in circles:
+        w = o - np.array([cx, cy])
+        b = d @ w
+        disc = b * b - (w @ w - r * r)
+        t = -b - np.sqrt(np.maximum(disc, 0.0))
+        ok = (disc >= 0) & (t > 0)
+        best = np.where(ok & (t < best), t, best)
+    best[best > RANGE_MAX] = np.inf
+    return Scan(best, -math.pi, 2 * math.pi / rays, 0.12, RANGE_MAX, stamp)
+
+
+def box(x0, y0, x1, y1):
+    return [(x0, y0, x1, y0), (x1, y0, x1, y1), (x1, y1, x0, y1), (x0, y1, x0, y0)]
+
+
+def cell_value(grid: OccupancyGrid, array: np.ndarray, x: float, y: float):
+    i, j = grid.cell_of(np.array([[x, y]]))[0]
+    return array[i, j]
+
+
+def integrate(planner_or_grid, pose: Pose, segments, circles=(), times: int = 4, t0: float = 0.0, dt: float = 0.2):
+    grid = getattr(planner_or_grid, "grid", planner_or_grid)
+    for k in range(times):
+        grid.integrate(cast(pose, segments, circles, stamp=t0 + k * dt), pose)
+
+
+WALL = [(1.0, -1.0, 1.0, 1.0)]
+
+
+def test_rays_mark_their_return_occupied_the_way_there_free_and_nothing_behind():
+    grid = OccupancyGrid()
+    integrate(grid, Pose(0.0, 0.0, 0.3), WALL)
+    occupied = grid.occupied()
+    assert cell_value(grid, occupied, 1.02, 0.0) and cell_value(grid, occupied, 1.02, 0.7)
+    assert cell_value(grid, grid.evidence, 0.5, 0.0) < 0 and cell_value(grid, grid.seen, 0.5, 0.0)
+    assert cell_value(grid, grid.evidence, 1.6, 0.0) == 0 and not cell_value(grid, grid.seen, 1.6, 0.0)
+    # rays without a return clear up to the window's reach
+    assert cell_value(grid, grid.evidence, -2.0, 0.0) < 0
+
+
+def test_evidence_decays_with_its_time_constant_when_not_seen():
+    settings = LocalPlannerSettings(planner_memory_s=10.0)
+    grid = OccupancyGrid(settings)
+    integrate(grid, Pose(0.0, 0.0, 0.0), WALL)
+    before = grid.evidence.copy()
+    blind = Scan(np.full(360, np.nan), -math.pi, 2 * math.pi / 360, 0.12, RANGE_MAX, 0.6 + 10.0)
+    grid.integrate(blind, Pose(0.0, 0.0, 0.0))  # NaN rays say nothing: only the decay acts
+    np.testing.assert_allclose(grid.evidence, before * math.exp(-1.0), rtol=1e-5, atol=1e-6)
+
+
+def test_a_passing_robot_leaves_no_wall_behind():
+    grid = OccupancyGrid()
+    pose = Pose(0.0, 0.0, 0.0)
+    for k in range(40):  # another robot crossing 1.2 m ahead at 0.22 m/s, scans at 5 Hz
+        y = -1.5 + 0.22 * 0.2 * k
+        grid.integrate(cast(pose, [], [(1.2, y, 0.105)], stamp=0.2 * k), pose)
+    for k in range(5):  # then it is gone
+        grid.integrate(cast(pose, [], [], stamp=8.0 + 0.2 * k), pose)
+    assert not grid.occupied().any()
+
+
+def test_a_robot_standing_still_becomes_an_obstacle():
+    grid = OccupancyGrid()
+    integrate(grid, Pose(0.0, 0.0, 0.0), [], [(1.2, 0.0, 0.105)], times=5)
+    assert grid.occupied().any()
+
+
+def test_inflation_makes_cells_within_the_lethal_distance_untraversable():
+    planner = LocalPlanner()
+    integrate(planner, Pose(0.0, 0.0, 0.0), WALL)
+    clearance = planner.grid.clearance()
+    cost = planner._cost(clearance)
+    lethal = planner.s.planner_lethal
+    assert np.all(np.isinf(cost[clearance < lethal])) and np.all(np.isfinite(cost[clearance >= lethal]))
+    assert np.isinf(cell_value(planner.grid, cost, 0.9, 0.0)) and np.isfinite(cell_value(planner.grid, cost, 0.6, 0.0))
+    # the soft cost rises toward the wall
+    assert cell_value(planner.grid, cost, 0.6, 0.0) > cell_value(planner.grid, cost, 0.2, 0.0)
+
+
+def test_in_the_open_the_subgoal_is_the_goal():
+    planner = LocalPlanner()
+    plan = planner.step(cast(Pose(0.0, 0.0, 0.0), []), Pose(0.0, 0.0, 0.0), (2.5, 1.0))
+    assert plan.direct and np.allclose(plan.subgoal, (2.5, 1.0))
+
+
+DOOR_WALL = [(0.5, -3.0, 0.5, 0.6), (0.5, 1.9, 0.5, 3.0)]  # a wall at x = 0.5 with a 1.3 m door at y 0.6..1.9
+
+
+def test_the_search_finds_the_door_and_the_subgoal_leads_to_it():
+    planner = LocalPlanner()
+    pose = Pose(-1.0, -0.5, 0.0)
+    integrate(planner, pose, DOOR_WALL)
+    plan = planner.plan(np.array([pose.x, pose.y]), np.array([2.5, -0.5]))
+    assert not plan.direct and plan.subgoal is not None
+    crossing = plan.path[np.argmin(np.abs(plan.path[:, 0] - 0.5))]
+    assert 0.6 + 0.2 <= crossing[1] <= 1.9 - 0.2  # through the door, off its edges
+    assert plan.subgoal[1] > pose.y + 0.3  # heading up toward the door, not along the wall
+    assert planner.line_free(np.array([pose.x, pose.y]), plan.subgoal, planner.grid.clearance())
+
+
+def test_no_path_when_boxed_in():
+    planner = LocalPlanner()
+    pose = Pose(0.0, 0.0, 0.0)
+    integrate(planner, pose, box(-1.0, -1.0, 1.0, 1.0))
+    plan = planner.plan(np.array([0.0, 0.0]), np.array([3.0, 0.0]))
+    assert plan.subgoal is None and len(plan.path) == 0
+
+
+def test_search_returns_none_when_no_target_is_reachable():
+    cost = np.ones((10, 10))
+    cost[:, 5] = np.inf
+    assert search(cost, (1, 1), np.array([[8, 8]]), np.zeros(1), 0.1) is None
+    cells, total = search(cost[:, :5], (1, 1), np.array([[8, 3]]), np.zeros(1), 0.1)
+    assert tuple(cells[0]) == (1, 1) and tuple(cells[-1]) == (8, 3)
+    assert total == pytest.approx(0.1 * (2 * math.sqrt(2) + 5), rel=1e-6)
+
+
+BLOCK = [(1.0, -0.8, 1.0, 0.8)]  # a wall across the straight line, symmetric about y = 0
+
+
+def test_the_kept_path_does_not_flip_sides_on_a_small_asymmetry():
+    goal = np.array([3.0, 0.0])
+
+    def first_side(planner, y):
+        pose = Pose(0.0, y, 0.0)
+        integrate(planner, pose, BLOCK)
+        plan = planner.plan(np.array([0.0, y]), goal)
+        return np.sign(plan.path[np.argmin(np.abs(plan.path[:, 0] - 1.0)), 1])
+
+    fresh_up, fresh_down = LocalPlanner(), LocalPlanner()
+    assert first_side(fresh_up, 0.12) > 0 and first_side(fresh_down, -0.12) < 0  # each picks its nearer side
+    assert first_side(fresh_up, -0.12) > 0  # ...but having picked up, it keeps up
