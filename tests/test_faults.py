@@ -246,3 +246,50 @@ def test_a_flood_on_one_scan_key_keeps_latencies_bounded(processes, router, tmp_
     for robot, (before, during) in figures.items():
         assert during <= 2 * before + 0.05, f"{robot}: p95 {during * 1e3:.0f} ms under flood vs {before * 1e3:.0f} ms"
     assert "run_finished" in processes.log("world") and "all_reached" in processes.log("world")
+
+
+class Commands:
+    """Every cmd_vel on the wire with its wall time of arrival."""
+
+    def __init__(self, session):
+        self.lock = threading.Lock()
+        self.seen: list[tuple[float, str, float, float]] = []  # (when, robot, v, w)
+        self.sub = session.declare_subscriber("*/cmd_vel", self._on_cmd)
+
+    def _on_cmd(self, sample) -> None:
+        msg = decode(sample.payload.to_bytes(), "geometry_msgs/msg/TwistStamped")
+        with self.lock:
+            self.seen.append((time.monotonic(), str(sample.key_expr).split("/")[0], msg.twist.linear.x,
+                              msg.twist.angular.z))
+
+    def between(self, start: float, end: float) -> list[tuple[float, str, float, float]]:
+        with self.lock:
+            return [c for c in self.seen if start <= c[0] < end]
+
+
+def test_the_world_killed_and_restarted_the_agents_survive_and_pick_up_the_new_world(processes, router, tmp_path):
+    with open_session(router) as session:
+        watch, commands = Watch(session), Commands(session)
+        agents = {robot: processes.start(robot, *agent_args(robot, "--connect", router), ready="agent ready",
+                                         timeout=180) for robot in ROBOTS}
+        world_args = ("world", str(SCENARIO), "--connect", router, "--step-timeout", "0.5")
+        world = processes.start("world", *world_args, ready="world ready")
+        watch.wait_moved("tb3_1", -1.0, 0.3)
+        world.send_signal(signal.SIGKILL)
+        world.wait(5)
+        killed = time.monotonic()
+        time.sleep(3.0)
+        restarted = time.monotonic()
+        during = commands.between(killed + 0.5, restarted)  # what was in flight at the kill may still land
+        new_world = processes.start("world_restarted", *world_args, ready="world ready")
+        assert new_world.wait(240) == 0, processes.log("world_restarted")
+        after = commands.between(restarted, time.monotonic())
+
+    print(f"\nworld down 3.0 s: {len(during)} commands published meanwhile; {len(after)} to the new world")
+    assert all(math.isfinite(v) and math.isfinite(w) for _, _, v, w in during + after)
+    assert during == [], "with no world there is no observation to answer: an agent must publish nothing"
+    assert {robot for _, robot, _, _ in after} == set(ROBOTS), "both agents drive in the new world"
+    assert all(proc.poll() is None for proc in agents.values()), "the agents survived"
+    assert "all_reached" in processes.log("world_restarted")
+    for robot in ROBOTS:
+        assert "a new world, starting over" in processes.log(robot)
