@@ -4,7 +4,8 @@ Every process connects to the router with its own identity: a user name and pass
 (`nmpc-lbf run`, one machine) or a client certificate whose common name is the process name
 (`nmpc-lbf secure init`, across hosts, mTLS). The router's access control (default deny) lets
 each identity do only what its role needs (DESIGN section 10); `rules_for(name)` is that list,
-written once and used for both kinds of identity.
+written once and used for both kinds of identity. Identities: `world`, `recorder`, `view`
+(read-only, like the recorder), `launcher` and one per robot (its name; these four are reserved).
 
 Flows are seen from the router: `ingress` is what the process sends (its puts, its
 declarations), `egress` what the router delivers to it. One rule is common to every identity:
