@@ -22,7 +22,7 @@ from typing import Any
 import tomli_w
 
 from evaluation.families import KINDS, GenerationError, generate
-from world_server.scenario import Scenario, ScenarioError, parse_scenario, value_kind
+from world_server.scenario import Scenario, ScenarioError, parse_scenario, read_toml, value_kind
 
 FILE_KIND = "file"
 ALL_KINDS = (*KINDS, FILE_KIND)
@@ -143,13 +143,7 @@ def write_episode(episode: Episode, out_dir: Path) -> Path:
 
 def load_suite(path: str | Path) -> Suite:
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise SuiteError(str(path), "<file>", f"cannot be read ({exc.strerror or exc})") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise SuiteError(str(path), "<file>", f"is not valid TOML ({exc})") from exc
-    return _Reader(path).suite(data)
+    return _Reader(path).suite(read_toml(path, SuiteError))
 
 
 class _Reader:

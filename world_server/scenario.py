@@ -114,15 +114,19 @@ class Scenario:
         raise KeyError(name)
 
 
+def read_toml(path: Path, error: type[ScenarioError] = ScenarioError) -> dict:
+    """The parsed TOML file, or `error` naming the file when it cannot be read or parsed."""
+    try:
+        return tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise error(str(path), "<file>", f"cannot be read ({exc.strerror or exc})") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise error(str(path), "<file>", f"is not valid TOML ({exc})") from exc
+
+
 def load_scenario(path: str | Path) -> Scenario:
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise ScenarioError(str(path), "<file>", f"cannot be read ({exc.strerror or exc})") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(str(path), "<file>", f"is not valid TOML ({exc})") from exc
-    return parse_scenario(data, str(path))
+    return parse_scenario(read_toml(path), str(path))
 
 
 def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
