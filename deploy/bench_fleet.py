@@ -12,6 +12,10 @@ time and no robot meets another), runs it with the launcher's machinery in realt
 - end-to-end latency: command received - scan published, both as the recorder (a third session
   on the same router) saw them, p50 / p95 / max.
 - the agents' own step time (diagnostics step_ms) p95, and each agent process's RSS and PSS.
+- agent CPU per step: the agent processes' CPU time (user + system) per wall second and agent,
+  divided by the steps it answered per wall second: the mean cost of a control step, everything
+  included (a p50 / p95 needs the agent to report its own per-step CPU time). `--compare KEY=VALUE ...` runs every fleet size again with
+  those settings, in turn, and prints the ratios.
 
 The first `warmup_s` of simulation time (start-up, barrier learning with the robot held still)
 are not counted. The machine is shared: compare runs made side by side, not across days.
@@ -64,6 +68,8 @@ class FleetResult:
     pss_mb_per_agent: float | None
     robots_moving: int  # robots that actually drove (so the agents were solving, not idling)
     cpu_cores: dict  # role -> CPU seconds per wall second (agents: all of them); "machine": every process's
+    agent_cpu_ms_per_step: float = float("nan")  # mean agent process CPU time per control step (Ts of wall time)
+    config: str = "default"  # the controller overrides this row ran with
 
 
 def open_scenario(n: int, settings: FleetBenchSettings) -> str:
@@ -114,7 +120,7 @@ def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
             p = decode(m.data, m.typename).pose.pose.position
             start.setdefault(robot, (p.x, p.y))
             last[robot] = (p.x, p.y)
-    steps = missed = 0
+    steps = missed = answered_steps = 0
     latency_ms: list[float] = []
     for robot in robots:
         stamps = sorted(scans[robot])
@@ -127,8 +133,10 @@ def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
                 missed += 1
             if answered is not None:
                 latency_ms.append((answered - scans[robot][stamp]) * 1e-6)
+                answered_steps += 1
     moving = sum(1 for r in robots if r in start and np.hypot(*np.subtract(last[r], start[r])) > 0.2)
-    return dict(steps=steps, missed=missed, latency_ms=latency_ms, step_ms=step_ms, moving=moving)
+    return dict(steps=steps, missed=missed, answered=answered_steps, latency_ms=latency_ms, step_ms=step_ms,
+                moving=moving)
 
 
 def agent_memory(launch) -> tuple[float, float | None]:
@@ -223,6 +231,10 @@ def run_fleet(n: int, settings: FleetBenchSettings, workdir: Path, interrupted: 
         agent_step_ms_p95=round(percentile(a["step_ms"], 95), 2),
         rss_mb_per_agent=round(memory[0], 1), pss_mb_per_agent=None if memory[1] is None else round(memory[1], 1),
         robots_moving=a["moving"], cpu_cores=cores,
+        # CPU per wall second and agent over the steps it answered per wall second (1 / Ts if all)
+        agent_cpu_ms_per_step=round(1000 * TS * cores["agent"] / n / (a["answered"] / a["steps"]), 2)
+        if "agent" in cores and a["answered"] else float("nan"),
+        config=" ".join(f"{k}={v}" for k, v in settings.agent) or "default",
     )
 
 
@@ -238,13 +250,14 @@ def machine() -> dict:
 
 def table(results: list[FleetResult]) -> str:
     lines = [f"{'agents':>6} {'steps':>6} {'missed':>6} {'missed %':>8} {'lat p50 ms':>10} {'lat p95 ms':>10} "
-             f"{'lat max ms':>10} {'step p95 ms':>11} {'RSS MB':>7} {'PSS MB':>7} {'moving':>6}  cores used"]
+             f"{'lat max ms':>10} {'step p95 ms':>11} {'cpu ms/st':>9} {'RSS MB':>7} {'PSS MB':>7} {'moving':>6}  cores used"]
     for r in results:
         pss = "-" if r.pss_mb_per_agent is None else f"{r.pss_mb_per_agent:.0f}"
         lines.append(f"{r.agents:>6} {r.steps:>6} {r.missed:>6} {100 * r.missed_fraction:>8.2f} {r.latency_ms_p50:>10.1f} "
                      f"{r.latency_ms_p95:>10.1f} {r.latency_ms_max:>10.1f} {r.agent_step_ms_p95:>11.1f} "
-                     f"{r.rss_mb_per_agent:>7.0f} {pss:>7} {r.robots_moving:>6}  "
-                     + " ".join(f"{role} {c:.2f}" for role, c in sorted(r.cpu_cores.items())))
+                     f"{r.agent_cpu_ms_per_step:>9.1f} {r.rss_mb_per_agent:>7.0f} {pss:>7} {r.robots_moving:>6}  "
+                     + " ".join(f"{role} {c:.2f}" for role, c in sorted(r.cpu_cores.items()))
+                     + f"  [{r.config}]")
     return "\n".join(lines)
 
 
@@ -260,6 +273,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="controller setting for every agent, as in a scenario's [agent] table "
                              "(TOML value, e.g. --set background_training=true); repeatable")
+    parser.add_argument("--compare", nargs="+", default=None, metavar="KEY=VALUE",
+                        help="also run every fleet size with these controller settings on top of --set "
+                             "(TOML values), side by side, e.g. --compare fit_check=false")
     parser.add_argument("--keep", type=Path, default=None, help="keep the runs (MCAP, logs) in this folder")
     args = parser.parse_args(argv)
     if args.max_agents < 1 or args.duration <= d.warmup_s + 1:
@@ -267,6 +283,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     if any("=" not in item for item in args.set):
         parser.error("--set takes KEY=VALUE")
     args.agent = tuple(tuple(part.strip() for part in item.split("=", 1)) for item in args.set)
+    if args.compare is not None and any("=" not in item for item in args.compare):
+        parser.error("--compare takes KEY=VALUE ...")
+    args.compare_agent = None if args.compare is None else dict(args.agent) | dict(
+        tuple(part.strip() for part in item.split("=", 1)) for item in args.compare)
     return args
 
 
@@ -287,6 +307,10 @@ def main(argv: list[str]) -> int:
 
     args = parse_args(argv)
     settings = FleetBenchSettings(counts=fleet_sizes(args), duration_s=args.duration, agent=args.agent)
+    configs = [settings]
+    if args.compare_agent is not None:
+        configs.append(FleetBenchSettings(counts=settings.counts, duration_s=settings.duration_s,
+                                          agent=tuple(args.compare_agent.items())))
     interrupted = stop_event_on_signals()
     info = machine()
     print(f"machine: {info['platform']}, {info['cpu']}, {info['cpu_count']} cpus, load {info['load_average_at_start']}")
@@ -296,27 +320,35 @@ def main(argv: list[str]) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_fleet_") as tmp:
         workdir = args.keep or Path(tmp)
         workdir.mkdir(parents=True, exist_ok=True)
+        failed = False
         for n in settings.counts:
-            if interrupted.is_set():
-                break
-            t0 = time.monotonic()
-            try:
-                result = run_fleet(n, settings, workdir, interrupted)
-            except LaunchError as exc:
-                print(f"nmpc-lbf bench fleet: {exc}", file=sys.stderr)
-                return 2
-            if result is None:
-                print(f"{n} agents: run failed (see logs in {workdir / f'fleet_{n}' / 'logs'})", flush=True)
-                if not args.keep:
+            for config in configs:  # side by side: each fleet size in every configuration in turn
+                if interrupted.is_set() or failed:
                     break
-                continue
-            results.append(result)
-            print(f"{n} agents: {result.missed}/{result.steps} missed, latency p95 {result.latency_ms_p95:.1f} ms "
-                  f"({time.monotonic() - t0:.0f} s)", flush=True)
+                t0 = time.monotonic()
+                try:
+                    result = run_fleet(n, config, workdir, interrupted)
+                except LaunchError as exc:
+                    print(f"nmpc-lbf bench fleet: {exc}", file=sys.stderr)
+                    return 2
+                if result is None:
+                    print(f"{n} agents: run failed (see logs in {workdir / f'fleet_{n}' / 'logs'})", flush=True)
+                    failed = not args.keep
+                    continue
+                results.append(result)
+                print(f"{n} agents [{result.config}]: {result.missed}/{result.steps} missed, latency p95 "
+                      f"{result.latency_ms_p95:.1f} ms, agent CPU {result.agent_cpu_ms_per_step:.1f} ms/step "
+                      f"({time.monotonic() - t0:.0f} s)", flush=True)
     print(table(results))
-    ok = [r.agents for r in results if r.missed == 0]
-    best = max(ok, default=0)
-    print(f"agents with no missed deadline: {best} (largest fleet size tried with zero misses)")
+    base = results[0].config if results else ""
+    first = {r.agents: r for r in results if r.config == base}
+    for r in results:
+        if r.config != base and r.agents in first:
+            print(f"{r.agents} agents, [{r.config}] / [{base}]: agent CPU per step "
+                  f"{r.agent_cpu_ms_per_step / first[r.agents].agent_cpu_ms_per_step:.2f}, latency p95 "
+                  f"{r.latency_ms_p95 / first[r.agents].latency_ms_p95:.2f}")
+    best = max((r.agents for r in results if r.missed == 0 and r.config == base), default=0)
+    print(f"agents with no missed deadline: {best} (largest fleet size tried with zero misses, first configuration)")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"machine": info, "settings": asdict(settings),

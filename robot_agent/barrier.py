@@ -50,6 +50,16 @@ that contention than wall time):
   Batch size 384 or 256 instead of 512 (3-6 ms less) raised the worst deep near-robot false-safe
   rate on the bench sequence to 0.024 (above the 2 % threshold) and 0.007 (vs 0.003), and 256
   needed 500 instead of 340 epochs to `ready`: 512 stays.
+- Learning only what the scan changes (`fit_check`, on by default once ready, "minibatch" only;
+  the paper's method sets it off): before training, the network is checked on a few hundred of
+  the new scan's samples (unsafe ones overall and near the robot, where trust looks, plus a
+  random share) and the update is skipped when the deep false-safe rates are within
+  fit_tolerance (0.5) of the trust thresholds; at most max_skipped_updates in a row, then it
+  trains whatever the check says. Most scans of a robot driving at 0.22 m/s add little: the
+  network fitted them before its update as well as after (see docs/decisions.md, "Cost per
+  control step"). A skip is a fresh barrier: the snapshot's stamp becomes the checked scan's, so
+  the controller's age (scan stamp - snapshot stamp) stays Ts; `trained_stamp` is the newest
+  trained scan, at most max_skipped_updates scans older.
 - No background training thread: with a stand-in IPOPT solve using h_hat, a training thread
   beside the solver doubled the solve time here (GIL and 2 shared cores). Recommended order, in
   one thread: solve with the snapshot of the previous scan, publish the command, then sample and
@@ -121,6 +131,21 @@ class BarrierSettings:
     eval_samples: int = 2048
     """Each update is judged on about this many of the newest scan's samples (every unsafe one,
     then every k-th safe one from a seeded random start), to bound its cost."""
+    fit_check: bool = True
+    """Learn only what the scan changes: once `ready` and trusted ("minibatch" only), the network is
+    first checked on a few hundred of the new scan's samples, and the update is skipped when it
+    already fits them (the deep false-safe rates, overall and near, at most fit_tolerance times the
+    trust thresholds). A skip counts as fresh: the snapshot's stamp becomes the new scan's. False:
+    train on every scan (the behaviour before)."""
+    fit_check_samples: int = 256
+    """The check draws this many unsafe samples (all if fewer), as many again of the unsafe samples
+    within near_radius, and as many at random from the whole scan (for loss and accuracy)."""
+    fit_tolerance: float = 0.5
+    """The check passes at most at this share of max_false_safe_rate and max_false_safe_rate_near:
+    below 1, so that a subset's noise still leaves the whole scan within the trust thresholds."""
+    max_skipped_updates: int = 3
+    """At most this many skipped updates in a row; the next scan is trained on whatever the check
+    says, so the weights never lag the scans by more than this many."""
     seed: int = 0
     """Seeds the initial weights and the mini-batch draws: a run is reproducible."""
 
@@ -129,9 +154,13 @@ class BarrierSettings:
             raise ValueError(f"activation must be 'tanh', got {self.activation!r}")
         if self.batching not in ("minibatch", "full"):
             raise ValueError(f"batching must be 'minibatch' or 'full', got {self.batching!r}")
-        counts = (self.epochs, self.batch_size, self.replay_scans, self.startup_epochs_per_call, self.ready_after)
+        counts = (self.epochs, self.batch_size, self.replay_scans, self.startup_epochs_per_call, self.ready_after,
+                  self.fit_check_samples)
         if min(counts) < 1:
-            raise ValueError("epochs, batch_size, replay_scans, startup_epochs_per_call, ready_after must be >= 1")
+            raise ValueError("epochs, batch_size, replay_scans, startup_epochs_per_call, ready_after, "
+                             "fit_check_samples must be >= 1")
+        if self.max_skipped_updates < 0 or not 0 < self.fit_tolerance <= 1:
+            raise ValueError("max_skipped_updates must be >= 0 and fit_tolerance in (0, 1]")
         n_weights(self.layer_sizes)  # validates the sizes
 
 
@@ -157,6 +186,9 @@ class TrainStats:
     """Wall time of this update (training and judging), milliseconds."""
     trusted: bool
     """Whether the barrier met the trust thresholds after this update."""
+    skipped: bool = False
+    """The network already fitted the scan (BarrierSettings.fit_check): not trained, and the figures
+    above are estimates from the check's samples (loss and accuracy from its random share)."""
 
 
 class BarrierNet(torch.nn.Module):
@@ -208,6 +240,11 @@ class BarrierLearner:
         self.trusted = False
         self.ready = False
         self._trusted_streak = 0
+        self._check_rng = np.random.default_rng([settings.seed, 1])  # its own stream: off, nothing changes
+        self._skipped_streak = 0
+        self.skipped_total = 0
+        #: stamp of the newest scan the network was trained on (the snapshot's may be newer: checked)
+        self.trained_stamp = float("nan")
         self.epochs_total = 0
         self.epochs_to_ready: int | None = None
         self.last_stats: TrainStats | None = None
@@ -215,7 +252,14 @@ class BarrierLearner:
     # -- public API ---------------------------------------------------------------------------
 
     def update(self, samples: Samples, stamp: float | None = None) -> TrainStats:
-        """Train on a new scan's samples; returns how well h_hat fits them afterwards."""
+        """Train on a new scan's samples; returns how well h_hat fits them afterwards.
+
+        With `fit_check` (once ready and trusted, "minibatch" only) the network is first checked
+        on a subset of the samples and not trained if it already fits them (`skipped` in the
+        result), at most `max_skipped_updates` times in a row. The scan still enters the replay
+        buffer, and the snapshot's stamp advances to it: the barrier in use was checked against
+        this scan, so its age is measured from it (`trained_stamp` keeps the newest trained one).
+        """
         if len(samples) == 0:
             raise ValueError("no samples to learn from (a scan without one valid ray)")
         start = time.perf_counter()
@@ -228,12 +272,18 @@ class BarrierLearner:
         )
         table = torch.cat([torch.as_tensor(samples.points, dtype=torch.float32), labels[:, None], weights[:, None]], 1)
         self._replay = (self._replay + [table])[-(s.replay_scans if s.batching == "minibatch" else 1) :]
-        epochs = s.epochs if self.ready else s.startup_epochs_per_call
-        self._train(epochs)
-        self.epochs_total += epochs
         self._stamp = float(samples.stamp if stamp is None else stamp)
-
-        stats = self._judge(samples, epochs)
+        stats = self._check_fit(samples) if self._may_skip() else None
+        if stats is not None:
+            self._skipped_streak += 1
+            self.skipped_total += 1
+        else:
+            self._skipped_streak = 0
+            epochs = s.epochs if self.ready else s.startup_epochs_per_call
+            self._train(epochs)
+            self.epochs_total += epochs
+            self.trained_stamp = self._stamp
+            stats = self._judge(samples, epochs)
         self.trusted = stats.trusted
         self._trusted_streak = self._trusted_streak + 1 if stats.trusted else 0
         if not self.ready and self._trusted_streak >= s.ready_after:
@@ -265,6 +315,48 @@ class BarrierLearner:
             return self.net(self._inputs(torch.as_tensor(np.atleast_2d(points), dtype=torch.float32))).double().numpy()
 
     # -- internals ----------------------------------------------------------------------------
+
+    def _may_skip(self) -> bool:
+        s = self.settings
+        return (s.fit_check and s.batching == "minibatch" and self.ready and self.trusted
+                and self._skipped_streak < s.max_skipped_updates)
+
+    def _check_fit(self, samples: Samples) -> TrainStats | None:
+        """The network judged on a random subset of samples; the stats of a skip if it fits, else None.
+
+        Drawn: fit_check_samples of the unsafe samples, as many of those within near_radius (the
+        false-safe rates judge only unsafe samples, so drawing among them estimates the rates
+        with few evaluations), and as many from the whole scan for loss and accuracy.
+        """
+        s = self.settings
+        k, rng = s.fit_check_samples, self._check_rng
+        labels = samples.labels
+        unsafe = np.flatnonzero(labels < 0)
+        near = unsafe[samples.distances[unsafe] <= s.near_radius]
+        overall = unsafe if len(unsafe) <= k else rng.choice(unsafe, k, replace=False)
+        near = near if len(near) <= k else rng.choice(near, k, replace=False)
+        uniform = rng.integers(len(labels), size=k)
+        idx = np.concatenate([overall, near, uniform])
+        with torch.no_grad():
+            h = self.net(self._inputs(torch.as_tensor(samples.points[idx], dtype=torch.float32))).double().numpy()
+        h_overall, h_near, h_uniform = np.split(h, [len(overall), len(overall) + len(near)])
+        l_overall, l_near, l_uniform = labels[overall], labels[near], labels[uniform]
+        deep_fsr = _false_safe_rate(h_overall, l_overall < -s.trust_margin)
+        deep_fsr_near = _false_safe_rate(h_near, l_near < -s.trust_margin)
+        if deep_fsr > s.fit_tolerance * s.max_false_safe_rate or deep_fsr_near > s.fit_tolerance * s.max_false_safe_rate_near:
+            return None
+        return TrainStats(
+            loss=float(np.mean((h_uniform - l_uniform) ** 2)),
+            accuracy=float(np.mean((h_uniform >= 0) == (l_uniform >= 0))),
+            false_safe_rate=_false_safe_rate(h_overall, l_overall < 0),
+            false_safe_rate_near=_false_safe_rate(h_near, l_near < 0),
+            deep_false_safe_rate=deep_fsr,
+            deep_false_safe_rate_near=deep_fsr_near,
+            epochs=0,
+            train_ms=0.0,
+            trusted=True,
+            skipped=True,
+        )
 
     def _inputs(self, points: torch.Tensor) -> torch.Tensor:
         offset = torch.as_tensor(self._offset, dtype=torch.float32)

@@ -7,7 +7,9 @@ sequence is fed to every configuration, so their ratios compare like with like. 
 benchmark calls `Controller.step` (observation in -> command out: the control latency) and then
 `Controller.learn` (sampling + barrier update), as the agent node does.
 
-Latency figures are over the steps where the robot navigates (after start-up learning).
+Latency figures and cpu_ms_per_step (process CPU time of step + learn, every thread) are over
+the steps where the robot navigates (after start-up learning). `--compare KEY=VALUE ...` runs
+the same sequence again with those overrides and prints each configuration's ratio to the first.
 """
 
 from __future__ import annotations
@@ -114,15 +116,15 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
 
     controller = Controller(settings, sequence.goal)
     control, update, sample, solve, iterations = [], [], [], [], []
-    control_cpu, update_cpu = [], []
+    control_cpu, update_cpu, step_cpu, false_safe, skipped, untrusted = [], [], [], [], 0, 0
     fallbacks = failures = navigating = 0
     try:
         for scan, pose in zip(sequence.scans, sequence.poses):
-            c0, t0 = time.thread_time(), time.perf_counter()
+            p0, c0, t0 = time.process_time(), time.thread_time(), time.perf_counter()
             result = controller.step(scan, pose)
             c1, t1 = time.thread_time(), time.perf_counter()
             controller.learn()
-            c2, t2 = time.thread_time(), time.perf_counter()
+            c2, t2, p2 = time.thread_time(), time.perf_counter(), time.process_time()
             d = result.diagnostics
             if not all(map(math.isfinite, result.command)):
                 raise RuntimeError(f"non-finite command {result.command}")
@@ -136,6 +138,11 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
                 control_cpu.append(1000 * (c1 - c0))
                 solve.append(d.solve_ms)
                 iterations.append(d.solver_iterations)
+                step_cpu.append(1000 * (p2 - p0))
+                stats = getattr(controller.learner, "last_stats", None)
+                skipped += bool(getattr(stats, "skipped", False))
+                untrusted += not d.barrier_trusted
+                false_safe.append(d.false_safe_rate)
             update.append(update_ms)
             update_cpu.append(1000 * ((c1 - c0) if settings.train_before_solve else (c2 - c1)))
             sample.append(sample_ms)
@@ -150,6 +157,12 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
         # (for train_before_solve, update_cpu_ms is the whole step's CPU time)
         "control_latency_cpu_ms": _stats(control_cpu),
         "update_cpu_ms": _stats(update_cpu),
+        # process CPU time (every thread) of step + learn, the agent's whole controller cost per step
+        "cpu_ms_per_step": _stats(step_cpu),
+        "skipped_updates": skipped,
+        # how well the barrier in use fits (over the navigating steps): a speed-up must not lose it
+        "untrusted_steps": untrusted,
+        "false_safe_rate": _stats(false_safe),
         "solve_ms": _stats(solve),
         "sample_ms": _stats(sample),
         "iterations": _stats(iterations),
@@ -189,6 +202,8 @@ def machine() -> dict:
 def _table(results: dict[str, dict]) -> str:
     names = list(results)
     rows = [
+        ("cpu_ms_per_step p50", lambda r: r["cpu_ms_per_step"]["p50"]),
+        ("cpu_ms_per_step p95", lambda r: r["cpu_ms_per_step"]["p95"]),
         ("control latency p50 ms", lambda r: r["control_latency_ms"]["p50"]),
         ("control latency p95 ms", lambda r: r["control_latency_ms"]["p95"]),
         ("control CPU p50 ms", lambda r: r["control_latency_cpu_ms"]["p50"]),
@@ -202,20 +217,23 @@ def _table(results: dict[str, dict]) -> str:
         ("sampling p50 ms", lambda r: r["sample_ms"]["p50"]),
         ("sampling p95 ms", lambda r: r["sample_ms"]["p95"]),
         ("iterations p50", lambda r: r["iterations"]["p50"]),
+        ("skipped updates", lambda r: r["skipped_updates"]),
+        ("untrusted steps", lambda r: r["untrusted_steps"]),
+        ("false-safe rate p50 %", lambda r: 100 * r["false_safe_rate"]["p50"]),
+        ("false-safe rate p95 %", lambda r: 100 * r["false_safe_rate"]["p95"]),
         ("fallbacks", lambda r: r["fallbacks"]),
         ("navigating steps", lambda r: r["navigating_steps"]),
         ("rss MB", lambda r: r["rss_mb"]),
         ("pss MB", lambda r: r["pss_mb"]),
     ]
-    header = f"{'':<26}" + "".join(f"{n:>14}" for n in names)
-    if len(names) == 2:
-        header += f"{'ratio':>10}"
+    width = max([14, *(len(n) + 2 for n in names)])
+    header = f"{'':<26}" + "".join(f"{n:>{width}}" for n in names)
+    header += "".join(f"{'ratio ' + str(i):>10}" for i in range(1, len(names)))  # each / the first
     lines = [header]
     for label, get in rows:
         values = [get(results[n]) for n in names]
-        line = f"{label:<26}" + "".join(f"{v:>14.2f}" for v in values)
-        if len(names) == 2:
-            line += f"{(values[1] / values[0] if values[0] else float('nan')):>10.2f}"
+        line = f"{label:<26}" + "".join(f"{v:>{width}.2f}" for v in values)
+        line += "".join(f"{(v / values[0] if values[0] else float('nan')):>10.2f}" for v in values[1:])
         lines.append(line)
     return "\n".join(lines)
 
@@ -227,8 +245,20 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--scene-seed", type=int, default=0, help="seed of the generated obstacle field")
     parser.add_argument("--compare-paper", action="store_true",
                         help="also run the paper's configuration (full batch, 20 epochs, train then solve) and print ratios")
+    parser.add_argument("--compare", nargs="+", action="append", default=[], metavar="KEY=VALUE",
+                        help="also run the same sequence with these flat setting overrides on top of the "
+                             "configuration above, and print ratios to it (repeat --compare for more "
+                             "configurations, e.g. --compare fit_check=false label_bound_stride=1)")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="run every configuration this many times, interleaved, and keep each one's "
+                             "run with the lowest cpu_ms_per_step p50 (the least disturbed by other jobs)")
     add_settings_arguments(parser)
     args = parser.parse_args(argv)
+    compares = []
+    for items in args.compare:
+        if any("=" not in item for item in items):
+            parser.error("--compare takes KEY=VALUE ...")
+        compares.append(dict(item.split("=", 1) for item in items))
 
     import torch
 
@@ -237,19 +267,28 @@ def main(argv: list[str]) -> int:
     sequence = generate_sequence(args.steps, args.scene_seed)
     print(f"bench controller: {args.steps} steps, {RAYS} rays, Np={settings.nmpc.horizon}, "
           f"solver={settings.nmpc.solver}, one thread", flush=True)
-    results = {"default": run_config(settings, sequence)}
+    configs = {"default": settings}
     if args.compare_paper:
-        results["paper"] = run_config(settings_from_overrides(PAPER_OVERRIDES, settings), sequence)
+        configs["paper"] = settings_from_overrides(PAPER_OVERRIDES, settings)
+    for overrides in compares:
+        configs[" ".join(f"{k}={v}" for k, v in overrides.items())] = settings_from_overrides(overrides, settings)
+    results: dict[str, dict] = {}
+    for _ in range(max(args.rounds, 1)):
+        for name, config in configs.items():
+            result = run_config(config, sequence)
+            if name not in results or result["cpu_ms_per_step"]["p50"] < results[name]["cpu_ms_per_step"]["p50"]:
+                results[name] = result
     info = machine()
     print(_table(results))
     print(f"machine: {info['cpu']}, {info['cores']} cores, load {info['load_avg']}")
     bars = results["default"]
-    print(f"bars: control p95 {bars['control_latency_ms']['p95']:.1f} ms (<= 10), "
-          f"update p95 {bars['update_ms']['p95']:.1f} ms (<= 25), rss {bars['rss_mb']:.0f} MB (<= 450)")
+    print(f"bars (DESIGN section 8): control p95 {bars['control_latency_ms']['p95']:.1f} ms (<= 5), "
+          f"update p95 {bars['update_ms']['p95']:.1f} ms (<= 10), cpu_ms_per_step p50/p95 "
+          f"{bars['cpu_ms_per_step']['p50']:.1f}/{bars['cpu_ms_per_step']['p95']:.1f} ms (<= 8/15 for the whole "
+          f"agent process; this is the controller alone), rss {bars['rss_mb']:.0f} MB (<= 450)")
     if args.json:
         out = {**results["default"], "machine": info}
-        if args.compare_paper:
-            out["paper"] = results["paper"]
+        out.update({name: r for name, r in results.items() if name != "default"})
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)
     return 0

@@ -38,8 +38,8 @@ DEFAULT_METHOD = "nmpc_lbf"
 #: Each method's base configuration as flat overrides of ControllerSettings().
 _BASE: dict[str, dict[str, Any]] = {
     "nmpc_lbf": {},
-    "paper": {"labeling": "paper", "batching": "full", "train_before_solve": True, "detour_angle": 0.0,
-              "side_bias": 0.0, "planner": "none"},
+    "paper": {"labeling": "paper", "batching": "full", "fit_check": False, "train_before_solve": True,
+              "detour_angle": 0.0, "side_bias": 0.0, "planner": "none"},
     "scan_cbf": {"barrier_source": "scan"},
     "dwa": {},
     "no_barrier": {"barrier_source": "none", "barrier_condition": False, "detour_angle": 0.0},

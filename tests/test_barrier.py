@@ -130,3 +130,78 @@ def test_bad_settings_are_errors():
         BarrierSettings(batching="stochastic")
     with pytest.raises(ValueError):
         BarrierSettings(layer_sizes=(3, 8, 1))
+
+
+# -- learning only what the scan changes (BarrierSettings.fit_check) -------------------------------
+
+def ready_learner(**settings):
+    samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
+    learner = BarrierLearner(BarrierSettings(**settings))
+    for _ in range(100):
+        if learner.ready:
+            break
+        learner.update(samples, stamp=POSE.stamp)
+    assert learner.ready and learner.trusted
+    return learner, samples
+
+
+def test_a_network_that_fits_the_scan_is_checked_not_trained():
+    learner, samples = ready_learner()
+    weights, epochs = learner.snapshot().weights, learner.epochs_total
+    stats = learner.update(samples, stamp=POSE.stamp + 0.05)
+    assert stats.skipped and stats.epochs == 0 and stats.trusted and learner.trusted
+    assert learner.epochs_total == epochs
+    np.testing.assert_array_equal(learner.snapshot().weights, weights)
+    s = learner.settings
+    assert stats.deep_false_safe_rate <= s.fit_tolerance * s.max_false_safe_rate
+    # checked against the new scan, so the barrier counts as fresh; the trained stamp stays
+    assert learner.snapshot().stamp == POSE.stamp + 0.05 and learner.trained_stamp == POSE.stamp
+
+
+def test_a_network_that_does_not_fit_the_scan_is_trained():
+    learner, _ = ready_learner()
+    moved = Pose(POSE.x, POSE.y, POSE.theta, stamp=POSE.stamp + 0.05)
+    # a new obstacle 0.55 m to the robot's left, where the network has learned free space
+    scan = circle_scan(moved, center=np.array([0.5, 1.05]), radius=0.2)
+    stats = learner.update(sample_scan(scan, moved, SamplingSettings()), stamp=moved.stamp)
+    assert not stats.skipped and stats.epochs == learner.settings.epochs
+    assert learner.trained_stamp == learner.snapshot().stamp == moved.stamp
+
+
+def test_never_more_skipped_updates_in_a_row_than_the_cap_and_every_update_is_fresh():
+    learner, samples = ready_learner(max_skipped_updates=2)
+    skipped = []
+    for k in range(1, 10):
+        stamp = POSE.stamp + 0.05 * k
+        skipped.append(learner.update(samples, stamp=stamp).skipped)
+        assert learner.snapshot().stamp == stamp  # the barrier in use is never older than this scan
+        assert stamp - learner.trained_stamp <= 0.05 * 2 + 1e-9  # trained at least every 3rd scan
+    assert skipped == [True, True, False] * 3
+
+
+def test_fit_check_off_trains_every_scan_and_the_paper_never_skips():
+    learner, samples = ready_learner(fit_check=False)
+    stats = [learner.update(samples, stamp=POSE.stamp + 0.05 * k) for k in range(1, 4)]
+    assert all(not s.skipped and s.epochs == learner.settings.epochs for s in stats)
+    from robot_agent.methods import method_settings
+
+    paper = method_settings("paper").barrier
+    assert paper.batching == "full" and not paper.fit_check
+
+
+def test_skipped_updates_keep_the_controller_barrier_within_two_periods():
+    from robot_agent.bench import generate_sequence
+    from robot_agent.controller import Controller
+    from robot_agent.settings import ControllerSettings
+
+    sequence = generate_sequence(90)
+    controller = Controller(ControllerSettings(), sequence.goal)
+    ages, skips = [], 0
+    for scan, pose in zip(sequence.scans, sequence.poses):
+        d = controller.step(scan, pose).diagnostics
+        controller.learn()
+        skips += bool(controller.learner.last_stats.skipped)
+        if d.phase == "navigating":
+            ages.append(d.barrier_age_s)
+    assert skips > 0 and ages
+    assert max(ages) <= 2 * controller.settings.nmpc.dt + 1e-9

@@ -124,3 +124,23 @@ def test_bad_settings_are_errors():
         SamplingSettings(labeling="signed")
     with pytest.raises(ValueError):
         SamplingSettings(samples_per_ray=0)
+
+
+@pytest.mark.parametrize("stride", [2, 5, 8])
+def test_label_bound_keeps_every_sample_and_its_label(stride):
+    # an open room (most labels clipped) and a cluttered random scan (few): the bounded labels
+    # are the full computation's, for the same samples
+    rng = np.random.default_rng(7)
+    open_room = np.full(360, 3.0) / np.maximum(np.abs(np.cos(np.deg2rad(np.arange(360)))), 0.5)
+    cluttered = rng.uniform(0.05, 4.0, 360)
+    cluttered[rng.random(360) < 0.2] = np.inf
+    clipped = []
+    for ranges in (open_room, cluttered):
+        scan = Scan(ranges, -np.pi, np.deg2rad(1.0), 0.12, 3.5, stamp=0.0)
+        pose = Pose(-0.4, 0.7, 2.0)
+        full = sample_scan(scan, pose, SamplingSettings(label_bound_stride=1))
+        bounded = sample_scan(scan, pose, SamplingSettings(label_bound_stride=stride))
+        np.testing.assert_array_equal(bounded.points, full.points)
+        np.testing.assert_array_equal(bounded.labels, full.labels)
+        clipped.append(np.mean(full.labels == SamplingSettings().label_clip))
+    assert clipped[0] > 0.5 and clipped[1] < 0.5  # both paths were taken
