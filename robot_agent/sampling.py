@@ -30,10 +30,12 @@ Decisions on readings (REP-117):
   out; the interior of an obstacle farther than delta from its seen face is never reachable
   without crossing that band).
 
-Speed (one thread, 360 rays x 50 samples = 18,000 samples, this machine, loaded): nearest_return
-labels by a chunked float32 |a|^2 + |b|^2 - 2ab distance (error < 2e-4 m): sample_scan 3.0 ms
-median, 3.8 ms p95 (CPU); naive numpy broadcasting 9-10 ms, scipy's cKDTree 4-5 ms (and scipy
-is not a dependency), torch.cdist 12 ms. Paper labels: sample_scan 0.4 ms.
+Speed (one thread, 360 rays x 50 samples = 18,000 samples): nearest_return labels by a blocked
+float32 |a|^2 + |b|^2 - 2ab distance (error < 2e-4 m), one BLAS product of the augmented points
+(x, y, 1) per block; it beat naive numpy broadcasting, scipy's cKDTree (and scipy is not a
+dependency), torch.cdist and torch addmm + amin (figures in docs/decisions.md). Paper labels
+are far cheaper. `label_bound_stride` skips the distances of labels a bound proves clipped:
+worth it in open space only.
 """
 
 from __future__ import annotations
