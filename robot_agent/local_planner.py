@@ -76,6 +76,11 @@ class LocalPlannerSettings:
     0.27 a robot aimed past a door's edge stalled at that edge (measured)."""
     planner_lookahead: float = 2.0
     """Farthest distance along the path, m, at which the subgoal is taken."""
+    planner_right_bias: float = 0.25
+    """Extra cost per metre, at its full value 0.5 m or more to the left of the line from the robot
+    to the goal: of two about equal ways around an obstacle (another robot standing in the way, a
+    pillar on the line) the search takes the right one, as the controller's right-hand rule does,
+    so two robots meeting head-on both plan to pass on their right. 0 disables."""
     planner_hysteresis: float = 0.15
     """Relative cost margin by which a new path must beat the kept one (plus 0.3 m)."""
 
@@ -86,6 +91,8 @@ class LocalPlannerSettings:
             raise ValueError("planner_period >= 1, planner_resolution > 0, planner_window >= 10 cells")
         if not (self.planner_memory_s > 0 and self.planner_miss >= 0 and self.planner_occupied > 0):
             raise ValueError("planner_memory_s > 0, planner_miss >= 0, planner_occupied > 0")
+        if self.planner_right_bias < 0:
+            raise ValueError("planner_right_bias must be >= 0")
         if not (0 <= self.planner_lethal <= self.planner_soft and self.planner_sight >= 0 and self.planner_lookahead > 0):
             raise ValueError("0 <= planner_lethal <= planner_soft, planner_sight >= 0, planner_lookahead > 0")
 
@@ -282,6 +289,10 @@ class LocalPlanner:
             self._path = None
             return Plan(goal.copy(), np.array([robot, goal]), True)
         cost = self._cost(clearance)
+        if s.planner_right_bias > 0:  # the right-hand rule in the search: passing on the left costs more
+            direction = (goal - robot) / max(float(np.hypot(*(goal - robot))), 1e-9)
+            offset = direction[0] * (self._centres[..., 1] - robot[1]) - direction[1] * (self._centres[..., 0] - robot[0])
+            cost += s.planner_right_bias * np.clip(offset / 0.5, 0.0, 1.0)
         start = tuple(int(c) for c in grid.cell_of(robot[None])[0])
         if not grid.inside(np.array(start)):
             return Plan(None, np.zeros((0, 2)), False)
@@ -300,6 +311,13 @@ class LocalPlanner:
             path = kept[0]
         self._path = path
         return Plan(self._subgoal(robot, path, clearance), path, False)
+
+    @property
+    def _centres(self) -> np.ndarray:
+        """(n, n, 2) odometry-frame centres of the window's cells."""
+        n = self.grid.n
+        ii, jj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+        return self.grid.centre_of(np.stack([ii, jj], axis=-1))
 
     def _cost(self, clearance: np.ndarray) -> np.ndarray:
         s = self.s

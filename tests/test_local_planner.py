@@ -159,6 +159,14 @@ def test_the_kept_path_does_not_flip_sides_on_a_small_asymmetry():
         plan = planner.plan(np.array([0.0, y]), goal)
         return np.sign(plan.path[np.argmin(np.abs(plan.path[:, 0] - 1.0)), 1])
 
-    fresh_up, fresh_down = LocalPlanner(), LocalPlanner()
+    unbiased = LocalPlannerSettings(planner_right_bias=0.0)
+    fresh_up, fresh_down = LocalPlanner(unbiased), LocalPlanner(unbiased)
     assert first_side(fresh_up, 0.12) > 0 and first_side(fresh_down, -0.12) < 0  # each picks its nearer side
     assert first_side(fresh_up, -0.12) > 0  # ...but having picked up, it keeps up
+
+
+def test_of_two_equal_ways_around_the_search_takes_the_right_one():
+    planner = LocalPlanner()
+    integrate(planner, Pose(0.0, 0.0, 0.0), BLOCK)
+    plan = planner.plan(np.array([0.0, 0.0]), np.array([3.0, 0.0]))
+    assert plan.path[np.argmin(np.abs(plan.path[:, 0] - 1.0)), 1] < 0  # heading +x, the right is -y
