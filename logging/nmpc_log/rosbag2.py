@@ -7,6 +7,9 @@ rosbag2 computes itself. Every typed channel is copied with its CDR bytes unchan
 type (the project's own nmpc_lbf_msgs types carry their msg definitions, so `ros2 bag play` and
 Foxglove decode them without the package); timestamps are the recorder's receive times. Schemaless
 channels (bytes outside the wire contract, or not CDR) have no ROS 2 type and are left out.
+rosbag2 keeps bags readable by later distributions, not earlier ones: should Humble's
+`ros2 bag info` refuse the version-8 metadata, move metadata.yaml away and `ros2 bag reindex` the
+folder there (the .mcap itself opens in any ROS 2 and in Foxglove as it is).
 """
 
 from __future__ import annotations
