@@ -8,7 +8,9 @@ and import deploy/foxglove/nmpc_lbf.json as the layout.
   bytes unchanged, with the ROS 2 msg definition as schema (ros2msg, the same schema text the MCAP
   recorder writes): scan, odom, ground truth, plan, cmd_vel, diagnostics (every field plottable,
   e.g. `/tb3_1/nmpc/diagnostics.solve_ms`), tf, clock, world/markers (a MarkerArray the 3D panel
-  draws: obstacles, walls, goals) and world/events. Keys outside the contract are not forwarded.
+  draws: obstacles, walls, goals) and world/events; also `<robot>/tf` and `<robot>/tf_static`,
+  where zenoh-bridge-ros2dds puts a real robot's tf. Other keys outside the contract are not
+  forwarded.
 - Derived per robot, from each `<robot>/nmpc/barrier` (about 1 Hz): `/<robot>/nmpc/barrier_map`,
   a nav_msgs/OccupancyGrid of the learned barrier around the robot for the 3D panel (cost 100 is
   h <= -1, 50 the boundary h = 0, 0 safe), and `/<robot>/nmpc/barrier_image`, a sensor_msgs/Image
@@ -38,7 +40,7 @@ from nmpc_log.mcap_io import MESSAGE_ENCODING, SCHEMA_ENCODING, header_stamp_ns,
 
 from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.codec import decode, encode, msg_class, msgdef
-from nmpc_lbf.wire.keys import CLOCK, type_of_key
+from nmpc_lbf.wire.keys import CLOCK, ROBOT_NAME, type_of_key
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session
 
 log = logging.getLogger("view")
@@ -47,6 +49,7 @@ PATH = "nav_msgs/msg/Path"
 BARRIER = "nmpc_lbf_msgs/msg/BarrierWeights"
 OCCUPANCY_GRID = "nav_msgs/msg/OccupancyGrid"
 IMAGE = "sensor_msgs/msg/Image"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 CMD_VEL_TYPES = {"twist_stamped": "geometry_msgs/msg/TwistStamped", "twist": "geometry_msgs/msg/Twist"}
 
 
@@ -176,15 +179,24 @@ class Viewer:
                 log.info("channel %s (%s)", topic, typename)
             return channel
 
+    def type_of(self, key: str) -> str | None:
+        """The type forwarded on `key`: the wire contract's (cmd_vel's as configured), and TFMessage
+        on `<robot>/tf` and `<robot>/tf_static` (a real robot's tf under its bridge's namespace)."""
+        typename = type_of_key(key)
+        if typename is None:
+            robot, _, suffix = key.partition("/")
+            return TF_MESSAGE if suffix in ("tf", "tf_static") and ROBOT_NAME.match(robot) else None
+        if key.endswith("/cmd_vel"):
+            return CMD_VEL_TYPES[self.settings.cmd_vel_type]
+        return typename
+
     def on_sample(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         key = str(sample.key_expr)
-        typename = type_of_key(key)
+        typename = self.type_of(key)
         if typename is None:
             return
-        if key.endswith("/cmd_vel"):
-            typename = CMD_VEL_TYPES[self.settings.cmd_vel_type]
         data = sample.payload.to_bytes()
         if not looks_like_cdr(data):
             return

@@ -173,3 +173,16 @@ def test_a_replayed_recording_reaches_a_foxglove_client_through_the_viewer(route
         while time.monotonic() < deadline and not wanted <= set(client.decoded):
             client.pump(0.5)
     assert wanted <= set(client.decoded), f"decoded {sorted(client.decoded)}\n{processes.log('view')}"
+
+
+def test_the_viewer_forwards_the_contract_and_a_bridged_robots_tf():
+    from nmpc_lbf.view import Viewer, ViewSettings
+
+    viewer = Viewer(ViewSettings(port=0, cmd_vel_type="twist"))
+    try:
+        assert viewer.type_of("tb3_1/scan") == "sensor_msgs/msg/LaserScan"
+        assert viewer.type_of("tb3_1/cmd_vel") == "geometry_msgs/msg/Twist", "as configured"
+        assert viewer.type_of("tb3_1/tf") == viewer.type_of("tb3_1/tf_static") == "tf2_msgs/msg/TFMessage"
+        assert viewer.type_of("tb3_1/rosout") is None and viewer.type_of("@/admin") is None
+    finally:
+        viewer.close()
