@@ -132,7 +132,8 @@ def table_markdown(summary: dict) -> str:
         def number(value, spec):
             return "-" if value is None else format(value, spec)
 
-        return (f"{number(c['median_makespan_s'], '.1f')} s; {number(c['min_clearance_obstacle_m'], '.3f')}"
+        makespan = "-" if c["median_makespan_s"] is None else f"{c['median_makespan_s']:.1f} s"
+        return (f"{makespan}; {number(c['min_clearance_obstacle_m'], '.3f')}"
                 f" / {number(c['min_clearance_robot_m'], '.3f')} m")
 
     methods = summary["methods"]
