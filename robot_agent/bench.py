@@ -103,9 +103,10 @@ def generate_sequence(steps: int, seed: int = 0) -> Sequence:
 
 def _stats(values: list[float]) -> dict[str, float]:
     if not values:
-        return {"p50": 0.0, "p95": 0.0, "max": 0.0}
+        return {"p50": 0.0, "p95": 0.0, "max": 0.0, "mean": 0.0}
     a = np.asarray(values)
-    return {"p50": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+    return {"p50": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max()),
+            "mean": float(a.mean())}
 
 
 def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
@@ -204,6 +205,7 @@ def _table(results: dict[str, dict]) -> str:
     rows = [
         ("cpu_ms_per_step p50", lambda r: r["cpu_ms_per_step"]["p50"]),
         ("cpu_ms_per_step p95", lambda r: r["cpu_ms_per_step"]["p95"]),
+        ("cpu_ms_per_step mean", lambda r: r["cpu_ms_per_step"]["mean"]),
         ("control latency p50 ms", lambda r: r["control_latency_ms"]["p50"]),
         ("control latency p95 ms", lambda r: r["control_latency_ms"]["p95"]),
         ("control CPU p50 ms", lambda r: r["control_latency_cpu_ms"]["p50"]),
