@@ -20,9 +20,12 @@ and import deploy/foxglove/nmpc_lbf.json as the layout.
   (REP 105 with the robot's prefix, which the world's tf connects to `map`).
 - The server's time (Foxglove's Time capability) follows `clock`: panels show simulation time.
 
-Nothing here ever blocks the wire: the Zenoh callback forwards bytes (a copy into the SDK's
-queues, dropped when nobody subscribes) and hands barriers and plans to one worker thread that
-keeps only the newest of each. `nmpc-lbf replay RUN.mcap` republishes a recording onto Zenoh,
+Nothing here ever blocks the wire: every project publisher uses congestion control BLOCK, so a
+subscriber that reads slowly would hold the router up for everyone (and a lockstep run with it).
+The viewer's subscription is a Zenoh ring channel (the oldest samples are dropped when the viewer
+lags, in Rust, without waiting for Python); one thread drains it, forwards the bytes (a copy into
+the SDK's queues, dropped when no client subscribes) and hands barriers and plans to a worker
+thread that keeps only the newest of each. `nmpc-lbf replay RUN.mcap` republishes a recording onto Zenoh,
 so the viewer shows a replay exactly like a live run.
 """
 
@@ -63,6 +66,8 @@ class ViewSettings:
     barrier_half_width_m: float = 1.75  # the heat map covers the robot's +- this, in x and y
     barrier_pixels: int = 70  # per side: 5 cm cells at the default width
     barrier_h_scale: float = 1.0  # |h| at which the heat map's colour saturates
+    queue: int = 8192  # samples the ring channel keeps while the viewer lags (then drops the oldest)
+    poll_s: float = 0.01  # how long the draining thread sleeps when the ring is empty
 
 
 def robot_frame(robot: str, frame: str) -> str:
@@ -271,10 +276,15 @@ def view(settings: ViewSettings, stop: threading.Event) -> None:
     viewer = Viewer(settings)
     try:
         with open_session(settings.connect, file=settings.config) as session:
-            subscriber = session.declare_subscriber("**", viewer.on_sample)
+            subscriber = session.declare_subscriber("**", zenoh.handlers.RingChannel(settings.queue))
             print(f"view ready: ws://{settings.host}:{viewer.port} (Foxglove: Open connection, "
                   f"Foxglove WebSocket) from {settings.connect}", flush=True)
-            stop.wait()
+            while not stop.is_set():
+                sample = subscriber.try_recv()
+                if sample is None:
+                    stop.wait(settings.poll_s)
+                else:
+                    viewer.on_sample(sample)
             subscriber.undeclare()
     finally:
         viewer.close()
