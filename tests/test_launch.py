@@ -182,10 +182,11 @@ def test_timeout_exits_4(tmp_path):
 
 @pytest.mark.integration
 def test_collision_exits_3_and_the_agent_overrides_reach_the_agent(tmp_path):
-    # without the barrier condition, the detour and the side bias the NMPC is the paper's plain
-    # NMPC: it drives straight into the obstacle it does not know; only the [agent] table says so
+    # without the barrier condition, the detour, the side bias and the local planner the NMPC is
+    # the paper's plain NMPC: it drives straight into the obstacle it does not know; only the
+    # [agent] table says so
     path = tmp_path / "blind.toml"
-    blind = "[agent]\nbarrier_condition = false\ndetour_angle = 0.0\nside_bias = 0.0\n"
+    blind = '[agent]\nbarrier_condition = false\ndetour_angle = 0.0\nside_bias = 0.0\nplanner = "none"\n'
     path.write_text(ONE_ROBOT.format(name="blind", duration=30.0, agent=blind))
     done = run(str(path), "--out", str(tmp_path / "out"), "--quiet", timeout=300)
     assert done.returncode == EXIT_COLLISION, done.stdout + done.stderr
