@@ -14,8 +14,8 @@ time and no robot meets another), runs it with the launcher's machinery in realt
 - the agents' own step time (diagnostics step_ms) p95, and each agent process's RSS and PSS.
 - agent CPU per step: the agent processes' CPU time (user + system) per wall second and agent,
   divided by the steps it answered per wall second: the mean cost of a control step, everything
-  included (a p50 / p95 needs the agent to report its own per-step CPU time). `--compare KEY=VALUE ...` runs every fleet size again with
-  those settings, in turn, and prints the ratios.
+  included (a p50 / p95 needs the agent to report its own per-step CPU time).
+  `--compare KEY=VALUE ...` runs every fleet size again with those settings, in turn, and prints the ratios.
 
 The first `warmup_s` of simulation time (start-up, barrier learning with the robot held still)
 are not counted. The machine is shared: compare runs made side by side, not across days.
@@ -78,13 +78,25 @@ def open_scenario(n: int, settings: FleetBenchSettings) -> str:
     ys = [(i - (n - 1) / 2) * settings.lane_spacing_m for i in range(n)]
     ymax = max(1.2, max(abs(y) for y in ys) + 0.6)
     lines = [
-        "[world]", f'name = "fleet_{n}"', f"bounds = [{-half - 0.7}, {-ymax}, {half + 0.7}, {ymax}]",
-        f"dt = {TS}", f"duration = {settings.duration_s}", "seed = 0", 'mode = "realtime"', "",
+        "[world]",
+        f'name = "fleet_{n}"',
+        f"bounds = [{-half - 0.7}, {-ymax}, {half + 0.7}, {ymax}]",
+        f"dt = {TS}",
+        f"duration = {settings.duration_s}",
+        "seed = 0",
+        'mode = "realtime"',
+        "",
     ]
     if settings.agent:
         lines += ["[agent]", *(f"{key} = {value}" for key, value in settings.agent), ""]
     for i, y in enumerate(ys, start=1):
-        lines += ["[[robots]]", f'name = "tb3_{i}"', f"start = [{-half}, {y:.3f}, 0.0]", f"goal = [{half}, {y:.3f}]", ""]
+        lines += [
+            "[[robots]]",
+            f'name = "tb3_{i}"',
+            f"start = [{-half}, {y:.3f}, 0.0]",
+            f"goal = [{half}, {y:.3f}]",
+            "",
+        ]
     return "\n".join(lines)
 
 
@@ -135,8 +147,9 @@ def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
                 latency_ms.append((answered - scans[robot][stamp]) * 1e-6)
                 answered_steps += 1
     moving = sum(1 for r in robots if r in start and np.hypot(*np.subtract(last[r], start[r])) > 0.2)
-    return dict(steps=steps, missed=missed, answered=answered_steps, latency_ms=latency_ms, step_ms=step_ms,
-                moving=moving)
+    return dict(
+        steps=steps, missed=missed, answered=answered_steps, latency_ms=latency_ms, step_ms=step_ms, moving=moving
+    )
 
 
 def agent_memory(launch) -> tuple[float, float | None]:
@@ -185,8 +198,17 @@ def run_fleet(n: int, settings: FleetBenchSettings, workdir: Path, interrupted: 
     scenario = workdir / f"fleet_{n}.toml"
     scenario.write_text(open_scenario(n, settings))
     plan = plan_run(scenario, "realtime")
-    launch = Launch(plan, LaunchSettings(scenario=scenario, out=workdir / f"fleet_{n}", mode="realtime",
-                                         quiet=True, timeout_wall=settings.duration_s * 4 + 120), interrupted)
+    launch = Launch(
+        plan,
+        LaunchSettings(
+            scenario=scenario,
+            out=workdir / f"fleet_{n}",
+            mode="realtime",
+            quiet=True,
+            timeout_wall=settings.duration_s * 4 + 120,
+        ),
+        interrupted,
+    )
     memory = (float("nan"), None)
     cores: dict = {}
     try:
@@ -201,8 +223,10 @@ def run_fleet(n: int, settings: FleetBenchSettings, workdir: Path, interrupted: 
         # sampled while every process still runs (the realtime world exits at the end of the run)
         samplers = [
             threading.Timer(settings.duration_s / 2, lambda: memory_box.append(agent_memory(launch))),
-            threading.Timer(settings.duration_s * 0.8, lambda: cpu_box.append(
-                (cpu_seconds(launch), time.monotonic(), machine_busy_seconds()))),
+            threading.Timer(
+                settings.duration_s * 0.8,
+                lambda: cpu_box.append((cpu_seconds(launch), time.monotonic(), machine_busy_seconds())),
+            ),
         ]
         for sampler in samplers:
             sampler.start()
@@ -211,8 +235,9 @@ def run_fleet(n: int, settings: FleetBenchSettings, workdir: Path, interrupted: 
             sampler.cancel()
         if cpu_box:
             cpu_end, t_end, machine_end = cpu_box[0]
-            cores = {role: round((cpu_end[role] - cpu_start.get(role, 0.0)) / (t_end - wall_start), 2)
-                     for role in cpu_end}
+            cores = {
+                role: round((cpu_end[role] - cpu_start.get(role, 0.0)) / (t_end - wall_start), 2) for role in cpu_end
+            }
             cores["machine"] = round((machine_end - machine_start) / (t_end - wall_start), 2)  # everyone's
         if memory_box:
             memory = memory_box[0]
@@ -223,17 +248,22 @@ def run_fleet(n: int, settings: FleetBenchSettings, workdir: Path, interrupted: 
     robots = [r.name for r in plan.scenario.robots]
     a = analyse(launch.mcap, robots, settings.warmup_s)
     return FleetResult(
-        agents=n, steps=a["steps"], missed=a["missed"],
+        agents=n,
+        steps=a["steps"],
+        missed=a["missed"],
         missed_fraction=round(a["missed"] / a["steps"], 4) if a["steps"] else float("nan"),
         latency_ms_p50=round(percentile(a["latency_ms"], 50), 2),
         latency_ms_p95=round(percentile(a["latency_ms"], 95), 2),
         latency_ms_max=round(max(a["latency_ms"], default=float("nan")), 2),
         agent_step_ms_p95=round(percentile(a["step_ms"], 95), 2),
-        rss_mb_per_agent=round(memory[0], 1), pss_mb_per_agent=None if memory[1] is None else round(memory[1], 1),
-        robots_moving=a["moving"], cpu_cores=cores,
+        rss_mb_per_agent=round(memory[0], 1),
+        pss_mb_per_agent=None if memory[1] is None else round(memory[1], 1),
+        robots_moving=a["moving"],
+        cpu_cores=cores,
         # CPU per wall second and agent over the steps it answered per wall second (1 / Ts if all)
         agent_cpu_ms_per_step=round(1000 * TS * cores["agent"] / n / (a["answered"] / a["steps"]), 2)
-        if "agent" in cores and a["answered"] else float("nan"),
+        if "agent" in cores and a["answered"]
+        else float("nan"),
         config=" ".join(f"{k}={v}" for k, v in settings.agent) or "default",
     )
 
@@ -244,38 +274,61 @@ def machine() -> dict:
         model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    return {"platform": platform.platform(), "cpu": model or platform.processor(), "cpu_count": os.cpu_count(),
-            "load_average_at_start": [round(x, 2) for x in os.getloadavg()], "python": platform.python_version()}
+    return {
+        "platform": platform.platform(),
+        "cpu": model or platform.processor(),
+        "cpu_count": os.cpu_count(),
+        "load_average_at_start": [round(x, 2) for x in os.getloadavg()],
+        "python": platform.python_version(),
+    }
 
 
 def table(results: list[FleetResult]) -> str:
-    lines = [f"{'agents':>6} {'steps':>6} {'missed':>6} {'missed %':>8} {'lat p50 ms':>10} {'lat p95 ms':>10} "
-             f"{'lat max ms':>10} {'step p95 ms':>11} {'cpu ms/st':>9} {'RSS MB':>7} {'PSS MB':>7} {'moving':>6}  cores used"]
+    lines = [
+        f"{'agents':>6} {'steps':>6} {'missed':>6} {'missed %':>8} {'lat p50 ms':>10} {'lat p95 ms':>10} "
+        f"{'lat max ms':>10} {'step p95 ms':>11} {'cpu ms/st':>9} {'RSS MB':>7} {'PSS MB':>7} {'moving':>6}  cores used"
+    ]
     for r in results:
         pss = "-" if r.pss_mb_per_agent is None else f"{r.pss_mb_per_agent:.0f}"
-        lines.append(f"{r.agents:>6} {r.steps:>6} {r.missed:>6} {100 * r.missed_fraction:>8.2f} {r.latency_ms_p50:>10.1f} "
-                     f"{r.latency_ms_p95:>10.1f} {r.latency_ms_max:>10.1f} {r.agent_step_ms_p95:>11.1f} "
-                     f"{r.agent_cpu_ms_per_step:>9.1f} {r.rss_mb_per_agent:>7.0f} {pss:>7} {r.robots_moving:>6}  "
-                     + " ".join(f"{role} {c:.2f}" for role, c in sorted(r.cpu_cores.items()))
-                     + f"  [{r.config}]")
+        lines.append(
+            f"{r.agents:>6} {r.steps:>6} {r.missed:>6} {100 * r.missed_fraction:>8.2f} {r.latency_ms_p50:>10.1f} "
+            f"{r.latency_ms_p95:>10.1f} {r.latency_ms_max:>10.1f} {r.agent_step_ms_p95:>11.1f} "
+            f"{r.agent_cpu_ms_per_step:>9.1f} {r.rss_mb_per_agent:>7.0f} {pss:>7} {r.robots_moving:>6}  "
+            + " ".join(f"{role} {c:.2f}" for role, c in sorted(r.cpu_cores.items()))
+            + f"  [{r.config}]"
+        )
     return "\n".join(lines)
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     d = FleetBenchSettings()
-    parser = argparse.ArgumentParser(prog="nmpc-lbf bench fleet", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="nmpc-lbf bench fleet", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     parser.add_argument("--max-agents", type=int, default=max(d.counts), help="largest fleet (default %(default)s)")
-    parser.add_argument("--counts", default=None,
-                        help="fleet sizes, comma separated (default 1,2,4,8 up to --max-agents, then doubling)")
+    parser.add_argument(
+        "--counts",
+        default=None,
+        help="fleet sizes, comma separated (default 1,2,4,8 up to --max-agents, then doubling)",
+    )
     parser.add_argument("--duration", type=float, default=d.duration_s, help="s per fleet size (default %(default)s)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="controller setting for every agent, as in a scenario's [agent] table "
-                             "(TOML value, e.g. --set background_training=true); repeatable")
-    parser.add_argument("--compare", nargs="+", default=None, metavar="KEY=VALUE",
-                        help="also run every fleet size with these controller settings on top of --set "
-                             "(TOML values), side by side, e.g. --compare fit_check=false")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="controller setting for every agent, as in a scenario's [agent] table "
+        "(TOML value, e.g. --set background_training=true); repeatable",
+    )
+    parser.add_argument(
+        "--compare",
+        nargs="+",
+        default=None,
+        metavar="KEY=VALUE",
+        help="also run every fleet size with these controller settings on top of --set "
+        "(TOML values), side by side, e.g. --compare fit_check=false",
+    )
     parser.add_argument("--keep", type=Path, default=None, help="keep the runs (MCAP, logs) in this folder")
     args = parser.parse_args(argv)
     if args.max_agents < 1 or args.duration <= d.warmup_s + 1:
@@ -285,8 +338,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     args.agent = tuple(tuple(part.strip() for part in item.split("=", 1)) for item in args.set)
     if args.compare is not None and any("=" not in item for item in args.compare):
         parser.error("--compare takes KEY=VALUE ...")
-    args.compare_agent = None if args.compare is None else dict(args.agent) | dict(
-        tuple(part.strip() for part in item.split("=", 1)) for item in args.compare)
+    args.compare_agent = (
+        None
+        if args.compare is None
+        else dict(args.agent) | dict(tuple(part.strip() for part in item.split("=", 1)) for item in args.compare)
+    )
     return args
 
 
@@ -309,13 +365,19 @@ def main(argv: list[str]) -> int:
     settings = FleetBenchSettings(counts=fleet_sizes(args), duration_s=args.duration, agent=args.agent)
     configs = [settings]
     if args.compare_agent is not None:
-        configs.append(FleetBenchSettings(counts=settings.counts, duration_s=settings.duration_s,
-                                          agent=tuple(args.compare_agent.items())))
+        configs.append(
+            FleetBenchSettings(
+                counts=settings.counts, duration_s=settings.duration_s, agent=tuple(args.compare_agent.items())
+            )
+        )
     interrupted = stop_event_on_signals()
     info = machine()
     print(f"machine: {info['platform']}, {info['cpu']}, {info['cpu_count']} cpus, load {info['load_average_at_start']}")
-    print(f"fleet sizes {settings.counts}, realtime Ts = {TS} s, {settings.duration_s} s each "
-          f"(first {settings.warmup_s} s not counted), agent settings {dict(settings.agent) or 'defaults'}", flush=True)
+    print(
+        f"fleet sizes {settings.counts}, realtime Ts = {TS} s, {settings.duration_s} s each "
+        f"(first {settings.warmup_s} s not counted), agent settings {dict(settings.agent) or 'defaults'}",
+        flush=True,
+    )
     results: list[FleetResult] = []
     with tempfile.TemporaryDirectory(prefix="bench_fleet_") as tmp:
         workdir = args.keep or Path(tmp)
@@ -336,23 +398,37 @@ def main(argv: list[str]) -> int:
                     failed = not args.keep
                     continue
                 results.append(result)
-                print(f"{n} agents [{result.config}]: {result.missed}/{result.steps} missed, latency p95 "
-                      f"{result.latency_ms_p95:.1f} ms, agent CPU {result.agent_cpu_ms_per_step:.1f} ms/step "
-                      f"({time.monotonic() - t0:.0f} s)", flush=True)
+                print(
+                    f"{n} agents [{result.config}]: {result.missed}/{result.steps} missed, latency p95 "
+                    f"{result.latency_ms_p95:.1f} ms, agent CPU {result.agent_cpu_ms_per_step:.1f} ms/step "
+                    f"({time.monotonic() - t0:.0f} s)",
+                    flush=True,
+                )
     print(table(results))
     base = results[0].config if results else ""
     first = {r.agents: r for r in results if r.config == base}
     for r in results:
         if r.config != base and r.agents in first:
-            print(f"{r.agents} agents, [{r.config}] / [{base}]: agent CPU per step "
-                  f"{r.agent_cpu_ms_per_step / first[r.agents].agent_cpu_ms_per_step:.2f}, latency p95 "
-                  f"{r.latency_ms_p95 / first[r.agents].latency_ms_p95:.2f}")
+            print(
+                f"{r.agents} agents, [{r.config}] / [{base}]: agent CPU per step "
+                f"{r.agent_cpu_ms_per_step / first[r.agents].agent_cpu_ms_per_step:.2f}, latency p95 "
+                f"{r.latency_ms_p95 / first[r.agents].latency_ms_p95:.2f}"
+            )
     best = max((r.agents for r in results if r.missed == 0 and r.config == base), default=0)
     print(f"agents with no missed deadline: {best} (largest fleet size tried with zero misses, first configuration)")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"machine": info, "settings": asdict(settings),
-                                         "results": [asdict(r) for r in results],
-                                         "max_agents_no_missed_deadline": best}, indent=2) + "\n")
+        args.json.write_text(
+            json.dumps(
+                {
+                    "machine": info,
+                    "settings": asdict(settings),
+                    "results": [asdict(r) for r in results],
+                    "max_agents_no_missed_deadline": best,
+                },
+                indent=2,
+            )
+            + "\n"
+        )
     sys.stdout.flush()
     return 0 if results else 1

@@ -47,10 +47,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from nmpc_lbf_deploy.progress import RunMonitor, progress_line
+
 from nmpc_lbf.processes import endpoint, free_port, kill_group, nmpc_lbf_command, spawn, stop_all
 from nmpc_lbf.secure import RunSecrets, identities, write_run_secrets
 from nmpc_lbf.wire.session import open_session
-from nmpc_lbf_deploy.progress import RunMonitor, progress_line
 
 log = logging.getLogger("launch")
 
@@ -217,8 +218,10 @@ class Launch:
 
     def start(self) -> bool:
         s, scenario = self.settings, self.plan.scenario
-        self.say(f"run {scenario.world.name}: {len(scenario.robots)} robot(s), {self.plan.mode}, "
-                 f"router {self.endpoint}, output {self.out}")
+        self.say(
+            f"run {scenario.world.name}: {len(scenario.robots)} robot(s), {self.plan.mode}, "
+            f"router {self.endpoint}, output {self.out}"
+        )
         if not s.insecure:
             self.secrets = write_run_secrets(self.out / "secrets", [r.name for r in scenario.robots], self.endpoint)
         router = self.spawn("router", "router", "router", "--listen", self.endpoint)
@@ -227,13 +230,15 @@ class Launch:
         self.session = open_session(self.endpoint, file=self.identity("launcher"))
         self.monitor.attach(self.session)
         cmd_vel = ["--cmd-vel-type", s.cmd_vel_type]
-        recorder = self.spawn("recorder", "recorder", "record", "--out", str(self.mcap), "--connect", self.endpoint,
-                              *cmd_vel)
+        recorder = self.spawn(
+            "recorder", "recorder", "record", "--out", str(self.mcap), "--connect", self.endpoint, *cmd_vel
+        )
         if not self.wait_ready([recorder], "recorder ready"):
             return False
         if s.view:
-            viewer = self.spawn("view", "viewer", "view", "--connect", self.endpoint, "--port", str(s.view_port),
-                                *cmd_vel)
+            viewer = self.spawn(
+                "view", "viewer", "view", "--connect", self.endpoint, "--port", str(s.view_port), *cmd_vel
+            )
             if not self.wait_ready([viewer], "view ready"):
                 return False
             self.say(f"live view: Foxglove, open connection ws://127.0.0.1:{s.view_port}")
@@ -244,8 +249,19 @@ class Launch:
         if not self.wait_ready(agents, "agent ready"):
             return False
         world = self.spawn(
-            "world", "world", "world", str(s.scenario), "--connect", self.endpoint, "--mode", self.plan.mode,
-            "--wait-agents", str(s.ready_timeout), "--step-timeout", str(s.step_timeout), *cmd_vel,
+            "world",
+            "world",
+            "world",
+            str(s.scenario),
+            "--connect",
+            self.endpoint,
+            "--mode",
+            self.plan.mode,
+            "--wait-agents",
+            str(s.ready_timeout),
+            "--step-timeout",
+            str(s.step_timeout),
+            *cmd_vel,
         )
         self.world = world
         return self.wait_ready([world], "world ready")
@@ -306,7 +322,9 @@ class Launch:
         by_role = {role: [c.proc for c in self.children if c.role == role] for role in roles}
         unexpected = {id(c.proc) for c in self.crashed}
         stop_all(by_role["agent"] + by_role["world"], timeout=grace)
-        stop_all(by_role["recorder"] + by_role["viewer"], timeout=max(grace, 1.0) if self.interrupted.is_set() else 10.0)
+        stop_all(
+            by_role["recorder"] + by_role["viewer"], timeout=max(grace, 1.0) if self.interrupted.is_set() else 10.0
+        )
         if self.session is not None:
             self.monitor.detach()
             self.session.close()
@@ -328,8 +346,11 @@ class Launch:
             print(f"no recording at {self.mcap}", file=sys.stderr)
             return None
         if self.interrupted.is_set():  # a user who pressed Ctrl-C wants out now
-            print(f"interrupted: recording in {self.mcap}; `nmpc-lbf report {self.mcap} --out {self.out}` "
-                  "gives its summary and plots", flush=True)
+            print(
+                f"interrupted: recording in {self.mcap}; `nmpc-lbf report {self.mcap} --out {self.out}` "
+                "gives its summary and plots",
+                flush=True,
+            )
             return None
         try:
             summary = write_report(self.mcap, self.out)
@@ -343,7 +364,9 @@ class Launch:
             export_rosbag2(self.mcap, self.out / FOLDER_NAME)
         except Exception as exc:  # noqa: BLE001 - the MCAP and the summary are what matter
             log.warning("could not write %s: %r", self.out / "rosbag2", exc)
-        print(f"wrote {self.mcap}, {self.out / 'summary.json'}, {self.out / 'plots'}/, logs in {self.logs}/", flush=True)
+        print(
+            f"wrote {self.mcap}, {self.out / 'summary.json'}, {self.out / 'plots'}/, logs in {self.logs}/", flush=True
+        )
         return summary
 
     def exit_code(self, summary: dict | None) -> int:
@@ -371,7 +394,8 @@ class Launch:
             EXIT_INTERRUPTED: "interrupted",
             EXIT_CRASH: "failed: a process crashed",
             EXIT_COLLISION: "failed: collision",
-            EXIT_TIMEOUT: f"failed: timeout ({self.end_reason if self.end_reason == 'wall timeout' else 'simulation duration'})",
+            EXIT_TIMEOUT: "failed: timeout "
+            f"({self.end_reason if self.end_reason == 'wall timeout' else 'simulation duration'})",
             EXIT_FAILED: f"failed ({self.end_reason or 'did not start'})",
         }[code]
         print(f"result: {text} (exit {code})", flush=True)
@@ -380,38 +404,75 @@ class Launch:
 def parse_args(argv: list[str]) -> LaunchSettings:
     from robot_agent.methods import DEFAULT_METHOD, METHODS
 
-    parser = argparse.ArgumentParser(prog="nmpc-lbf run", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("scenario", type=Path, help="scenario file (TOML), e.g. deploy/scenarios/scenario2_four_robots.toml")
+    parser = argparse.ArgumentParser(
+        prog="nmpc-lbf run", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "scenario", type=Path, help="scenario file (TOML), e.g. deploy/scenarios/scenario2_four_robots.toml"
+    )
     parser.add_argument("--out", type=Path, required=True, help="output folder: run.mcap, summary.json, plots/, logs/")
-    parser.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
-                        help="clock mode (default: the scenario's world.mode)")
-    parser.add_argument("--timeout-wall", type=float, default=None, metavar="S",
-                        help="stop after S s of wall time (default: 20 x world.duration + 60)")
-    parser.add_argument("--step-timeout", type=float, default=LaunchSettings.step_timeout, metavar="S",
-                        help="lockstep: s the world waits for each live agent's command (default %(default)s)")
+    parser.add_argument(
+        "--mode", choices=("lockstep", "realtime"), default=None, help="clock mode (default: the scenario's world.mode)"
+    )
+    parser.add_argument(
+        "--timeout-wall",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S s of wall time (default: 20 x world.duration + 60)",
+    )
+    parser.add_argument(
+        "--step-timeout",
+        type=float,
+        default=LaunchSettings.step_timeout,
+        metavar="S",
+        help="lockstep: s the world waits for each live agent's command (default %(default)s)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress line, only the result")
-    parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
-                        help="every agent's controller (default %(default)s)")
-    parser.add_argument("--insecure", action="store_true",
-                        help="no authentication and no access control: any process reaching the router may "
-                             "publish and subscribe anything (default: an identity per process in DIR/secrets/)")
-    parser.add_argument("--view", action="store_true",
-                        help="also start `nmpc-lbf view`: the live run in Foxglove (ws://127.0.0.1:PORT)")
-    parser.add_argument("--view-port", type=int, default=LaunchSettings.view_port, metavar="PORT",
-                        help="the viewer's WebSocket port (default %(default)s)")
-    parser.add_argument("--cmd-vel-type", choices=("twist_stamped", "twist"), default=LaunchSettings.cmd_vel_type,
-                        help="what cmd_vel carries, for agents, world and recorder: TwistStamped, or Twist as a "
-                             "TurtleBot3 on ROS 2 Humble takes (default %(default)s)")
+    parser.add_argument(
+        "--method", choices=METHODS, default=DEFAULT_METHOD, help="every agent's controller (default %(default)s)"
+    )
+    parser.add_argument(
+        "--insecure",
+        action="store_true",
+        help="no authentication and no access control: any process reaching the router may "
+        "publish and subscribe anything (default: an identity per process in DIR/secrets/)",
+    )
+    parser.add_argument(
+        "--view", action="store_true", help="also start `nmpc-lbf view`: the live run in Foxglove (ws://127.0.0.1:PORT)"
+    )
+    parser.add_argument(
+        "--view-port",
+        type=int,
+        default=LaunchSettings.view_port,
+        metavar="PORT",
+        help="the viewer's WebSocket port (default %(default)s)",
+    )
+    parser.add_argument(
+        "--cmd-vel-type",
+        choices=("twist_stamped", "twist"),
+        default=LaunchSettings.cmd_vel_type,
+        help="what cmd_vel carries, for agents, world and recorder: TwistStamped, or Twist as a "
+        "TurtleBot3 on ROS 2 Humble takes (default %(default)s)",
+    )
     args = parser.parse_args(argv)
     if args.timeout_wall is not None and args.timeout_wall <= 0:
         parser.error("--timeout-wall must be > 0")
     if args.step_timeout <= 0:
         parser.error("--step-timeout must be > 0")
-    return LaunchSettings(insecure=args.insecure,
-                          scenario=args.scenario, out=args.out, mode=args.mode, timeout_wall=args.timeout_wall,
-                          quiet=args.quiet, step_timeout=args.step_timeout, method=args.method, view=args.view,
-                          view_port=args.view_port, cmd_vel_type=args.cmd_vel_type)
+    return LaunchSettings(
+        insecure=args.insecure,
+        scenario=args.scenario,
+        out=args.out,
+        mode=args.mode,
+        timeout_wall=args.timeout_wall,
+        quiet=args.quiet,
+        step_timeout=args.step_timeout,
+        method=args.method,
+        view=args.view,
+        view_port=args.view_port,
+        cmd_vel_type=args.cmd_vel_type,
+    )
 
 
 def main(argv: list[str]) -> int:

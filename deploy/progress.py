@@ -104,11 +104,20 @@ class RunMonitor:
     def snapshot(self) -> RunState:
         with self.lock:
             s = self.state
-            return RunState(s.sim_time, s.clock_messages, set(s.reached), list(s.collisions),
-                            list(s.agents_down), s.started, s.finished)
+            return RunState(
+                s.sim_time,
+                s.clock_messages,
+                set(s.reached),
+                list(s.collisions),
+                list(s.agents_down),
+                s.started,
+                s.finished,
+            )
 
 
 def progress_line(monitor: RunMonitor, dt: float, duration: float, wall_s: float) -> str:
     s = monitor.snapshot()
-    return (f"t={s.sim_time:6.2f}/{duration:.0f} s  at goal {len(s.reached)}/{len(monitor.robots)}  "
-            f"collisions {len(s.collisions)}  {monitor.steps_per_second(dt):5.1f} steps/s  wall {wall_s:5.1f} s")
+    return (
+        f"t={s.sim_time:6.2f}/{duration:.0f} s  at goal {len(s.reached)}/{len(monitor.robots)}  "
+        f"collisions {len(s.collisions)}  {monitor.steps_per_second(dt):5.1f} steps/s  wall {wall_s:5.1f} s"
+    )

@@ -22,37 +22,71 @@ from pathlib import Path
 
 from evaluation.episode import EpisodeSettings
 from evaluation.outcomes import ERROR, SUCCESS
-from evaluation.runner import (TRANSPORTS, ResultsFile, RunOptions, execute, launcher_run, pending_tasks, read_rows,
-                               tasks_of)
+from evaluation.runner import (
+    TRANSPORTS,
+    ResultsFile,
+    RunOptions,
+    execute,
+    launcher_run,
+    pending_tasks,
+    read_rows,
+    tasks_of,
+)
 
 EXIT_OK, EXIT_ERRORS, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="nmpc-lbf eval", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="nmpc-lbf eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("suite", type=Path, nargs="?", help="suite file (TOML), e.g. deploy/suites/quick.toml")
     parser.add_argument("--out", type=Path, help="output folder (required unless --export or --report)")
-    parser.add_argument("--methods", help="comma-separated methods (default: the suite's): nmpc_lbf, paper, "
-                        "scan_cbf, dwa, no_barrier; a variant NAME:key=value[:key=value] runs the method with those "
-                        "settings beside the others, e.g. nmpc_lbf,nmpc_lbf:epochs=10")
+    parser.add_argument(
+        "--methods",
+        help="comma-separated methods (default: the suite's): nmpc_lbf, paper, "
+        "scan_cbf, dwa, no_barrier; a variant NAME:key=value[:key=value] runs the method with those "
+        "settings beside the others, e.g. nmpc_lbf,nmpc_lbf:epochs=10",
+    )
     parser.add_argument("--families", help="comma-separated family names: run only these")
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                        help="local worker processes (default: the core count, %(default)s)")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="local worker processes (default: the core count, %(default)s)",
+    )
     parser.add_argument("--dask", metavar="ADDRESS", help="run on this Dask scheduler (needs the [cluster] extra)")
-    parser.add_argument("--transport", choices=TRANSPORTS, default="inprocess",
-                        help="inprocess (default: world step function + controllers, no transport) or zenoh "
-                             "(every episode through `nmpc-lbf run`)")
+    parser.add_argument(
+        "--transport",
+        choices=TRANSPORTS,
+        default="inprocess",
+        help="inprocess (default: world step function + controllers, no transport) or zenoh "
+        "(every episode through `nmpc-lbf run`)",
+    )
     parser.add_argument("--resume", action="store_true", help="keep DIR/results.jsonl and run only what is missing")
     parser.add_argument("--export", type=Path, metavar="DIR", help="write the generated scenarios to DIR, run nothing")
-    parser.add_argument("--report", type=Path, metavar="DIR", help="redraw table, summary and plots of DIR from "
-                        "its results.jsonl, run nothing")
-    parser.add_argument("--rerun-failures", type=int, default=5, metavar="N",
-                        help="re-run up to N failed episodes of the default method through the real runtime into "
-                             "failures/ (fewest robots first; -1 all, 0 none; default %(default)s)")
-    parser.add_argument("--stall-s", type=float, default=EpisodeSettings.stall_s, metavar="S",
-                        help="end an episode early when every unfinished robot stood still S s in a static "
-                             "scene (a deadlock; 0 never; default %(default)s)")
+    parser.add_argument(
+        "--report",
+        type=Path,
+        metavar="DIR",
+        help="redraw table, summary and plots of DIR from its results.jsonl, run nothing",
+    )
+    parser.add_argument(
+        "--rerun-failures",
+        type=int,
+        default=5,
+        metavar="N",
+        help="re-run up to N failed episodes of the default method through the real runtime into "
+        "failures/ (fewest robots first; -1 all, 0 none; default %(default)s)",
+    )
+    parser.add_argument(
+        "--stall-s",
+        type=float,
+        default=EpisodeSettings.stall_s,
+        metavar="S",
+        help="end an episode early when every unfinished robot stood still S s in a static "
+        "scene (a deadlock; 0 never; default %(default)s)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress, only the table at the end")
     args = parser.parse_args(argv)
     if args.report is None and args.suite is None:
@@ -130,10 +164,13 @@ class Progress:
             return
         elapsed = time.monotonic() - self.started
         eta = elapsed / self.done * (self.total - self.done)
-        print(f"[{self.done}/{self.total}] {row['episode']} {row['method']}: {row['outcome']} "
-              f"({row.get('reached', 0)}/{row.get('robots', '?')} reached, {row.get('wall_s') or 0:.0f} s) "
-              f"| failed {self.failed}, errors {self.errors}, elapsed {elapsed / 60:.1f} min, "
-              f"ETA {eta / 60:.1f} min", flush=True)
+        print(
+            f"[{self.done}/{self.total}] {row['episode']} {row['method']}: {row['outcome']} "
+            f"({row.get('reached', 0)}/{row.get('robots', '?')} reached, {row.get('wall_s') or 0:.0f} s) "
+            f"| failed {self.failed}, errors {self.errors}, elapsed {elapsed / 60:.1f} min, "
+            f"ETA {eta / 60:.1f} min",
+            flush=True,
+        )
 
     def close(self) -> None:
         if self.bar is not None:
@@ -177,16 +214,22 @@ def write_failures(rows: list[dict], episodes_by_id: dict, out: Path) -> list[di
         folder = out / "failures" / episode.family / f"{episode.index:03d}"
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "scenario.toml").write_text(episode.to_toml())
-        (folder / "methods.txt").write_text("\n".join(lines) + f"\n\nreproduce: nmpc-lbf run {folder}/scenario.toml "
-                                            f"--out runs/{episode.family}_{episode.index:03d} --method METHOD\n")
+        (folder / "methods.txt").write_text(
+            "\n".join(lines) + f"\n\nreproduce: nmpc-lbf run {folder}/scenario.toml "
+            f"--out runs/{episode.family}_{episode.index:03d} --method METHOD\n"
+        )
     return [r for r in rows if r["episode"] in failed]
 
 
-def rerun_default_failures(rows: list[dict], episodes_by_id: dict, out: Path, method: str, limit: int,
-                           quiet: bool) -> list[str]:
+def rerun_default_failures(
+    rows: list[dict], episodes_by_id: dict, out: Path, method: str, limit: int, quiet: bool
+) -> list[str]:
     """The default method's failed episodes through `nmpc-lbf run` into failures/.../<method>/."""
-    failed = [r for r in rows if r["method"] == method and r["outcome"] not in (SUCCESS, ERROR)
-              and r["episode"] in episodes_by_id]
+    failed = [
+        r
+        for r in rows
+        if r["method"] == method and r["outcome"] not in (SUCCESS, ERROR) and r["episode"] in episodes_by_id
+    ]
     failed.sort(key=lambda r: (r.get("robots") or 0, r["episode"]))
     if limit >= 0:
         failed = failed[:limit]
@@ -221,11 +264,20 @@ def report(out: Path, suite_name: str | None = None, methods: tuple = (), famili
 def write_manifest(out: Path, args: argparse.Namespace, suite, methods, families, tasks: int) -> None:
     out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(suite.path, out / "suite.toml")
-    manifest = {"suite": suite.name, "suite_file": str(suite.path), "methods": list(methods),
-                "families": list(families), "tasks": tasks,
-                "transport": args.transport, "workers": args.workers, "dask": args.dask,
-                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "machine": platform.platform(),
-                "cpus": os.cpu_count(), "python": platform.python_version()}
+    manifest = {
+        "suite": suite.name,
+        "suite_file": str(suite.path),
+        "methods": list(methods),
+        "families": list(families),
+        "tasks": tasks,
+        "transport": args.transport,
+        "workers": args.workers,
+        "dask": args.dask,
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "machine": platform.platform(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+    }
     (out / "eval.json").write_text(json.dumps(manifest, indent=2) + "\n")
 
 
@@ -246,9 +298,12 @@ def run_suite(args: argparse.Namespace) -> int:
     results = ResultsFile(out / "results.jsonl", resume=args.resume)
     todo = pending_tasks(tasks, read_rows(results.path)) if args.resume else tasks
     if not args.quiet:
-        print(f"suite {suite.name}: {len(episodes)} episodes x methods {', '.join(methods)} = {len(tasks)} tasks"
-              f"{f', {len(tasks) - len(todo)} already done' if args.resume else ''}; {args.transport}, "
-              f"{'dask ' + args.dask if args.dask else f'{args.workers} workers'}", flush=True)
+        print(
+            f"suite {suite.name}: {len(episodes)} episodes x methods {', '.join(methods)} = {len(tasks)} tasks"
+            f"{f', {len(tasks) - len(todo)} already done' if args.resume else ''}; {args.transport}, "
+            f"{'dask ' + args.dask if args.dask else f'{args.workers} workers'}",
+            flush=True,
+        )
     options = RunOptions(out=out, transport=args.transport, episode=EpisodeSettings(stall_s=args.stall_s))
     progress = Progress(len(todo), args.quiet)
     started = time.monotonic()

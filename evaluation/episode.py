@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from nmpc_lbf.wire.codec import decode, encode
 from evaluation.outcomes import COLLIDED, SUCCESS, TIMEOUT
+from nmpc_lbf.wire.codec import decode, encode
 from robot_agent.node import pose_from_odom, safe_command, scan_from_msg
 from world_server import messages
 from world_server.scenario import Scenario
@@ -198,11 +198,15 @@ def episode_metrics(world: World, tracks: dict, settings: EpisodeSettings, wall_
     else:
         outcome = TIMEOUT
     window = int(round(settings.deadlock_window_s / world.dt))
-    deadlocked = [n for n in names if n not in reached and not world.has_collided(n)
-                  and tracks[n].moved_over(window) < settings.stall_distance_m]
+    deadlocked = [
+        n
+        for n in names
+        if n not in reached and not world.has_collided(n) and tracks[n].moved_over(window) < settings.stall_distance_m
+    ]
     times = [tracks[n].reached_t for n in reached]
-    ratios = [tracks[n].path_length() / max(float(np.hypot(*(tracks[n].goal - tracks[n].start[:2]))), 1e-6)
-              for n in reached]
+    ratios = [
+        tracks[n].path_length() / max(float(np.hypot(*(tracks[n].goal - tracks[n].start[:2]))), 1e-6) for n in reached
+    ]
     step_ms = [v for t in tracks.values() for v in t.step_ms]
     compute_ms = [v for t in tracks.values() for v in t.compute_ms]
     robot_clearance = min((t.min_clearance_robot for t in tracks.values()), default=math.inf)

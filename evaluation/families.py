@@ -130,10 +130,15 @@ class Layout:
 
     def scenario(self) -> dict:
         """The layout as a section-5 dict (world holds only the bounds), numbers rounded to 0.1 mm."""
-        robots = [{"name": f"tb3_{i + 1}", "start": _rounded(s), "goal": _rounded(g)}
-                  for i, (s, g) in enumerate(zip(self.starts, self.goals, strict=True))]
-        return {"world": {"bounds": _rounded(self.bounds)}, "obstacles": [_rounded(o) for o in self.obstacles],
-                "robots": robots}
+        robots = [
+            {"name": f"tb3_{i + 1}", "start": _rounded(s), "goal": _rounded(g)}
+            for i, (s, g) in enumerate(zip(self.starts, self.goals, strict=True))
+        ]
+        return {
+            "world": {"bounds": _rounded(self.bounds)},
+            "obstacles": [_rounded(o) for o in self.obstacles],
+            "robots": robots,
+        }
 
 
 @dataclass(frozen=True)
@@ -192,8 +197,9 @@ def generate_random_field(p: RandomFieldParams, rng: np.random.Generator) -> Lay
     half_w, half_h = p.area[0] / 2, p.area[1] / 2
     bounds = (-half_w, -half_h, half_w, half_h)
     first = int(rng.integers(3))
-    obstacles = [_random_obstacle(rng, ("circle", "box", "polygon")[(first + i) % 3], bounds)
-                 for i in range(p.obstacles)]
+    obstacles = [
+        _random_obstacle(rng, ("circle", "box", "polygon")[(first + i) % 3], bounds) for i in range(p.obstacles)
+    ]
     scene = _scene(bounds, obstacles)
     keep = ROBOT_RADIUS + max(p.clearance, CLEARANCE - ROBOT_RADIUS)
     spacing = 2 * ROBOT_RADIUS + 0.3
@@ -211,8 +217,10 @@ def generate_doorway(p: DoorwayParams, rng: np.random.Generator) -> Layout:
     reach = min(0.8, half_h - p.gap / 2 - 0.7)
     centre = rng.uniform(-reach, reach)
     low, high = centre - p.gap / 2, centre + p.gap / 2
-    obstacles = [_box((0.0, (low - half_h) / 2), (p.thickness, low + half_h)),
-                 _box((0.0, (high + half_h) / 2), (p.thickness, half_h - high))]
+    obstacles = [
+        _box((0.0, (low - half_h) / 2), (p.thickness, low + half_h)),
+        _box((0.0, (high + half_h) / 2), (p.thickness, half_h - high)),
+    ]
     starts, goals = [], []
     for count, side in ((left, -1.0), (right, 1.0)):
         lanes = _lanes(count, lane_spacing)
@@ -249,9 +257,11 @@ def generate_u_trap(p: UTrapParams, rng: np.random.Generator) -> Layout:
     bottom = rng.uniform(0.0, 0.4)  # x of the cup's inner bottom face
     shift = rng.uniform(-1.0, 1.0) * max(0.0, p.width / 2 - 0.35) / 2  # cup centre off the line, still around it
     t = THICKNESS
-    local = [(_box((bottom + t / 2, shift), (t, p.width + 2 * t)), 0.0),
-             (_box((bottom - p.depth / 2, shift + p.width / 2 + t / 2), (p.depth, t)), 0.0),
-             (_box((bottom - p.depth / 2, shift - p.width / 2 - t / 2), (p.depth, t)), 0.0)]
+    local = [
+        (_box((bottom + t / 2, shift), (t, p.width + 2 * t)), 0.0),
+        (_box((bottom - p.depth / 2, shift + p.width / 2 + t / 2), (p.depth, t)), 0.0),
+        (_box((bottom - p.depth / 2, shift - p.width / 2 - t / 2), (p.depth, t)), 0.0),
+    ]
     lateral = rng.uniform(-0.05, 0.05, p.robots)
     starts = np.column_stack([-(reach + queue), lateral])
     goals = np.column_stack([reach + queue, lateral])
@@ -298,7 +308,7 @@ def generate_moving(p: MovingParams, rng: np.random.Generator) -> Layout:
     starts = np.column_stack([-direction * x_end, lanes])
     goals = np.column_stack([direction * x_end, lanes])
     reach = max(0.0, half_w - 1.5)
-    xs = (np.linspace(-reach, reach, p.obstacles) if p.obstacles > 1 else np.zeros(1))
+    xs = np.linspace(-reach, reach, p.obstacles) if p.obstacles > 1 else np.zeros(1)
     obstacles = []
     for x in xs + rng.uniform(-0.15, 0.15, p.obstacles):
         radius = rng.uniform(0.15, 0.2)
@@ -361,8 +371,16 @@ def _scene(bounds, obstacles: list[dict]) -> Scene:
     return Scene(Scenario(WorldSettings("sampling", tuple(bounds)), LidarSettings(), {}, tuple(parsed), ()))
 
 
-def _sample_points(rng: np.random.Generator, scene: Scene, bounds, count: int, keep: float, spacing: float,
-                   away_from: np.ndarray | None = None, distance: float = 0.0) -> np.ndarray:
+def _sample_points(
+    rng: np.random.Generator,
+    scene: Scene,
+    bounds,
+    count: int,
+    keep: float,
+    spacing: float,
+    away_from: np.ndarray | None = None,
+    distance: float = 0.0,
+) -> np.ndarray:
     """`count` points keeping `keep` from static surfaces, `spacing` from each other and, point i, `distance`
     from away_from[i]; raises _Redraw when 8 batches of 64 candidates hold none for a point."""
     xmin, ymin, xmax, ymax = bounds

@@ -57,8 +57,10 @@ def check_scenario(scenario: Scenario, clearance: float = CLEARANCE, resolution:
         length = grid.shortest_path(start, goal)
         lengths.append(length)
         if length is None and robot.name not in placed_badly:
-            problems.append(f"{robot.name}: no path from start {_xy(start)} to goal {_xy(goal)} for a disc of "
-                            f"radius {clearance:.3f} m among the static obstacles and walls")
+            problems.append(
+                f"{robot.name}: no path from start {_xy(start)} to goal {_xy(goal)} for a disc of "
+                f"radius {clearance:.3f} m among the static obstacles and walls"
+            )
     return PathCheck(tuple(problems), tuple(lengths))
 
 
@@ -67,8 +69,8 @@ def static_clearance(scene: Scene, points: np.ndarray) -> np.ndarray:
     points = np.asarray(points, float).reshape(-1, 2)
     out = np.empty(len(points))
     for i in range(0, len(points), _CHUNK):
-        d = scene.signed_distances(points[i:i + _CHUNK], t=0.0, static_only=True)
-        out[i:i + _CHUNK] = d.min(axis=1) if d.shape[1] else np.inf
+        d = scene.signed_distances(points[i : i + _CHUNK], t=0.0, static_only=True)
+        out[i : i + _CHUNK] = d.min(axis=1) if d.shape[1] else np.inf
     return out
 
 
@@ -79,8 +81,10 @@ def placement_problems(scenario: Scenario, scene: Scene, clearance: float = CLEA
         for what, point in (("start", robot.start[:2]), ("goal", robot.goal[:2])):
             d = float(static_clearance(scene, np.asarray(point))[0])
             if d < clearance:
-                problems.append(f"{robot.name}: {what} {_xy(point)} is {d:.3f} m from a static obstacle or wall "
-                                f"(expected >= {clearance:.3f} m)")
+                problems.append(
+                    f"{robot.name}: {what} {_xy(point)} is {d:.3f} m from a static obstacle or wall "
+                    f"(expected >= {clearance:.3f} m)"
+                )
     return problems
 
 
@@ -92,8 +96,10 @@ def spacing_problems(scenario: Scenario, spacing: float = ROBOT_SPACING) -> list
         points = np.array([index(r) for r in robots], float).reshape(-1, 2)
         gaps = np.linalg.norm(points[:, None] - points[None], axis=2) + np.diag(np.full(len(points), np.inf))
         for i, j in np.argwhere(np.triu(gaps < spacing)):
-            problems.append(f"{robots[i].name}: {what} is {gaps[i, j]:.3f} m from the {what} of {robots[j].name} "
-                            f"(expected >= {spacing:.3f} m)")
+            problems.append(
+                f"{robots[i].name}: {what} is {gaps[i, j]:.3f} m from the {what} of {robots[j].name} "
+                f"(expected >= {spacing:.3f} m)"
+            )
     return problems
 
 
@@ -112,8 +118,10 @@ def sweep_problems(scenario: Scenario, scene: Scene, clearance: float = CLEARANC
     for k, o in enumerate(moving):
         for i in np.nonzero(closest[:, k] < clearance)[0]:
             what = "start" if i < len(names) else "goal"
-            problems.append(f"{names[i % len(names)]}: {what} {_xy(points[i])} is {closest[i, k]:.3f} m from the "
-                            f"sweep of {o.label} (expected >= {clearance:.3f} m)")
+            problems.append(
+                f"{names[i % len(names)]}: {what} {_xy(points[i])} is {closest[i, k]:.3f} m from the "
+                f"sweep of {o.label} (expected >= {clearance:.3f} m)"
+            )
     return problems
 
 
@@ -132,8 +140,9 @@ def _cycle_times(scene: Scene, moving) -> np.ndarray:
     return np.arange(0.0, period + step, step) if math.isfinite(step) else np.zeros(1)
 
 
-def segment_is_clear(scene: Scene, a: np.ndarray, b: np.ndarray, clearance: float = CLEARANCE,
-                     resolution: float = RESOLUTION) -> bool:
+def segment_is_clear(
+    scene: Scene, a: np.ndarray, b: np.ndarray, clearance: float = CLEARANCE, resolution: float = RESOLUTION
+) -> bool:
     """Does the disc keep `clearance` from every static surface all along the straight line a -> b?"""
     count = int(math.ceil(np.linalg.norm(b - a) / (resolution / 2))) + 1
     samples = a + np.linspace(0.0, 1.0, count)[:, None] * (b - a)
@@ -166,8 +175,12 @@ class FreeGrid:
         ny, nx = self.free.shape
         ix = int(round((point[0] - self.origin[0]) / self.resolution))
         iy = int(round((point[1] - self.origin[1]) / self.resolution))
-        return [(y, x) for y in range(iy - 1, iy + 2) for x in range(ix - 1, ix + 2)
-                if 0 <= y < ny and 0 <= x < nx and self.free[y, x]]
+        return [
+            (y, x)
+            for y in range(iy - 1, iy + 2)
+            for x in range(ix - 1, ix + 2)
+            if 0 <= y < ny and 0 <= x < nx and self.free[y, x]
+        ]
 
     def shortest_path(self, start: np.ndarray, goal: np.ndarray) -> float | None:
         """Length (m) of the shortest 8-connected way through free cells from start to goal, None if none."""

@@ -32,8 +32,9 @@ def plot_success(summary: dict, path: Path) -> Path:
     for i, method in enumerate(methods):
         cells = [summary["results"][method].get(f) for f in families]
         rates = [c["success_rate"] if c else np.nan for c in cells]
-        lo = [c["success_rate"] - c["success_ci95"][0] if c else 0 for c in cells]
-        hi = [c["success_ci95"][1] - c["success_rate"] if c else 0 for c in cells]
+        # clipped: with 0 or all successes the interval's end equals the rate up to rounding
+        lo = [max(0.0, c["success_rate"] - c["success_ci95"][0]) if c else 0 for c in cells]
+        hi = [max(0.0, c["success_ci95"][1] - c["success_rate"]) if c else 0 for c in cells]
         ax.bar(x + (i - (len(methods) - 1) / 2) * width, rates, width, yerr=[lo, hi], capsize=2, label=method)
     ax.set_xticks(x, families, rotation=30, ha="right")
     ax.set_ylim(0, 1.05)
@@ -43,14 +44,22 @@ def plot_success(summary: dict, path: Path) -> Path:
     return _save(fig, path)
 
 
-def plot_distribution(rows: list[dict], methods: list[str], field: str, label: str, path: Path,
-                      successful_only: bool = False, zero_line: bool = False) -> Path:
+def plot_distribution(
+    rows: list[dict],
+    methods: list[str],
+    field: str,
+    label: str,
+    path: Path,
+    successful_only: bool = False,
+    zero_line: bool = False,
+) -> Path:
     """Box plot with the points over it: one box per method of `field` over its rows."""
     fig, ax = plt.subplots(figsize=(1.4 * max(3, len(methods)) + 1, 3.8))
     data = []
     for method in methods:
-        values = [r.get(field) for r in rows if r["method"] == method
-                  and (not successful_only or r["outcome"] == SUCCESS)]
+        values = [
+            r.get(field) for r in rows if r["method"] == method and (not successful_only or r["outcome"] == SUCCESS)
+        ]
         data.append([v for v in values if v is not None])
     positions = np.arange(1, len(methods) + 1)
     ax.boxplot([d if d else [np.nan] for d in data], positions=positions, widths=0.5, showfliers=False)
@@ -99,15 +108,19 @@ def plot_thumbnails(failed: list[tuple[dict, object]], path: Path, columns: int 
             ax.set_ylim(ymin, ymax)
             for spec in scenario.robots:
                 ax.plot(spec.goal[0], spec.goal[1], marker="*", color="tab:green", ms=5)
-        for name, points in (row.get("trajectories") or {}).items():
+        for points in (row.get("trajectories") or {}).values():
             p = np.asarray(points)
             if len(p):
-                line, = ax.plot(p[:, 0], p[:, 1], lw=0.9)
+                (line,) = ax.plot(p[:, 0], p[:, 1], lw=0.9)
                 ax.plot(p[0, 0], p[0, 1], "o", color=line.get_color(), ms=2.5)
                 ax.plot(p[-1, 0], p[-1, 1], "x", color=line.get_color(), ms=4)
         color = OUTCOME_COLORS.get(row["outcome"], "black")
-        ax.set_title(f"{row['episode']} {row['method']}\n{row['outcome']} ({row.get('reached', 0)}/"
-                     f"{row.get('robots', '?')} reached)", fontsize=7, color=color)
+        ax.set_title(
+            f"{row['episode']} {row['method']}\n{row['outcome']} ({row.get('reached', 0)}/"
+            f"{row.get('robots', '?')} reached)",
+            fontsize=7,
+            color=color,
+        )
     return _save(fig, path)
 
 
@@ -119,19 +132,38 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def write_plots(rows: list[dict], summary: dict, out: Path, failed: list[tuple[dict, object]],
-                thumbnails_max: int = 24) -> list[Path]:
+def write_plots(
+    rows: list[dict], summary: dict, out: Path, failed: list[tuple[dict, object]], thumbnails_max: int = 24
+) -> list[Path]:
     """Every plot of a sweep into out/plots/."""
     plots = out / "plots"
     methods = summary["methods"]
     written = [
         plot_success(summary, plots / "success_rate.png"),
-        plot_distribution(rows, methods, "makespan_s", "makespan of successful episodes, s",
-                          plots / "makespan.png", successful_only=True),
-        plot_distribution(rows, methods, "min_clearance_obstacle_m", "least clearance to obstacles, m",
-                          plots / "clearance_obstacle.png", zero_line=True),
-        plot_distribution(rows, methods, "min_clearance_robot_m", "least clearance between robots, m",
-                          plots / "clearance_robot.png", zero_line=True),
+        plot_distribution(
+            rows,
+            methods,
+            "makespan_s",
+            "makespan of successful episodes, s",
+            plots / "makespan.png",
+            successful_only=True,
+        ),
+        plot_distribution(
+            rows,
+            methods,
+            "min_clearance_obstacle_m",
+            "least clearance to obstacles, m",
+            plots / "clearance_obstacle.png",
+            zero_line=True,
+        ),
+        plot_distribution(
+            rows,
+            methods,
+            "min_clearance_robot_m",
+            "least clearance between robots, m",
+            plots / "clearance_robot.png",
+            zero_line=True,
+        ),
     ]
     thumbs = plot_thumbnails(failed[:thumbnails_max], plots / "failures.png")
     return written + ([thumbs] if thumbs else [])

@@ -18,10 +18,32 @@ from evaluation.outcomes import COLLIDED, ERROR, SUCCESS, TIMEOUT
 
 TOTAL = "total"
 CSV_COLUMNS = (
-    "suite", "family", "kind", "episode", "index", "seed", "method", "outcome", "robots", "reached",
-    "collisions", "makespan_s", "mean_time_to_goal_s", "path_length_ratio", "min_clearance_obstacle_m",
-    "min_clearance_robot_m", "deadlocked_robots", "step_ms_p95", "compute_ms_p50", "compute_ms_p95",
-    "solver_failures", "fallbacks", "sim_time_s", "ended", "wall_s", "error",
+    "suite",
+    "family",
+    "kind",
+    "episode",
+    "index",
+    "seed",
+    "method",
+    "outcome",
+    "robots",
+    "reached",
+    "collisions",
+    "makespan_s",
+    "mean_time_to_goal_s",
+    "path_length_ratio",
+    "min_clearance_obstacle_m",
+    "min_clearance_robot_m",
+    "deadlocked_robots",
+    "step_ms_p95",
+    "compute_ms_p50",
+    "compute_ms_p95",
+    "solver_failures",
+    "fallbacks",
+    "sim_time_s",
+    "ended",
+    "wall_s",
+    "error",
 )
 
 
@@ -70,16 +92,18 @@ def ordered(values: list[str], preferred: list[str] | tuple[str, ...] = ()) -> l
     return seen + [v for v in dict.fromkeys(values) if v not in seen]
 
 
-def summarize(rows: list[dict], suite: str | None = None, methods: tuple[str, ...] = (),
-              families: tuple[str, ...] = ()) -> dict:
+def summarize(
+    rows: list[dict], suite: str | None = None, methods: tuple[str, ...] = (), families: tuple[str, ...] = ()
+) -> dict:
     """summary.json of DESIGN section 9 from the rows."""
     method_names = ordered([r["method"] for r in rows], methods)
     family_names = ordered([r["family"] for r in rows], families)
     results = {}
     for method in method_names:
         mine = [r for r in rows if r["method"] == method]
-        per_family = {f: cell([r for r in mine if r["family"] == f]) for f in family_names
-                      if any(r["family"] == f for r in mine)}
+        per_family = {
+            f: cell([r for r in mine if r["family"] == f]) for f in family_names if any(r["family"] == f for r in mine)
+        }
         per_family[TOTAL] = cell(mine)
         results[method] = per_family
     return {
@@ -133,23 +157,31 @@ def table_markdown(summary: dict) -> str:
             return "-" if value is None else format(value, spec)
 
         makespan = "-" if c["median_makespan_s"] is None else f"{c['median_makespan_s']:.1f} s"
-        return (f"{makespan}; {number(c['min_clearance_obstacle_m'], '.3f')}"
-                f" / {number(c['min_clearance_robot_m'], '.3f')} m")
+        return (
+            f"{makespan}; {number(c['min_clearance_obstacle_m'], '.3f')}"
+            f" / {number(c['min_clearance_robot_m'], '.3f')} m"
+        )
 
     methods = summary["methods"]
-    lines = [f"# Suite {summary['suite']}: {summary['episodes']} episodes", "",
-             "Success rate [Wilson 95 % interval] (episodes):", "", header, rule]
+    lines = [
+        f"# Suite {summary['suite']}: {summary['episodes']} episodes",
+        "",
+        "Success rate [Wilson 95 % interval] (episodes):",
+        "",
+        header,
+        rule,
+    ]
     lines += [row(m, success) for m in methods]
     lines += ["", "Collision rate / timeout rate:", "", header, rule]
     lines += [row(m, failures) for m in methods]
-    lines += ["", "Median makespan of successful episodes; least clearance to obstacles / to robots:", "",
-              header, rule]
+    lines += ["", "Median makespan of successful episodes; least clearance to obstacles / to robots:", "", header, rule]
     lines += [row(m, clearance) for m in methods]
     return "\n".join(lines) + "\n"
 
 
-def write_outputs(rows: list[dict], out: Path, suite: str | None = None, methods: tuple[str, ...] = (),
-                  families: tuple[str, ...] = ()) -> dict:
+def write_outputs(
+    rows: list[dict], out: Path, suite: str | None = None, methods: tuple[str, ...] = (), families: tuple[str, ...] = ()
+) -> dict:
     """results.csv, summary.json and table.md in `out` from the rows; returns the summary."""
     summary = summarize(rows, suite, methods, families)
     write_csv(rows, out / "results.csv")

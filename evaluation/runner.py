@@ -71,8 +71,15 @@ class RunOptions:
 
 def base_row(task: Task) -> dict:
     e = task.episode
-    return {"suite": e.suite, "family": e.family, "kind": e.kind, "episode": e.id, "index": e.index,
-            "seed": e.seed, "method": task.method}
+    return {
+        "suite": e.suite,
+        "family": e.family,
+        "kind": e.kind,
+        "episode": e.id,
+        "index": e.index,
+        "seed": e.seed,
+        "method": task.method,
+    }
 
 
 def _downsample(trajectories: dict[str, np.ndarray], dt: float) -> dict[str, list]:
@@ -105,8 +112,12 @@ def run_task(task: Task, options: RunOptions) -> dict:
         log = options.out / "logs" / f"{task.slug}.log"
         log.parent.mkdir(parents=True, exist_ok=True)
         log.write_text(traceback.format_exc())
-        row.update(outcome=ERROR, error=f"{type(exc).__name__}: {exc}"[:300], log=str(log),
-                   wall_s=round(time.perf_counter() - started, 3))
+        row.update(
+            outcome=ERROR,
+            error=f"{type(exc).__name__}: {exc}"[:300],
+            log=str(log),
+            wall_s=round(time.perf_counter() - started, 3),
+        )
     finally:
         # Controllers freeze the heap (gc.freeze) for their loop; a worker runs many episodes, so
         # unfreeze and collect what the finished one left in reference cycles.
@@ -131,8 +142,18 @@ def _run_in_process(task: Task, options: RunOptions) -> tuple[dict, dict]:
 
 def launcher_run(scenario_path: Path, out: Path, method: str, timeout_s: float | None = None) -> int:
     """`nmpc-lbf run SCENARIO --out OUT --method METHOD --quiet`; returns its exit code."""
-    command = [sys.executable, "-m", "nmpc_lbf.cli", "run", str(scenario_path), "--out", str(out),
-               "--method", method, "--quiet"]
+    command = [
+        sys.executable,
+        "-m",
+        "nmpc_lbf.cli",
+        "run",
+        str(scenario_path),
+        "--out",
+        str(out),
+        "--method",
+        method,
+        "--quiet",
+    ]
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "launcher.log", "w") as log:
         try:
@@ -181,7 +202,9 @@ def metrics_from_run(episode: Episode, run_dir: Path, wall_s: float, settings: E
     ratios = []
     for name in reached:
         start, goal = specs[name]["start"], specs[name]["goal"]
-        ratios.append(robots[name]["path_length_m"] / max(float(np.hypot(goal[0] - start[0], goal[1] - start[1])), 1e-6))
+        ratios.append(
+            robots[name]["path_length_m"] / max(float(np.hypot(goal[0] - start[0], goal[1] - start[1])), 1e-6)
+        )
     times = [robots[n]["time_to_goal_s"] for n in reached]
     clearances_robot = [r["min_clearance_robot_m"] for r in robots.values() if r["min_clearance_robot_m"] is not None]
     metrics = {
@@ -258,8 +281,9 @@ def _initialize_worker() -> None:
     _one_thread()
 
 
-def execute(tasks: list[Task], options: RunOptions, workers: int, dask_address: str | None,
-            on_row: Callable[[dict], None]) -> None:
+def execute(
+    tasks: list[Task], options: RunOptions, workers: int, dask_address: str | None, on_row: Callable[[dict], None]
+) -> None:
     """Run every task, calling on_row(row) in this process as each one finishes (largest first)."""
     ordered = sorted(tasks, key=lambda t: -t.cost())
     if not ordered:
@@ -291,8 +315,9 @@ def _execute_dask(tasks: list[Task], options: RunOptions, address: str, on_row) 
     except ImportError as exc:
         raise RuntimeError("--dask needs the optional extra: pip install -e '.[cluster]'") from exc
     with Client(address, timeout="30s") as client:
-        submitted = {client.submit(run_task, task, options, pure=False, key=f"episode-{task.slug}"): task
-                     for task in tasks}
+        submitted = {
+            client.submit(run_task, task, options, pure=False, key=f"episode-{task.slug}"): task for task in tasks
+        }
         for future in as_completed(submitted):
             on_row(_result_or_error(future, submitted[future], options))
 

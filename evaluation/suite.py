@@ -85,10 +85,19 @@ class FamilySpec:
             data["world"]["mode"] = "lockstep"
         else:
             generated = generate(self.kind, self.params, seed, source=f"{self.name}/{index:03d}")
-            world = {"name": f"{suite}-{self.name}-{index:03d}", "bounds": generated.scenario["world"]["bounds"],
-                     "dt": DT, "duration": generated.duration, "seed": seed, "mode": "lockstep"}
-            data = {"world": world, "obstacles": generated.scenario["obstacles"],
-                    "robots": generated.scenario["robots"]}
+            world = {
+                "name": f"{suite}-{self.name}-{index:03d}",
+                "bounds": generated.scenario["world"]["bounds"],
+                "dt": DT,
+                "duration": generated.duration,
+                "seed": seed,
+                "mode": "lockstep",
+            }
+            data = {
+                "world": world,
+                "obstacles": generated.scenario["obstacles"],
+                "robots": generated.scenario["robots"],
+            }
         return self._with_overrides(data)
 
     def _with_overrides(self, data: dict) -> dict:
@@ -120,8 +129,9 @@ class Suite:
             episode = Episode(self.name, family.name, family.kind, index, seed, scenario, family.methods)
             episode.load()
         except GenerationError as exc:
-            raise SuiteError(str(self.path), family.key, f"{family.kind} family {family.name!r}, episode {index}: "
-                             f"{exc}") from exc
+            raise SuiteError(
+                str(self.path), family.key, f"{family.kind} family {family.name!r}, episode {index}: {exc}"
+            ) from exc
         except ScenarioError as exc:
             raise SuiteError(str(self.path), family.key, f"episode {index} is not a valid scenario: {exc}") from exc
         return episode
@@ -188,7 +198,9 @@ class _Reader:
         own = FILE_KEYS if kind == FILE_KIND else GENERATED_KEYS + tuple(f.name for f in fields(KINDS[kind].params))
         self.keys(table, key, COMMON_KEYS + own, f" of kind {kind}")
         common = dict(
-            name=self.name(table.get("name", kind), f"{key}.name"), kind=kind, key=key,
+            name=self.name(table.get("name", kind), f"{key}.name"),
+            kind=kind,
+            key=key,
             duration=self.number(table["duration"], f"{key}.duration", 0.0, True) if "duration" in table else None,
             agent=self.agent(table.get("agent", {}), f"{key}.agent"),
             methods=self.methods(table["methods"], f"{key}.methods") if "methods" in table else None,
@@ -245,16 +257,20 @@ class _Reader:
         seen: dict[str, str] = {}
         for family in families:
             if family.name in seen:
-                self.fail(f"{family.key}.name", f"duplicate family name {family.name!r} (also {seen[family.name]}); "
-                          "give each family a distinct `name`")
+                self.fail(
+                    f"{family.key}.name",
+                    f"duplicate family name {family.name!r} (also {seen[family.name]}); "
+                    "give each family a distinct `name`",
+                )
             seen[family.name] = family.key
 
     # -- typed values ---------------------------------------------------------------------------------------------
     def keys(self, table: dict, key: str, allowed: tuple[str, ...], what: str = "") -> None:
         for name in table:
             if name not in allowed:
-                self.fail(f"{key}.{name}" if key else name,
-                          f"unknown key{what} (expected one of: {', '.join(allowed)})")
+                self.fail(
+                    f"{key}.{name}" if key else name, f"unknown key{what} (expected one of: {', '.join(allowed)})"
+                )
 
     def number(self, value: Any, key: str, minimum: float | None = None, strict: bool = False) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -272,8 +288,10 @@ class _Reader:
 
     def name(self, value: Any, key: str) -> str:
         if not isinstance(value, str) or not _NAME.match(value):
-            self.fail(key, f"expected a name of letters, digits, '_', '.', '-' (first a letter or digit), "
-                      f"got {value_kind(value)}")
+            self.fail(
+                key,
+                f"expected a name of letters, digits, '_', '.', '-' (first a letter or digit), got {value_kind(value)}",
+            )
         return value
 
     def methods(self, value: Any, key: str) -> tuple[str, ...]:

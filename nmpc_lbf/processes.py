@@ -35,8 +35,12 @@ def spawn(argv: list[str], log_path: str | Path, env: dict | None = None) -> sub
     child_env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
     with open(log_path, "ab") as log:
         return subprocess.Popen(
-            argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            env=child_env, start_new_session=True,
+            argv,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=child_env,
+            start_new_session=True,
         )
 
 

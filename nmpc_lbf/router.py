@@ -20,13 +20,17 @@ log = logging.getLogger("router")
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="nmpc-lbf router", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--listen", default=None,
-                        help=f"endpoint to listen on (default: the --config file's, else {DEFAULT_ENDPOINT})")
+    parser = argparse.ArgumentParser(
+        prog="nmpc-lbf router", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--listen", default=None, help=f"endpoint to listen on (default: the --config file's, else {DEFAULT_ENDPOINT})"
+    )
     parser.add_argument("--connect", default=None, help="another router to connect to (multi-host)")
     parser.add_argument(
-        "--config", default=None, metavar="FILE",
+        "--config",
+        default=None,
+        metavar="FILE",
         help=f"Zenoh config file (default {config_file('router.json5')}); --listen overrides its listen endpoints",
     )
     return parser.parse_args(argv)

@@ -111,8 +111,9 @@ def access_control(names: list[str], subject: str) -> dict:
     }
 
 
-def router_config(listen: str, names: list[str], *, subject: str, auth: dict | None = None,
-                  tls: dict | None = None) -> dict:
+def router_config(
+    listen: str, names: list[str], *, subject: str, auth: dict | None = None, tls: dict | None = None
+) -> dict:
     transport: dict = {"shared_memory": {"enabled": False}}
     if auth:
         transport["auth"] = auth
@@ -200,12 +201,17 @@ def write_run_secrets(folder: Path, robots: list[str], endpoint: str) -> RunSecr
     passwords = {name: secrets.token_urlsafe(24) for name in names}
     dictionary = write_private(folder / "credentials.txt", "".join(f"{n}:{p}\n" for n, p in passwords.items()))
     auth = {"usrpwd": {"dictionary_file": str(dictionary.resolve())}}
-    router = write_config(folder / "router.json5", router_config(endpoint, names, subject="usernames", auth=auth),
-                          "Zenoh router of one nmpc-lbf run: user/password authentication, access control")
+    router = write_config(
+        folder / "router.json5",
+        router_config(endpoint, names, subject="usernames", auth=auth),
+        "Zenoh router of one nmpc-lbf run: user/password authentication, access control",
+    )
     clients = {
-        name: write_config(folder / f"{name}.json5",
-                           client_config(endpoint, auth={"usrpwd": {"user": name, "password": passwords[name]}}),
-                           f"Zenoh client identity of {name}")
+        name: write_config(
+            folder / f"{name}.json5",
+            client_config(endpoint, auth={"usrpwd": {"user": name, "password": passwords[name]}}),
+            f"Zenoh client identity of {name}",
+        )
         for name in names
     }
     return RunSecrets(folder, router, clients)
@@ -221,8 +227,9 @@ def _key():
 def _pem_key(key) -> bytes:
     from cryptography.hazmat.primitives import serialization
 
-    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                             serialization.NoEncryption())
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
 
 
 def _pem_cert(cert) -> bytes:
@@ -235,8 +242,12 @@ def _name(common_name: str):
     from cryptography import x509
     from cryptography.x509.oid import NameOID
 
-    return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "nmpc-lbf"),
-                      x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+    return x509.Name(
+        [
+            x509.NameAttribute(NameOID.ORGANIZATION_NAME, "nmpc-lbf"),
+            x509.NameAttribute(NameOID.COMMON_NAME, common_name),
+        ]
+    )
 
 
 def make_ca(common_name: str = "nmpc-lbf CA", days: int = 3650):
@@ -247,13 +258,28 @@ def make_ca(common_name: str = "nmpc-lbf CA", days: int = 3650):
     key = _key()
     now = datetime.datetime.now(datetime.timezone.utc)
     cert = (
-        x509.CertificateBuilder().subject_name(_name(common_name)).issuer_name(_name(common_name))
-        .public_key(key.public_key()).serial_number(x509.random_serial_number())
-        .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(now + datetime.timedelta(days=days))
+        x509.CertificateBuilder()
+        .subject_name(_name(common_name))
+        .issuer_name(_name(common_name))
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=days))
         .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-        .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
-                                     content_commitment=False, key_encipherment=False, data_encipherment=False,
-                                     key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=True,
+                crl_sign=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
         .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
         .sign(key, hashes.SHA256())
     )
@@ -277,9 +303,13 @@ def make_certificate(ca, common_name: str, *, hosts: list[str] = (), server: boo
             sans.append(x509.DNSName(host))
     usages = [ExtendedKeyUsageOID.CLIENT_AUTH] + ([ExtendedKeyUsageOID.SERVER_AUTH] if server else [])
     cert = (
-        x509.CertificateBuilder().subject_name(_name(common_name)).issuer_name(ca_cert.subject)
-        .public_key(key.public_key()).serial_number(x509.random_serial_number())
-        .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(now + datetime.timedelta(days=days))
+        x509.CertificateBuilder()
+        .subject_name(_name(common_name))
+        .issuer_name(ca_cert.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=days))
         .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
         .add_extension(x509.SubjectAlternativeName(sans), critical=False)
         .add_extension(x509.ExtendedKeyUsage(usages), critical=False)
@@ -308,8 +338,14 @@ def endpoint_host_port(endpoint: str) -> tuple[str, str, str]:
     return proto, host.strip("[]"), port
 
 
-def secure_init(robots: list[str], out: Path, *, endpoint: str = "tls/localhost:7447",
-                router_hosts: list[str] = (), install_dir: Path | None = None) -> Deployment:
+def secure_init(
+    robots: list[str],
+    out: Path,
+    *,
+    endpoint: str = "tls/localhost:7447",
+    router_hosts: list[str] = (),
+    install_dir: Path | None = None,
+) -> Deployment:
     """CA, router and per-process certificates, the mTLS router config (rules by certificate
     common name) and one client config per process, all in `out`. Paths inside the configs are
     `install_dir` (default: `out`, absolute): where the files will be on each host."""
@@ -319,7 +355,7 @@ def secure_init(robots: list[str], out: Path, *, endpoint: str = "tls/localhost:
         raise ValueError(f"secure init needs a tls/ endpoint, got {endpoint!r}")
     out.mkdir(parents=True, exist_ok=True)
     os.chmod(out, 0o700)
-    where = (install_dir or out.resolve())
+    where = install_dir or out.resolve()
 
     ca = make_ca()
     ca_path = out / "ca.pem"
@@ -330,37 +366,64 @@ def secure_init(robots: list[str], out: Path, *, endpoint: str = "tls/localhost:
     key, cert = make_certificate(ca, ROUTER, hosts=hosts, server=True)
     (out / "router.pem").write_bytes(_pem_cert(cert))
     write_private(out / "router-key.pem", _pem_key(key))
-    tls = {"root_ca_certificate": str(where / "ca.pem"), "listen_certificate": str(where / "router.pem"),
-           "listen_private_key": str(where / "router-key.pem"), "enable_mtls": True}
-    router = write_config(out / "router.json5",
-                          router_config(f"tls/{'[' + host + ']' if ':' in host else host}:{port}", names,
-                                        subject="cert_common_names", tls=tls),
-                          "Zenoh router: mTLS (client certificates required), access control by certificate CN")
+    tls = {
+        "root_ca_certificate": str(where / "ca.pem"),
+        "listen_certificate": str(where / "router.pem"),
+        "listen_private_key": str(where / "router-key.pem"),
+        "enable_mtls": True,
+    }
+    router = write_config(
+        out / "router.json5",
+        router_config(
+            f"tls/{'[' + host + ']' if ':' in host else host}:{port}", names, subject="cert_common_names", tls=tls
+        ),
+        "Zenoh router: mTLS (client certificates required), access control by certificate CN",
+    )
     clients = {}
     for name in names:
         key, cert = make_certificate(ca, name)
         (out / f"{name}.pem").write_bytes(_pem_cert(cert))
         write_private(out / f"{name}-key.pem", _pem_key(key))
-        tls = {"root_ca_certificate": str(where / "ca.pem"), "connect_certificate": str(where / f"{name}.pem"),
-               "connect_private_key": str(where / f"{name}-key.pem"), "enable_mtls": True}
-        clients[name] = write_config(out / f"{name}.json5", client_config(endpoint, tls=tls),
-                                     f"Zenoh client identity of {name} (certificate CN={name})")
+        tls = {
+            "root_ca_certificate": str(where / "ca.pem"),
+            "connect_certificate": str(where / f"{name}.pem"),
+            "connect_private_key": str(where / f"{name}-key.pem"),
+            "enable_mtls": True,
+        }
+        clients[name] = write_config(
+            out / f"{name}.json5",
+            client_config(endpoint, tls=tls),
+            f"Zenoh client identity of {name} (certificate CN={name})",
+        )
     return Deployment(out, ca_path, router, clients)
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="nmpc-lbf secure", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="nmpc-lbf secure", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="action", required=True)
     init = sub.add_parser("init", help="CA, certificates and Zenoh configs (mTLS + access control) for a deployment")
     init.add_argument("--robots", required=True, help="robot names, comma-separated (e.g. tb3_1,tb3_2)")
     init.add_argument("--out", type=Path, required=True, help="folder to write (created, mode 0700)")
-    init.add_argument("--endpoint", default="tls/localhost:7447",
-                      help="where clients reach the router, and where it listens (default %(default)s)")
-    init.add_argument("--router-host", action="append", default=[], metavar="HOST",
-                      help="another name or IP address of the router host for its certificate (repeatable)")
-    init.add_argument("--install-dir", type=Path, default=None,
-                      help="folder the files will be in on every host (default: --out, absolute)")
+    init.add_argument(
+        "--endpoint",
+        default="tls/localhost:7447",
+        help="where clients reach the router, and where it listens (default %(default)s)",
+    )
+    init.add_argument(
+        "--router-host",
+        action="append",
+        default=[],
+        metavar="HOST",
+        help="another name or IP address of the router host for its certificate (repeatable)",
+    )
+    init.add_argument(
+        "--install-dir",
+        type=Path,
+        default=None,
+        help="folder the files will be in on every host (default: --out, absolute)",
+    )
     return parser.parse_args(argv)
 
 
@@ -371,13 +434,16 @@ def main(argv: list[str]) -> int:
         print("nmpc-lbf secure init: --robots names no robot", file=sys.stderr)
         return 2
     try:
-        deployment = secure_init(robots, args.out, endpoint=args.endpoint, router_hosts=args.router_host,
-                                 install_dir=args.install_dir)
+        deployment = secure_init(
+            robots, args.out, endpoint=args.endpoint, router_hosts=args.router_host, install_dir=args.install_dir
+        )
     except ValueError as exc:
         print(f"nmpc-lbf secure init: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {deployment.folder}: CA ca.pem (its key ca-key.pem stays here), router.json5 + router.pem, "
-          f"and for each of {', '.join(deployment.clients)}: NAME.json5, NAME.pem, NAME-key.pem")
+    print(
+        f"wrote {deployment.folder}: CA ca.pem (its key ca-key.pem stays here), router.json5 + router.pem, "
+        f"and for each of {', '.join(deployment.clients)}: NAME.json5, NAME.pem, NAME-key.pem"
+    )
     print(f"router:  nmpc-lbf router --config {deployment.router}")
     print(f"others:  nmpc-lbf world|agent|record ... --config {deployment.folder}/NAME.json5")
     return 0

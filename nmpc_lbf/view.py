@@ -92,8 +92,9 @@ def barrier_grid(msg, half_width: float, pixels: int) -> tuple[np.ndarray, float
     x0, y0 = cx - half_width, cy - half_width
     centres = (np.arange(pixels) + 0.5) * res
     xs, ys = np.meshgrid(x0 + centres, y0 + centres)
-    snapshot = BarrierSnapshot(tuple(int(n) for n in msg.layer_sizes), np.asarray(msg.weights, np.float64),
-                               offset, float(msg.input_scale), 0.0)
+    snapshot = BarrierSnapshot(
+        tuple(int(n) for n in msg.layer_sizes), np.asarray(msg.weights, np.float64), offset, float(msg.input_scale), 0.0
+    )
     h = evaluate_snapshot(snapshot, np.column_stack([xs.ravel(), ys.ravel()])).reshape(pixels, pixels)
     return h, x0, y0, res
 
@@ -121,15 +122,24 @@ def barrier_messages(robot: str, msg, settings: ViewSettings):
     header = msg_class("std_msgs/msg/Header")(stamp=msg.header.stamp, frame_id=frame)
     point = msg_class("geometry_msgs/msg/Point")(x=x0, y=y0, z=0.0)
     pose = msg_class("geometry_msgs/msg/Pose")(
-        position=point, orientation=msg_class("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=0.0, w=1.0))
+        position=point, orientation=msg_class("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=0.0, w=1.0)
+    )
     info = msg_class("nav_msgs/msg/MapMetaData")(
-        map_load_time=msg.header.stamp, resolution=float(res), width=n, height=n, origin=pose)
+        map_load_time=msg.header.stamp, resolution=float(res), width=n, height=n, origin=pose
+    )
     costs = occupancy_from_h(h, settings.barrier_h_scale).ravel()
     grid = msg_class(OCCUPANCY_GRID)(header=header, info=info, data=costs)
     # an image's first row is its top: flip so that +y is up, as on the map
     rgb = heat_rgb(h, settings.barrier_h_scale)[::-1]
-    image = msg_class(IMAGE)(header=header, height=n, width=n, encoding="rgb8", is_bigendian=0, step=3 * n,
-                             data=np.ascontiguousarray(rgb).ravel())
+    image = msg_class(IMAGE)(
+        header=header,
+        height=n,
+        width=n,
+        encoding="rgb8",
+        is_bigendian=0,
+        step=3 * n,
+        data=np.ascontiguousarray(rgb).ravel(),
+    )
     return grid, image
 
 
@@ -155,7 +165,10 @@ class Viewer:
         self.settings = settings
         self.context = foxglove.Context()
         self.server = foxglove.start_server(
-            name="nmpc-lbf", host=settings.host, port=settings.port, context=self.context,
+            name="nmpc-lbf",
+            host=settings.host,
+            port=settings.port,
+            context=self.context,
             capabilities=[foxglove.Capability.Time],
         )
         self.channels: dict[str, object] = {}
@@ -178,8 +191,9 @@ class Viewer:
             channel = self.channels.get(topic)
             if channel is None:
                 schema = self.foxglove.Schema(name=typename, encoding=SCHEMA_ENCODING, data=msgdef(typename).encode())
-                channel = self.foxglove.Channel(topic, schema=schema, message_encoding=MESSAGE_ENCODING,
-                                                context=self.context)
+                channel = self.foxglove.Channel(
+                    topic, schema=schema, message_encoding=MESSAGE_ENCODING, context=self.context
+                )
                 self.channels[topic] = channel
                 log.info("channel %s (%s)", topic, typename)
             return channel
@@ -277,8 +291,11 @@ def view(settings: ViewSettings, stop: threading.Event) -> None:
     try:
         with open_session(settings.connect, file=settings.config) as session:
             subscriber = session.declare_subscriber("**", zenoh.handlers.RingChannel(settings.queue))
-            print(f"view ready: ws://{settings.host}:{viewer.port} (Foxglove: Open connection, "
-                  f"Foxglove WebSocket) from {settings.connect}", flush=True)
+            print(
+                f"view ready: ws://{settings.host}:{viewer.port} (Foxglove: Open connection, "
+                f"Foxglove WebSocket) from {settings.connect}",
+                flush=True,
+            )
             while not stop.is_set():
                 sample = subscriber.try_recv()
                 if sample is None:
@@ -293,21 +310,32 @@ def view(settings: ViewSettings, stop: threading.Event) -> None:
 
 def parse_args(argv: list[str]) -> ViewSettings:
     d = ViewSettings()
-    parser = argparse.ArgumentParser(prog="nmpc-lbf view", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="nmpc-lbf view", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--connect", default=d.connect, help="router endpoint (default %(default)s)")
-    parser.add_argument("--config", default=None, metavar="FILE",
-                        help="Zenoh client config to connect with (an identity that may subscribe to **, TLS)")
+    parser.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE",
+        help="Zenoh client config to connect with (an identity that may subscribe to **, TLS)",
+    )
     parser.add_argument("--host", default=d.host, help="address the WebSocket server binds (default %(default)s)")
-    parser.add_argument("--port", type=int, default=d.port,
-                        help="WebSocket port (default %(default)s; 0 picks a free one)")
-    parser.add_argument("--cmd-vel-type", choices=sorted(CMD_VEL_TYPES), default=d.cmd_vel_type,
-                        help="what <robot>/cmd_vel carries, as the agents' --cmd-vel-type (default %(default)s)")
+    parser.add_argument(
+        "--port", type=int, default=d.port, help="WebSocket port (default %(default)s; 0 picks a free one)"
+    )
+    parser.add_argument(
+        "--cmd-vel-type",
+        choices=sorted(CMD_VEL_TYPES),
+        default=d.cmd_vel_type,
+        help="what <robot>/cmd_vel carries, as the agents' --cmd-vel-type (default %(default)s)",
+    )
     args = parser.parse_args(argv)
     if not 0 <= args.port <= 65535:
         parser.error("--port must be 0..65535")
-    return ViewSettings(connect=args.connect, config=args.config, host=args.host, port=args.port,
-                        cmd_vel_type=args.cmd_vel_type)
+    return ViewSettings(
+        connect=args.connect, config=args.config, host=args.host, port=args.port, cmd_vel_type=args.cmd_vel_type
+    )
 
 
 def main(argv: list[str]) -> int:

@@ -154,11 +154,18 @@ class BarrierSettings:
             raise ValueError(f"activation must be 'tanh', got {self.activation!r}")
         if self.batching not in ("minibatch", "full"):
             raise ValueError(f"batching must be 'minibatch' or 'full', got {self.batching!r}")
-        counts = (self.epochs, self.batch_size, self.replay_scans, self.startup_epochs_per_call, self.ready_after,
-                  self.fit_check_samples)
+        counts = (
+            self.epochs,
+            self.batch_size,
+            self.replay_scans,
+            self.startup_epochs_per_call,
+            self.ready_after,
+            self.fit_check_samples,
+        )
         if min(counts) < 1:
-            raise ValueError("epochs, batch_size, replay_scans, startup_epochs_per_call, ready_after, "
-                             "fit_check_samples must be >= 1")
+            raise ValueError(
+                "epochs, batch_size, replay_scans, startup_epochs_per_call, ready_after, fit_check_samples must be >= 1"
+            )
         if self.max_skipped_updates < 0 or not 0 < self.fit_tolerance <= 1:
             raise ValueError("max_skipped_updates must be >= 0 and fit_tolerance in (0, 1]")
         n_weights(self.layer_sizes)  # validates the sizes
@@ -318,8 +325,13 @@ class BarrierLearner:
 
     def _may_skip(self) -> bool:
         s = self.settings
-        return (s.fit_check and s.batching == "minibatch" and self.ready and self.trusted
-                and self._skipped_streak < s.max_skipped_updates)
+        return (
+            s.fit_check
+            and s.batching == "minibatch"
+            and self.ready
+            and self.trusted
+            and self._skipped_streak < s.max_skipped_updates
+        )
 
     def _check_fit(self, samples: Samples) -> TrainStats | None:
         """The network judged on a random subset of samples; the stats of a skip if it fits, else None.
@@ -343,7 +355,10 @@ class BarrierLearner:
         l_overall, l_near, l_uniform = labels[overall], labels[near], labels[uniform]
         deep_fsr = _false_safe_rate(h_overall, l_overall < -s.trust_margin)
         deep_fsr_near = _false_safe_rate(h_near, l_near < -s.trust_margin)
-        if deep_fsr > s.fit_tolerance * s.max_false_safe_rate or deep_fsr_near > s.fit_tolerance * s.max_false_safe_rate_near:
+        if (
+            deep_fsr > s.fit_tolerance * s.max_false_safe_rate
+            or deep_fsr_near > s.fit_tolerance * s.max_false_safe_rate_near
+        ):
             return None
         return TrainStats(
             loss=float(np.mean((h_uniform - l_uniform) ** 2)),
@@ -448,16 +463,17 @@ def _flatten_parameters(net: BarrierNet) -> tuple[torch.nn.Parameter, torch.Tens
     for lin in net.linears:
         for name in ("weight", "bias"):
             t = getattr(lin, name)
-            view = flat.data[k:k + t.numel()].view(t.shape)
+            view = flat.data[k : k + t.numel()].view(t.shape)
             setattr(lin, name, torch.nn.Parameter(view))
             lin._flat_grad_views = getattr(lin, "_flat_grad_views", {})
-            lin._flat_grad_views[name] = flat.grad[k:k + t.numel()].view(t.shape)
+            lin._flat_grad_views[name] = flat.grad[k : k + t.numel()].view(t.shape)
             k += t.numel()
     return flat, flat.grad
 
 
-def _weighted_mse_gradient(net: BarrierNet, x: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor,
-                           grad: torch.Tensor) -> None:
+def _weighted_mse_gradient(
+    net: BarrierNet, x: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor, grad: torch.Tensor
+) -> None:
     """Gradient of mean(weights * (net(x) - labels)^2) into the flat buffer grad, by hand.
 
     The same numbers as autograd (tests compare them) at about half the per-step cost on this tiny

@@ -28,7 +28,11 @@ import numpy as np
 
 from robot_agent.observation import Pose, Scan
 from robot_agent.settings import (
-    GROUPS, ControllerSettings, add_settings_arguments, settings_from_args, settings_from_overrides,
+    GROUPS,
+    ControllerSettings,
+    add_settings_arguments,
+    settings_from_args,
+    settings_from_overrides,
 )
 
 BOUNDS = (-2.5, -1.5, 2.5, 1.5)
@@ -105,8 +109,12 @@ def _stats(values: list[float]) -> dict[str, float]:
     if not values:
         return {"p50": 0.0, "p95": 0.0, "max": 0.0, "mean": 0.0}
     a = np.asarray(values)
-    return {"p50": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max()),
-            "mean": float(a.mean())}
+    return {
+        "p50": float(np.median(a)),
+        "p95": float(np.percentile(a, 95)),
+        "max": float(a.max()),
+        "mean": float(a.mean()),
+    }
 
 
 def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
@@ -196,8 +204,13 @@ def machine() -> dict:
             model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
     except OSError:
         pass
-    return {"cpu": model, "cores": os.cpu_count(), "load_avg": [round(x, 2) for x in os.getloadavg()],
-            "python": platform.python_version(), "platform": platform.platform()}
+    return {
+        "cpu": model,
+        "cores": os.cpu_count(),
+        "load_avg": [round(x, 2) for x in os.getloadavg()],
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+    }
 
 
 def _table(results: dict[str, dict]) -> str:
@@ -245,15 +258,28 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
     parser.add_argument("--steps", type=int, default=300, help="control steps to feed (default 300 = 15 s)")
     parser.add_argument("--scene-seed", type=int, default=0, help="seed of the generated obstacle field")
-    parser.add_argument("--compare-paper", action="store_true",
-                        help="also run the paper's configuration (full batch, 20 epochs, train then solve) and print ratios")
-    parser.add_argument("--compare", nargs="+", action="append", default=[], metavar="KEY=VALUE",
-                        help="also run the same sequence with these flat setting overrides on top of the "
-                             "configuration above, and print ratios to it (repeat --compare for more "
-                             "configurations, e.g. --compare fit_check=false label_bound_stride=1)")
-    parser.add_argument("--rounds", type=int, default=1,
-                        help="run every configuration this many times, interleaved, and keep each one's "
-                             "run with the lowest cpu_ms_per_step p50 (the least disturbed by other jobs)")
+    parser.add_argument(
+        "--compare-paper",
+        action="store_true",
+        help="also run the paper's configuration (full batch, 20 epochs, train then solve) and print ratios",
+    )
+    parser.add_argument(
+        "--compare",
+        nargs="+",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="also run the same sequence with these flat setting overrides on top of the "
+        "configuration above, and print ratios to it (repeat --compare for more "
+        "configurations, e.g. --compare fit_check=false label_bound_stride=1)",
+    )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="run every configuration this many times, interleaved, and keep each one's "
+        "run with the lowest cpu_ms_per_step p50 (the least disturbed by other jobs)",
+    )
     add_settings_arguments(parser)
     args = parser.parse_args(argv)
     compares = []
@@ -267,8 +293,11 @@ def main(argv: list[str]) -> int:
     torch.set_num_threads(1)
     settings = settings_from_args(args)
     sequence = generate_sequence(args.steps, args.scene_seed)
-    print(f"bench controller: {args.steps} steps, {RAYS} rays, Np={settings.nmpc.horizon}, "
-          f"solver={settings.nmpc.solver}, one thread", flush=True)
+    print(
+        f"bench controller: {args.steps} steps, {RAYS} rays, Np={settings.nmpc.horizon}, "
+        f"solver={settings.nmpc.solver}, one thread",
+        flush=True,
+    )
     configs = {"default": settings}
     if args.compare_paper:
         configs["paper"] = settings_from_overrides(PAPER_OVERRIDES, settings)
@@ -284,10 +313,12 @@ def main(argv: list[str]) -> int:
     print(_table(results))
     print(f"machine: {info['cpu']}, {info['cores']} cores, load {info['load_avg']}")
     bars = results["default"]
-    print(f"bars (DESIGN section 8): control p95 {bars['control_latency_ms']['p95']:.1f} ms (<= 5), "
-          f"update p95 {bars['update_ms']['p95']:.1f} ms (<= 10), cpu_ms_per_step p50/p95 "
-          f"{bars['cpu_ms_per_step']['p50']:.1f}/{bars['cpu_ms_per_step']['p95']:.1f} ms (<= 8/15 for the whole "
-          f"agent process; this is the controller alone), rss {bars['rss_mb']:.0f} MB (<= 450)")
+    print(
+        f"bars (DESIGN section 8): control p95 {bars['control_latency_ms']['p95']:.1f} ms (<= 5), "
+        f"update p95 {bars['update_ms']['p95']:.1f} ms (<= 10), cpu_ms_per_step p50/p95 "
+        f"{bars['cpu_ms_per_step']['p50']:.1f}/{bars['cpu_ms_per_step']['p95']:.1f} ms (<= 8/15 for the whole "
+        f"agent process; this is the controller alone), rss {bars['rss_mb']:.0f} MB (<= 450)"
+    )
     if args.json:
         out = {**results["default"], "machine": info}
         out.update({name: r for name, r in results.items() if name != "default"})

@@ -129,7 +129,9 @@ class Controller:
             self.barrier_model = NetworkBarrier(tuple(self.settings.barrier.layer_sizes))
         self.nmpc = Nmpc(self.settings.nmpc, self.barrier_model)
         #: subgoals from the robot's own scans (robot_agent.local_planner), None with planner "none"
-        self.planner = LocalPlanner(self.settings.local_planner) if self.settings.local_planner.planner == "grid" else None
+        self.planner = (
+            LocalPlanner(self.settings.local_planner) if self.settings.local_planner.planner == "grid" else None
+        )
         self.subgoal: tuple[float, float] | None = None
         self.local_path: np.ndarray | None = None
         self.goal: tuple[float, ...] | None = None
@@ -297,9 +299,13 @@ class Controller:
         command = (_finite(v), _finite(w))
         if self.planner is None:
             return StepResult(command=command, plan=plan, diagnostics=diagnostics)
-        return StepResult(command=command, plan=plan, diagnostics=diagnostics,
-                          subgoal=self.subgoal if self.subgoal is not None else (self.goal[:2] if self.goal else None),
-                          local_path=self.local_path)
+        return StepResult(
+            command=command,
+            plan=plan,
+            diagnostics=diagnostics,
+            subgoal=self.subgoal if self.subgoal is not None else (self.goal[:2] if self.goal else None),
+            local_path=self.local_path,
+        )
 
     # ---- helpers -------------------------------------------------------------------------------
 
@@ -342,7 +348,9 @@ class Controller:
             weight = self.settings.nmpc.q_weights[2]
         else:
             goal_theta, weight = theta, 0.0
-        return np.array([target[0] + a * math.cos(goal_theta), target[1] + a * math.sin(goal_theta), goal_theta]), weight
+        return np.array(
+            [target[0] + a * math.cos(goal_theta), target[1] + a * math.sin(goal_theta), goal_theta]
+        ), weight
 
     def _detour(self, reference, state, params, goal_distance) -> np.ndarray:
         """The right-hand rule: rotate the reference clockwise about the robot while the straight

@@ -148,8 +148,14 @@ def dynamic_window(settings: DwaSettings, twist: tuple[float, float], dt: float)
     return v.ravel(), w.ravel()
 
 
-def choose(settings: DwaSettings, pose: tuple[float, float, float], twist: tuple[float, float],
-           goal: tuple[float, float], returns: np.ndarray, dt: float) -> DwaChoice:
+def choose(
+    settings: DwaSettings,
+    pose: tuple[float, float, float],
+    twist: tuple[float, float],
+    goal: tuple[float, float],
+    returns: np.ndarray,
+    dt: float,
+) -> DwaChoice:
     """The DWA's decision for an axle pose, the current twist, a goal and the returns (M, 2),
     all in the odometry frame."""
     s = settings
@@ -195,8 +201,12 @@ def choose(settings: DwaSettings, pose: tuple[float, float, float], twist: tuple
     goal_dist = np.hypot(end[:, 0] - to_goal[0], end[:, 1] - to_goal[1]) / s.dwa_resolution
     forward = end[:, :2] + s.dwa_forward_point_distance * np.stack([np.cos(end[:, 2]), np.sin(end[:, 2])], axis=1)
     goal_align = np.hypot(forward[:, 0] - to_goal[0], forward[:, 1] - to_goal[1]) / s.dwa_resolution
-    cost = (s.dwa_obstacle_scale * inflation_cost(least, s) + s.dwa_goal_dist_scale * goal_dist
-            + s.dwa_goal_align_scale * goal_align + s.dwa_speed_scale * (s.dwa_max_vel_x - v) / s.dwa_max_vel_x)
+    cost = (
+        s.dwa_obstacle_scale * inflation_cost(least, s)
+        + s.dwa_goal_dist_scale * goal_dist
+        + s.dwa_goal_align_scale * goal_align
+        + s.dwa_speed_scale * (s.dwa_max_vel_x - v) / s.dwa_max_vel_x
+    )
     cost = np.where(admissible, cost, np.inf)
     best = int(np.argmin(cost))  # the first of equal costs: deterministic
     return DwaChoice((float(v[best]), float(w[best])), n_ok, len(v), float(least[best]), keep, "")

@@ -87,13 +87,17 @@ class LocalPlannerSettings:
     def __post_init__(self) -> None:
         if self.planner not in ("grid", "none"):
             raise ValueError(f"planner must be 'grid' or 'none', got {self.planner!r}")
-        if self.planner_period < 1 or not (self.planner_resolution > 0 and self.planner_window >= 10 * self.planner_resolution):
+        if self.planner_period < 1 or not (
+            self.planner_resolution > 0 and self.planner_window >= 10 * self.planner_resolution
+        ):
             raise ValueError("planner_period >= 1, planner_resolution > 0, planner_window >= 10 cells")
         if not (self.planner_memory_s > 0 and self.planner_miss >= 0 and self.planner_occupied > 0):
             raise ValueError("planner_memory_s > 0, planner_miss >= 0, planner_occupied > 0")
         if self.planner_right_bias < 0:
             raise ValueError("planner_right_bias must be >= 0")
-        if not (0 <= self.planner_lethal <= self.planner_soft and self.planner_sight >= 0 and self.planner_lookahead > 0):
+        if not (
+            0 <= self.planner_lethal <= self.planner_soft and self.planner_sight >= 0 and self.planner_lookahead > 0
+        ):
             raise ValueError("0 <= planner_lethal <= planner_soft, planner_sight >= 0, planner_lookahead > 0")
 
 
@@ -211,8 +215,9 @@ class Plan:
     direct: bool  # the straight line to the goal is free: subgoal is the goal
 
 
-def search(cost: np.ndarray, start: tuple[int, int], targets: np.ndarray, target_extra: np.ndarray,
-           res: float) -> tuple[np.ndarray, float] | None:
+def search(
+    cost: np.ndarray, start: tuple[int, int], targets: np.ndarray, target_extra: np.ndarray, res: float
+) -> tuple[np.ndarray, float] | None:
     """Dijkstra on an 8-connected grid: cheapest path from start to any target cell, counting each
     target's extra cost (m). cost[i, j] = multiplier per metre (inf = not traversable).
 
@@ -222,8 +227,8 @@ def search(cost: np.ndarray, start: tuple[int, int], targets: np.ndarray, target
     index = np.arange(n0 * n1).reshape(n0, n1)
     rows, cols, weights = [], [], []
     for di, dj, length in _NEIGHBOURS:
-        a = index[max(0, -di): n0 - max(0, di), max(0, -dj): n1 - max(0, dj)]
-        b = index[max(0, di): n0 + min(0, di), max(0, dj): n1 + min(0, dj)]
+        a = index[max(0, -di) : n0 - max(0, di), max(0, -dj) : n1 - max(0, dj)]
+        b = index[max(0, di) : n0 + min(0, di), max(0, dj) : n1 + min(0, dj)]
         ca = cost.ravel()[a.ravel()]
         cb = cost.ravel()[b.ravel()]
         w = 0.5 * (ca + cb) * length * res
@@ -291,7 +296,9 @@ class LocalPlanner:
         cost = self._cost(clearance)
         if s.planner_right_bias > 0:  # the right-hand rule in the search: passing on the left costs more
             direction = (goal - robot) / max(float(np.hypot(*(goal - robot))), 1e-9)
-            offset = direction[0] * (self._centres[..., 1] - robot[1]) - direction[1] * (self._centres[..., 0] - robot[0])
+            offset = direction[0] * (self._centres[..., 1] - robot[1]) - direction[1] * (
+                self._centres[..., 0] - robot[0]
+            )
             cost += s.planner_right_bias * np.clip(offset / 0.5, 0.0, 1.0)
         start = tuple(int(c) for c in grid.cell_of(robot[None])[0])
         if not grid.inside(np.array(start)):
@@ -304,7 +311,9 @@ class LocalPlanner:
             self._path = None
             return Plan(None, np.zeros((0, 2)), False)
         cells, total = found
-        new_path = np.vstack([robot, grid.centre_of(cells[1:]), goal if _goal_in(grid, goal) else grid.centre_of(cells[-1:])])
+        new_path = np.vstack(
+            [robot, grid.centre_of(cells[1:]), goal if _goal_in(grid, goal) else grid.centre_of(cells[-1:])]
+        )
         path = new_path
         kept = self._kept_path(robot, goal, cost, clearance)
         if kept is not None and kept[1] <= total * (1 + s.planner_hysteresis) + 0.3:
@@ -334,15 +343,23 @@ class LocalPlanner:
         if _goal_in(grid, goal):
             cell = grid.cell_of(goal[None])[0]
             r = int(math.ceil(0.3 / grid.res))
-            ii, jj = np.meshgrid(np.arange(cell[0] - r, cell[0] + r + 1), np.arange(cell[1] - r, cell[1] + r + 1),
-                                 indexing="ij")
+            ii, jj = np.meshgrid(
+                np.arange(cell[0] - r, cell[0] + r + 1), np.arange(cell[1] - r, cell[1] + r + 1), indexing="ij"
+            )
             cells = np.column_stack([ii.ravel(), jj.ravel()])
         else:
             edge = np.arange(n)
-            cells = np.unique(np.vstack([
-                np.column_stack([edge, np.zeros(n, int)]), np.column_stack([edge, np.full(n, n - 1)]),
-                np.column_stack([np.zeros(n, int), edge]), np.column_stack([np.full(n, n - 1), edge]),
-            ]), axis=0)
+            cells = np.unique(
+                np.vstack(
+                    [
+                        np.column_stack([edge, np.zeros(n, int)]),
+                        np.column_stack([edge, np.full(n, n - 1)]),
+                        np.column_stack([np.zeros(n, int), edge]),
+                        np.column_stack([np.full(n, n - 1), edge]),
+                    ]
+                ),
+                axis=0,
+            )
         cells = cells[grid.inside(cells)]
         cells = cells[np.isfinite(cost[cells[:, 0], cells[:, 1]])]
         extra = np.hypot(*(grid.centre_of(cells) - goal).T) if len(cells) else np.zeros(0)
@@ -356,11 +373,12 @@ class LocalPlanner:
         nearest = int(np.argmin(np.hypot(*(path - robot).T)))
         if math.dist(path[nearest], robot) > 0.5:
             return None
-        rest = np.vstack([robot, path[nearest + 1:]]) if nearest + 1 < len(path) else np.array([robot, path[-1]])
+        rest = np.vstack([robot, path[nearest + 1 :]]) if nearest + 1 < len(path) else np.array([robot, path[-1]])
         cells = self.grid.cell_of(rest[1:])
         inside = self.grid.inside(cells)
-        multipliers = np.where(inside, cost[np.clip(cells[:, 0], 0, self.grid.n - 1),
-                                            np.clip(cells[:, 1], 0, self.grid.n - 1)], 1.0)
+        multipliers = np.where(
+            inside, cost[np.clip(cells[:, 0], 0, self.grid.n - 1), np.clip(cells[:, 1], 0, self.grid.n - 1)], 1.0
+        )
         if not np.all(np.isfinite(multipliers)):
             return None
         if not self.line_free(robot, rest[1], clearance, self.s.planner_lethal):

@@ -22,8 +22,9 @@ the agent's --flags) go on top of it.
 - scan_cbf: the same NMPC, detour and side bias as nmpc_lbf with the barrier computed from the
   scan's returns (robot_agent.scan_barrier), nothing learned, moving from the first scan.
 - dwa: a dynamic window approach on the scan (robot_agent.dwa), Nav2 DWB's TurtleBot3 defaults.
-- no_barrier: the NMPC without the barrier condition and without a barrier (so no detour either);
-  nothing to learn, so it starts at once. It shows what the barrier is for.
+- no_barrier: the NMPC without the barrier condition and without a barrier (so no detour either)
+  and without the local planner (which would steer round what the scans show): the plain NMPC,
+  the floor that shows what the barrier is for. Nothing to learn, so it starts at once.
 """
 
 from __future__ import annotations
@@ -38,11 +39,18 @@ DEFAULT_METHOD = "nmpc_lbf"
 #: Each method's base configuration as flat overrides of ControllerSettings().
 _BASE: dict[str, dict[str, Any]] = {
     "nmpc_lbf": {},
-    "paper": {"labeling": "paper", "batching": "full", "fit_check": False, "train_before_solve": True,
-              "detour_angle": 0.0, "side_bias": 0.0, "planner": "none"},
+    "paper": {
+        "labeling": "paper",
+        "batching": "full",
+        "fit_check": False,
+        "train_before_solve": True,
+        "detour_angle": 0.0,
+        "side_bias": 0.0,
+        "planner": "none",
+    },
     "scan_cbf": {"barrier_source": "scan"},
     "dwa": {},
-    "no_barrier": {"barrier_source": "none", "barrier_condition": False, "detour_angle": 0.0},
+    "no_barrier": {"barrier_source": "none", "barrier_condition": False, "detour_angle": 0.0, "planner": "none"},
 }
 assert tuple(_BASE) == METHODS
 
@@ -63,8 +71,7 @@ def method_settings(method: str, overrides: Mapping[str, Any] | None = None) -> 
     return settings_from_overrides(dict(overrides or {}), base)
 
 
-def build_controller(method: str, overrides: Mapping[str, Any] | None = None,
-                     goal: tuple[float, ...] | None = None):
+def build_controller(method: str, overrides: Mapping[str, Any] | None = None, goal: tuple[float, ...] | None = None):
     """A controller for the method (Controller, or DwaController for dwa), built once per robot."""
     settings = method_settings(method, overrides)
     if method == "dwa":

@@ -117,9 +117,9 @@ def batched_barrier(layer_sizes: Sequence[int], points: casadi.MX, params: casad
     a = (points - casadi.mtimes(params[-3:-1], ones)) * params[-1]
     k = 0
     for layer, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
-        w = casadi.reshape(params[k:k + n_out * n_in], n_in, n_out).T
+        w = casadi.reshape(params[k : k + n_out * n_in], n_in, n_out).T
         k += n_out * n_in
-        b = params[k:k + n_out]
+        b = params[k : k + n_out]
         k += n_out
         a = casadi.mtimes(w, a) + casadi.mtimes(b, ones)
         if layer != len(sizes) - 2:
@@ -246,8 +246,11 @@ class Nmpc:
             s_mat = casadi.horzcat(*ss)
         else:
             h_now = s_mat = casadi.DM.zeros(1, n)
-        cost = casadi.sum2(stage_cost.map(n)(casadi.horzcat(*xs[1:]), u_mat, s_mat, casadi.reshape(h_now, 1, n),
-                                             x_ref, q_theta, q_scale))
+        cost = casadi.sum2(
+            stage_cost.map(n)(
+                casadi.horzcat(*xs[1:]), u_mat, s_mat, casadi.reshape(h_now, 1, n), x_ref, q_theta, q_scale
+            )
+        )
 
         variables, lbx, ubx = [], [], []
         constraints, lbg, ubg, equality = [], [], [], []
@@ -321,18 +324,18 @@ class Nmpc:
         w = np.empty(self._nw)
         for k in range(n):
             i = k * self._stage
-            w[i:i + NX] = states[k]
-            w[i + NX:i + NX + NU] = inputs[k]
+            w[i : i + NX] = states[k]
+            w[i + NX : i + NX + NU] = inputs[k]
             if self.ns:
                 w[i + NX + NU] = slack[k]
-        w[n * self._stage:] = states[n]
+        w[n * self._stage :] = states[n]
         return w
 
     def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = self.settings.horizon
         stages = w[: n * self._stage].reshape(n, self._stage)
-        states = np.vstack([stages[:, :NX], w[n * self._stage:][None, :]])
-        inputs = stages[:, NX:NX + NU]
+        states = np.vstack([stages[:, :NX], w[n * self._stage :][None, :]])
+        inputs = stages[:, NX : NX + NU]
         slack = stages[:, NX + NU] if self.ns else np.zeros(n)
         return states, inputs, slack
 
@@ -361,7 +364,9 @@ class Nmpc:
         if not self.settings.barrier_condition or barrier_params is None:
             return True
         h = self.barrier_along(states, barrier_params)
-        return bool(np.all(np.isfinite(h)) and np.all(barrier_condition_values(h, self.settings.gamma) >= -_CBC_TOLERANCE))
+        return bool(
+            np.all(np.isfinite(h)) and np.all(barrier_condition_values(h, self.settings.gamma) >= -_CBC_TOLERANCE)
+        )
 
     def _usable(self, states: np.ndarray, inputs: np.ndarray, slack: np.ndarray) -> bool:
         s = self.settings
@@ -370,7 +375,8 @@ class Nmpc:
             return False
         v_lo = -s.v_max if s.allow_reverse else 0.0
         return bool(
-            np.all(inputs[:, 0] >= v_lo - 1e-3) and np.all(inputs[:, 0] <= s.v_max + 1e-3)
+            np.all(inputs[:, 0] >= v_lo - 1e-3)
+            and np.all(inputs[:, 0] <= s.v_max + 1e-3)
             and np.all(np.abs(inputs[:, 1]) <= s.w_max + 1e-3)
         )
 
@@ -430,9 +436,16 @@ class Nmpc:
                 self._lam_g = np.asarray(out["lam_g"]).ravel()
             h = self.barrier_along(states, barrier_params) if s.barrier_condition else np.full(len(states), np.nan)
             return NmpcResult(
-                command=self._clip(inputs[0]), states=states, inputs=inputs, success=True, status=status,
-                iterations=iterations, solve_ms=solve_ms, max_slack=float(np.max(slack, initial=0.0)),
-                min_predicted_h=float(np.min(h)), fallback=FALLBACK_NONE,
+                command=self._clip(inputs[0]),
+                states=states,
+                inputs=inputs,
+                success=True,
+                status=status,
+                iterations=iterations,
+                solve_ms=solve_ms,
+                max_slack=float(np.max(slack, initial=0.0)),
+                min_predicted_h=float(np.min(h)),
+                fallback=FALLBACK_NONE,
             )
         return self._fall_back(state, barrier_params, status, iterations, solve_ms)
 
@@ -448,17 +461,30 @@ class Nmpc:
             states = rollout(state, inputs, s.dt, s.lookahead)
             if self._plan_satisfies_condition(states, barrier_params):
                 self._prev_inputs = inputs  # keep shifting it if the next solve fails too
-                return self._fallback_result(states, inputs, barrier_params, FALLBACK_SHIFTED, status, iterations, solve_ms)
+                return self._fallback_result(
+                    states, inputs, barrier_params, FALLBACK_SHIFTED, status, iterations, solve_ms
+                )
         inputs = np.zeros((s.horizon, NU))
         states = rollout(state, inputs, s.dt, s.lookahead)
         return self._fallback_result(states, inputs, barrier_params, FALLBACK_BRAKE, status, iterations, solve_ms)
 
     def _fallback_result(self, states, inputs, barrier_params, kind, status, iterations, solve_ms) -> NmpcResult:
-        h = self.barrier_along(states, barrier_params) if self.settings.barrier_condition else np.full(len(states), np.nan)
+        h = (
+            self.barrier_along(states, barrier_params)
+            if self.settings.barrier_condition
+            else np.full(len(states), np.nan)
+        )
         return NmpcResult(
-            command=self._clip(inputs[0]), states=states, inputs=inputs, success=False, status=status,
-            iterations=iterations, solve_ms=solve_ms, max_slack=0.0,
-            min_predicted_h=float(np.min(h)) if np.all(np.isfinite(h)) else float("nan"), fallback=kind,
+            command=self._clip(inputs[0]),
+            states=states,
+            inputs=inputs,
+            success=False,
+            status=status,
+            iterations=iterations,
+            solve_ms=solve_ms,
+            max_slack=0.0,
+            min_predicted_h=float(np.min(h)) if np.all(np.isfinite(h)) else float("nan"),
+            fallback=kind,
         )
 
     def _clip(self, u: np.ndarray) -> tuple[float, float]:

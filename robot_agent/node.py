@@ -48,13 +48,17 @@ from typing import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from nmpc_lbf.processes import stop_event_on_signals  # noqa: E402
 from nmpc_lbf.wire.codec import decode, encode, header, msg_class, seconds_from_stamp, stamp_key  # noqa: E402
 from nmpc_lbf.wire.keys import CLOCK, RobotKeys  # noqa: E402
 from nmpc_lbf.wire.session import (  # noqa: E402
-    DEFAULT_ENDPOINT, add_config_argument, declare_publisher, endpoint_of, open_session,
+    DEFAULT_ENDPOINT,
+    add_config_argument,
+    declare_publisher,
+    endpoint_of,
+    open_session,
 )
 from robot_agent.observation import Pose, Scan  # noqa: E402
-from nmpc_lbf.processes import stop_event_on_signals  # noqa: E402
 
 log = logging.getLogger("agent")
 
@@ -136,8 +140,9 @@ def scan_from_msg(msg) -> Scan:
     if not _finite(msg.angle_min, msg.angle_max, msg.angle_increment, msg.range_min, msg.range_max):
         raise BadInput("scan geometry is not finite")
     if msg.angle_increment == 0 or not 0 <= msg.range_min < msg.range_max:
-        raise BadInput(f"scan geometry is inconsistent (increment {msg.angle_increment}, "
-                       f"range {msg.range_min}..{msg.range_max})")
+        raise BadInput(
+            f"scan geometry is inconsistent (increment {msg.angle_increment}, range {msg.range_min}..{msg.range_max})"
+        )
     rays = (msg.angle_max - msg.angle_min) / msg.angle_increment + 1
     if abs(rays - ranges.size) > 1.01:
         raise BadInput(f"scan has {ranges.size} ranges but its angles span {rays:.1f} rays")
@@ -394,8 +399,13 @@ class AgentNode:
             try:
                 handler(sample.payload.to_bytes())
             except Exception as exc:  # noqa: BLE001 - bad input must never kill the agent
-                self.warn(f"{what}:{type(exc).__name__}", "%s: skipping a bad message: %s", what,
-                          str(exc)[:200] or type(exc).__name__)
+                self.warn(
+                    f"{what}:{type(exc).__name__}",
+                    "%s: skipping a bad message: %s",
+                    what,
+                    str(exc)[:200] or type(exc).__name__,
+                )
+
         return callback
 
     def on_scan(self, payload: bytes) -> None:
@@ -449,8 +459,12 @@ class AgentNode:
                 continue
             key, scan, pose = observation
             if key * 1e-9 < self.clock - self.settings.stale_after_s:
-                self.warn("stale", "observation %.3f s went stale (clock %.3f s) before its step: skipped",
-                          key * 1e-9, self.clock)
+                self.warn(
+                    "stale",
+                    "observation %.3f s went stale (clock %.3f s) before its step: skipped",
+                    key * 1e-9,
+                    self.clock,
+                )
                 continue
             self._apply_pending_goal()
             self.control_step(key, scan, pose)
@@ -550,20 +564,36 @@ def build_parser() -> argparse.ArgumentParser:
         prog="nmpc-lbf agent", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--robot", required=True, help="robot name: the agent uses only the keys under NAME/")
-    parser.add_argument("--goal", nargs="+", metavar="X Y [THETA]",
-                        help="goal of the axle centre in the odometry frame (also settable on NAME/goal_pose)")
-    parser.add_argument("--connect", default=None,
-                        help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})")
+    parser.add_argument(
+        "--goal",
+        nargs="+",
+        metavar="X Y [THETA]",
+        help="goal of the axle centre in the odometry frame (also settable on NAME/goal_pose)",
+    )
+    parser.add_argument(
+        "--connect", default=None, help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})"
+    )
     add_config_argument(parser)
-    parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
-                        help="the controller (robot_agent.methods); the settings below go on top of its own "
-                             "(default %(default)s)")
+    parser.add_argument(
+        "--method",
+        choices=METHODS,
+        default=DEFAULT_METHOD,
+        help="the controller (robot_agent.methods); the settings below go on top of its own (default %(default)s)",
+    )
     d = NodeSettings(robot="x")
-    parser.add_argument("--stale-after", type=float, default=d.stale_after_s,
-                        help="skip observations older than this behind `clock`, s (default %(default)s)")
-    parser.add_argument("--cmd-vel-type", choices=sorted(CMD_VEL_TYPES), default=d.cmd_vel_type,
-                        help="what NAME/cmd_vel carries: geometry_msgs/msg/TwistStamped, or Twist as a TurtleBot3 "
-                             "on ROS 2 Humble takes (default %(default)s)")
+    parser.add_argument(
+        "--stale-after",
+        type=float,
+        default=d.stale_after_s,
+        help="skip observations older than this behind `clock`, s (default %(default)s)",
+    )
+    parser.add_argument(
+        "--cmd-vel-type",
+        choices=sorted(CMD_VEL_TYPES),
+        default=d.cmd_vel_type,
+        help="what NAME/cmd_vel carries: geometry_msgs/msg/TwistStamped, or Twist as a TurtleBot3 "
+        "on ROS 2 Humble takes (default %(default)s)",
+    )
     add_settings_arguments(parser)
     return parser
 
@@ -584,9 +614,14 @@ def main(argv: list[str]) -> int:
         method_settings(args.method, overrides)
     except SettingsError as exc:
         parser.error(str(exc))
-    settings = NodeSettings(robot=args.robot, goal=goal, connect=endpoint_of(args.connect, args.config),
-                            config=args.config, stale_after_s=args.stale_after,
-                            cmd_vel_type=args.cmd_vel_type)
+    settings = NodeSettings(
+        robot=args.robot,
+        goal=goal,
+        connect=endpoint_of(args.connect, args.config),
+        config=args.config,
+        stale_after_s=args.stale_after,
+        cmd_vel_type=args.cmd_vel_type,
+    )
 
     stop = stop_event_on_signals()
 

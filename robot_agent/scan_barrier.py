@@ -58,8 +58,9 @@ def scan_returns(scan: Scan, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     return points, ranges
 
 
-def nearest_thinned(points: np.ndarray, distances: np.ndarray, origin: np.ndarray, spacing: float,
-                    count: int) -> np.ndarray:
+def nearest_thinned(
+    points: np.ndarray, distances: np.ndarray, origin: np.ndarray, spacing: float, count: int
+) -> np.ndarray:
     """At most `count` of points (M, 2): per square cell of `spacing` (cells aligned at `origin`)
     the one with the least distance, then the nearest cells' points, nearest first. Deterministic
     (stable sorts, ties by scan order)."""
@@ -134,7 +135,7 @@ class ScanBarrier:
     def returns_of(self, params: np.ndarray) -> np.ndarray:
         """The real (not padding) returns held in a parameter vector, (M, 2)."""
         params = np.asarray(params, dtype=np.float64).ravel()
-        points = np.stack([params[: self.n_returns], params[self.n_returns:]], axis=1)
+        points = np.stack([params[: self.n_returns], params[self.n_returns :]], axis=1)
         return points[np.abs(points[:, 0]) < PAD / 2]
 
 

@@ -191,14 +191,26 @@ class DwaSettings:
             (self.dwa_sim_time > 0, "dwa_sim_time must be > 0"),
             (self.dwa_vx_samples >= 1 and self.dwa_vtheta_samples >= 1, "dwa_vx_samples, dwa_vtheta_samples >= 1"),
             (self.dwa_acc_lim_x > 0 and self.dwa_acc_lim_theta > 0, "dwa_acc_lim_x, dwa_acc_lim_theta must be > 0"),
-            (0 <= self.dwa_min_vel_x <= self.dwa_max_vel_x and self.dwa_max_vel_x > 0,
-             "0 <= dwa_min_vel_x <= dwa_max_vel_x, dwa_max_vel_x > 0"),
+            (
+                0 <= self.dwa_min_vel_x <= self.dwa_max_vel_x and self.dwa_max_vel_x > 0,
+                "0 <= dwa_min_vel_x <= dwa_max_vel_x, dwa_max_vel_x > 0",
+            ),
             (self.dwa_max_vel_theta > 0, "dwa_max_vel_theta must be > 0"),
             (self.dwa_linear_granularity > 0 and self.dwa_resolution > 0, "dwa_linear_granularity, dwa_resolution > 0"),
             (self.dwa_robot_radius > 0 and self.dwa_safety_margin >= 0, "dwa_robot_radius > 0, dwa_safety_margin >= 0"),
             (self.dwa_inflation_radius >= self.dwa_robot_radius, "dwa_inflation_radius must be >= dwa_robot_radius"),
-            (min(self.dwa_obstacle_scale, self.dwa_goal_dist_scale, self.dwa_goal_align_scale, self.dwa_speed_scale,
-                 self.dwa_cost_scaling_factor, self.dwa_forward_point_distance) >= 0, "dwa scales must be >= 0"),
+            (
+                min(
+                    self.dwa_obstacle_scale,
+                    self.dwa_goal_dist_scale,
+                    self.dwa_goal_align_scale,
+                    self.dwa_speed_scale,
+                    self.dwa_cost_scaling_factor,
+                    self.dwa_forward_point_distance,
+                )
+                >= 0,
+                "dwa scales must be >= 0",
+            ),
         ]
         for ok, message in checks:
             if not ok:
@@ -292,8 +304,13 @@ def field_docs(cls: type) -> dict[str, str]:
     docs: dict[str, str] = {}
     body = tree.body[0].body
     for node, after in zip(body, body[1:]):
-        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr)
-                and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(after, ast.Expr)
+            and isinstance(after.value, ast.Constant)
+            and isinstance(after.value.value, str)
+        ):
             docs[node.target.id] = " ".join(after.value.value.split())
     return docs
 
@@ -377,7 +394,7 @@ def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
     """One `--field-name` option per leaf setting; unset options keep the dataclass default."""
     group = parser.add_argument_group("controller settings (defaults are the paper's)")
     top = typing.get_type_hints(ControllerSettings)
-    for name, (owner, f, kind) in _leaf_fields().items():
+    for name, (owner, f, _kind) in _leaf_fields().items():
         default = _default(f)
         doc = field_docs(top[owner] if owner else ControllerSettings).get(name, "").replace("%", "%%")
         group.add_argument(
@@ -392,7 +409,7 @@ def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
 def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """The flat overrides {name: text} given on a command line built with `add_settings_arguments`."""
     return {
-        key[len("setting_"):]: value
+        key[len("setting_") :]: value
         for key, value in vars(args).items()
         if key.startswith("setting_") and value is not None
     }

@@ -86,8 +86,10 @@ class Tracker:
         angles = scan.angles[ok] + pose.theta
         points = np.column_stack([pose.x + ranges[ok] * np.cos(angles), pose.y + ranges[ok] * np.sin(angles)])
         dynamic = points[is_free(points)] if len(points) else points
-        return self.update([(c.mean(axis=0), float(np.max(np.hypot(*(c - c.mean(axis=0)).T))))
-                            for c in clusters(dynamic, self.s)], scan.stamp)
+        return self.update(
+            [(c.mean(axis=0), float(np.max(np.hypot(*(c - c.mean(axis=0)).T)))) for c in clusters(dynamic, self.s)],
+            scan.stamp,
+        )
 
     def update(self, measurements: list[tuple[np.ndarray, float]], t: float) -> list[Track]:
         """Predict every track to t, associate each measurement (centroid, radius) with the nearest
@@ -95,8 +97,14 @@ class Tracker:
         for track in self.tracks:
             self._predict(track, t)
         free = set(range(len(self.tracks)))
-        pairs = sorted(((math.dist(m[0], tr.position), i, j) for j, m in enumerate(measurements)
-                        for i, tr in enumerate(self.tracks)), key=lambda p: p[0])
+        pairs = sorted(
+            (
+                (math.dist(m[0], tr.position), i, j)
+                for j, m in enumerate(measurements)
+                for i, tr in enumerate(self.tracks)
+            ),
+            key=lambda p: p[0],
+        )
         used = set()
         for distance, i, j in pairs:
             if distance > self.s.gate or i not in free or j in used:
@@ -106,7 +114,7 @@ class Tracker:
             self._correct(self.tracks[i], *measurements[j], t)
         for j, (centre, radius) in enumerate(measurements):
             if j not in used:
-                covariance = np.diag([self.s.measurement_std ** 2] * 2 + [1.0, 1.0])
+                covariance = np.diag([self.s.measurement_std**2] * 2 + [1.0, 1.0])
                 self.tracks.append(Track(self._next, np.array([*centre, 0.0, 0.0]), covariance, radius, t, t))
                 self._next += 1
         self.tracks = [tr for tr in self.tracks if t - tr.stamp <= self.s.lifetime_s]
@@ -118,8 +126,14 @@ class Tracker:
             return
         f = np.eye(4)
         f[0, 2] = f[1, 3] = dt
-        q = self.s.accel_std ** 2 * np.array([[dt ** 4 / 4, 0, dt ** 3 / 2, 0], [0, dt ** 4 / 4, 0, dt ** 3 / 2],
-                                               [dt ** 3 / 2, 0, dt ** 2, 0], [0, dt ** 3 / 2, 0, dt ** 2]])
+        q = self.s.accel_std**2 * np.array(
+            [
+                [dt**4 / 4, 0, dt**3 / 2, 0],
+                [0, dt**4 / 4, 0, dt**3 / 2],
+                [dt**3 / 2, 0, dt**2, 0],
+                [0, dt**3 / 2, 0, dt**2],
+            ]
+        )
         track.state = f @ track.state
         track.covariance = f @ track.covariance @ f.T + q
         track.t = t
@@ -128,7 +142,7 @@ class Tracker:
         h = np.zeros((2, 4))
         h[0, 0] = h[1, 1] = 1.0
         innovation = np.asarray(centre) - h @ track.state
-        s = h @ track.covariance @ h.T + np.eye(2) * self.s.measurement_std ** 2
+        s = h @ track.covariance @ h.T + np.eye(2) * self.s.measurement_std**2
         gain = track.covariance @ h.T @ np.linalg.inv(s)
         track.state = track.state + gain @ innovation
         track.covariance = (np.eye(4) - gain @ h) @ track.covariance

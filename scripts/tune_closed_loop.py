@@ -1,6 +1,6 @@
 """Dev tool: run scenarios in the in-process closed loop (tests/closed_loop.py) and print results.
 
-    python scripts/tune_closed_loop.py deploy/scenarios/swap8.toml [--set side_bias=0.5 ...]
+python scripts/tune_closed_loop.py deploy/scenarios/swap8.toml [--set side_bias=0.5 ...]
 """
 
 from __future__ import annotations
@@ -13,7 +13,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 import torch  # noqa: E402
-
 from closed_loop import run_closed_loop  # noqa: E402
 
 
@@ -36,9 +35,12 @@ def main() -> int:
         if world.step_index % every == 0:
             d = result.diagnostics
             x, y, _ = world.pose(name)
-            print(f"  t={world.t:6.1f} {name} {d.phase[:5]} goal {d.goal_distance_m:5.2f} m at ({x:+.2f},{y:+.2f}) "
-                  f"cmd ({result.command[0]:+.2f},{result.command[1]:+.2f}) h {d.min_predicted_h:+.3f} "
-                  f"fb {d.fallbacks_total}", flush=True)
+            print(
+                f"  t={world.t:6.1f} {name} {d.phase[:5]} goal {d.goal_distance_m:5.2f} m at ({x:+.2f},{y:+.2f}) "
+                f"cmd ({result.command[0]:+.2f},{result.command[1]:+.2f}) h {d.min_predicted_h:+.3f} "
+                f"fb {d.fallbacks_total}",
+                flush=True,
+            )
 
     ok = True
     for path in args.scenarios:
@@ -47,9 +49,22 @@ def main() -> int:
         ok &= outcome.success
         if args.json:
             with open(args.json, "a") as f:
-                robots = {n: {k: v for k, v in vars(r).items() if k not in ("solve_ms", "step_ms")} for n, r in outcome.robots.items()}
-                f.write(json.dumps({"scenario": path, "success": outcome.success, "sim_time_s": outcome.sim_time_s,
-                                    "wall_time_s": outcome.wall_time_s, "robots": robots}) + "\n")
+                robots = {
+                    n: {k: v for k, v in vars(r).items() if k not in ("solve_ms", "step_ms")}
+                    for n, r in outcome.robots.items()
+                }
+                f.write(
+                    json.dumps(
+                        {
+                            "scenario": path,
+                            "success": outcome.success,
+                            "sim_time_s": outcome.sim_time_s,
+                            "wall_time_s": outcome.wall_time_s,
+                            "robots": robots,
+                        }
+                    )
+                    + "\n"
+                )
     return 0 if ok else 1
 
 

@@ -106,7 +106,9 @@ def run_closed_loop(
             for name, controller in controllers.items():
                 if world.has_collided(name):
                     continue
-                result: StepResult = controller.step(scan_of(observations[name], scenario.lidar), pose_of(observations[name]))
+                result: StepResult = controller.step(
+                    scan_of(observations[name], scenario.lidar), pose_of(observations[name])
+                )
                 commands[name] = result.command
                 d = result.diagnostics
                 out = outcomes[name]

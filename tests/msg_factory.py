@@ -8,9 +8,16 @@ from rosbags.typesys.base import Nodetype
 from nmpc_lbf.wire.codec import TYPESTORE
 
 NUMPY_DTYPES = {
-    "float32": np.float32, "float64": np.float64, "int8": np.int8, "uint8": np.uint8,
-    "int16": np.int16, "uint16": np.uint16, "int32": np.int32, "uint32": np.uint32,
-    "int64": np.int64, "uint64": np.uint64,
+    "float32": np.float32,
+    "float64": np.float64,
+    "int8": np.int8,
+    "uint8": np.uint8,
+    "int16": np.int16,
+    "uint16": np.uint16,
+    "int32": np.int32,
+    "uint32": np.uint32,
+    "int64": np.int64,
+    "uint64": np.uint64,
 }
 
 

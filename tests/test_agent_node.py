@@ -11,14 +11,19 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from nmpc_log import synthetic
 
 from nmpc_lbf.wire.codec import decode, encode, header, msg_class, stamp_key
 from nmpc_lbf.wire.keys import CLOCK, RobotKeys
 from nmpc_lbf.wire.session import open_session
-from nmpc_log import synthetic
-from robot_agent import node
 from robot_agent.node import (
-    AgentNode, BadInput, NodeSettings, ObservationPairer, cmd_vel_msg, pose_from_odom, scan_from_msg,
+    AgentNode,
+    BadInput,
+    NodeSettings,
+    ObservationPairer,
+    cmd_vel_msg,
+    pose_from_odom,
+    scan_from_msg,
     yaw_from_quaternion,
 )
 from robot_agent.observation import Pose, Scan
@@ -27,7 +32,9 @@ SCAN, ODOM, TWIST = "sensor_msgs/msg/LaserScan", "nav_msgs/msg/Odometry", "geome
 
 
 def quaternion(yaw: float, scale: float = 1.0):
-    return msg_class("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=scale * math.sin(yaw / 2), w=scale * math.cos(yaw / 2))
+    return msg_class("geometry_msgs/msg/Quaternion")(
+        x=0.0, y=0.0, z=scale * math.sin(yaw / 2), w=scale * math.cos(yaw / 2)
+    )
 
 
 # ---- transport-free ------------------------------------------------------------------------------
@@ -171,13 +178,17 @@ class StandInController:
     def barrier_snapshot(self):
         from robot_agent.barrier_export import BarrierSnapshot
 
-        return BarrierSnapshot((2, 1), np.array([0.5, -0.5, 0.1]), np.zeros(2), 1.0, self.steps[-1] if self.steps else 0.0)
+        return BarrierSnapshot(
+            (2, 1), np.array([0.5, -0.5, 0.1]), np.zeros(2), 1.0, self.steps[-1] if self.steps else 0.0
+        )
 
 
 class Inbox:
     def __init__(self, session, keys):
         self.queues = {k: queue.Queue() for k in keys}
-        self.subs = [session.declare_subscriber(k, lambda s, k=k: self.queues[k].put(s.payload.to_bytes())) for k in keys]
+        self.subs = [
+            session.declare_subscriber(k, lambda s, k=k: self.queues[k].put(s.payload.to_bytes())) for k in keys
+        ]
 
     def get(self, key, typename, timeout=5.0):
         return decode(self.queues[key].get(timeout=timeout), typename)
@@ -225,7 +236,9 @@ def test_node_answers_each_stamp_once_off_the_callback_thread_and_takes_new_goal
         goal = msg_class("geometry_msgs/msg/PoseStamped")(
             header=header(0.0, "odom"),
             pose=msg_class("geometry_msgs/msg/Pose")(
-                position=msg_class("geometry_msgs/msg/Point")(x=0.2, y=1.0, z=0.0), orientation=quaternion(1.0)))
+                position=msg_class("geometry_msgs/msg/Point")(x=0.2, y=1.0, z=0.0), orientation=quaternion(1.0)
+            ),
+        )
         world.put(keys.goal_pose, encode(goal, "geometry_msgs/msg/PoseStamped"))
         time.sleep(0.3)
         publish_observation(world, keys, 0.10)
@@ -258,8 +271,9 @@ def test_node_skips_stale_observations_and_starts_over_when_the_clock_goes_back(
         agent = AgentNode(agent_session, controller, NodeSettings(robot="tb3_8"))
         agent.start()
         time.sleep(0.2)
-        clock = lambda t: world.put(CLOCK, encode(msg_class("rosgraph_msgs/msg/Clock")(clock=header(t).stamp),
-                                                  "rosgraph_msgs/msg/Clock"))
+        clock = lambda t: world.put(
+            CLOCK, encode(msg_class("rosgraph_msgs/msg/Clock")(clock=header(t).stamp), "rosgraph_msgs/msg/Clock")
+        )
         clock(10.0)
         time.sleep(0.2)
         publish_observation(world, keys, 9.0)  # 1 s behind the clock: stale
@@ -282,8 +296,19 @@ def test_agent_process_survives_garbage_and_nan_and_never_publishes_nan(processe
     with open_session(router) as world:
         commands = queue.Queue()
         world.declare_subscriber(keys.cmd_vel, lambda s: commands.put(s.payload.to_bytes()))
-        agent = processes.start("agent", "agent", "--robot", "tb3_1", "--goal", "1.0", "0.0", "--connect", router,
-                                ready="agent ready", timeout=120)
+        agent = processes.start(
+            "agent",
+            "agent",
+            "--robot",
+            "tb3_1",
+            "--goal",
+            "1.0",
+            "0.0",
+            "--connect",
+            router,
+            ready="agent ready",
+            timeout=120,
+        )
         time.sleep(0.3)
         ranges = np.full(360, np.inf)
         ranges[170:190] = 1.2  # a wall behind
@@ -293,9 +318,14 @@ def test_agent_process_survives_garbage_and_nan_and_never_publishes_nan(processe
         bad_quat = synthetic.odometry(0.10, 0.0, 0.0, 0.0)
         bad_quat.pose.pose.orientation = quaternion(0.0, 0.0)
         inputs = [
-            (keys.scan, b"\x00\x01\x00garbage"), (keys.odom, b"\xff" * 7), (keys.goal_pose, b"nope"), (CLOCK, b""),
-            (keys.scan, encode(synthetic.laser_scan(0.05, ranges), SCAN)), (keys.odom, encode(bad_pose, ODOM)),
-            (keys.scan, encode(synthetic.laser_scan(0.10, ranges), SCAN)), (keys.odom, encode(bad_quat, ODOM)),
+            (keys.scan, b"\x00\x01\x00garbage"),
+            (keys.odom, b"\xff" * 7),
+            (keys.goal_pose, b"nope"),
+            (CLOCK, b""),
+            (keys.scan, encode(synthetic.laser_scan(0.05, ranges), SCAN)),
+            (keys.odom, encode(bad_pose, ODOM)),
+            (keys.scan, encode(synthetic.laser_scan(0.10, ranges), SCAN)),
+            (keys.odom, encode(bad_quat, ODOM)),
             (keys.scan, encode(synthetic.laser_scan(0.15, nan_ranges), SCAN)),
             (keys.odom, encode(synthetic.odometry(0.15, 0.0, 0.0, 0.0), ODOM)),
         ]

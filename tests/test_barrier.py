@@ -1,6 +1,5 @@
 """Online barrier learning on a synthetic scan of a known circle, trust, and export equality."""
 
-import casadi
 import numpy as np
 import pytest
 import torch
@@ -56,7 +55,13 @@ def test_start_up_ends_trusted_and_learns_the_circle(trained):
     toward = (CENTER - [POSE.x, POSE.y]) / np.linalg.norm(CENTER - [POSE.x, POSE.y])
     normal = np.array([-toward[1], toward[0]])
     face = CENTER - RADIUS * toward
-    inside = [face, face + 0.05 * toward, face + 0.1 * toward, face + 0.1 * toward + 0.1 * normal, CENTER - 0.1 * normal]
+    inside = [
+        face,
+        face + 0.05 * toward,
+        face + 0.1 * toward,
+        face + 0.1 * toward + 0.1 * normal,
+        CENTER - 0.1 * normal,
+    ]
     assert np.all(learner.value(np.array(inside)) < 0)
     # clearly free space (>= 0.4 m from the obstacle, inside the sampled disc) is safe, the robot too
     free = np.array([[POSE.x, POSE.y], [0.0, 0.5], [0.5, 1.2], [0.5, -0.2], [0.9, -0.4], [1.3, 1.3]])
@@ -133,6 +138,7 @@ def test_bad_settings_are_errors():
 
 
 # -- learning only what the scan changes (BarrierSettings.fit_check) -------------------------------
+
 
 def ready_learner(**settings):
     samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())

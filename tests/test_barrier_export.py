@@ -38,7 +38,10 @@ def snapshot_of(net, layer_sizes, offset, scale):
 
 def test_n_parameters_counts_weights_biases_and_transform():
     assert n_parameters((2, 3, 1)) == (3 * 2 + 3) + (1 * 3 + 1) + 3
-    assert n_parameters(PAPER_LAYER_SIZES) == 2 * 32 + 32 + 32 * 32 + 32 + 32 * 16 + 16 + 16 * 16 + 16 + 16 * 8 + 8 + 8 + 1 + 3
+    assert (
+        n_parameters(PAPER_LAYER_SIZES)
+        == 2 * 32 + 32 + 32 * 32 + 32 + 32 * 16 + 16 + 16 * 16 + 16 + 16 * 8 + 8 + 8 + 1 + 3
+    )
 
 
 @pytest.mark.parametrize("layer_sizes", [PAPER_LAYER_SIZES, (2, 5, 1), (2, 1)])

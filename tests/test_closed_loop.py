@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from closed_loop import run_closed_loop
 
 torch.set_num_threads(1)
@@ -37,9 +36,9 @@ goal = [1.5, 0.0]
 """
 
 
-# The right-hand-rule detour also reads the learned barrier; it is off in both runs so that the
-# barrier condition is the only difference between them.
-NO_DETOUR = {"detour_angle": 0.0}
+# The right-hand-rule detour reads the learned barrier and the local planner steers round what the
+# scans show; both are off in both runs so that the barrier condition is the only difference.
+NO_DETOUR = {"detour_angle": 0.0, "planner": "none"}
 
 
 @pytest.fixture

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import pytest
 import zenoh
-
 from conftest import REPO
+
 from nmpc_lbf.wire.keys import CLOCK, RobotKeys, type_of_key
 from nmpc_lbf.wire.session import open_session
 
@@ -118,8 +118,9 @@ class Watch:
 def start_agent(processes, router: str, session: zenoh.Session, robot: str, goal: list[str]) -> str:
     """Start the agent of `robot`; return its session's Zenoh id, found by observing the router."""
     before = router_sessions(session)
-    processes.start(robot, "agent", "--robot", robot, "--goal", *goal, "--connect", router,
-                    ready="agent ready", timeout=120)
+    processes.start(
+        robot, "agent", "--robot", robot, "--goal", *goal, "--connect", router, ready="agent ready", timeout=120
+    )
     new = router_sessions(session) - before
     assert len(new) == 1, f"expected exactly one new session for the agent of {robot}, saw {new}"
     (zid,) = new
@@ -164,8 +165,9 @@ def test_violations_flags_a_session_that_reads_ground_truth_or_a_neighbour(route
 @pytest.mark.integration
 def test_running_agents_touch_only_their_own_keys_and_clock(processes, router):
     with open_session(router) as observer:
-        processes.start("world", "world", str(SCENARIO), "--connect", router, "--step-timeout", "2",
-                        ready="world ready")
+        processes.start(
+            "world", "world", str(SCENARIO), "--connect", router, "--step-timeout", "2", ready="world ready"
+        )
         watch = Watch(observer)
         try:
             zid_1 = start_agent(processes, router, observer, "tb3_1", ["1.0", "0.5"])
@@ -174,8 +176,9 @@ def test_running_agents_touch_only_their_own_keys_and_clock(processes, router):
             seen = watch.seen()
             for key in seen:
                 for suffix in AGENT_PUBLISHED:
-                    assert not zenoh.KeyExpr(f"tb3_2/{suffix}").intersects(zenoh.KeyExpr(key)), \
+                    assert not zenoh.KeyExpr(f"tb3_2/{suffix}").intersects(zenoh.KeyExpr(key)), (
                         f"{key} was published while tb3_2 had no agent"
+                    )
             zid_2 = start_agent(processes, router, observer, "tb3_2", ["1.0", "-0.5"])
             wait_for_key(watch, "tb3_2/cmd_vel", 30)
             wait_for_key(watch, "tb3_1/nmpc/barrier", 1)
@@ -187,10 +190,17 @@ def test_running_agents_touch_only_their_own_keys_and_clock(processes, router):
             mine = {(d.kind, d.key) for d in declarations if d.session == zid}
             keys = RobotKeys(robot)
             # what the agent must declare, so that the check above is not vacuous
-            for expected in [("subscriber", keys.scan), ("subscriber", keys.odom), ("subscriber", keys.goal_pose),
-                             ("subscriber", CLOCK), ("publisher", keys.cmd_vel), ("publisher", keys.plan),
-                             ("publisher", keys.diagnostics), ("publisher", keys.barrier),
-                             ("token", keys.agent_token)]:
+            for expected in [
+                ("subscriber", keys.scan),
+                ("subscriber", keys.odom),
+                ("subscriber", keys.goal_pose),
+                ("subscriber", CLOCK),
+                ("publisher", keys.cmd_vel),
+                ("publisher", keys.plan),
+                ("publisher", keys.diagnostics),
+                ("publisher", keys.barrier),
+                ("token", keys.agent_token),
+            ]:
                 assert expected in mine, f"{robot}'s agent session {zid} did not declare {expected}: {sorted(mine)}"
             assert violations(declarations, zid, robot) == []
 

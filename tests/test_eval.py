@@ -84,8 +84,9 @@ paths = ["bad_agent.toml"]
 
 
 def eval_command(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "nmpc_lbf.cli", "eval", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=REPO)
+    return subprocess.run(
+        [sys.executable, "-m", "nmpc_lbf.cli", "eval", *args], capture_output=True, text=True, timeout=timeout, cwd=REPO
+    )
 
 
 @pytest.fixture
@@ -113,7 +114,8 @@ def test_tiny_suite_end_to_end(tiny_suite, tmp_path):
     assert result.returncode == 1, result.stdout + result.stderr  # 1: the broken episode is an error row
     rows = read_rows(out / "results.jsonl")
     assert sorted((r["episode"], r["method"]) for r in rows) == sorted(
-        (e, m) for e in ("obstacle_ahead/000", "short_swap/000", "broken/000") for m in ("nmpc_lbf", "no_barrier"))
+        (e, m) for e in ("obstacle_ahead/000", "short_swap/000", "broken/000") for m in ("nmpc_lbf", "no_barrier")
+    )
     by_key = {(r["episode"], r["method"]): r for r in rows}
 
     # the suite detects unsafety, and the learned barrier is what prevents it
@@ -134,8 +136,12 @@ def test_tiny_suite_end_to_end(tiny_suite, tmp_path):
         cell = summary["results"][method][family]
         n = sum(counts.values())
         assert cell["episodes"] == n
-        for outcome, key in (("success", "success_rate"), ("collision", "collision_rate"),
-                             ("timeout", "timeout_rate"), ("error", "error_rate")):
+        for outcome, key in (
+            ("success", "success_rate"),
+            ("collision", "collision_rate"),
+            ("timeout", "timeout_rate"),
+            ("error", "error_rate"),
+        ):
             assert cell[key] == pytest.approx(counts[outcome] / n)
         assert cell["success_ci95"][0] <= cell["success_rate"] <= cell["success_ci95"][1]
     table = (out / "table.md").read_text()
@@ -170,8 +176,13 @@ def test_in_process_episode_equals_the_real_runtime(tmp_path):
     scenario = load_scenario(scenario_path)
     in_process = run_episode(scenario, "nmpc_lbf")
     out = tmp_path / "run"
-    code = subprocess.run([sys.executable, "-m", "nmpc_lbf.cli", "run", str(scenario_path), "--out", str(out),
-                           "--quiet"], capture_output=True, text=True, timeout=300, cwd=REPO).returncode
+    code = subprocess.run(
+        [sys.executable, "-m", "nmpc_lbf.cli", "run", str(scenario_path), "--out", str(out), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    ).returncode
     assert code == 0
     suite_path = tmp_path / "one.toml"
     suite_path.write_text(f'[suite]\nname = "one"\n\n[[family]]\nkind = "file"\npaths = ["{scenario_path}"]\n')
@@ -193,7 +204,10 @@ def test_export_writes_runnable_scenarios(tiny_suite, tmp_path):
     assert result.returncode == 0, result.stderr
     files = sorted(out.rglob("*.toml"))
     assert [f.relative_to(out).as_posix() for f in files] == [
-        "broken/000.toml", "obstacle_ahead/000.toml", "short_swap/000.toml"]
+        "broken/000.toml",
+        "obstacle_ahead/000.toml",
+        "short_swap/000.toml",
+    ]
     assert len(load_scenario(out / "short_swap" / "000.toml").robots) == 2
 
 
@@ -210,15 +224,29 @@ def test_bad_suite_and_method_are_clear_errors(tiny_suite, tmp_path):
 @pytest.mark.integration
 def test_dask_local_cluster_runs_the_episodes(tiny_suite, tmp_path):
     import distributed  # the [test] extra installs it
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                  dashboard_address=None) as cluster:
+
+    with distributed.LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
         out = tmp_path / "dask"
-        result = eval_command(str(tiny_suite), "--out", str(out), "--dask", cluster.scheduler_address,
-                              "--families", "obstacle_ahead", "--methods", "no_barrier", "--rerun-failures", "0")
+        result = eval_command(
+            str(tiny_suite),
+            "--out",
+            str(out),
+            "--dask",
+            cluster.scheduler_address,
+            "--families",
+            "obstacle_ahead",
+            "--methods",
+            "no_barrier",
+            "--rerun-failures",
+            "0",
+        )
         assert result.returncode == 0, result.stdout + result.stderr
     rows = read_rows(out / "results.jsonl")
-    assert [(r["episode"], r["method"], r["outcome"]) for r in rows] == [("obstacle_ahead/000", "no_barrier",
-                                                                         "collision")]
+    assert [(r["episode"], r["method"], r["outcome"]) for r in rows] == [
+        ("obstacle_ahead/000", "no_barrier", "collision")
+    ]
 
 
 @pytest.mark.integration
@@ -227,12 +255,26 @@ def test_zenoh_transport_gives_the_in_process_outcome(tiny_suite, tmp_path):
     rows = {}
     for transport in ("inprocess", "zenoh"):
         out = tmp_path / transport
-        result = eval_command(str(tiny_suite), "--out", str(out), "--transport", transport, "--workers", "1",
-                              "--families", "obstacle_ahead", "--methods", "nmpc_lbf", "--rerun-failures", "0")
+        result = eval_command(
+            str(tiny_suite),
+            "--out",
+            str(out),
+            "--transport",
+            transport,
+            "--workers",
+            "1",
+            "--families",
+            "obstacle_ahead",
+            "--methods",
+            "nmpc_lbf",
+            "--rerun-failures",
+            "0",
+        )
         assert result.returncode == 0, result.stdout + result.stderr
         (rows[transport],) = read_rows(out / "results.jsonl")
     assert (tmp_path / "zenoh" / "runs" / "obstacle_ahead" / "000" / "nmpc_lbf" / "run.mcap").stat().st_size > 0
     for key in ("outcome", "reached", "collisions", "makespan_s", "mean_time_to_goal_s"):
         assert rows["zenoh"][key] == rows["inprocess"][key], key
-    assert rows["zenoh"]["min_clearance_obstacle_m"] == pytest.approx(rows["inprocess"]["min_clearance_obstacle_m"],
-                                                                      abs=0.02)
+    assert rows["zenoh"]["min_clearance_obstacle_m"] == pytest.approx(
+        rows["inprocess"]["min_clearance_obstacle_m"], abs=0.02
+    )

@@ -26,23 +26,39 @@ def test_wilson_interval_contains_the_estimate(k, n):
 
 
 def _row(episode, method, outcome, family="f", **extra):
-    row = {"suite": "s", "family": family, "kind": "swap", "episode": episode, "index": 0, "seed": 1,
-           "method": method, "outcome": outcome, "robots": 2, "reached": 2 if outcome == "success" else 1,
-           "makespan_s": 10.0 if outcome == "success" else None, "min_clearance_obstacle_m": 0.1,
-           "min_clearance_robot_m": 0.2, "path_length_ratio": 1.1}
+    row = {
+        "suite": "s",
+        "family": family,
+        "kind": "swap",
+        "episode": episode,
+        "index": 0,
+        "seed": 1,
+        "method": method,
+        "outcome": outcome,
+        "robots": 2,
+        "reached": 2 if outcome == "success" else 1,
+        "makespan_s": 10.0 if outcome == "success" else None,
+        "min_clearance_obstacle_m": 0.1,
+        "min_clearance_robot_m": 0.2,
+        "path_length_ratio": 1.1,
+    }
     row.update(extra)
     return row
 
 
 def test_summary_rates_sum_to_one_and_total_pools_families():
-    rows = [_row("a/000", "m", "success"), _row("a/001", "m", "collision", min_clearance_obstacle_m=-0.05),
-            _row("b/000", "m", "timeout", family="g"), _row("b/001", "m", "error", family="g"),
-            _row("a/000", "n", "success")]
+    rows = [
+        _row("a/000", "m", "success"),
+        _row("a/001", "m", "collision", min_clearance_obstacle_m=-0.05),
+        _row("b/000", "m", "timeout", family="g"),
+        _row("b/001", "m", "error", family="g"),
+        _row("a/000", "n", "success"),
+    ]
     summary = summarize(rows, "s", ("n", "m"))
     assert summary["methods"] == ["n", "m"]
     assert summary["families"] == ["f", "g"]
     assert summary["episodes"] == 4
-    for method, families in summary["results"].items():
+    for families in summary["results"].values():
         for cell in families.values():
             total = cell["success_rate"] + cell["collision_rate"] + cell["timeout_rate"] + cell["error_rate"]
             assert math.isclose(total, 1.0, abs_tol=1e-9)
@@ -65,8 +81,13 @@ def test_outputs_written_from_rows(tmp_path):
 
 def test_results_file_resume_drops_error_rows_and_torn_lines(tmp_path):
     path = tmp_path / "results.jsonl"
-    path.write_text(json.dumps(_row("a/000", "m", "success")) + "\n" + json.dumps(_row("a/001", "m", "error"))
-                    + "\n" + '{"episode": "a/00')
+    path.write_text(
+        json.dumps(_row("a/000", "m", "success"))
+        + "\n"
+        + json.dumps(_row("a/001", "m", "error"))
+        + "\n"
+        + '{"episode": "a/00'
+    )
     results = ResultsFile(path, resume=True)
     results.close()
     rows = read_rows(path)

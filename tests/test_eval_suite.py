@@ -120,8 +120,10 @@ def test_crossing_robots_start_on_every_side_and_cross_to_the_opposite_one():
         start, goal = np.array(robot.start[:2]), np.array(robot.goal[:2])
         axis = int(np.argmax(np.abs(start)))
         assert abs(start[axis]) == pytest.approx(1.6) and goal[axis] == pytest.approx(-start[axis])
-    sides = {(int(np.argmax(np.abs(r.start[:2]))), np.sign(r.start[int(np.argmax(np.abs(r.start[:2])))]))
-             for r in scenario.robots}
+    sides = {
+        (int(np.argmax(np.abs(r.start[:2]))), np.sign(r.start[int(np.argmax(np.abs(r.start[:2])))]))
+        for r in scenario.robots
+    }
     assert len(sides) == 4
 
 
@@ -152,8 +154,9 @@ def test_default_duration_covers_the_way_at_top_speed_generously():
 
 
 def test_impossible_keys_fail_after_bounded_draws_naming_the_family(tmp_path):
-    path = write_suite(tmp_path, suite_text('[[family]]\nkind = "swap"\nname = "crowd"\nepisodes = 1\n'
-                                            'robots = 40\nradius = 0.5\n'))
+    path = write_suite(
+        tmp_path, suite_text('[[family]]\nkind = "swap"\nname = "crowd"\nepisodes = 1\nrobots = 40\nradius = 0.5\n')
+    )
     with pytest.raises(SuiteError, match=rf"family\[0\]: swap family 'crowd', episode 0: .*{MAX_TRIES} draws"):
         load_suite(path).episodes()
 
@@ -164,10 +167,15 @@ def wall_scenario(gap: float | None) -> dict:
     if gap is None:
         wall = [{"shape": "segment", "points": [[0.0, -2.0], [0.0, 2.0]]}]
     else:
-        wall = [{"shape": "box", "center": [0.0, (-2.0 - gap / 2) / 2], "size": [0.1, 2.0 - gap / 2]},
-                {"shape": "box", "center": [0.0, (2.0 + gap / 2) / 2], "size": [0.1, 2.0 - gap / 2]}]
-    return {"world": {"bounds": [-3.0, -2.0, 3.0, 2.0]}, "obstacles": wall,
-            "robots": [{"name": "a", "start": [-2.0, 1.2, 0.0], "goal": [2.0, 1.2]}]}
+        wall = [
+            {"shape": "box", "center": [0.0, (-2.0 - gap / 2) / 2], "size": [0.1, 2.0 - gap / 2]},
+            {"shape": "box", "center": [0.0, (2.0 + gap / 2) / 2], "size": [0.1, 2.0 - gap / 2]},
+        ]
+    return {
+        "world": {"bounds": [-3.0, -2.0, 3.0, 2.0]},
+        "obstacles": wall,
+        "robots": [{"name": "a", "start": [-2.0, 1.2, 0.0], "goal": [2.0, 1.2]}],
+    }
 
 
 def test_path_check_finds_no_path_through_a_closed_wall():
@@ -189,8 +197,10 @@ def test_path_check_refuses_a_gap_the_grown_disc_does_not_fit():
 
 def test_path_check_reports_crowded_and_blocked_starts_and_goals():
     data = wall_scenario(1.0)
-    data["robots"] = [{"name": "a", "start": [-2.0, 1.2, 0.0], "goal": [2.0, 1.2]},
-                      {"name": "b", "start": [-2.0, 1.2 - ROBOT_SPACING + 0.02, 0.0], "goal": [0.2, 1.5]}]
+    data["robots"] = [
+        {"name": "a", "start": [-2.0, 1.2, 0.0], "goal": [2.0, 1.2]},
+        {"name": "b", "start": [-2.0, 1.2 - ROBOT_SPACING + 0.02, 0.0], "goal": [0.2, 1.5]},
+    ]
     problems = check_scenario(parse_scenario(data)).problems
     assert any(p.startswith("a: start") and "from the start of b" in p for p in problems)
     assert any(p.startswith("b: goal") and "static obstacle" in p for p in problems)
@@ -198,8 +208,16 @@ def test_path_check_reports_crowded_and_blocked_starts_and_goals():
 
 def test_path_check_keeps_starts_and_goals_off_a_moving_obstacles_sweep():
     data = wall_scenario(1.0)
-    data["obstacles"].append({"shape": "circle", "center": [2.0, -1.5], "radius": 0.15,
-                              "waypoints": [[2.0, 1.8]], "speed": 0.1, "motion": "pingpong"})
+    data["obstacles"].append(
+        {
+            "shape": "circle",
+            "center": [2.0, -1.5],
+            "radius": 0.15,
+            "waypoints": [[2.0, 1.8]],
+            "speed": 0.1,
+            "motion": "pingpong",
+        }
+    )
     problems = check_scenario(parse_scenario(data)).problems
     assert len(problems) == 1 and problems[0].startswith("a: goal") and "sweep of obstacle:2" in problems[0]
 
@@ -214,21 +232,24 @@ def test_unknown_key_names_the_file_and_the_key(tmp_path):
         load_suite(path)
 
 
-@pytest.mark.parametrize("family, key, expected", [
-    ('kind = "doorway"\nepisodes = 1\ngap = -1', r"family\[0\]\.gap", "expected a number > 0, got -1$"),
-    ('kind = "swap"\nepisodes = 0', r"family\[0\]\.episodes", "expected an integer >= 1, got 0"),
-    ('kind = "swap"', r"family\[0\]\.episodes", "missing"),
-    ('kind = "swap"\nepisodes = 1\nrobots = 2.5', r"family\[0\]\.robots", "expected an integer"),
-    ('kind = "crossing"\nepisodes = 1\narea = [4.0]', r"family\[0\]\.area", "expected an array of 2 numbers"),
-    ('kind = "crossing"\nepisodes = 1\narea = [4.0, 0]', r"family\[0\]\.area\[1\]", "expected a number > 0"),
-    ('kind = "swp"\nepisodes = 1', r"family\[0\]\.kind", "expected one of swap, random_field"),
-    ('kind = "swap"\nepisodes = 1\nmethods = []', r"family\[0\]\.methods", "non-empty array of method names"),
-    ('kind = "swap"\nepisodes = 1\nduration = 0', r"family\[0\]\.duration", "expected a number > 0"),
-    ('kind = "swap"\nepisodes = 1\nnoise_std = "x"', r"family\[0\]\.noise_std", "expected a finite number"),
-    ('kind = "swap"\nepisodes = 1\nname = "a/b"', r"family\[0\]\.name", "expected a name"),
-    ('kind = "file"\npaths = ["missing.toml"]', r"family\[0\]\.paths\[0\]", "cannot read"),
-    ('kind = "file"\npaths = ["x.toml"]\nepisodes = 2', r"family\[0\]\.episodes", "unknown key of kind file"),
-])
+@pytest.mark.parametrize(
+    "family, key, expected",
+    [
+        ('kind = "doorway"\nepisodes = 1\ngap = -1', r"family\[0\]\.gap", "expected a number > 0, got -1$"),
+        ('kind = "swap"\nepisodes = 0', r"family\[0\]\.episodes", "expected an integer >= 1, got 0"),
+        ('kind = "swap"', r"family\[0\]\.episodes", "missing"),
+        ('kind = "swap"\nepisodes = 1\nrobots = 2.5', r"family\[0\]\.robots", "expected an integer"),
+        ('kind = "crossing"\nepisodes = 1\narea = [4.0]', r"family\[0\]\.area", "expected an array of 2 numbers"),
+        ('kind = "crossing"\nepisodes = 1\narea = [4.0, 0]', r"family\[0\]\.area\[1\]", "expected a number > 0"),
+        ('kind = "swp"\nepisodes = 1', r"family\[0\]\.kind", "expected one of swap, random_field"),
+        ('kind = "swap"\nepisodes = 1\nmethods = []', r"family\[0\]\.methods", "non-empty array of method names"),
+        ('kind = "swap"\nepisodes = 1\nduration = 0', r"family\[0\]\.duration", "expected a number > 0"),
+        ('kind = "swap"\nepisodes = 1\nnoise_std = "x"', r"family\[0\]\.noise_std", "expected a finite number"),
+        ('kind = "swap"\nepisodes = 1\nname = "a/b"', r"family\[0\]\.name", "expected a name"),
+        ('kind = "file"\npaths = ["missing.toml"]', r"family\[0\]\.paths\[0\]", "cannot read"),
+        ('kind = "file"\npaths = ["x.toml"]\nepisodes = 2', r"family\[0\]\.episodes", "unknown key of kind file"),
+    ],
+)
 def test_bad_values_name_the_file_the_key_and_what_was_expected(tmp_path, family, key, expected):
     path = write_suite(tmp_path, suite_text(f"[[family]]\n{family}\n"))
     with pytest.raises(SuiteError, match=rf"^{re.escape(str(path))}: {key}: .*{expected}"):
@@ -258,9 +279,11 @@ def test_duplicate_family_names_ask_for_a_name(tmp_path):
 
 
 def test_episodes_are_deterministic_unique_and_carry_the_family_settings(tmp_path):
-    text = suite_text('[[family]]\nkind = "swap"\nname = "s"\nepisodes = 3\nrobots = 3\nduration = 33.0\n'
-                      'noise_std = 0.01\nmethods = ["dwa"]\n[family.agent]\nhorizon = 15\n'
-                      '[[family]]\nkind = "u_trap"\nepisodes = 2\n')
+    text = suite_text(
+        '[[family]]\nkind = "swap"\nname = "s"\nepisodes = 3\nrobots = 3\nduration = 33.0\n'
+        'noise_std = 0.01\nmethods = ["dwa"]\n[family.agent]\nhorizon = 15\n'
+        '[[family]]\nkind = "u_trap"\nepisodes = 2\n'
+    )
     suite = load_suite(write_suite(tmp_path, text))
     episodes = suite.episodes()
     assert episodes == load_suite(write_suite(tmp_path, text, "again.toml")).episodes()
@@ -289,16 +312,21 @@ def test_file_family_keeps_the_files_seed_and_applies_overrides(tmp_path):
     (tmp_path / "scenarios").mkdir()
     (tmp_path / "scenarios" / "with_seed.toml").write_text(scenario)
     (tmp_path / "scenarios" / "no_seed.toml").write_text(scenario.replace("seed = 0\n", ""))
-    family = ('[[family]]\nkind = "file"\npaths = ["scenarios/with_seed.toml", "scenarios/no_seed.toml"]\n'
-              'duration = 20.0\n[family.agent]\ne_ref = 0.05\n')
+    family = (
+        '[[family]]\nkind = "file"\npaths = ["scenarios/with_seed.toml", "scenarios/no_seed.toml"]\n'
+        "duration = 20.0\n[family.agent]\ne_ref = 0.05\n"
+    )
     path = write_suite(tmp_path, suite_text(family))
     with_seed, no_seed = load_suite(path).episodes()
     assert with_seed.scenario["world"]["seed"] == 0 and no_seed.scenario["world"]["seed"] == no_seed.seed
     assert with_seed.id == "file/000" and no_seed.id == "file/001"
     loaded = with_seed.load()
     assert loaded.world.duration == 20.0 and loaded.goal_tolerance == 0.05 and loaded.source == "file/000"
-    bad = write_suite(tmp_path, suite_text('[[family]]\nkind = "file"\npaths = ["scenarios/no_seed.toml"]\n'
-                                           '[family.agent]\ne_ref = -1\n'), "bad.toml")
+    bad = write_suite(
+        tmp_path,
+        suite_text('[[family]]\nkind = "file"\npaths = ["scenarios/no_seed.toml"]\n[family.agent]\ne_ref = -1\n'),
+        "bad.toml",
+    )
     with pytest.raises(SuiteError, match=r"family\[0\]: episode 0 is not a valid scenario: .*agent\.e_ref"):
         load_suite(bad)
 
@@ -308,8 +336,13 @@ def test_written_episode_loads_as_the_same_scenario(tmp_path):
         path = write_episode(episode, tmp_path / "export")
         assert path == tmp_path / "export" / episode.family / f"{episode.index:03d}.toml"
         loaded, direct = load_scenario(path), episode.load()
-        assert (loaded.world, loaded.lidar, loaded.agent, loaded.obstacles, loaded.robots) == \
-               (direct.world, direct.lidar, direct.agent, direct.obstacles, direct.robots)
+        assert (loaded.world, loaded.lidar, loaded.agent, loaded.obstacles, loaded.robots) == (
+            direct.world,
+            direct.lidar,
+            direct.agent,
+            direct.obstacles,
+            direct.robots,
+        )
         assert episode.to_toml() in path.read_text()
 
 
@@ -333,8 +366,10 @@ def test_shipped_suites_say_what_the_brief_asks():
     all_methods = ("nmpc_lbf", "paper", "scan_cbf", "dwa", "no_barrier")
     assert suites["quick"].methods == ("nmpc_lbf", "no_barrier")
     assert suites["paper"].methods == all_methods
-    assert {f.files[0][0].name for f in suites["paper"].families} == {"scenario1_static.toml",
-                                                                       "scenario2_four_robots.toml"}
+    assert {f.files[0][0].name for f in suites["paper"].families} == {
+        "scenario1_static.toml",
+        "scenario2_four_robots.toml",
+    }
     standard = suites["standard"]
     assert standard.methods == all_methods
     assert sum(f.episodes for f in standard.families) >= 60

@@ -41,8 +41,10 @@ class Watch:
         self.lock = threading.Lock()
         self.pose: dict[str, tuple[float, float]] = {}
         self.t = 0.0
-        self.subs = [session.declare_subscriber("*/ground_truth", self._on_pose),
-                     session.declare_subscriber("clock", self._on_clock)]
+        self.subs = [
+            session.declare_subscriber("*/ground_truth", self._on_pose),
+            session.declare_subscriber("clock", self._on_clock),
+        ]
 
     def _on_pose(self, sample) -> None:
         msg = decode(sample.payload.to_bytes(), ODOMETRY)
@@ -82,12 +84,14 @@ def test_router_killed_and_restarted_in_realtime_the_run_completes(processes, tm
     router = processes.start("router", *router_args, ready="router ready")
     with open_session(ep, file=secrets.client("recorder")) as session:
         watch = Watch(session)
-        recorder = processes.start("recorder", "record", "--out", str(mcap), *identity("recorder"),
-                                   ready="recorder ready")
+        recorder = processes.start(
+            "recorder", "record", "--out", str(mcap), *identity("recorder"), ready="recorder ready"
+        )
         for robot in ROBOTS:
             processes.start(robot, *agent_args(robot, *identity(robot)), ready="agent ready", timeout=180)
-        world = processes.start("world", "world", str(SCENARIO), "--mode", "realtime", *identity("world"),
-                                ready="world ready")
+        world = processes.start(
+            "world", "world", str(SCENARIO), "--mode", "realtime", *identity("world"), ready="world ready"
+        )
         watch.wait_moved("tb3_1", -1.0, 0.3)
         router.send_signal(signal.SIGKILL)
         router.wait(5)
@@ -108,10 +112,14 @@ def test_router_killed_and_restarted_in_realtime_the_run_completes(processes, tm
         lost, i = max(gaps)
         assert lost * DT >= 1.0, f"{robot}: the recording shows no outage (largest gap {lost} steps)"
         before, after = run[f"{robot}/ground_truth"][i], run[f"{robot}/ground_truth"][i + 1]
-        moved = math.dist((before.pose.pose.position.x, before.pose.pose.position.y),
-                          (after.pose.pose.position.x, after.pose.pose.position.y))
-        print(f"\n{robot}: router down {outage:.1f} s wall, {lost} steps ({lost * DT:.2f} s) missing from the "
-              f"recording, moved {moved:.3f} m across the gap")
+        moved = math.dist(
+            (before.pose.pose.position.x, before.pose.pose.position.y),
+            (after.pose.pose.position.x, after.pose.pose.position.y),
+        )
+        print(
+            f"\n{robot}: router down {outage:.1f} s wall, {lost} steps ({lost * DT:.2f} s) missing from the "
+            f"recording, moved {moved:.3f} m across the gap"
+        )
         assert moved < 0.15, f"{robot} drove {moved:.3f} m while the router was down (the watchdog should stop it)"
         assert steps[0] < steps[i] and steps[i + 1] < steps[-1], "the recording keeps both sides of the gap"
 
@@ -121,12 +129,23 @@ def test_a_frozen_agent_is_stepped_past_and_rejoins_in_lockstep(processes, route
     step_timeout = 0.5
     with open_session(router) as session:
         watch = Watch(session)
-        recorder = processes.start("recorder", "record", "--out", str(mcap), "--connect", router,
-                                   ready="recorder ready")
-        agents = {robot: processes.start(robot, *agent_args(robot, "--connect", router), ready="agent ready",
-                                         timeout=180) for robot in ROBOTS}
-        world = processes.start("world", "world", str(SCENARIO), "--connect", router, "--step-timeout",
-                                str(step_timeout), ready="world ready")
+        recorder = processes.start(
+            "recorder", "record", "--out", str(mcap), "--connect", router, ready="recorder ready"
+        )
+        agents = {
+            robot: processes.start(robot, *agent_args(robot, "--connect", router), ready="agent ready", timeout=180)
+            for robot in ROBOTS
+        }
+        world = processes.start(
+            "world",
+            "world",
+            str(SCENARIO),
+            "--connect",
+            router,
+            "--step-timeout",
+            str(step_timeout),
+            ready="world ready",
+        )
         watch.wait_moved("tb3_2", -1.0, 0.3)
         agents["tb3_2"].send_signal(signal.SIGSTOP)
         try:
@@ -142,8 +161,10 @@ def test_a_frozen_agent_is_stepped_past_and_rejoins_in_lockstep(processes, route
 
     steps = round((t1 - t0) / DT)
     moved = {robot: math.dist(p0[robot], p1[robot]) for robot in ROBOTS}
-    print(f"\nfrozen 3 s wall: the world stepped {steps} times ({t1 - t0:.2f} s); tb3_2 moved {moved['tb3_2']:.4f} m, "
-          f"tb3_1 {moved['tb3_1']:.3f} m")
+    print(
+        f"\nfrozen 3 s wall: the world stepped {steps} times ({t1 - t0:.2f} s); tb3_2 moved {moved['tb3_2']:.4f} m, "
+        f"tb3_1 {moved['tb3_1']:.3f} m"
+    )
     assert steps >= 3, "the world must step after the step timeout without the frozen agent"
     assert moved["tb3_2"] < 1e-3, "the frozen agent's robot must stand still"
     assert moved["tb3_1"] > 0.01 or math.dist(p1["tb3_1"], goals()["tb3_1"]) < 0.1, "the other robot goes on"
@@ -161,8 +182,10 @@ class Latency:
         self.samples: list[tuple[float, str, float]] = []  # (when, robot, latency s)
         self.latest_scan: dict[str, bytes] = {}
         self.new_scan = threading.Event()
-        self.subs = [session.declare_subscriber("*/scan", self._on_scan),
-                     session.declare_subscriber("*/cmd_vel", self._on_cmd)]
+        self.subs = [
+            session.declare_subscriber("*/scan", self._on_scan),
+            session.declare_subscriber("*/cmd_vel", self._on_cmd),
+        ]
 
     def _on_scan(self, sample) -> None:
         now, payload = time.monotonic(), sample.payload.to_bytes()
@@ -241,8 +264,10 @@ def test_a_flood_on_one_scan_key_keeps_latencies_bounded(processes, router, tmp_
     for robot in ROBOTS:
         (before, n_before), (during, n_during) = latency.p95(robot, t0, t1), latency.p95(robot, t1, t2)
         figures[robot] = (before, during)
-        print(f"\n{robot}: scan-to-command p95 {before * 1e3:.1f} ms before ({n_before} steps), "
-              f"{during * 1e3:.1f} ms during the flood ({n_during} steps); {sent[0]} flood messages")
+        print(
+            f"\n{robot}: scan-to-command p95 {before * 1e3:.1f} ms before ({n_before} steps), "
+            f"{during * 1e3:.1f} ms during the flood ({n_during} steps); {sent[0]} flood messages"
+        )
     for robot, (before, during) in figures.items():
         assert during <= 2 * before + 0.05, f"{robot}: p95 {during * 1e3:.0f} ms under flood vs {before * 1e3:.0f} ms"
     assert "run_finished" in processes.log("world") and "all_reached" in processes.log("world")
@@ -259,8 +284,9 @@ class Commands:
     def _on_cmd(self, sample) -> None:
         msg = decode(sample.payload.to_bytes(), "geometry_msgs/msg/TwistStamped")
         with self.lock:
-            self.seen.append((time.monotonic(), str(sample.key_expr).split("/")[0], msg.twist.linear.x,
-                              msg.twist.angular.z))
+            self.seen.append(
+                (time.monotonic(), str(sample.key_expr).split("/")[0], msg.twist.linear.x, msg.twist.angular.z)
+            )
 
     def between(self, start: float, end: float) -> list[tuple[float, str, float, float]]:
         with self.lock:
@@ -270,8 +296,10 @@ class Commands:
 def test_the_world_killed_and_restarted_the_agents_survive_and_pick_up_the_new_world(processes, router, tmp_path):
     with open_session(router) as session:
         watch, commands = Watch(session), Commands(session)
-        agents = {robot: processes.start(robot, *agent_args(robot, "--connect", router), ready="agent ready",
-                                         timeout=180) for robot in ROBOTS}
+        agents = {
+            robot: processes.start(robot, *agent_args(robot, "--connect", router), ready="agent ready", timeout=180)
+            for robot in ROBOTS
+        }
         world_args = ("world", str(SCENARIO), "--connect", router, "--step-timeout", "0.5")
         world = processes.start("world", *world_args, ready="world ready")
         watch.wait_moved("tb3_1", -1.0, 0.3)

@@ -40,8 +40,9 @@ TYPES = {
 
 pytestmark = pytest.mark.integration
 
-ABSURD = st.one_of(st.sampled_from([math.nan, math.inf, -math.inf, 0.0, -0.0, 1e30, -1e30, 1e-45, 3.4e38]),
-                   st.floats(width=32))
+ABSURD = st.one_of(
+    st.sampled_from([math.nan, math.inf, -math.inf, 0.0, -0.0, 1e30, -1e30, 1e-45, 3.4e38]), st.floats(width=32)
+)
 LENGTHS = st.sampled_from([0, 1, 359, 360, 361, 100_000])
 
 
@@ -53,16 +54,21 @@ class Wire:
         self.bad: list[str] = []
         self.answers: dict[str, int] = {}
         self.clock_ns = 0
-        self.subs = [session.declare_subscriber(key, self._on) for key in
-                     ("*/cmd_vel", "*/odom", "*/ground_truth", "clock")]
+        self.subs = [
+            session.declare_subscriber(key, self._on) for key in ("*/cmd_vel", "*/odom", "*/ground_truth", "clock")
+        ]
 
     def _on(self, sample) -> None:
         if sample.attachment is not None and sample.attachment.to_bytes() == FUZZ:
             return
         key = str(sample.key_expr)
         kind = key.split("/")[-1]
-        typename = {"cmd_vel": TYPES["tb3_1/cmd_vel"], "odom": TYPES["tb3_1/odom"],
-                    "ground_truth": TYPES["tb3_1/odom"], "clock": TYPES["clock"]}[kind]
+        typename = {
+            "cmd_vel": TYPES["tb3_1/cmd_vel"],
+            "odom": TYPES["tb3_1/odom"],
+            "ground_truth": TYPES["tb3_1/odom"],
+            "clock": TYPES["clock"],
+        }[kind]
         msg = decode(sample.payload.to_bytes(), typename)
         if kind == "cmd_vel":
             values = (msg.twist.linear.x, msg.twist.angular.z)
@@ -99,7 +105,7 @@ def payloads(draw, wire: Wire):
     if draw(st.integers(0, 4)) == 0:
         return key, draw(st.binary(max_size=4096))  # garbage, sometimes with a CDR header
     msg = random_message(TYPES[key], np.random.default_rng(draw(st.integers(0, 2**32 - 1))))
-    sec, nanosec = stamp_of(wire.snapshot()[2], draw(st.integers(0, 2)), draw(st.integers(-2**31, 2**31 - 1)))
+    sec, nanosec = stamp_of(wire.snapshot()[2], draw(st.integers(0, 2)), draw(st.integers(-(2**31), 2**31 - 1)))
     stamp = msg.clock if key == "clock" else msg.header.stamp
     stamp.sec, stamp.nanosec = sec, nanosec
     if key.endswith("/scan"):
@@ -112,9 +118,14 @@ def payloads(draw, wire: Wire):
             if draw(st.booleans()):
                 setattr(msg, name, draw(ABSURD))
     elif key.endswith("/odom"):
-        for obj, name in [(msg.pose.pose.position, "x"), (msg.pose.pose.position, "y"),
-                          (msg.pose.pose.orientation, "z"), (msg.pose.pose.orientation, "w"),
-                          (msg.twist.twist.linear, "x"), (msg.twist.twist.angular, "z")]:
+        for obj, name in [
+            (msg.pose.pose.position, "x"),
+            (msg.pose.pose.position, "y"),
+            (msg.pose.pose.orientation, "z"),
+            (msg.pose.pose.orientation, "w"),
+            (msg.twist.twist.linear, "x"),
+            (msg.twist.twist.angular, "z"),
+        ]:
             if draw(st.booleans()):
                 setattr(obj, name, draw(ABSURD))
     elif key.endswith("/goal_pose"):
@@ -128,11 +139,24 @@ def payloads(draw, wire: Wire):
 def test_garbage_and_absurd_messages_on_every_key_crash_nothing_and_publish_no_nan(processes, router):
     with open_session(router) as observer, open_session(router) as fuzzer:
         wire = Wire(observer)
-        procs = {robot: processes.start(robot, "agent", "--robot", robot, "--goal", *goal, "--connect", router,
-                                        ready="agent ready", timeout=180)
-                 for robot, goal in (("tb3_1", ("1.0", "0.5")), ("tb3_2", ("1.0", "-0.5")))}
-        procs["world"] = processes.start("world", "world", str(SCENARIO), "--connect", router, "--step-timeout", "0.3",
-                                         "--duration", "600", ready="world ready")
+        procs = {
+            robot: processes.start(
+                robot, "agent", "--robot", robot, "--goal", *goal, "--connect", router, ready="agent ready", timeout=180
+            )
+            for robot, goal in (("tb3_1", ("1.0", "0.5")), ("tb3_2", ("1.0", "-0.5")))
+        }
+        procs["world"] = processes.start(
+            "world",
+            "world",
+            str(SCENARIO),
+            "--connect",
+            router,
+            "--step-timeout",
+            "0.3",
+            "--duration",
+            "600",
+            ready="world ready",
+        )
         deadline = time.monotonic() + 60
         while len(wire.snapshot()[1]) < 2:
             assert time.monotonic() < deadline, "the agents never answered"
@@ -140,8 +164,7 @@ def test_garbage_and_absurd_messages_on_every_key_crash_nothing_and_publish_no_n
         publishers = {key: fuzzer.declare_publisher(key) for key in TYPES}
         sent = {key: 0 for key in TYPES}
 
-        @settings(max_examples=400, deadline=None, database=None,
-                  suppress_health_check=list(HealthCheck))
+        @settings(max_examples=400, deadline=None, database=None, suppress_health_check=list(HealthCheck))
         @given(st.data())
         def publish(data):
             key, payload = data.draw(payloads(wire))

@@ -37,8 +37,9 @@ def twist(v: float, w: float):
 
 def test_the_world_takes_the_configured_cmd_vel_type_and_only_that():
     plain = encode(twist(0.1, -0.5), TWIST)
-    stamped = encode(msg_class(TWIST_STAMPED)(header=header(1.25, "tb3_1/base_footprint"), twist=twist(0.1, -0.5)),
-                     TWIST_STAMPED)
+    stamped = encode(
+        msg_class(TWIST_STAMPED)(header=header(1.25, "tb3_1/base_footprint"), twist=twist(0.1, -0.5)), TWIST_STAMPED
+    )
     command = parse_command(plain, TWIST)
     assert (command.v, command.w, command.stamp) == (0.1, -0.5, None), "a Twist has no stamp"
     assert parse_command(stamped, TWIST_STAMPED).stamp == 1_250_000_000
@@ -58,8 +59,7 @@ def test_a_lockstep_run_with_twist_reaches_its_goal_and_its_rosbag2_folder_reads
     scenario.write_text(ONE_ROBOT)
     out = tmp_path / "out"
     args = ["--out", str(out), "--quiet", "--cmd-vel-type", "twist", "--view", "--view-port", str(free_port())]
-    done = subprocess.run(nmpc_lbf_command("run", str(scenario), *args),
-                          capture_output=True, text=True, timeout=400)
+    done = subprocess.run(nmpc_lbf_command("run", str(scenario), *args), capture_output=True, text=True, timeout=400)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "view ready" in (out / "logs" / "view.log").read_text(), "run --view started the viewer"
 

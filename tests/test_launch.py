@@ -9,13 +9,21 @@ import time
 
 import psutil
 import pytest
-from mcap.reader import make_reader
-
 from conftest import REPO
-from nmpc_lbf.processes import nmpc_lbf_command
+from mcap.reader import make_reader
 from nmpc_lbf_deploy.launch import (
-    EXIT_COLLISION, EXIT_CRASH, EXIT_INTERRUPTED, EXIT_OK, EXIT_TIMEOUT, EXIT_USAGE, LaunchError, agent_flags, plan_run,
+    EXIT_COLLISION,
+    EXIT_CRASH,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_TIMEOUT,
+    EXIT_USAGE,
+    LaunchError,
+    agent_flags,
+    plan_run,
 )
+
+from nmpc_lbf.processes import nmpc_lbf_command
 
 SCENARIO = REPO / "tests" / "data" / "two_robots.toml"
 
@@ -38,12 +46,15 @@ def test_exit_codes_are_distinct_and_documented():
         assert f"\n  {code} " in text, f"exit code {code} is not documented in --help"
 
 
-@pytest.mark.parametrize("extra, named", [
-    ("[lidar]\nrays = 360\nspam = 1", "spam"),  # unknown key in the scenario itself
-    ("[agent]\nhorizn = 12", "horizn"),  # unknown controller setting
-    ("[agent]\nhorizon = \"long\"", "horizon"),  # bad value of a known one
-    ("[agent]\ndt = 0.1", "dt"),  # the controller's period must be the world's
-])
+@pytest.mark.parametrize(
+    "extra, named",
+    [
+        ("[lidar]\nrays = 360\nspam = 1", "spam"),  # unknown key in the scenario itself
+        ("[agent]\nhorizn = 12", "horizn"),  # unknown controller setting
+        ('[agent]\nhorizon = "long"', "horizon"),  # bad value of a known one
+        ("[agent]\ndt = 0.1", "dt"),  # the controller's period must be the world's
+    ],
+)
 def test_a_bad_scenario_is_refused_naming_the_file_and_the_key(tmp_path, extra, named):
     with pytest.raises(LaunchError) as error:
         plan_run(scenario_with(tmp_path, extra), None)
@@ -67,20 +78,33 @@ def test_agent_overrides_become_flags_that_give_the_same_settings(tmp_path):
     from robot_agent.node import build_parser
     from robot_agent.settings import settings_from_args, settings_from_overrides
 
-    overrides = {"horizon": 15, "q_weights": [5.0, 5.0, 0.1], "allow_reverse": True, "state_bounds": None,
-                 "labeling": "paper", "gamma": 0.2}
+    overrides = {
+        "horizon": 15,
+        "q_weights": [5.0, 5.0, 0.1],
+        "allow_reverse": True,
+        "state_bounds": None,
+        "labeling": "paper",
+        "gamma": 0.2,
+    }
     args = build_parser().parse_args(["--robot", "tb3_1", *agent_flags(overrides)])
     assert settings_from_args(args) == settings_from_overrides(overrides)
 
-    table = "\n".join(f"{k} = {v}" for k, v in
-                      {"horizon": 15, "q_weights": "[5.0, 5.0, 0.1]", "allow_reverse": "true", "gamma": 0.2}.items())
+    table = "\n".join(
+        f"{k} = {v}"
+        for k, v in {"horizon": 15, "q_weights": "[5.0, 5.0, 0.1]", "allow_reverse": "true", "gamma": 0.2}.items()
+    )
     plan = plan_run(scenario_with(tmp_path, "[agent]\n" + table, "ok.toml"), None)
     flags = plan.agent_args["tb3_2"]
     assert flags[:6] == ["--robot", "tb3_2", "--goal", "1.0", "-0.5", "--horizon"]
     parsed = build_parser().parse_args(flags)
     settings = settings_from_args(parsed)
-    assert (settings.nmpc.horizon, settings.nmpc.q_weights, settings.nmpc.allow_reverse, settings.nmpc.gamma,
-            settings.nmpc.dt) == (15, (5.0, 5.0, 0.1), True, 0.2, 0.05)
+    assert (
+        settings.nmpc.horizon,
+        settings.nmpc.q_weights,
+        settings.nmpc.allow_reverse,
+        settings.nmpc.gamma,
+        settings.nmpc.dt,
+    ) == (15, (5.0, 5.0, 0.1), True, 0.2, 0.05)
 
 
 class Launcher:
@@ -88,8 +112,12 @@ class Launcher:
 
     def __init__(self, tmp_path):
         self.out = tmp_path / "run"
-        self.proc = subprocess.Popen(nmpc_lbf_command("run", str(SCENARIO), "--out", str(self.out)),
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.proc = subprocess.Popen(
+            nmpc_lbf_command("run", str(SCENARIO), "--out", str(self.out)),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         self.pids: set[int] = set()
 
     def children(self) -> list[psutil.Process]:
@@ -108,7 +136,9 @@ class Launcher:
         assert len(self.children()) == 5  # router, recorder, 2 agents, world
 
     def alive_children(self) -> list[int]:
-        return [pid for pid in self.pids if psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE]
+        return [
+            pid for pid in self.pids if psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+        ]
 
     def kill_all(self) -> None:
         for pid in [*self.pids, self.proc.pid]:

@@ -13,10 +13,12 @@ import casadi
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings as hypothesis_settings, strategies as st
-
 from closed_loop import run_closed_loop
 from conftest import REPO, SCENARIOS
+from hypothesis import given
+from hypothesis import settings as hypothesis_settings
+from hypothesis import strategies as st
+
 from nmpc_lbf.processes import nmpc_lbf_command
 from robot_agent import node
 from robot_agent.dwa import DwaController, choose, unicycle_arcs
@@ -99,7 +101,7 @@ def drive(controller, steps: int, ranges: np.ndarray) -> list:
             wall = np.where(np.cos(angles) > 1e-6, (0.9 - x) / np.cos(angles), np.inf)
         oc = np.array([x - 0.5, y - 0.35])
         b = np.cos(angles) * oc[0] + np.sin(angles) * oc[1]
-        disc = b * b - (oc @ oc - 0.1 ** 2)
+        disc = b * b - (oc @ oc - 0.1**2)
         with np.errstate(invalid="ignore"):
             post = np.where(disc >= 0, -b - np.sqrt(np.maximum(disc, 0)), np.inf)
         post = np.where(post > 0, post, np.inf)
@@ -154,8 +156,9 @@ def test_scan_barrier_in_casadi_equals_its_numpy_evaluation():
     p = casadi.MX.sym("p", 2, len(points))
     w = casadi.MX.sym("w", barrier.n_params)
     function = casadi.Function("h", [p, w], [barrier.casadi_batch(p, w)])
-    np.testing.assert_allclose(np.asarray(function(points.T, params)).ravel(), barrier.evaluate(params, points),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(function(points.T, params)).ravel(), barrier.evaluate(params, points), atol=1e-12
+    )
     jacobian = casadi.Function("j", [p, w], [casadi.jacobian(barrier.casadi_batch(p, w), p)])
     assert np.all(np.isfinite(np.asarray(jacobian(points.T, params))))
 
@@ -212,8 +215,9 @@ def test_barrier_condition_holds_along_the_scan_cbf_plan_toward_a_wall():
         h = barrier.evaluate(params, result.states[:, :2])
         assert np.all(barrier_condition_values(h, nmpc_settings.gamma) >= -result.max_slack - 1e-6)
         assert result.max_slack < 1e-2
-        np.testing.assert_allclose(rollout(state, result.inputs, nmpc_settings.dt, nmpc_settings.lookahead),
-                                   result.states, atol=1e-6)
+        np.testing.assert_allclose(
+            rollout(state, result.inputs, nmpc_settings.dt, nmpc_settings.lookahead), result.states, atol=1e-6
+        )
         state = result.states[1]
     assert result.states[:, 0].max() < 0.6 - 0.15  # it stops short of the band in front of the wall
 
@@ -233,8 +237,14 @@ def test_dwa_rollouts_are_exact_unicycle_arcs():
 
 
 @hypothesis_settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), share=st.floats(0.02, 1.0), nearest=st.floats(0.11, 1.0),
-       v0=st.floats(0.0, 0.22), w0=st.floats(-1.0, 1.0), goal_angle=st.floats(-math.pi, math.pi))
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    share=st.floats(0.02, 1.0),
+    nearest=st.floats(0.11, 1.0),
+    v0=st.floats(0.0, 0.22),
+    w0=st.floats(-1.0, 1.0),
+    goal_angle=st.floats(-math.pi, math.pi),
+)
 def test_dwa_never_picks_a_rollout_that_comes_nearer_a_return_than_it_may(seed, share, nearest, v0, w0, goal_angle):
     settings = DwaSettings()
     rng = np.random.default_rng(seed)
@@ -325,8 +335,9 @@ def test_short_closed_loop_in_the_papers_scenario_has_no_collision(method):
 
 
 def test_agent_with_an_unknown_method_exits_2_naming_the_methods():
-    done = subprocess.run(nmpc_lbf_command("agent", "--robot", "tb3_1", "--method", "bogus"),
-                          capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        nmpc_lbf_command("agent", "--robot", "tb3_1", "--method", "bogus"), capture_output=True, text=True, timeout=120
+    )
     assert done.returncode == 2
     assert "--method" in done.stderr and "bogus" in done.stderr and all(m in done.stderr for m in METHODS)
 

@@ -17,9 +17,9 @@ import tomllib
 
 import numpy as np
 import pytest
+from conftest import REPO
 from mcap.reader import make_reader
 
-from conftest import REPO
 from nmpc_lbf.processes import nmpc_lbf_command
 from nmpc_lbf.wire.codec import decode, seconds_from_stamp
 from nmpc_lbf.wire.session import open_session
@@ -61,8 +61,12 @@ def assert_commands_finite(commands) -> None:
 
 def test_run_reaches_every_goal_without_collision_checked_from_the_mcap(tmp_path):
     out = tmp_path / "run"
-    done = subprocess.run([*nmpc_lbf_command("run", str(SCENARIO), "--out", str(out), "--quiet")],
-                          capture_output=True, text=True, timeout=600)
+    done = subprocess.run(
+        [*nmpc_lbf_command("run", str(SCENARIO), "--out", str(out), "--quiet")],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert done.returncode == 0, f"run exited {done.returncode}:\n{done.stdout}\n{done.stderr}"
     assert (out / "summary.json").is_file() and list((out / "plots").glob("*.png"))
     for name in ("router", "recorder", "world", "tb3_1", "tb3_2"):
@@ -127,11 +131,14 @@ def test_killed_agent_stops_its_robot_the_other_reaches_and_a_restarted_agent_re
     agent = lambda robot: ("agent", "--robot", robot, "--goal", *map(str, g[robot]), "--connect", router)
     with open_session(router) as session:
         watch = GroundTruth(session)
-        recorder = processes.start("recorder", "record", "--out", str(mcap), "--connect", router, ready="recorder ready")
+        recorder = processes.start(
+            "recorder", "record", "--out", str(mcap), "--connect", router, ready="recorder ready"
+        )
         victim = processes.start("tb3_1", *agent("tb3_1"), ready="agent ready", timeout=120)
         processes.start("tb3_2", *agent("tb3_2"), ready="agent ready", timeout=120)
-        world = processes.start("world", "world", str(SCENARIO), "--connect", router, "--wait-agents", "60",
-                                ready="world ready")
+        world = processes.start(
+            "world", "world", str(SCENARIO), "--connect", router, "--wait-agents", "60", ready="world ready"
+        )
         watch.wait_moved("tb3_1", -1.0, 0.4)
         victim.send_signal(signal.SIGKILL)
         victim.wait(5)
@@ -144,14 +151,26 @@ def test_killed_agent_stops_its_robot_the_other_reaches_and_a_restarted_agent_re
     recorder.send_signal(signal.SIGINT)
     recorder.wait(15)
 
-    run = read_mcap(mcap, {"world/events": EVENT, "tb3_1/ground_truth": ODOMETRY, "tb3_2/ground_truth": ODOMETRY,
-                           "tb3_1/cmd_vel": TWIST, "tb3_2/cmd_vel": TWIST})
+    run = read_mcap(
+        mcap,
+        {
+            "world/events": EVENT,
+            "tb3_1/ground_truth": ODOMETRY,
+            "tb3_2/ground_truth": ODOMETRY,
+            "tb3_1/cmd_vel": TWIST,
+            "tb3_2/cmd_vel": TWIST,
+        },
+    )
     events = run["world/events"]
     assert "collision" not in [e.kind for e in events]
     t_down = min(seconds_from_stamp(e.header.stamp) for e in events if e.kind == "agent_down" and e.robot == "tb3_1")
     t_up_again = max(seconds_from_stamp(e.header.stamp) for e in events if e.kind == "agent_up" and e.robot == "tb3_1")
-    t_reached_2 = [seconds_from_stamp(e.header.stamp) for e in events if e.kind == "goal_reached" and e.robot == "tb3_2"]
-    t_reached_1 = [seconds_from_stamp(e.header.stamp) for e in events if e.kind == "goal_reached" and e.robot == "tb3_1"]
+    t_reached_2 = [
+        seconds_from_stamp(e.header.stamp) for e in events if e.kind == "goal_reached" and e.robot == "tb3_2"
+    ]
+    t_reached_1 = [
+        seconds_from_stamp(e.header.stamp) for e in events if e.kind == "goal_reached" and e.robot == "tb3_1"
+    ]
     assert t_reached_2 and t_reached_2[0] < t_up_again, "tb3_2 reached its goal while tb3_1 had no agent"
     assert t_reached_1 and t_reached_1[0] > t_up_again, "tb3_1 reached its goal after its agent came back"
 

@@ -57,8 +57,20 @@ class Hosts:
             ip("-n", ns, "link", "set", "lo", "up")
         for host in ("sim", "agents"):
             near, far = f"{self.ns['router']}{host[0]}", f"{self.ns[host]}r"
-            ip("link", "add", near, "netns", self.ns["router"], "type", "veth", "peer", "name", far,
-               "netns", self.ns[host])
+            ip(
+                "link",
+                "add",
+                near,
+                "netns",
+                self.ns["router"],
+                "type",
+                "veth",
+                "peer",
+                "name",
+                far,
+                "netns",
+                self.ns[host],
+            )
             subnet = self.router_addr[host].rsplit(".", 1)[0]
             ip("-n", self.ns["router"], "addr", "add", f"{subnet}.1/24", "dev", near)
             ip("-n", self.ns[host], "addr", "add", f"{subnet}.2/24", "dev", far)
@@ -89,8 +101,12 @@ def hosts():
 
 def test_three_hosts_over_mtls_survive_a_cut_link_to_the_agents(processes, hosts, tmp_path):
     port = free_port()
-    deployment = secure_init(list(ROBOTS), tmp_path / "secrets", endpoint=f"tls/{hosts.router_addr['sim']}:{port}",
-                             router_hosts=[hosts.router_addr["agents"]])
+    deployment = secure_init(
+        list(ROBOTS),
+        tmp_path / "secrets",
+        endpoint=f"tls/{hosts.router_addr['sim']}:{port}",
+        router_hosts=[hosts.router_addr["agents"]],
+    )
     agents_endpoint = f"tls/{hosts.router_addr['agents']}:{port}"
 
     def start(host: str, name: str, *args: str, ready: str, timeout: float = 60.0):
@@ -101,16 +117,37 @@ def test_three_hosts_over_mtls_survive_a_cut_link_to_the_agents(processes, hosts
         return proc
 
     identity = lambda name: ("--config", str(deployment.clients[name]))
-    start("router", "router", "router", "--config", str(deployment.router), "--listen", f"tls/0.0.0.0:{port}",
-          ready="router ready")
+    start(
+        "router",
+        "router",
+        "router",
+        "--config",
+        str(deployment.router),
+        "--listen",
+        f"tls/0.0.0.0:{port}",
+        ready="router ready",
+    )
     assert "mTLS" in processes.log("router")
     mcap = tmp_path / "run.mcap"
     recorder = start("sim", "recorder", "record", "--out", str(mcap), *identity("recorder"), ready="recorder ready")
     for robot, goal in ROBOTS.items():
-        start("agents", robot, "agent", "--robot", robot, "--goal", *goal, *identity(robot),
-              "--connect", agents_endpoint, ready="agent ready", timeout=180)
-    world = start("sim", "world", "world", str(SCENARIO), *identity("world"), "--step-timeout", "0.5",
-                  ready="world ready")
+        start(
+            "agents",
+            robot,
+            "agent",
+            "--robot",
+            robot,
+            "--goal",
+            *goal,
+            *identity(robot),
+            "--connect",
+            agents_endpoint,
+            ready="agent ready",
+            timeout=180,
+        )
+    world = start(
+        "sim", "world", "world", str(SCENARIO), *identity("world"), "--step-timeout", "0.5", ready="world ready"
+    )
     wait_for_line(processes.log_dir / "world.log", "t=5.0 s", 120, world)
     hosts.set_link("agents", "down")
     try:
@@ -121,14 +158,19 @@ def test_three_hosts_over_mtls_survive_a_cut_link_to_the_agents(processes, hosts
     recorder.send_signal(2)
     recorder.wait(30)
 
-    topics = {"world/events": EVENT, **{f"{r}/ground_truth": ODOMETRY for r in ROBOTS},
-              **{f"{r}/cmd_vel": TWIST for r in ROBOTS}}
+    topics = {
+        "world/events": EVENT,
+        **{f"{r}/ground_truth": ODOMETRY for r in ROBOTS},
+        **{f"{r}/cmd_vel": TWIST for r in ROBOTS},
+    }
     run = read_mcap(mcap, topics)
     assert [e.detail for e in run["world/events"] if e.kind == "run_finished"] == ["all_reached"]
     assert "collision" not in [e.kind for e in run["world/events"]]
     for robot in ROBOTS:
-        poses = {round(seconds_from_stamp(m.header.stamp) / DT): (m.pose.pose.position.x, m.pose.pose.position.y)
-                 for m in run[f"{robot}/ground_truth"]}
+        poses = {
+            round(seconds_from_stamp(m.header.stamp) / DT): (m.pose.pose.position.x, m.pose.pose.position.y)
+            for m in run[f"{robot}/ground_truth"]
+        }
         answered = {round(seconds_from_stamp(m.header.stamp) / DT) for m in run[f"{robot}/cmd_vel"]}
         steps = sorted(poses)
         # the longest stretch of steps without an answer from this robot's agent: the cut

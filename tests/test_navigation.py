@@ -13,10 +13,10 @@ import tomllib
 
 import numpy as np
 import pytest
-
 from conftest import REPO
-from nmpc_lbf.processes import nmpc_lbf_command
 from nmpc_log.rundata import load_run
+
+from nmpc_lbf.processes import nmpc_lbf_command
 
 SCENARIO = REPO / "deploy" / "scenarios" / "u_trap.toml"
 E_REF = 0.1
@@ -41,8 +41,13 @@ def _stop(process: subprocess.Popen) -> None:
 
 def test_u_trap_through_nmpc_lbf_run_reaches_the_goal_around_the_cup(tmp_path):
     out = tmp_path / "run"
-    process = subprocess.Popen([*nmpc_lbf_command("run", str(SCENARIO), "--out", str(out), "--quiet")],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    process = subprocess.Popen(
+        [*nmpc_lbf_command("run", str(SCENARIO), "--out", str(out), "--quiet")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         stdout, stderr = process.communicate(timeout=900)
     finally:

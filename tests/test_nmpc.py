@@ -12,7 +12,15 @@ import torch
 
 from robot_agent import barrier_export
 from robot_agent.barrier import BarrierLearner, BarrierSettings
-from robot_agent.nmpc import FALLBACK_BRAKE, FALLBACK_SHIFTED, Nmpc, barrier_condition_values, batched_barrier, lookahead_state, rollout
+from robot_agent.nmpc import (
+    FALLBACK_BRAKE,
+    FALLBACK_SHIFTED,
+    Nmpc,
+    barrier_condition_values,
+    batched_barrier,
+    lookahead_state,
+    rollout,
+)
 from robot_agent.observation import Pose, Scan
 from robot_agent.sampling import sample_scan
 from robot_agent.settings import NmpcSettings
@@ -68,7 +76,9 @@ def test_barrier_condition_holds_along_plan_toward_a_wall(solver, wall_barrier):
         assert np.all(condition >= -max(result.max_slack, 0.0) - 1e-6)
         assert result.max_slack < 1e-2
         # the plan is a trajectory of the model with the planned inputs
-        np.testing.assert_allclose(rollout(state, result.inputs, settings.dt, settings.lookahead), result.states, atol=1e-6)
+        np.testing.assert_allclose(
+            rollout(state, result.inputs, settings.dt, settings.lookahead), result.states, atol=1e-6
+        )
         state = result.states[1]
     # ... so the plan stops short of the unsafe band in front of the wall
     assert result.states[:, 0].max() < 0.6 - 0.1

@@ -51,18 +51,24 @@ def test_rotated_box():
 
 
 def test_box_behind_the_robot_follows_the_heading():
-    world = world_with([{"shape": "box", "center": [0.0, -1.0], "size": [0.4, 0.2]}],
-                       robots=[{"name": "tb3_1", "start": [0.0, 0.0, math.pi / 2], "goal": [1.0, 1.0]}])
+    world = world_with(
+        [{"shape": "box", "center": [0.0, -1.0], "size": [0.4, 0.2]}],
+        robots=[{"name": "tb3_1", "start": [0.0, 0.0, math.pi / 2], "goal": [1.0, 1.0]}],
+    )
     r = ranges_of(world)
     assert r[180] == pytest.approx(0.9, abs=1e-6)  # heading +y: beam 180 points at -y
     assert r[0] == np.inf
 
 
 def test_polygon_and_segment():
-    r = ranges_of(world_with([
-        {"shape": "polygon", "points": [[1.0, -1.0], [2.0, 0.0], [1.0, 1.0]]},  # its edge x = 1 faces the robot
-        {"shape": "segment", "points": [[-1.0, 1.5], [1.0, 1.5]]},
-    ]))
+    r = ranges_of(
+        world_with(
+            [
+                {"shape": "polygon", "points": [[1.0, -1.0], [2.0, 0.0], [1.0, 1.0]]},  # its edge x = 1 faces the robot
+                {"shape": "segment", "points": [[-1.0, 1.5], [1.0, 1.5]]},
+            ]
+        )
+    )
     assert r[0] == pytest.approx(1.0, abs=1e-6)
     assert r[30] == pytest.approx(1.0 / math.cos(math.radians(30)), abs=1e-6)
     assert r[90] == pytest.approx(1.5, abs=1e-6)
@@ -93,8 +99,18 @@ def test_other_robots_bodies_are_seen_but_not_ones_own():
 
 
 def test_moving_obstacle_at_a_known_time():
-    world = world_with([{"shape": "circle", "center": [2.0, -2.0], "radius": 0.2, "waypoints": [[2.0, 2.0]],
-                         "speed": 0.5, "motion": "pingpong"}])
+    world = world_with(
+        [
+            {
+                "shape": "circle",
+                "center": [2.0, -2.0],
+                "radius": 0.2,
+                "waypoints": [[2.0, 2.0]],
+                "speed": 0.5,
+                "motion": "pingpong",
+            }
+        ]
+    )
     assert ranges_of(world)[0] == np.inf
     for _ in range(80):  # 4 s at 0.5 m/s: the centre is at (2, 0)
         world.step({})
@@ -114,9 +130,13 @@ def test_spinning_bar_at_a_known_time():
 
 
 def test_range_limits_follow_rep_117():
-    world = world_with([{"shape": "circle", "center": [0.31, 0.0], "radius": 0.2},
-                        {"shape": "circle", "center": [-4.0, 0.0], "radius": 0.4}],
-                       lidar={"range_min": 0.12, "range_max": 3.5})
+    world = world_with(
+        [
+            {"shape": "circle", "center": [0.31, 0.0], "radius": 0.2},
+            {"shape": "circle", "center": [-4.0, 0.0], "radius": 0.4},
+        ],
+        lidar={"range_min": 0.12, "range_max": 3.5},
+    )
     r = ranges_of(world)
     assert r[0] == -np.inf  # a return at 0.11 m < range_min: too close
     assert r[180] == np.inf  # the return at 3.6 m is beyond range_max

@@ -10,14 +10,14 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from nmpc_log.mcap_io import OFFERED_QOS_PROFILES, RAW_ENCODING, header_stamp_ns, iter_messages
+from nmpc_log.synthetic import default_message
 from rosbags.highlevel import AnyReader
 
 from nmpc_lbf.processes import stop
 from nmpc_lbf.wire import encode, open_session
 from nmpc_lbf.wire.codec import header
 from nmpc_lbf.wire.keys import GLOBAL_TOPIC_TYPES, ROBOT_TOPIC_TYPES, RobotKeys, type_of_key
-from nmpc_log.mcap_io import OFFERED_QOS_PROFILES, RAW_ENCODING, header_stamp_ns, iter_messages
-from nmpc_log.synthetic import default_message
 
 pytestmark = pytest.mark.integration
 

@@ -7,14 +7,14 @@ import time
 from collections import Counter
 
 import pytest
+from conftest import SCENARIOS
+from nmpc_log.report import write_report
 from rosbags.highlevel import AnyReader
 
-from conftest import SCENARIOS
 from nmpc_lbf.processes import stop, wait_for_line
 from nmpc_lbf.wire import decode, encode, open_session
 from nmpc_lbf.wire.codec import header, msg_class
 from nmpc_lbf.wire.keys import RobotKeys
-from nmpc_log.report import write_report
 
 pytestmark = pytest.mark.integration
 
@@ -38,7 +38,8 @@ def drive(endpoint: str, robot: RobotKeys, v: float, done: threading.Event) -> N
         while not done.wait(0.05):
             cmd = msg_class("geometry_msgs/msg/TwistStamped")(
                 header=header(latest["t"], "base_footprint"),
-                twist=twist(linear=vec(x=v, y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=0.0)))
+                twist=twist(linear=vec(x=v, y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=0.0)),
+            )
             publisher.put(encode(cmd, "geometry_msgs/msg/TwistStamped"))
         token.undeclare()
 
@@ -50,8 +51,18 @@ def test_live_world_recording_reads_reports_and_replays(router, processes, tmp_p
     agent = threading.Thread(target=drive, args=(router, RobotKeys("tb3_1"), 0.1, done), daemon=True)
     agent.start()
     time.sleep(0.5)
-    world = processes.start("world", "world", str(SCENARIO), "--connect", router, "--mode", "realtime",
-                            "--duration", "3", ready="world ready")
+    world = processes.start(
+        "world",
+        "world",
+        str(SCENARIO),
+        "--connect",
+        router,
+        "--mode",
+        "realtime",
+        "--duration",
+        "3",
+        ready="world ready",
+    )
     world.wait(30)
     done.set()
     agent.join(5)
@@ -82,8 +93,9 @@ def test_live_world_recording_reads_reports_and_replays(router, processes, tmp_p
     with open_session(router) as session:
         session.declare_subscriber("*/scan", lambda s: received.update([str(s.key_expr)]))
         time.sleep(0.3)
-        replay = processes.start("replay", "replay", str(run), "--connect", router, "--keys", "*/scan",
-                                 ready="replay ready")
+        replay = processes.start(
+            "replay", "replay", str(run), "--connect", router, "--keys", "*/scan", ready="replay ready"
+        )
         assert wait_for_line(processes.log_dir / "replay.log", "replay: sent", 30, replay), processes.log("replay")
         replay.wait(10)
         time.sleep(0.3)

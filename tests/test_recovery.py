@@ -8,14 +8,14 @@ import sys
 import time
 
 import pytest
+from nmpc_log.mcap_io import WriterSettings, iter_messages
+from nmpc_log.recovery import recover
+from nmpc_log.synthetic import write_straight_past_circle
 from rosbags.highlevel import AnyReader
 
 from nmpc_lbf.processes import stop
 from nmpc_lbf.wire import encode, open_session
 from nmpc_lbf.wire.codec import header, msg_class
-from nmpc_log.mcap_io import WriterSettings, iter_messages
-from nmpc_log.recovery import recover
-from nmpc_log.synthetic import write_straight_past_circle
 
 CLOCK = "rosgraph_msgs/msg/Clock"
 
@@ -60,7 +60,9 @@ def test_sigkill_loses_at_most_about_the_last_second(router, processes, tmp_path
 
     cli = subprocess.run(
         [sys.executable, "-m", "nmpc_lbf.cli", "record", "--recover", str(out), str(tmp_path / "cli.mcap")],
-        capture_output=True, text=True, timeout=60,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert cli.returncode == 0, cli.stderr
     assert f"recovered {result.messages} messages" in cli.stdout

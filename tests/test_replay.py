@@ -8,13 +8,13 @@ import time
 import numpy as np
 import pytest
 import zenoh
+from nmpc_log.mcap_io import RunWriter
+from nmpc_log.replay import key_filter
+from nmpc_log.synthetic import laser_scan, odometry
 
 from nmpc_lbf.processes import wait_for_line
 from nmpc_lbf.wire import encode, open_session
 from nmpc_lbf.wire.keys import RobotKeys
-from nmpc_log.mcap_io import RunWriter
-from nmpc_log.replay import key_filter
-from nmpc_log.synthetic import laser_scan, odometry
 
 pytestmark = pytest.mark.integration
 
@@ -78,7 +78,10 @@ def test_replay_at_1x_delivers_every_message_with_the_recorded_spacing(router, p
     received_gaps = np.diff([t for t, _, _ in received]) * 1e-6
     error = np.abs(received_gaps - recorded_gaps)
     p50, p95 = np.percentile(error, [50, 95])
-    print(f"replay inter-arrival error over {len(error)} gaps: p50 {p50:.3f} ms, p95 {p95:.3f} ms, max {error.max():.3f} ms")
+    print(
+        f"replay inter-arrival error over {len(error)} gaps: p50 {p50:.3f} ms, p95 {p95:.3f} ms, "
+        f"max {error.max():.3f} ms"
+    )
     assert p95 <= 5.0, f"inter-arrival error p95 {p95:.2f} ms"
 
 

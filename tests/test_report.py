@@ -8,19 +8,36 @@ import sys
 
 import numpy as np
 import pytest
-
 from nmpc_log.mcap_io import WriterSettings
 from nmpc_log.plots import barrier_values
 from nmpc_log.report import write_report
 from nmpc_log.scene import Scene
 from nmpc_log.synthetic import (
-    barrier_weights, fitted_barrier, marker, marker_array, polygon_marker, write_straight_past_circle, write_two_robots_passing,
+    barrier_weights,
+    fitted_barrier,
+    marker,
+    marker_array,
+    polygon_marker,
+    write_straight_past_circle,
+    write_two_robots_passing,
 )
 
 TOP_KEYS = ["scenario", "mode", "sim_time_s", "wall_time_s", "success", "collisions", "makespan_s", "robots"]
-ROBOT_KEYS = ["reached", "time_to_goal_s", "final_error_m", "path_length_m", "min_clearance_obstacle_m",
-              "min_clearance_robot_m", "collisions", "steps", "fallbacks", "solver_failures",
-              "step_ms", "solve_ms", "train_ms"]
+ROBOT_KEYS = [
+    "reached",
+    "time_to_goal_s",
+    "final_error_m",
+    "path_length_m",
+    "min_clearance_obstacle_m",
+    "min_clearance_robot_m",
+    "collisions",
+    "steps",
+    "fallbacks",
+    "solver_failures",
+    "step_ms",
+    "solve_ms",
+    "train_ms",
+]
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
@@ -90,8 +107,21 @@ def test_a_robot_robot_collision_counts_once_and_fails_the_run(tmp_path):
 def test_cli_writes_the_same_summary_and_copes_with_a_cut_file(tmp_path):
     write_straight_past_circle(tmp_path / "run.mcap", settings=WriterSettings(chunk_size=8192))
     expected = write_report(tmp_path / "run.mcap", tmp_path / "api", plots=False)
-    out = subprocess.run([sys.executable, "-m", "nmpc_lbf.cli", "report", str(tmp_path / "run.mcap"),
-                          "--out", str(tmp_path / "cli"), "--no-plots"], capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "nmpc_lbf.cli",
+            "report",
+            str(tmp_path / "run.mcap"),
+            "--out",
+            str(tmp_path / "cli"),
+            "--no-plots",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr
     assert "SUCCESS" in out.stdout and "tb3_1" in out.stdout
     cli = json.loads((tmp_path / "cli" / "summary.json").read_text())
@@ -116,21 +146,31 @@ def test_closed_walls_are_segments_and_polygons_are_filled():
 
 
 def test_the_reports_barrier_from_a_wire_message_equals_the_agents_export():
-    from robot_agent import barrier_export as export
     from nmpc_lbf.wire import decode, encode
+    from robot_agent import barrier_export as export
 
     rng = np.random.default_rng(3)
     sizes = export.PAPER_LAYER_SIZES
-    snapshot = export.BarrierSnapshot(sizes, rng.normal(0, 0.5, export.n_weights(sizes)),
-                                      np.array([0.3, -0.2]), 0.7, 1.0)
+    snapshot = export.BarrierSnapshot(
+        sizes, rng.normal(0, 0.5, export.n_weights(sizes)), np.array([0.3, -0.2]), 0.7, 1.0
+    )
     points = rng.uniform(-2, 2, size=(50, 2))
     typename = "nmpc_lbf_msgs/msg/BarrierWeights"
-    msg = decode(encode(barrier_weights(1.0, sizes, snapshot.weights, snapshot.input_offset, snapshot.input_scale),
-                        typename), typename)
+    msg = decode(
+        encode(barrier_weights(1.0, sizes, snapshot.weights, snapshot.input_offset, snapshot.input_scale), typename),
+        typename,
+    )
     ours = barrier_values(msg, points)
     theirs = export.evaluate_snapshot(
-        export.BarrierSnapshot(sizes, np.asarray(snapshot.weights, np.float32).astype(np.float64),
-                               snapshot.input_offset, snapshot.input_scale, 1.0), points)
+        export.BarrierSnapshot(
+            sizes,
+            np.asarray(snapshot.weights, np.float32).astype(np.float64),
+            snapshot.input_offset,
+            snapshot.input_scale,
+            1.0,
+        ),
+        points,
+    )
     np.testing.assert_allclose(ours, theirs, rtol=1e-9, atol=1e-12)
 
 
@@ -143,14 +183,18 @@ def test_fitted_synthetic_barrier_is_negative_inside_an_obstacle():
 
 
 def test_a_recording_without_markers_or_diagnostics_still_gives_the_design_shape(tmp_path):
-    from nmpc_lbf.wire import encode
     from nmpc_log.mcap_io import RunWriter
     from nmpc_log.synthetic import odometry
 
+    from nmpc_lbf.wire import encode
+
     with RunWriter(tmp_path / "bare.mcap") as writer:
         for k in range(11):
-            writer.write("r1/ground_truth", encode(odometry(0.1 * k, 0.1 * k, 0.0, 0.0), "nav_msgs/msg/Odometry"),
-                         1_000_000_000 + k * 100_000_000)
+            writer.write(
+                "r1/ground_truth",
+                encode(odometry(0.1 * k, 0.1 * k, 0.0, 0.0), "nav_msgs/msg/Odometry"),
+                1_000_000_000 + k * 100_000_000,
+            )
     summary = write_report(tmp_path / "bare.mcap", tmp_path / "out")
     assert_design_shape(summary)
     robot = summary["robots"]["r1"]
@@ -161,16 +205,22 @@ def test_a_recording_without_markers_or_diagnostics_still_gives_the_design_shape
 
 
 def test_a_moving_obstacle_is_compared_at_the_marker_snapshot_nearest_in_time(tmp_path):
-    from nmpc_lbf.wire import encode
     from nmpc_log.mcap_io import RunWriter
     from nmpc_log.synthetic import circle_marker, odometry
 
+    from nmpc_lbf.wire import encode
+
     with RunWriter(tmp_path / "moving.mcap") as writer:
         for k, cx in enumerate((0.0, 1.0)):  # the circle jumps from x=0 to x=1 between snapshots at t=0 and t=1
-            writer.write("world/markers", encode(marker_array([circle_marker(float(k), 0, cx, 0.0, 0.2)]),
-                                                 "visualization_msgs/msg/MarkerArray"), 10 + k)
+            writer.write(
+                "world/markers",
+                encode(marker_array([circle_marker(float(k), 0, cx, 0.0, 0.2)]), "visualization_msgs/msg/MarkerArray"),
+                10 + k,
+            )
         for t in (0.2, 0.9):  # at t=0.2 near the first snapshot, at t=0.9 near the second
-            writer.write("r1/ground_truth", encode(odometry(t, 1.0, 0.5, 0.0), "nav_msgs/msg/Odometry"), 20 + int(t * 10))
+            writer.write(
+                "r1/ground_truth", encode(odometry(t, 1.0, 0.5, 0.0), "nav_msgs/msg/Odometry"), 20 + int(t * 10)
+            )
     summary = write_report(tmp_path / "moving.mcap", tmp_path / "out", plots=False)
     # nearest snapshot at t=0.9 has the circle right below: 0.5 - 0.2 - 0.105
     assert summary["robots"]["r1"]["min_clearance_obstacle_m"] == pytest.approx(0.5 - 0.2 - 0.105)

@@ -5,19 +5,32 @@ from __future__ import annotations
 import copy
 
 import pytest
-
 from conftest import SCENARIOS
+
 from world_server.scenario import ScenarioError, load_scenario, parse_scenario
 
 GOOD = {
-    "world": {"name": "t", "bounds": [-2.5, -2.5, 2.5, 2.5], "dt": 0.05, "duration": 90.0, "seed": 0, "mode": "lockstep"},
+    "world": {
+        "name": "t",
+        "bounds": [-2.5, -2.5, 2.5, 2.5],
+        "dt": 0.05,
+        "duration": 90.0,
+        "seed": 0,
+        "mode": "lockstep",
+    },
     "lidar": {"rays": 360, "range_min": 0.12, "range_max": 3.5, "noise_std": 0.0},
     "agent": {"horizon": 20},
     "obstacles": [
         {"shape": "circle", "center": [0.0, 0.8], "radius": 0.25},
         {"shape": "box", "center": [1.0, -1.0], "size": [0.4, 0.6], "yaw": 0.3},
-        {"shape": "circle", "center": [-1.0, 0.0], "radius": 0.15, "waypoints": [[-1.0, 0.0], [1.0, 0.0]],
-         "speed": 0.1, "motion": "pingpong"},
+        {
+            "shape": "circle",
+            "center": [-1.0, 0.0],
+            "radius": 0.15,
+            "waypoints": [[-1.0, 0.0], [1.0, 0.0]],
+            "speed": 0.1,
+            "motion": "pingpong",
+        },
         {"shape": "polygon", "points": [[1.5, 1.5], [2.0, 1.5], [1.8, 2.0]]},
         {"shape": "segment", "points": [[-2.0, -2.0], [-1.0, -2.0]]},
     ],
@@ -38,8 +51,10 @@ def test_the_design_example_parses_into_typed_settings():
 
 
 def test_defaults_are_the_lds01_and_the_paper():
-    s = parse_scenario({"world": {"bounds": [-1, -1, 1, 1]}, "robots": [{"name": "a", "start": [0, 0, 0], "goal": [0.5, 0.5]}]},
-                       "dir/minimal.toml")
+    s = parse_scenario(
+        {"world": {"bounds": [-1, -1, 1, 1]}, "robots": [{"name": "a", "start": [0, 0, 0], "goal": [0.5, 0.5]}]},
+        "dir/minimal.toml",
+    )
     assert (s.world.name, s.world.dt, s.world.duration, s.world.seed) == ("minimal", 0.05, 90.0, 0)
     assert (s.lidar.rays, s.lidar.range_min, s.lidar.range_max, s.lidar.noise_std) == (360, 0.12, 3.5, 0.0)
 

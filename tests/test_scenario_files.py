@@ -7,8 +7,8 @@ from collections import deque
 
 import numpy as np
 import pytest
-
 from conftest import SCENARIOS
+
 from world_server.geometry import Scene
 from world_server.scenario import ROBOT_RADIUS, load_scenario
 

@@ -139,18 +139,41 @@ def test_a_robot_cannot_drive_spoof_or_read_another_robot(secure_router):
             world.declare_subscriber("*/cmd_vel", at_world),
             world.liveliness().declare_subscriber("*/agent", lambda s: tokens.append(str(s.key_expr)), history=True),
             recorder.declare_subscriber("**", at_recorder),
-            *(robot_in.declare_subscriber(key, at_robot) for key in
-              ["tb3_1/scan", "clock", "tb3_2/scan", "tb3_2/odom", "tb3_1/ground_truth", "*/ground_truth",
-               "tb3_2/**", "**"]),
+            *(
+                robot_in.declare_subscriber(key, at_robot)
+                for key in [
+                    "tb3_1/scan",
+                    "clock",
+                    "tb3_2/scan",
+                    "tb3_2/odom",
+                    "tb3_1/ground_truth",
+                    "*/ground_truth",
+                    "tb3_2/**",
+                    "**",
+                ]
+            ),
         ]
         time.sleep(SETTLE)
-        from_world = {key: world.declare_publisher(key) for key in
-                      ["tb3_1/scan", "tb3_2/scan", "tb3_2/odom", "tb3_1/ground_truth", "tb3_2/ground_truth", "clock"]}
-        from_robot = {key: robot_out.declare_publisher(key) for key in
-                      ["tb3_1/cmd_vel", "tb3_1/nmpc/plan", "tb3_2/cmd_vel", "tb3_2/nmpc/plan", "tb3_2/scan", "clock",
-                       "world/events"]}
-        held += [robot_out.liveliness().declare_token("tb3_1/agent"),
-                 robot_out.liveliness().declare_token("tb3_2/agent")]
+        from_world = {
+            key: world.declare_publisher(key)
+            for key in ["tb3_1/scan", "tb3_2/scan", "tb3_2/odom", "tb3_1/ground_truth", "tb3_2/ground_truth", "clock"]
+        }
+        from_robot = {
+            key: robot_out.declare_publisher(key)
+            for key in [
+                "tb3_1/cmd_vel",
+                "tb3_1/nmpc/plan",
+                "tb3_2/cmd_vel",
+                "tb3_2/nmpc/plan",
+                "tb3_2/scan",
+                "clock",
+                "world/events",
+            ]
+        }
+        held += [
+            robot_out.liveliness().declare_token("tb3_1/agent"),
+            robot_out.liveliness().declare_token("tb3_2/agent"),
+        ]
         time.sleep(SETTLE)
         for _ in range(5):
             for key, pub in from_world.items():
@@ -161,8 +184,10 @@ def test_a_robot_cannot_drive_spoof_or_read_another_robot(secure_router):
             time.sleep(0.05)
         wait_until(lambda: {"tb3_1/cmd_vel"} <= at_world.keys(), what="the world to get tb3_1/cmd_vel")
         wait_until(lambda: {"tb3_1/scan", "clock"} <= at_robot.keys(), what="tb3_1 to get its scan and clock")
-        wait_until(lambda: {"tb3_2/scan", "tb3_2/ground_truth", "tb3_1/nmpc/plan"} <= at_recorder.keys(),
-                   what="the recorder to get everything allowed")
+        wait_until(
+            lambda: {"tb3_2/scan", "tb3_2/ground_truth", "tb3_1/nmpc/plan"} <= at_recorder.keys(),
+            what="the recorder to get everything allowed",
+        )
         time.sleep(SETTLE)
 
         assert at_world.keys() == {"tb3_1/cmd_vel"}, "the world saw a command tb3_1 may not send"
@@ -182,8 +207,12 @@ def test_a_robot_cannot_drive_spoof_or_read_another_robot(secure_router):
 @pytest.mark.integration
 def test_a_scenario_succeeds_through_nmpc_lbf_run_with_access_control_by_default(tmp_path):
     out = tmp_path / "run"
-    done = subprocess.run(nmpc_lbf_command("run", str(REPO / "tests" / "data" / "two_robots.toml"), "--out", str(out),
-                                           "--quiet"), capture_output=True, text=True, timeout=600)
+    done = subprocess.run(
+        nmpc_lbf_command("run", str(REPO / "tests" / "data" / "two_robots.toml"), "--out", str(out), "--quiet"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert done.returncode == 0, done.stdout + done.stderr
     assert "access control, user/password authentication" in (out / "logs" / "router.log").read_text()
     secrets = out / "secrets"
@@ -192,8 +221,11 @@ def test_a_scenario_succeeds_through_nmpc_lbf_run_with_access_control_by_default
     assert len(passwords) == 4 + len(ROBOTS)
     for path in secrets.iterdir():
         assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
-    leaked = [str(path) for path in out.rglob("*") if path.is_file() and secrets not in path.parents
-              and any(p.encode() in path.read_bytes() for p in passwords)]
+    leaked = [
+        str(path)
+        for path in out.rglob("*")
+        if path.is_file() and secrets not in path.parents and any(p.encode() in path.read_bytes() for p in passwords)
+    ]
     leaked += ["stdout"] if any(p in done.stdout + done.stderr for p in passwords) else []
     assert leaked == [], f"credentials outside {secrets}: {leaked}"
 
@@ -211,8 +243,12 @@ def tls_router(processes, tmp_path):
 
 
 def test_secure_init_writes_private_keys_and_client_configs(tmp_path):
-    done = subprocess.run(nmpc_lbf_command("secure", "init", "--robots", "tb3_1,tb3_2", "--out", str(tmp_path / "d")),
-                          capture_output=True, text=True, timeout=60)
+    done = subprocess.run(
+        nmpc_lbf_command("secure", "init", "--robots", "tb3_1,tb3_2", "--out", str(tmp_path / "d")),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert done.returncode == 0, done.stderr
     folder = tmp_path / "d"
     for name in ["world", "recorder", "view", "launcher", *ROBOTS]:
@@ -225,8 +261,12 @@ def test_secure_init_writes_private_keys_and_client_configs(tmp_path):
     assert {s["id"]: s["cert_common_names"] for s in subjects}["tb3_1"] == ["tb3_1"]
     for key in ("ca-key.pem", "router-key.pem"):
         assert stat.S_IMODE((folder / key).stat().st_mode) == 0o600
-    bad = subprocess.run(nmpc_lbf_command("secure", "init", "--robots", "world", "--out", str(tmp_path / "e")),
-                         capture_output=True, text=True, timeout=60)
+    bad = subprocess.run(
+        nmpc_lbf_command("secure", "init", "--robots", "world", "--out", str(tmp_path / "e")),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode == 2 and "reserved" in bad.stderr
 
 
@@ -242,8 +282,11 @@ def test_mtls_admits_our_certificates_only_and_applies_the_rules_by_common_name(
     world, robot = connect(ours.clients["world"]), connect(ours.clients["tb3_1"])
     try:
         at_world, at_robot = Inbox(), Inbox()
-        held = [world.declare_subscriber("*/cmd_vel", at_world),
-                robot.declare_subscriber("tb3_1/scan", at_robot), robot.declare_subscriber("tb3_2/scan", at_robot)]
+        held = [
+            world.declare_subscriber("*/cmd_vel", at_world),
+            robot.declare_subscriber("tb3_1/scan", at_robot),
+            robot.declare_subscriber("tb3_2/scan", at_robot),
+        ]
         time.sleep(SETTLE)
         pubs = [(robot.declare_publisher(k), k) for k in ("tb3_1/cmd_vel", "tb3_2/cmd_vel")]
         pubs += [(world.declare_publisher(k), k) for k in ("tb3_1/scan", "tb3_2/scan")]
@@ -291,14 +334,33 @@ def test_a_scenario_runs_with_every_process_on_mtls(processes, tls_router, tmp_p
     launcher = connect(ours.clients["launcher"])
     try:
         held = launcher.declare_subscriber("world/events", events)
-        processes.start("recorder", "record", "--out", str(tmp_path / "run.mcap"), "--config",
-                        str(ours.clients["recorder"]), ready="recorder ready")
-        processes.start("tb3_1", "agent", "--robot", "tb3_1", "--goal", "0.8", "0.0", "--config",
-                        str(ours.clients["tb3_1"]), ready="agent ready", timeout=180)
+        processes.start(
+            "recorder",
+            "record",
+            "--out",
+            str(tmp_path / "run.mcap"),
+            "--config",
+            str(ours.clients["recorder"]),
+            ready="recorder ready",
+        )
+        processes.start(
+            "tb3_1",
+            "agent",
+            "--robot",
+            "tb3_1",
+            "--goal",
+            "0.8",
+            "0.0",
+            "--config",
+            str(ours.clients["tb3_1"]),
+            ready="agent ready",
+            timeout=180,
+        )
         processes.start("world", "world", str(scenario), "--config", str(ours.clients["world"]), ready="world ready")
 
         def reached() -> bool:
             from nmpc_lbf.wire.codec import decode
+
             return any(decode(p, "nmpc_lbf_msgs/msg/WorldEvent").kind == "goal_reached" for p in events.payloads())
 
         wait_until(reached, timeout=240, what="tb3_1 to reach its goal over mTLS")
@@ -308,12 +370,15 @@ def test_a_scenario_runs_with_every_process_on_mtls(processes, tls_router, tmp_p
         launcher.close()
 
 
-@pytest.mark.parametrize("name, subject", [("acl_example.json5", "usernames"),
-                                           ("tls_example.json5", "cert_common_names")])
+@pytest.mark.parametrize(
+    "name, subject", [("acl_example.json5", "usernames"), ("tls_example.json5", "cert_common_names")]
+)
 def test_the_example_router_configs_in_deploy_are_what_the_code_writes(name, subject):
     from nmpc_lbf.secure import access_control, identities
 
     example = zenoh.Config.from_file(str(config_file(name)))
     assert json.loads(example.get_json("access_control")) == json.loads(
-        zenoh.Config.from_json5(json.dumps({"access_control": access_control(identities(ROBOTS), subject)}))
-        .get_json("access_control"))
+        zenoh.Config.from_json5(json.dumps({"access_control": access_control(identities(ROBOTS), subject)})).get_json(
+            "access_control"
+        )
+    )

@@ -30,8 +30,11 @@ def test_kinematics_is_the_closed_form_unicycle(v, w):
     if abs(w) < 1e-9:
         want = (x0 + v * dt * math.cos(th0), y0 + v * dt * math.sin(th0), th0)
     else:
-        want = (x0 + v / w * (math.sin(th0 + w * dt) - math.sin(th0)),
-                y0 - v / w * (math.cos(th0 + w * dt) - math.cos(th0)), th0 + w * dt)
+        want = (
+            x0 + v / w * (math.sin(th0 + w * dt) - math.sin(th0)),
+            y0 - v / w * (math.cos(th0 + w * dt) - math.cos(th0)),
+            th0 + w * dt,
+        )
     np.testing.assert_allclose(got, want, atol=1e-12)
 
 
@@ -85,8 +88,13 @@ def test_collision_with_a_wall():
 
 
 def test_robot_robot_collision_stops_both():
-    world = make_world([robot("tb3_1", (-0.5, 0.0, 0.0), (2.0, 0.0)), robot("tb3_2", (0.5, 0.0, math.pi), (-2.0, 0.0)),
-                        robot("tb3_3", (0.0, 2.0, 0.0), (0.0, -2.0))])
+    world = make_world(
+        [
+            robot("tb3_1", (-0.5, 0.0, 0.0), (2.0, 0.0)),
+            robot("tb3_2", (0.5, 0.0, math.pi), (-2.0, 0.0)),
+            robot("tb3_3", (0.0, 2.0, 0.0), (0.0, -2.0)),
+        ]
+    )
     events = []
     for _ in range(60):
         events += world.step({"tb3_1": (0.2, 0.0), "tb3_2": (0.2, 0.0)})
@@ -124,8 +132,10 @@ def test_timeout_ends_the_run():
 
 
 def test_clearances_are_between_true_surfaces():
-    world = make_world([robot("tb3_1", (0.0, 0.0, 0.0)), robot("tb3_2", (1.0, 0.0, 0.0), (-2.0, -2.0))],
-                       obstacles=[{"shape": "box", "center": [0.0, -1.0], "size": [2.0, 0.2]}])
+    world = make_world(
+        [robot("tb3_1", (0.0, 0.0, 0.0)), robot("tb3_2", (1.0, 0.0, 0.0), (-2.0, -2.0))],
+        obstacles=[{"shape": "box", "center": [0.0, -1.0], "size": [2.0, 0.2]}],
+    )
     c = world.clearances()
     assert c["tb3_1"].obstacle == pytest.approx(0.9 - ROBOT_RADIUS)
     assert c["tb3_1"].robot == pytest.approx(1.0 - 2 * ROBOT_RADIUS)
@@ -135,11 +145,15 @@ def test_clearances_are_between_true_surfaces():
 
 def test_a_lockstep_rollout_is_deterministic():
     def rollout():
-        data = {"world": {"bounds": [-3, -3, 3, 3], "seed": 5}, "lidar": {"noise_std": 0.01},
-                "robots": [robot()], "obstacles": [{"shape": "circle", "center": [1.0, 1.0], "radius": 0.3}]}
+        data = {
+            "world": {"bounds": [-3, -3, 3, 3], "seed": 5},
+            "lidar": {"noise_std": 0.01},
+            "robots": [robot()],
+            "obstacles": [{"shape": "circle", "center": [1.0, 1.0], "radius": 0.3}],
+        }
         world = World(parse_scenario(data, "t.toml"))
         scans = []
-        for k in range(10):
+        for _ in range(10):
             scans.append(world.observe()["tb3_1"].ranges.copy())
             world.step({"tb3_1": (0.1, 0.3)})
         return np.array(scans)

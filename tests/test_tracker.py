@@ -4,10 +4,10 @@ static wall beside it (free in the grid: no) makes no track, and a vanished obst
 from __future__ import annotations
 
 import numpy as np
+from test_local_planner import cast
 
 from robot_agent.observation import Pose
 from robot_agent.tracker import Tracker, TrackerSettings, clusters
-from test_local_planner import cast
 
 WALL = [(2.5, -2.0, 2.5, 2.0)]
 

@@ -22,8 +22,20 @@ pytest.importorskip("foxglove")
 # that earlier servers speak): offer both, as the Foxglove app does
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
 ROBOT = "tb3_1"
-EXPECTED = {f"/{ROBOT}/{s}" for s in ("scan", "odom", "ground_truth", "cmd_vel", "nmpc/plan", "nmpc/diagnostics",
-                                      "nmpc/barrier", "nmpc/barrier_map", "nmpc/barrier_image")}
+EXPECTED = {
+    f"/{ROBOT}/{s}"
+    for s in (
+        "scan",
+        "odom",
+        "ground_truth",
+        "cmd_vel",
+        "nmpc/plan",
+        "nmpc/diagnostics",
+        "nmpc/barrier",
+        "nmpc/barrier_map",
+        "nmpc/barrier_image",
+    )
+}
 EXPECTED |= {"/tf", "/clock", "/world/markers", "/world/events"}
 
 
@@ -85,10 +97,31 @@ def test_a_foxglove_client_decodes_every_channel_of_a_live_run(router, processes
     processes.start("view", "view", "--connect", router, "--port", str(port), ready="view ready")
     with websockets_sync.connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=10) as ws:
         client = FoxgloveClient(ws)
-        processes.start("agent", "agent", "--robot", ROBOT, "--goal", "0", "0", "--connect", router,
-                        ready="agent ready", timeout=120)
-        processes.start("world", "world", str(SCENARIOS / "scenario1_static.toml"), "--connect", router,
-                        "--wait-agents", "60", "--duration", "8", ready="world ready")
+        processes.start(
+            "agent",
+            "agent",
+            "--robot",
+            ROBOT,
+            "--goal",
+            "0",
+            "0",
+            "--connect",
+            router,
+            ready="agent ready",
+            timeout=120,
+        )
+        processes.start(
+            "world",
+            "world",
+            str(SCENARIOS / "scenario1_static.toml"),
+            "--connect",
+            router,
+            "--wait-agents",
+            "60",
+            "--duration",
+            "8",
+            ready="world ready",
+        )
         deadline = time.monotonic() + 150
         while time.monotonic() < deadline and (not EXPECTED <= set(client.decoded) or client.missing()):
             client.pump(0.5)
@@ -103,8 +136,11 @@ def test_a_foxglove_client_decodes_every_channel_of_a_live_run(router, processes
     assert d[f"/{ROBOT}/nmpc/plan"].header.frame_id == f"{ROBOT}/odom", "the plan is re-framed with the prefix"
     assert np.isfinite(d[f"/{ROBOT}/nmpc/diagnostics"].solve_ms)
     frames = {(t.header.frame_id, t.child_frame_id) for t in d["/tf"].transforms}
-    assert {("map", f"{ROBOT}/odom"), (f"{ROBOT}/odom", f"{ROBOT}/base_footprint"),
-            (f"{ROBOT}/base_footprint", f"{ROBOT}/base_scan")} <= frames
+    assert {
+        ("map", f"{ROBOT}/odom"),
+        (f"{ROBOT}/odom", f"{ROBOT}/base_footprint"),
+        (f"{ROBOT}/base_footprint", f"{ROBOT}/base_scan"),
+    } <= frames
     grid, image = d[f"/{ROBOT}/nmpc/barrier_map"], d[f"/{ROBOT}/nmpc/barrier_image"]
     assert grid.info.width * grid.info.height == len(grid.data) and grid.header.frame_id == f"{ROBOT}/odom"
     assert image.encoding == "rgb8" and len(image.data) == image.step * image.height
@@ -128,8 +164,13 @@ def test_barrier_grid_is_centred_on_the_robot_and_laid_out_like_an_occupancy_gri
 
     # a linear "network" h = x - cx (one layer 2 -> 1: weights [1, 0], bias 0), offset = robot
     msg = msg_class("nmpc_lbf_msgs/msg/BarrierWeights")(
-        header=header(1.0, "odom"), layer_sizes=np.array([2, 1], np.uint32), weights=np.array([1, 0, 0], np.float32),
-        input_offset=np.array([0.5, -0.25]), input_scale=1.0, activation="tanh")
+        header=header(1.0, "odom"),
+        layer_sizes=np.array([2, 1], np.uint32),
+        weights=np.array([1, 0, 0], np.float32),
+        input_offset=np.array([0.5, -0.25]),
+        input_scale=1.0,
+        activation="tanh",
+    )
     h, x0, y0, res = barrier_grid(msg, half_width=1.0, pixels=20)
     assert (x0, y0, res) == pytest.approx((-0.5, -1.25, 0.1))
     assert h[0, 0] == pytest.approx(-0.95) and h[0, -1] == pytest.approx(0.95)  # columns go along +x

@@ -6,10 +6,16 @@ import numpy as np
 import pytest
 from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory
-
 from msg_factory import assert_messages_equal, random_message
+
 from nmpc_lbf.wire import (
-    RobotKeys, decode, encode, msgdef, seconds_from_stamp, stamp_from_seconds, type_of_key,
+    RobotKeys,
+    decode,
+    encode,
+    msgdef,
+    seconds_from_stamp,
+    stamp_from_seconds,
+    type_of_key,
 )
 from nmpc_lbf.wire.codec import TYPESTORE, stamp_key
 from nmpc_lbf.wire.keys import GLOBAL_TOPIC_TYPES, ROBOT_TOPIC_TYPES
@@ -94,9 +100,16 @@ def test_a_laserscan_keeps_rep117_infinities():
     from nmpc_lbf.wire.codec import header, msg_class
 
     scan = msg_class("sensor_msgs/msg/LaserScan")(
-        header=header(1.25, "tb3_1/base_scan"), angle_min=0.0, angle_max=6.2657, angle_increment=0.01745,
-        time_increment=0.0, scan_time=0.05, range_min=0.12, range_max=3.5,
-        ranges=np.array([1.0, np.inf, -np.inf], np.float32), intensities=np.array([], np.float32),
+        header=header(1.25, "tb3_1/base_scan"),
+        angle_min=0.0,
+        angle_max=6.2657,
+        angle_increment=0.01745,
+        time_increment=0.0,
+        scan_time=0.05,
+        range_min=0.12,
+        range_max=3.5,
+        ranges=np.array([1.0, np.inf, -np.inf], np.float32),
+        intensities=np.array([], np.float32),
     )
     back = decode(encode(scan, "sensor_msgs/msg/LaserScan"), "sensor_msgs/msg/LaserScan")
     assert back.ranges[0] == 1.0 and back.ranges[1] == np.inf and back.ranges[2] == -np.inf
@@ -113,5 +126,5 @@ def test_stamps_are_exact_for_every_step_of_a_long_run():
 
 
 def test_garbage_bytes_raise_instead_of_decoding():
-    with pytest.raises(Exception):
+    with pytest.raises(Exception):  # noqa: B017 - rosbags raises different types for different garbage
         decode(b"\x00\x01\x00\x00\xff", "geometry_msgs/msg/TwistStamped")

@@ -62,6 +62,7 @@ class Client:
             with self.cond:
                 getattr(self, name).append(msg)
                 self.cond.notify_all()
+
         return callback
 
     def declare_agent(self) -> None:
@@ -80,8 +81,11 @@ class Client:
                 self.cond.wait(remaining)
 
     def odom_at(self, key: int, timeout: float = 20.0):
-        return self.wait(lambda: next((o for o in self.odoms if stamp_key(o.header.stamp) == key), None),
-                         timeout, f"odom stamped {key} ns")
+        return self.wait(
+            lambda: next((o for o in self.odoms if stamp_key(o.header.stamp) == key), None),
+            timeout,
+            f"odom stamped {key} ns",
+        )
 
     def latest_odom(self):
         return self.wait(lambda: self.odoms[-1] if self.odoms else None, what="an odom")
@@ -171,7 +175,9 @@ def test_scan_matches_geometry_and_a_twist_moves_the_robot_as_a_unicycle(process
     assert odom.header.frame_id == "tb3_1/odom" and odom.child_frame_id == "tb3_1/base_footprint"
 
 
-def test_lockstep_waits_for_a_correctly_stamped_command_from_the_live_agent(processes, router, scenario_file, client_of):
+def test_lockstep_waits_for_a_correctly_stamped_command_from_the_live_agent(
+    processes, router, scenario_file, client_of
+):
     client = client_of()
     client.declare_agent()
     start_world(processes, router, scenario_file, "--wait-agents", "30", "--step-timeout", "30")
@@ -184,7 +190,9 @@ def test_lockstep_waits_for_a_correctly_stamped_command_from_the_live_agent(proc
     assert pose_of(moved)[0] == pytest.approx(0.2 * 0.05, abs=1e-12)
 
 
-def test_an_agent_that_disappears_gets_its_robot_stopped_and_the_world_goes_on(processes, router, scenario_file, client_of):
+def test_an_agent_that_disappears_gets_its_robot_stopped_and_the_world_goes_on(
+    processes, router, scenario_file, client_of
+):
     observer = client_of()
     driver = client_of()
     driver.declare_agent()
@@ -261,8 +269,12 @@ def test_realtime_watchdog_stops_a_robot_whose_commands_stop(processes, router, 
 
 def test_clock_tf_ground_truth_and_markers_are_on_the_wire(processes, router, scenario_file, client_of):
     client = client_of()
-    types = {"clock": "rosgraph_msgs/msg/Clock", "tf": "tf2_msgs/msg/TFMessage",
-             "world/markers": "visualization_msgs/msg/MarkerArray", "tb3_1/ground_truth": "nav_msgs/msg/Odometry"}
+    types = {
+        "clock": "rosgraph_msgs/msg/Clock",
+        "tf": "tf2_msgs/msg/TFMessage",
+        "world/markers": "visualization_msgs/msg/MarkerArray",
+        "tb3_1/ground_truth": "nav_msgs/msg/Odometry",
+    }
     got: dict[str, list] = {key: [] for key in types}
 
     def on_sample(sample):
@@ -280,13 +292,18 @@ def test_clock_tf_ground_truth_and_markers_are_on_the_wire(processes, router, sc
     clock = [stamp_key(m.clock) for m in got["clock"][:2]]
     assert clock == [nanoseconds(0), nanoseconds(1)]  # one clock per step, from 0
     edges = [(t.header.frame_id, t.child_frame_id) for t in got["tf"][0].transforms]
-    assert edges == [("map", "tb3_1/odom"), ("tb3_1/odom", "tb3_1/base_footprint"),
-                     ("tb3_1/base_footprint", "tb3_1/base_scan")], "REP 105 frames with the robot's prefix"
+    assert edges == [
+        ("map", "tb3_1/odom"),
+        ("tb3_1/odom", "tb3_1/base_footprint"),
+        ("tb3_1/base_footprint", "tb3_1/base_scan"),
+    ], "REP 105 frames with the robot's prefix"
     truth = got["tb3_1/ground_truth"][0]
     assert truth.header.frame_id == "map" and pose_of(truth) == pytest.approx((0.0, 0.0, 0.0))
     markers = got["world/markers"][0].markers
     obstacle = next(m for m in markers if m.ns == "obstacles")
-    assert obstacle.id == 0 and obstacle.pose.position.x == pytest.approx(1.0) and obstacle.scale.x == pytest.approx(0.4)
+    assert (
+        obstacle.id == 0 and obstacle.pose.position.x == pytest.approx(1.0) and obstacle.scale.x == pytest.approx(0.4)
+    )
     goal = next(m for m in markers if m.ns == "goals")
     assert goal.text == "tb3_1" and (goal.pose.position.x, goal.pose.position.y) == pytest.approx((-2.0, 2.0))
     marker_times = [m.markers[0].header.stamp for m in got["world/markers"][:2]]

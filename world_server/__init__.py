@@ -20,7 +20,19 @@ from world_server.scenario import (
 from world_server.sim import Clearance, Event, Observation, World
 
 __all__ = [
-    "MAX_ANGULAR_SPEED", "MAX_LINEAR_SPEED", "ROBOT_RADIUS", "LidarSettings", "Obstacle", "RobotSpec",
-    "Scenario", "ScenarioError", "WorldSettings", "load_scenario", "parse_scenario",
-    "Clearance", "Event", "Observation", "World",
+    "MAX_ANGULAR_SPEED",
+    "MAX_LINEAR_SPEED",
+    "ROBOT_RADIUS",
+    "LidarSettings",
+    "Obstacle",
+    "RobotSpec",
+    "Scenario",
+    "ScenarioError",
+    "WorldSettings",
+    "load_scenario",
+    "parse_scenario",
+    "Clearance",
+    "Event",
+    "Observation",
+    "World",
 ]

@@ -73,8 +73,13 @@ def measure(scenario: Scenario, steps: int, warmup: int = 10) -> dict:
         if k >= warmup:
             times.append(time.perf_counter() - start)
     ms = np.array(times) * 1e3
-    return {"p50_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)), "max_ms": float(ms.max()),
-            "steps": steps, "collided": int(world.collided.sum())}
+    return {
+        "p50_ms": float(np.median(ms)),
+        "p95_ms": float(np.percentile(ms, 95)),
+        "max_ms": float(ms.max()),
+        "steps": steps,
+        "collided": int(world.collided.sum()),
+    }
 
 
 def pin_to_one_cpu() -> tuple[str, set[int] | None]:
@@ -101,8 +106,9 @@ def machine(pinning: str) -> dict:
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="nmpc-lbf bench world", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="nmpc-lbf bench world", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     parser.add_argument("--steps", type=int, default=200, help="measured steps per fleet size (default %(default)s)")
     parser.add_argument("--scenario", type=Path, default=None, help="obstacles from this scenario (default swap8)")
@@ -125,11 +131,23 @@ def main(argv: list[str]) -> int:
         print(f"{n:>7} {r['p50_ms']:8.2f} {r['p95_ms']:8.2f} {r['max_ms']:8.2f}")
     meets = results["64"]["p50_ms"] <= BAR_MS
     print(f"bar: 64 robots <= {BAR_MS:.0f} ms median: {'met' if meets else 'NOT met'}")
-    print(f"machine: {info['platform']}, {info['processor']}, {info['cpu_count']} cpus, {pinning}, numpy {info['numpy']}")
+    print(
+        f"machine: {info['platform']}, {info['processor']}, {info['cpu_count']} cpus, {pinning}, numpy {info['numpy']}"
+    )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({
-            "benchmark": "world", "rays": base.lidar.rays, "scenario": base.world.name, "robots": results,
-            "bar_ms": BAR_MS, "meets_bar": meets, "machine": info,
-        }, indent=2))
+        args.json.write_text(
+            json.dumps(
+                {
+                    "benchmark": "world",
+                    "rays": base.lidar.rays,
+                    "scenario": base.world.name,
+                    "robots": results,
+                    "bar_ms": BAR_MS,
+                    "meets_bar": meets,
+                    "machine": info,
+                },
+                indent=2,
+            )
+        )
     return 0

@@ -21,10 +21,20 @@ MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
 WORLD_EVENT = "nmpc_lbf_msgs/msg/WorldEvent"
 
 _NUMPY = {
-    "bool": np.bool_, "byte": np.uint8, "char": np.uint8, "octet": np.uint8,
-    "int8": np.int8, "uint8": np.uint8, "int16": np.int16, "uint16": np.uint16,
-    "int32": np.int32, "uint32": np.uint32, "int64": np.int64, "uint64": np.uint64,
-    "float32": np.float32, "float64": np.float64,
+    "bool": np.bool_,
+    "byte": np.uint8,
+    "char": np.uint8,
+    "octet": np.uint8,
+    "int8": np.int8,
+    "uint8": np.uint8,
+    "int16": np.int16,
+    "uint16": np.uint16,
+    "int32": np.int32,
+    "uint32": np.uint32,
+    "int64": np.int64,
+    "uint64": np.uint64,
+    "float32": np.float32,
+    "float64": np.float64,
 }
 
 
@@ -96,8 +106,9 @@ def odometry(robot: str, obs: Observation, frame_id: str):
             angular=msg_class("geometry_msgs/msg/Vector3")(x=0.0, y=0.0, z=float(w)),
         ),
     )
-    return default_msg(ODOMETRY, header=header(obs.stamp, frame_id),
-                       child_frame_id=f"{robot}/base_footprint", pose=pose, twist=twist)
+    return default_msg(
+        ODOMETRY, header=header(obs.stamp, frame_id), child_frame_id=f"{robot}/base_footprint", pose=pose, twist=twist
+    )
 
 
 def clock(t: float):
@@ -112,8 +123,13 @@ def tf_message(t: float, observations: dict[str, Observation]):
 
     def edge(parent: str, child: str, x: float = 0.0, y: float = 0.0, yaw: float = 0.0):
         translation = vec(x=float(x), y=float(y), z=0.0)
-        return transform(header=header(t, parent), child_frame_id=child, transform=msg_class(
-            "geometry_msgs/msg/Transform")(translation=translation, rotation=quaternion_from_yaw(yaw)))
+        return transform(
+            header=header(t, parent),
+            child_frame_id=child,
+            transform=msg_class("geometry_msgs/msg/Transform")(
+                translation=translation, rotation=quaternion_from_yaw(yaw)
+            ),
+        )
 
     transforms = []
     for name, obs in observations.items():
@@ -127,8 +143,13 @@ def tf_message(t: float, observations: dict[str, Observation]):
 
 def world_event(event: Event):
     return msg_class(WORLD_EVENT)(
-        header=header(event.t, "map"), kind=event.kind, robot=event.robot, other=event.other,
-        x=float(event.x), y=float(event.y), detail=event.detail,
+        header=header(event.t, "map"),
+        kind=event.kind,
+        robot=event.robot,
+        other=event.other,
+        x=float(event.x),
+        y=float(event.y),
+        detail=event.detail,
     )
 
 
@@ -153,26 +174,70 @@ def markers(t: float, scenario: Scenario, scene: Scene):
         x, y, yaw = scene.pose(o, t)
         common = dict(header=header(t, "map"), ns="obstacles", id=o.index, action=0, color=grey, text=o.name or o.label)
         if o.shape == "circle":
-            out.append(default_msg("visualization_msgs/msg/Marker", type=_CYLINDER, pose=_pose(x, y, 0.0, OBSTACLE_HEIGHT / 2),
-                                   scale=_scale(2 * o.radius, 2 * o.radius, OBSTACLE_HEIGHT), **common))
+            out.append(
+                default_msg(
+                    "visualization_msgs/msg/Marker",
+                    type=_CYLINDER,
+                    pose=_pose(x, y, 0.0, OBSTACLE_HEIGHT / 2),
+                    scale=_scale(2 * o.radius, 2 * o.radius, OBSTACLE_HEIGHT),
+                    **common,
+                )
+            )
         elif o.shape == "box":
-            out.append(default_msg("visualization_msgs/msg/Marker", type=_CUBE, pose=_pose(x, y, yaw, OBSTACLE_HEIGHT / 2),
-                                   scale=_scale(o.size[0], o.size[1], OBSTACLE_HEIGHT), **common))
+            out.append(
+                default_msg(
+                    "visualization_msgs/msg/Marker",
+                    type=_CUBE,
+                    pose=_pose(x, y, yaw, OBSTACLE_HEIGHT / 2),
+                    scale=_scale(o.size[0], o.size[1], OBSTACLE_HEIGHT),
+                    **common,
+                )
+            )
         else:
             _, vertices, closed = scene.outline(o, t)
             chain = list(vertices) + ([vertices[0]] if closed else [])
-            out.append(default_msg("visualization_msgs/msg/Marker", type=_LINE_STRIP, pose=_pose(0, 0, 0),
-                                   scale=_scale(0.02, 0, 0), points=[_point(px, py) for px, py in chain], **common))
+            out.append(
+                default_msg(
+                    "visualization_msgs/msg/Marker",
+                    type=_LINE_STRIP,
+                    pose=_pose(0, 0, 0),
+                    scale=_scale(0.02, 0, 0),
+                    points=[_point(px, py) for px, py in chain],
+                    **common,
+                )
+            )
     if scenario.world.walls:
         xmin, ymin, xmax, ymax = scenario.world.bounds
         corners = [(xmin, ymin), (xmax, ymin), (xmax, ymax), (xmin, ymax), (xmin, ymin)]
-        out.append(default_msg("visualization_msgs/msg/Marker", header=header(t, "map"), ns="walls", id=0,
-                               type=_LINE_STRIP, action=0, pose=_pose(0, 0, 0), scale=_scale(0.02, 0, 0),
-                               color=grey, points=[_point(*c) for c in corners]))
+        out.append(
+            default_msg(
+                "visualization_msgs/msg/Marker",
+                header=header(t, "map"),
+                ns="walls",
+                id=0,
+                type=_LINE_STRIP,
+                action=0,
+                pose=_pose(0, 0, 0),
+                scale=_scale(0.02, 0, 0),
+                color=grey,
+                points=[_point(*c) for c in corners],
+            )
+        )
     for i, robot in enumerate(scenario.robots):
         gx, gy = robot.goal[:2]
         gyaw = robot.goal[2] if len(robot.goal) > 2 else 0.0
-        out.append(default_msg("visualization_msgs/msg/Marker", header=header(t, "map"), ns="goals", id=i,
-                               type=_CYLINDER, action=0, pose=_pose(gx, gy, gyaw, 0.005),
-                               scale=_scale(2 * ROBOT_RADIUS, 2 * ROBOT_RADIUS, 0.01), color=blue, text=robot.name))
+        out.append(
+            default_msg(
+                "visualization_msgs/msg/Marker",
+                header=header(t, "map"),
+                ns="goals",
+                id=i,
+                type=_CYLINDER,
+                action=0,
+                pose=_pose(gx, gy, gyaw, 0.005),
+                scale=_scale(2 * ROBOT_RADIUS, 2 * ROBOT_RADIUS, 0.01),
+                color=blue,
+                text=robot.name,
+            )
+        )
     return msg_class(MARKER_ARRAY)(markers=out)

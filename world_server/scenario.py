@@ -264,8 +264,12 @@ class _Parser:
         if "shape" not in data:
             self.fail(f"{key}.shape", f"missing: expected one of {', '.join(SHAPES)}")
         shape = self.string(data["shape"], f"{key}.shape", SHAPES)
-        own = {"circle": ("center", "radius"), "box": ("center", "size", "yaw"),
-               "polygon": ("points",), "segment": ("points",)}[shape]
+        own = {
+            "circle": ("center", "radius"),
+            "box": ("center", "size", "yaw"),
+            "polygon": ("points",),
+            "segment": ("points",),
+        }[shape]
         self.table(data, key, ("shape", *own, *motion_keys))
         for name in own:
             if name not in data and name != "yaw":
@@ -297,7 +301,10 @@ class _Parser:
         if speed > 0 and not waypoints:
             self.fail(f"{key}.waypoints", "expected waypoints [[x, y], ...] for an obstacle with a speed")
         return Obstacle(
-            index=index, shape=shape, waypoints=waypoints, speed=speed,
+            index=index,
+            shape=shape,
+            waypoints=waypoints,
+            speed=speed,
             motion=self.string(data.get("motion", "loop"), f"{key}.motion", MOTIONS),
             spin=self.number(data.get("spin", 0.0), f"{key}.spin"),
             name=self.string(data.get("name", ""), f"{key}.name"),
@@ -312,7 +319,9 @@ class _Parser:
                 self.fail(f"{key}.{name}", "missing")
         name = self.string(data["name"], f"{key}.name")
         if not ROBOT_NAME.match(name) or name == "world":
-            self.fail(f"{key}.name", f"expected a ROS 2 name (a letter, then letters, digits, _), not 'world'; got {name!r}")
+            self.fail(
+                f"{key}.name", f"expected a ROS 2 name (a letter, then letters, digits, _), not 'world'; got {name!r}"
+            )
         return RobotSpec(
             name=name,
             start=self.vector(data["start"], f"{key}.start", (3,), "[x, y, theta]"),
@@ -334,21 +343,31 @@ class _Parser:
             for what, point in (("start", robot.start), ("goal", robot.goal)):
                 x, y = point[0], point[1]
                 if not (xmin + r <= x <= xmax - r and ymin + r <= y <= ymax - r):
-                    self.fail(f"robots[{i}].{what}", f"({x}, {y}) is out of bounds: the robot (radius {r} m) "
-                              f"must fit inside {list(scenario.world.bounds)}")
+                    self.fail(
+                        f"robots[{i}].{what}",
+                        f"({x}, {y}) is out of bounds: the robot (radius {r} m) "
+                        f"must fit inside {list(scenario.world.bounds)}",
+                    )
             start_clear, start_label = scene.obstacle_clearance(robot.start[:2], t=0.0, static_only=False)
             if start_clear < 0:
-                self.fail(f"robots[{i}].start", f"robot (radius {r} m) overlaps {start_label} at t = 0 "
-                          f"(clearance {start_clear:.3f} m)")
+                self.fail(
+                    f"robots[{i}].start",
+                    f"robot (radius {r} m) overlaps {start_label} at t = 0 (clearance {start_clear:.3f} m)",
+                )
             goal_clear, goal_label = scene.obstacle_clearance(robot.goal[:2], t=0.0, static_only=True)
             if goal_clear < 0:
-                self.fail(f"robots[{i}].goal", f"goal is inside {goal_label} or closer than the robot radius "
-                          f"{r} m to it (clearance {goal_clear:.3f} m)")
+                self.fail(
+                    f"robots[{i}].goal",
+                    f"goal is inside {goal_label} or closer than the robot radius "
+                    f"{r} m to it (clearance {goal_clear:.3f} m)",
+                )
         for i, a in enumerate(scenario.robots):
             for j in range(i):
                 b = scenario.robots[j]
                 if math.dist(a.start[:2], b.start[:2]) < 2 * r:
-                    self.fail(f"robots[{i}].start", f"robot {a.name} overlaps robot {b.name} (robots[{j}]) at the start")
+                    self.fail(
+                        f"robots[{i}].start", f"robot {a.name} overlaps robot {b.name} (robots[{j}]) at the start"
+                    )
                 if math.dist(a.goal[:2], b.goal[:2]) < 2 * r:
                     self.fail(f"robots[{i}].goal", f"goal of {a.name} overlaps the goal of {b.name} (robots[{j}])")
 

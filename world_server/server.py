@@ -146,8 +146,9 @@ def parse_command(payload: bytes, typename: str = msgs.TWIST_STAMPED) -> Command
 
 
 class WorldServer:
-    def __init__(self, world: World, session: zenoh.Session, settings: ServerSettings,
-                 stop: threading.Event | None = None):
+    def __init__(
+        self, world: World, session: zenoh.Session, settings: ServerSettings, stop: threading.Event | None = None
+    ):
         self.world = world
         self.session = session
         self.settings = settings
@@ -207,8 +208,14 @@ class WorldServer:
         world = self.world
         self.publish_events([Event("world_started", detail=f"{self.scenario.world.name} {self.settings.mode}")])
         print("world ready", flush=True)
-        log.info("scenario %s: %d robots, dt %.3f s, duration %.1f s, mode %s", self.scenario.world.name,
-                 len(world.names), world.dt, self.scenario.world.duration, self.settings.mode)
+        log.info(
+            "scenario %s: %d robots, dt %.3f s, duration %.1f s, mode %s",
+            self.scenario.world.name,
+            len(world.names),
+            world.dt,
+            self.scenario.world.duration,
+            self.settings.mode,
+        )
         next_tick = time.monotonic()
         while not world.finished and not self.stop.is_set():
             self.step_published = time.monotonic()
@@ -282,10 +289,7 @@ class WorldServer:
                 self.publish_events(inbox.take_events())
                 next_republish += self.settings.republish_period
         with inbox.cond:
-            return {
-                r: (c.v, c.w) for r, c in inbox.latest.items()
-                if r in inbox.alive and self.answers(c, wanted)
-            }
+            return {r: (c.v, c.w) for r, c in inbox.latest.items() if r in inbox.alive and self.answers(c, wanted)}
 
     def answers(self, command: Command | None, wanted: int) -> bool:
         """Does `command` answer the current step (stamp `wanted`)? A Twist does when it came after
@@ -299,8 +303,13 @@ class WorldServer:
     def note_timeout(self, pending: set[str]) -> None:
         self.timeouts += 1
         if self.timeouts == 1 or self.timeouts % 100 == 0:
-            log.warning("step %d: no command from %s within %.2f s (step timeout #%d); they get (0, 0)",
-                        self.world.step_index, ", ".join(sorted(pending)), self.settings.step_timeout, self.timeouts)
+            log.warning(
+                "step %d: no command from %s within %.2f s (step timeout #%d); they get (0, 0)",
+                self.world.step_index,
+                ", ".join(sorted(pending)),
+                self.settings.step_timeout,
+                self.timeouts,
+            )
 
     def realtime_commands(self, tick: float) -> dict[str, tuple[float, float]]:
         while not self.stop.is_set():
@@ -310,35 +319,63 @@ class WorldServer:
             time.sleep(min(remaining, 0.1))
         now = time.monotonic()
         with self.inbox.cond:
-            return {r: (c.v, c.w) for r, c in self.inbox.latest.items() if now - c.received <= self.settings.cmd_timeout}
+            return {
+                r: (c.v, c.w) for r, c in self.inbox.latest.items() if now - c.received <= self.settings.cmd_timeout
+            }
 
     def log_progress(self) -> None:
         w = self.world
         with self.inbox.cond:
             alive = len(self.inbox.alive)
-        log.info("t=%.1f s step %d: reached %d/%d, collided %d, agents %d, wall %.1f s", w.t, w.step_index,
-                 int(w.reached.sum()), len(w.names), int(w.collided.sum()), alive, time.monotonic() - self.wall_start)
+        log.info(
+            "t=%.1f s step %d: reached %d/%d, collided %d, agents %d, wall %.1f s",
+            w.t,
+            w.step_index,
+            int(w.reached.sum()),
+            len(w.names),
+            int(w.collided.sum()),
+            alive,
+            time.monotonic() - self.wall_start,
+        )
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     d = ServerSettings()
-    parser = argparse.ArgumentParser(prog="nmpc-lbf world", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="nmpc-lbf world", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("scenario", type=Path, help="scenario file (TOML, see deploy/scenarios)")
-    parser.add_argument("--connect", default=None,
-                        help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})")
+    parser.add_argument(
+        "--connect", default=None, help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})"
+    )
     add_config_argument(parser)
-    parser.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
-                        help="clock mode (default: the scenario's world.mode, itself lockstep by default)")
-    parser.add_argument("--step-timeout", type=float, default=d.step_timeout,
-                        help="lockstep: s of wall time to wait for the live agents' commands (default %(default)s)")
-    parser.add_argument("--wait-agents", type=float, default=d.wait_agents,
-                        help="lockstep: hold step 0 up to S s until every robot's agent token is up (default %(default)s)")
+    parser.add_argument(
+        "--mode",
+        choices=("lockstep", "realtime"),
+        default=None,
+        help="clock mode (default: the scenario's world.mode, itself lockstep by default)",
+    )
+    parser.add_argument(
+        "--step-timeout",
+        type=float,
+        default=d.step_timeout,
+        help="lockstep: s of wall time to wait for the live agents' commands (default %(default)s)",
+    )
+    parser.add_argument(
+        "--wait-agents",
+        type=float,
+        default=d.wait_agents,
+        help="lockstep: hold step 0 up to S s until every robot's agent token is up (default %(default)s)",
+    )
     parser.add_argument("--duration", type=float, default=None, help="override world.duration, s of simulation time")
     parser.add_argument("--seed", type=int, default=None, help="override world.seed (LiDAR noise)")
-    parser.add_argument("--cmd-vel-type", choices=sorted(CMD_VEL_TYPES), default=d.cmd_vel_type,
-                        help="what <robot>/cmd_vel carries: geometry_msgs/msg/TwistStamped, or Twist as a "
-                             "TurtleBot3 on ROS 2 Humble takes (default %(default)s)")
+    parser.add_argument(
+        "--cmd-vel-type",
+        choices=sorted(CMD_VEL_TYPES),
+        default=d.cmd_vel_type,
+        help="what <robot>/cmd_vel carries: geometry_msgs/msg/TwistStamped, or Twist as a "
+        "TurtleBot3 on ROS 2 Humble takes (default %(default)s)",
+    )
     return parser.parse_args(argv)
 
 
@@ -368,8 +405,12 @@ def main(argv: list[str]) -> int:
     if args.step_timeout <= 0 or args.wait_agents < 0:
         log.error("--step-timeout must be > 0 and --wait-agents >= 0")
         return 2
-    settings = ServerSettings(mode=scenario.world.mode, step_timeout=args.step_timeout, wait_agents=args.wait_agents,
-                              cmd_vel_type=args.cmd_vel_type)
+    settings = ServerSettings(
+        mode=scenario.world.mode,
+        step_timeout=args.step_timeout,
+        wait_agents=args.wait_agents,
+        cmd_vel_type=args.cmd_vel_type,
+    )
     world = World(scenario)
     stop = stop_event_on_signals()
     with open_session(endpoint_of(args.connect, args.config), file=args.config) as session:

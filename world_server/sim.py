@@ -113,8 +113,9 @@ class World:
         bodies = np.column_stack([self.poses[:, :2], np.full(len(self.names), ROBOT_RADIUS)])
         circles = np.vstack([shapes.circles, bodies])
         own = n_obstacle_circles + np.arange(len(self.names))
-        ranges = cast_rays(self.poses[:, :2], self.poses[:, 2], lidar.rays, lidar.range_max,
-                           circles, shapes.edges, exclude_circle=own)
+        ranges = cast_rays(
+            self.poses[:, :2], self.poses[:, 2], lidar.rays, lidar.range_max, circles, shapes.edges, exclude_circle=own
+        )
         if lidar.noise_std > 0:
             rng = np.random.default_rng([self.scenario.world.seed, self.step_index])
             ranges = ranges + rng.normal(0.0, lidar.noise_std, ranges.shape)  # inf stays inf
@@ -174,8 +175,17 @@ class World:
         events = []
         for i in np.flatnonzero((distance <= self.goal_tolerance) & ~self.reached & ~self.collided):
             self.reached[i] = True
-            events.append(Event(GOAL_REACHED, self.names[i], "", float(self.poses[i, 0]),
-                                float(self.poses[i, 1]), f"error {distance[i]:.3f} m", t=t))
+            events.append(
+                Event(
+                    GOAL_REACHED,
+                    self.names[i],
+                    "",
+                    float(self.poses[i, 0]),
+                    float(self.poses[i, 1]),
+                    f"error {distance[i]:.3f} m",
+                    t=t,
+                )
+            )
         return events
 
     def _finish(self) -> list[Event]:

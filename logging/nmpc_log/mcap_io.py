@@ -47,11 +47,8 @@ OFFERED_QOS_PROFILES = (
     "  depth: 0\n"
     "  reliability: 1\n"
     "  durability: 2\n"
-    "  deadline:\n" + _INFINITE +
-    "  lifespan:\n" + _INFINITE +
-    "  liveliness: 1\n"
-    "  liveliness_lease_duration:\n" + _INFINITE +
-    "  avoid_ros_namespace_conventions: false"
+    "  deadline:\n" + _INFINITE + "  lifespan:\n" + _INFINITE + "  liveliness: 1\n"
+    "  liveliness_lease_duration:\n" + _INFINITE + "  avoid_ros_namespace_conventions: false"
 )
 
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
@@ -153,7 +150,9 @@ class RunWriter:
                 cid = self._writer.register_channel(topic_of_key(key), RAW_ENCODING, 0, {})
             else:
                 cid = self._writer.register_channel(
-                    topic_of_key(key), MESSAGE_ENCODING, self.schema_id(typename),
+                    topic_of_key(key),
+                    MESSAGE_ENCODING,
+                    self.schema_id(typename),
                     {"offered_qos_profiles": OFFERED_QOS_PROFILES},
                 )
             self._channels[slot] = cid
@@ -263,11 +262,14 @@ def _has_index(path: str | Path) -> bool:
 
 def _raw(schema: Schema | None, channel: Channel, message: Message) -> RawMessage:
     typename = schema.name if schema is not None and schema.id != 0 else None
-    return RawMessage(key_of_topic(channel.topic), typename, message.log_time, message.publish_time, bytes(message.data))
+    return RawMessage(
+        key_of_topic(channel.topic), typename, message.log_time, message.publish_time, bytes(message.data)
+    )
 
 
-def iter_messages(path: str | Path, log_time_order: bool = True,
-                  keys: Iterable[str] | None = None) -> Iterator[RawMessage]:
+def iter_messages(
+    path: str | Path, log_time_order: bool = True, keys: Iterable[str] | None = None
+) -> Iterator[RawMessage]:
     """Every message of a run file (only those on `keys`, if given). Uses the index when the file is
     complete (in log-time order, or file order when `log_time_order` is False, which is faster);
     a file cut short is scanned in file order up to its last complete chunk."""

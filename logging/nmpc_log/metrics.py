@@ -15,8 +15,8 @@ Decisions (each is what the summary means):
   recording has no obstacle markers); min_clearance_robot_m: to the other robots at the same stamp (null alone).
 - steps: diagnostics messages; fallbacks / solver_failures: the agent's running totals (at least
   the count of messages reporting one; a failed solve is one with solve_ms > 0 and
-  solver_success false, since steps that solve nothing report false too). step_ms over every step; solve_ms and train_ms over the
-  steps where that stage ran (> 0 ms); 0.0 where there is none.
+  solver_success false, since steps that solve nothing report false too). step_ms over every step;
+  solve_ms and train_ms over the steps where that stage ran (> 0 ms); 0.0 where there is none.
 - sim_time_s: the newest simulation stamp (clock, ground truth, events) minus the run start;
   wall_time_s: last minus first receive time; makespan_s: the largest time to goal when every
   robot reached, else null; success: at least one robot, all reached, zero collisions.
@@ -109,7 +109,7 @@ def robot_clearances(run: RunData, settings: MetricSettings) -> dict[str, float 
         positions[i, idx] = traj.xy
     best = {r: math.inf for r in robots}
     for i in range(len(robots)):
-        d = np.hypot(*(positions[i + 1:] - positions[i][None]).transpose(2, 0, 1))  # (others, stamps)
+        d = np.hypot(*(positions[i + 1 :] - positions[i][None]).transpose(2, 0, 1))  # (others, stamps)
         if d.size == 0:
             continue
         with np.errstate(all="ignore"):
@@ -135,8 +135,15 @@ def count_collisions(run: RunData) -> tuple[int, dict[str, int]]:
     return len(incidents), dict(per_robot)
 
 
-def robot_summary(run: RunData, robot: str, settings: MetricSettings, e_ref: float, t0: float,
-                  robot_clearance: float | None, collisions: int) -> dict:
+def robot_summary(
+    run: RunData,
+    robot: str,
+    settings: MetricSettings,
+    e_ref: float,
+    t0: float,
+    robot_clearance: float | None,
+    collisions: int,
+) -> dict:
     traj = run.ground_truth.get(robot)
     reached_events = [e for e in run.events if e.kind == "goal_reached" and e.robot == robot]
     distances = goal_distance(run, robot)
@@ -188,8 +195,7 @@ def summarize(run: RunData, settings: MetricSettings = MetricSettings()) -> dict
     total_collisions, per_robot_collisions = count_collisions(run)
     clearances = robot_clearances(run, settings)
     robots = {
-        name: robot_summary(run, name, settings, e_ref, t0, clearances.get(name),
-                            per_robot_collisions.get(name, 0))
+        name: robot_summary(run, name, settings, e_ref, t0, clearances.get(name), per_robot_collisions.get(name, 0))
         for name in run.robots
     }
     all_reached = bool(robots) and all(r["reached"] for r in robots.values())

@@ -26,10 +26,10 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Circle as CirclePatch  # noqa: E402
 from matplotlib.patches import Polygon as PolygonPatch  # noqa: E402
 
-from robot_agent.barrier_export import BarrierSnapshot, evaluate_snapshot  # noqa: E402
 from nmpc_log.metrics import goal_distance  # noqa: E402
 from nmpc_log.rundata import RunData  # noqa: E402
 from nmpc_log.scene import ROBOT_RADIUS, WALL_NS, Circle, Polygon, Scene, Segments  # noqa: E402
+from robot_agent.barrier_export import BarrierSnapshot, evaluate_snapshot  # noqa: E402
 
 log = logging.getLogger("report")
 
@@ -46,17 +46,20 @@ class PlotSettings:
     barrier_grid: int = 161  # points per side
 
 
-
 def barrier_values(barrier, points: np.ndarray) -> np.ndarray:
     """h_hat of a recorded barrier (rundata.Barrier or a BarrierWeights message) at points (N, 2).
 
     Evaluated by the agent's own export code, so the heat map is the network the agent used.
     """
     snapshot = BarrierSnapshot(
-        tuple(int(n) for n in barrier.layer_sizes), barrier.weights, barrier.input_offset,
-        float(barrier.input_scale), float(getattr(barrier, "t", 0.0)),
+        tuple(int(n) for n in barrier.layer_sizes),
+        barrier.weights,
+        barrier.input_offset,
+        float(barrier.input_scale),
+        float(getattr(barrier, "t", 0.0)),
     )
     return evaluate_snapshot(snapshot, points)
+
 
 def robot_colors(robots: list[str]) -> dict[str, tuple]:
     cmap = matplotlib.colormaps["tab10" if len(robots) <= 10 else "tab20"]
@@ -88,10 +91,15 @@ def draw_scene(ax, scene: Scene, filled: bool = True) -> None:
             ax.add_patch(PolygonPatch(shape.vertices, closed=True, label=label("obstacle"), **style))
         elif isinstance(shape, Segments):
             wall = obstacle.ns == WALL_NS
-            ax.add_collection(LineCollection(
-                shape.segments, colors="black" if wall else "0.25", linewidths=2.0 if wall else 1.5,
-                label=label("wall" if wall else "segment obstacle"), zorder=2,
-            ))
+            ax.add_collection(
+                LineCollection(
+                    shape.segments,
+                    colors="black" if wall else "0.25",
+                    linewidths=2.0 if wall else 1.5,
+                    label=label("wall" if wall else "segment obstacle"),
+                    zorder=2,
+                )
+            )
 
 
 def _finish(fig: Figure, path: Path, dpi: int) -> Path:
@@ -107,13 +115,17 @@ def _scene_limits(run: RunData, margin: float = 0.3):
             xs += [shape.center[0] - shape.radius, shape.center[0] + shape.radius]
             ys += [shape.center[1] - shape.radius, shape.center[1] + shape.radius]
         elif isinstance(shape, Polygon):
-            xs += list(shape.vertices[:, 0]); ys += list(shape.vertices[:, 1])
+            xs += list(shape.vertices[:, 0])
+            ys += list(shape.vertices[:, 1])
         else:
-            xs += list(shape.segments[..., 0].ravel()); ys += list(shape.segments[..., 1].ravel())
+            xs += list(shape.segments[..., 0].ravel())
+            ys += list(shape.segments[..., 1].ravel())
     for traj in run.ground_truth.values():
-        xs += [traj.x.min(), traj.x.max()]; ys += [traj.y.min(), traj.y.max()]
+        xs += [traj.x.min(), traj.x.max()]
+        ys += [traj.y.min(), traj.y.max()]
     for g in run.scene.goals.values():
-        xs.append(g[0]); ys.append(g[1])
+        xs.append(g[0])
+        ys.append(g[1])
     if not xs:
         return None
     return (min(xs) - margin, max(xs) + margin), (min(ys) - margin, max(ys) + margin)
@@ -131,28 +143,49 @@ def plot_trajectories(run: RunData, summary: dict, path: Path, settings: PlotSet
         if traj is not None and traj.t.size:
             ax.plot(traj.x, traj.y, color=color, linewidth=1.6, label=robot, zorder=3)
             ax.plot(traj.x[0], traj.y[0], "o", color=color, markerfacecolor="white", markersize=6, zorder=4)
-            ax.add_patch(CirclePatch((traj.x[-1], traj.y[-1]), ROBOT_RADIUS, facecolor=color, alpha=0.5,
-                                     edgecolor=color, zorder=4))
+            ax.add_patch(
+                CirclePatch(
+                    (traj.x[-1], traj.y[-1]), ROBOT_RADIUS, facecolor=color, alpha=0.5, edgecolor=color, zorder=4
+                )
+            )
         goal = run.goal(robot)
         if goal is not None:
-            ax.plot(*goal, marker="*", color=color, markersize=14, markeredgecolor="black", zorder=5,
-                    linestyle="none")
+            ax.plot(*goal, marker="*", color=color, markersize=14, markeredgecolor="black", zorder=5, linestyle="none")
         _draw_local_planner(ax, run, robot, goal, color)
     collisions = [e for e in run.events if e.kind == "collision"]
     if collisions:
-        ax.plot([e.x for e in collisions], [e.y for e in collisions], "x", color="red", markersize=12,
-                markeredgewidth=2.5, label="collision", zorder=6, linestyle="none")
-    extra = [Line2D([], [], marker="o", color="0.3", markerfacecolor="white", linestyle="none", label="start"),
-             Line2D([], [], marker="*", color="0.3", markeredgecolor="black", markersize=12, linestyle="none", label="goal")]
+        ax.plot(
+            [e.x for e in collisions],
+            [e.y for e in collisions],
+            "x",
+            color="red",
+            markersize=12,
+            markeredgewidth=2.5,
+            label="collision",
+            zorder=6,
+            linestyle="none",
+        )
+    extra = [
+        Line2D([], [], marker="o", color="0.3", markerfacecolor="white", linestyle="none", label="start"),
+        Line2D([], [], marker="*", color="0.3", markeredgecolor="black", markersize=12, linestyle="none", label="goal"),
+    ]
     handles, labels = ax.get_legend_handles_labels()
     if len(robots) <= MAX_LEGEND:
-        ax.legend(handles + extra, labels + ["start", "goal"], loc="upper left", bbox_to_anchor=(1.01, 1.0),
-                  fontsize=9, borderaxespad=0)
+        ax.legend(
+            handles + extra,
+            labels + ["start", "goal"],
+            loc="upper left",
+            bbox_to_anchor=(1.01, 1.0),
+            fontsize=9,
+            borderaxespad=0,
+        )
     limits = _scene_limits(run)
     if limits:
-        ax.set_xlim(*limits[0]); ax.set_ylim(*limits[1])
+        ax.set_xlim(*limits[0])
+        ax.set_ylim(*limits[1])
     ax.set_aspect("equal")
-    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
     ax.grid(True, alpha=0.3)
     result = "success" if summary.get("success") else "FAILED"
     ax.set_title(f"Trajectories: {summary.get('scenario', '')} ({result}, {summary.get('collisions', 0)} collisions)")
@@ -186,7 +219,8 @@ def plot_goal_distance(run: RunData, e_ref: float, path: Path, settings: PlotSet
         if series is not None:
             ax.plot(series[0], series[1], color=colors[robot], label=robot, linewidth=1.5)
     ax.axhline(e_ref, color="black", linestyle="--", linewidth=1, label=f"e_ref = {e_ref:g} m")
-    ax.set_xlabel("simulation time [s]"); ax.set_ylabel("distance to goal [m]")
+    ax.set_xlabel("simulation time [s]")
+    ax.set_ylabel("distance to goal [m]")
     ax.set_ylim(bottom=0)
     ax.set_title("Distance of each robot to its goal")
     ax.grid(True, alpha=0.3)
@@ -222,18 +256,27 @@ def plot_controls(run: RunData, path: Path, settings: PlotSettings) -> Path:
 def plot_timings(run: RunData, path: Path, settings: PlotSettings) -> Path:
     fig = Figure(figsize=(9, 4))
     axes = fig.subplots(1, 2)
-    for ax, field, title in ((axes[0], "solve_ms", "NMPC solve time"), (axes[1], "train_ms", "barrier update (train) time")):
+    for ax, field, title in (
+        (axes[0], "solve_ms", "NMPC solve time"),
+        (axes[1], "train_ms", "barrier update (train) time"),
+    ):
         values = np.concatenate([d[field][d[field] > 0] for d in run.diagnostics.values()] or [np.zeros(0)])
         if values.size:
-            ax.hist(values, bins=min(60, max(10, values.size // 20)), color="tab:blue", alpha=0.8,
-                    label=f"{values.size} steps")
+            ax.hist(
+                values,
+                bins=min(60, max(10, values.size // 20)),
+                color="tab:blue",
+                alpha=0.8,
+                label=f"{values.size} steps",
+            )
             p50, p95 = np.percentile(values, [50, 95])
             ax.axvline(p50, color="black", linestyle="-", linewidth=1.2, label=f"p50 {p50:.2f} ms")
             ax.axvline(p95, color="tab:red", linestyle="--", linewidth=1.2, label=f"p95 {p95:.2f} ms")
             ax.legend(fontsize=9)
         else:
             ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
-        ax.set_xlabel(f"{title} [ms]"); ax.set_ylabel("steps")
+        ax.set_xlabel(f"{title} [ms]")
+        ax.set_ylabel("steps")
         ax.set_title(f"{title}, all robots")
         ax.grid(True, alpha=0.3)
     fig.tight_layout()
@@ -286,22 +329,39 @@ def plot_barrier(run: RunData, robot: str, path: Path, settings: PlotSettings) -
         for other, other_traj in run.ground_truth.items():  # the other robots are obstacles to this one
             if other != robot and other_traj.t.size:
                 j = int(np.argmin(np.abs(other_traj.t - barrier.t)))
-                ax.add_patch(CirclePatch((other_traj.x[j], other_traj.y[j]), ROBOT_RADIUS, facecolor="none", edgecolor="0.2",
-                                         linestyle="--", linewidth=1.2, zorder=5))
+                ax.add_patch(
+                    CirclePatch(
+                        (other_traj.x[j], other_traj.y[j]),
+                        ROBOT_RADIUS,
+                        facecolor="none",
+                        edgecolor="0.2",
+                        linestyle="--",
+                        linewidth=1.2,
+                        zorder=5,
+                    )
+                )
         if k is not None:
             ax.plot(traj.x[: k + 1], traj.y[: k + 1], color="0.15", linewidth=1, linestyle="--")
         ax.add_patch(CirclePatch((cx, cy), ROBOT_RADIUS, facecolor="gold", edgecolor="black", zorder=5))
-        ax.annotate("", xy=(cx + 0.25 * np.cos(yaw), cy + 0.25 * np.sin(yaw)), xytext=(cx, cy),
-                    arrowprops=dict(arrowstyle="->", color="black", linewidth=1.5), zorder=6)
-        ax.set_xlim(cx - half, cx + half); ax.set_ylim(cy - half, cy + half)
+        ax.annotate(
+            "",
+            xy=(cx + 0.25 * np.cos(yaw), cy + 0.25 * np.sin(yaw)),
+            xytext=(cx, cy),
+            arrowprops=dict(arrowstyle="->", color="black", linewidth=1.5),
+            zorder=6,
+        )
+        ax.set_xlim(cx - half, cx + half)
+        ax.set_ylim(cy - half, cy + half)
         ax.set_aspect("equal")
         ax.set_xlabel("x [m]")
     axes[0].set_ylabel("y [m]")
-    handles = [Line2D([], [], color="black", linewidth=1.5, label="h\u0302 = 0"),
-               Line2D([], [], color="0.25", linewidth=1.0, label="true obstacles"),
-               Line2D([], [], marker="o", color="black", markerfacecolor="gold", linestyle="none", label=robot),
-               Line2D([], [], marker="o", color="0.2", markerfacecolor="none", linestyle="none", label="other robots"),
-               Line2D([], [], color="0.15", linestyle="--", label="path so far")]
+    handles = [
+        Line2D([], [], color="black", linewidth=1.5, label="h\u0302 = 0"),
+        Line2D([], [], color="0.25", linewidth=1.0, label="true obstacles"),
+        Line2D([], [], marker="o", color="black", markerfacecolor="gold", linestyle="none", label=robot),
+        Line2D([], [], marker="o", color="0.2", markerfacecolor="none", linestyle="none", label="other robots"),
+        Line2D([], [], color="0.15", linestyle="--", label="path so far"),
+    ]
     fig.legend(handles=handles, loc="lower center", ncol=5, fontsize=9, frameon=False)
     fig.suptitle(f"Learned barrier h\u0302(x, y) around {robot} (blue safe h > 0, red unsafe h < 0)")
     fig.tight_layout(rect=(0, 0.07, 1, 1))
@@ -311,8 +371,9 @@ def plot_barrier(run: RunData, robot: str, path: Path, settings: PlotSettings) -
     return _finish(fig, path, settings.dpi)
 
 
-def write_plots(run: RunData, summary: dict, e_ref: float, out_dir: Path,
-                settings: PlotSettings = PlotSettings()) -> list[Path]:
+def write_plots(
+    run: RunData, summary: dict, e_ref: float, out_dir: Path, settings: PlotSettings = PlotSettings()
+) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [
         plot_trajectories(run, summary, out_dir / "trajectories.png", settings),

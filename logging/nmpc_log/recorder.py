@@ -55,10 +55,13 @@ class RecorderSettings:
 def agent_event(kind: str, robot: str, sim_time_ns: int) -> bytes:
     """CDR of a WorldEvent for an agent's liveliness token appearing ("agent_up") or going ("agent_down")."""
     event = msg_class(EVENT_TYPE)(
-        header=msg_class("std_msgs/msg/Header")(
-            stamp=stamp_from_seconds(sim_time_ns * 1e-9), frame_id="map"
-        ),
-        kind=kind, robot=robot, other="", x=0.0, y=0.0, detail=f"recorder saw liveliness token {robot}/agent",
+        header=msg_class("std_msgs/msg/Header")(stamp=stamp_from_seconds(sim_time_ns * 1e-9), frame_id="map"),
+        kind=kind,
+        robot=robot,
+        other="",
+        x=0.0,
+        y=0.0,
+        detail=f"recorder saw liveliness token {robot}/agent",
     )
     return encode(event, EVENT_TYPE)
 
@@ -153,8 +156,11 @@ class Recorder:
                 next_flush = now + period
             if now >= next_report:
                 rate = (self.written - last_count) / (now - last_report)
-                print(f"recorder: {self.written} messages on {len(self.writer.counts)} keys, "
-                      f"{rate:.0f} msg/s, queue {self.queue.qsize()}", flush=True)
+                print(
+                    f"recorder: {self.written} messages on {len(self.writer.counts)} keys, "
+                    f"{rate:.0f} msg/s, queue {self.queue.qsize()}",
+                    flush=True,
+                )
                 last_count, last_report, next_report = self.written, now, now + self.settings.report_period_s
         self.writer.close()
 
@@ -195,19 +201,34 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         "or rebuild a valid file from a truncated one with --recover.",
     )
     parser.add_argument("--out", type=Path, help="MCAP file to write (e.g. run.mcap)")
-    parser.add_argument("--connect", default=None,
-                        help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})")
+    parser.add_argument(
+        "--connect", default=None, help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})"
+    )
     add_config_argument(parser)
     parser.add_argument("--keys", default="**", help="Zenoh key expression to record (default %(default)s)")
-    parser.add_argument("--flush-period", type=float, default=RecorderSettings.flush_period_s,
-                        help="close and write a chunk at least every this many seconds (default %(default)s)")
-    parser.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd",
-                        help="chunk compression (default %(default)s)")
-    parser.add_argument("--cmd-vel-type", choices=["twist_stamped", "twist"], default="twist_stamped",
-                        help="type of <robot>/cmd_vel on the wire (the agents' --cmd-vel-type); a Twist is "
-                             "recorded with the newest clock as its publish time (default %(default)s)")
-    parser.add_argument("--recover", nargs=2, metavar=("IN", "OUT"), type=Path,
-                        help="rebuild OUT from every complete chunk of the truncated file IN, then exit")
+    parser.add_argument(
+        "--flush-period",
+        type=float,
+        default=RecorderSettings.flush_period_s,
+        help="close and write a chunk at least every this many seconds (default %(default)s)",
+    )
+    parser.add_argument(
+        "--compression", choices=["zstd", "lz4", "none"], default="zstd", help="chunk compression (default %(default)s)"
+    )
+    parser.add_argument(
+        "--cmd-vel-type",
+        choices=["twist_stamped", "twist"],
+        default="twist_stamped",
+        help="type of <robot>/cmd_vel on the wire (the agents' --cmd-vel-type); a Twist is "
+        "recorded with the newest clock as its publish time (default %(default)s)",
+    )
+    parser.add_argument(
+        "--recover",
+        nargs=2,
+        metavar=("IN", "OUT"),
+        type=Path,
+        help="rebuild OUT from every complete chunk of the truncated file IN, then exit",
+    )
     args = parser.parse_args(argv)
     if args.recover is None and args.out is None:
         parser.error("--out is required (or --recover IN OUT)")
@@ -225,10 +246,17 @@ def main(argv: list[str]) -> int:
         print(result.describe(), flush=True)
         return 0 if result.messages > 0 else 1
     settings = RecorderSettings(
-        out=args.out, connect=endpoint_of(args.connect, args.config), config=args.config, keys=args.keys,
+        out=args.out,
+        connect=endpoint_of(args.connect, args.config),
+        config=args.config,
+        keys=args.keys,
         flush_period_s=args.flush_period,
-        writer=WriterSettings(compression=args.compression, cmd_vel_type={
-            "twist": "geometry_msgs/msg/Twist", "twist_stamped": "geometry_msgs/msg/TwistStamped"}[args.cmd_vel_type]),
+        writer=WriterSettings(
+            compression=args.compression,
+            cmd_vel_type={"twist": "geometry_msgs/msg/Twist", "twist_stamped": "geometry_msgs/msg/TwistStamped"}[
+                args.cmd_vel_type
+            ],
+        ),
     )
     stop = stop_event_on_signals()
     record(settings, stop)

@@ -31,11 +31,16 @@ class Recovery:
     def describe(self) -> str:
         span = (
             f"{(self.last_log_time - self.first_log_time) * 1e-9:.2f} s"
-            if self.first_log_time is not None else "no messages"
+            if self.first_log_time is not None
+            else "no messages"
         )
-        state = "the input was complete" if self.source_complete else f"input cut: {self.stopped_because or 'end of file'}"
-        return (f"recovered {self.messages} messages on {self.channels} channels from {self.chunks} chunks "
-                f"({span}) into {self.target}; {state}")
+        state = (
+            "the input was complete" if self.source_complete else f"input cut: {self.stopped_because or 'end of file'}"
+        )
+        return (
+            f"recovered {self.messages} messages on {self.channels} channels from {self.chunks} chunks "
+            f"({span}) into {self.target}; {state}"
+        )
 
 
 def recover(source: str | Path, target: str | Path) -> Recovery:

@@ -96,8 +96,11 @@ def play(
         now = time.monotonic()
         lateness.append(now - target)
         if now >= next_progress:
-            print(f"replay: {sent + 1}/{len(messages)} messages, "
-                  f"{(log_time - t0) * 1e-9:.1f}/{span:.1f} s of the recording", flush=True)
+            print(
+                f"replay: {sent + 1}/{len(messages)} messages, "
+                f"{(log_time - t0) * 1e-9:.1f}/{span:.1f} s of the recording",
+                flush=True,
+            )
             next_progress = now + settings.progress_period_s
     return len(messages)
 
@@ -110,10 +113,7 @@ def replay(settings: ReplaySettings, stop: threading.Event) -> int:
         return 0
     total = 0
     with open_session(settings.connect, file=settings.config) as session:
-        publishers = {
-            key: declare_publisher(session, key, express=True)
-            for key in keys
-        }
+        publishers = {key: declare_publisher(session, key, express=True) for key in keys}
         messages = load_messages(settings.path, keys)
         print(f"replay ready: {len(messages)} messages on {len(keys)} keys from {settings.path}", flush=True)
         if stop.wait(settings.start_delay_s):
@@ -124,8 +124,11 @@ def replay(settings: ReplaySettings, stop: threading.Event) -> int:
             sent = play(messages, publishers, settings, stop, lateness)
             total += sent
             late = np.percentile(np.asarray(lateness) * 1e3, [50, 95, 100]) if lateness else [0.0] * 3
-            print(f"replay: sent {sent}/{len(messages)} messages in {time.monotonic() - t:.2f} s; lateness after "
-                  f"the recorded time p50 {late[0]:.2f} ms, p95 {late[1]:.2f} ms, max {late[2]:.2f} ms", flush=True)
+            print(
+                f"replay: sent {sent}/{len(messages)} messages in {time.monotonic() - t:.2f} s; lateness after "
+                f"the recorded time p50 {late[0]:.2f} ms, p95 {late[1]:.2f} ms, max {late[2]:.2f} ms",
+                flush=True,
+            )
             if not settings.loop or not messages:
                 break
         for publisher in publishers.values():
@@ -139,13 +142,18 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         description="Republish a recording's bytes on their original Zenoh keys with the recorded timing.",
     )
     parser.add_argument("mcap", type=Path, help="recording (a truncated one is read up to its last complete chunk)")
-    parser.add_argument("--connect", default=None,
-                        help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})")
+    parser.add_argument(
+        "--connect", default=None, help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})"
+    )
     add_config_argument(parser)
     parser.add_argument("--speed", type=float, default=1.0, help="playback speed factor (default %(default)s)")
-    parser.add_argument("--keys", action="append", default=None, metavar="EXPR",
-                        help="replay only keys this Zenoh key expression includes, e.g. '*/scan'; "
-                        "repeat for several (default **)")
+    parser.add_argument(
+        "--keys",
+        action="append",
+        default=None,
+        metavar="EXPR",
+        help="replay only keys this Zenoh key expression includes, e.g. '*/scan'; repeat for several (default **)",
+    )
     parser.add_argument("--loop", action="store_true", help="start again at the end until stopped")
     args = parser.parse_args(argv)
     if not args.speed > 0:
@@ -158,8 +166,12 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 def main(argv: list[str]) -> int:
     args = parse_args(argv)
     settings = ReplaySettings(
-        path=args.mcap, connect=endpoint_of(args.connect, args.config), config=args.config, speed=args.speed,
-        keys=tuple(args.keys or ["**"]), loop=args.loop,
+        path=args.mcap,
+        connect=endpoint_of(args.connect, args.config),
+        config=args.config,
+        speed=args.speed,
+        keys=tuple(args.keys or ["**"]),
+        loop=args.loop,
     )
     stop = stop_event_on_signals()
     replay(settings, stop)

@@ -20,9 +20,13 @@ from nmpc_log.rundata import load_run
 log = logging.getLogger("report")
 
 
-def write_report(mcap_path: str | Path, out_dir: str | Path, plots: bool = True,
-                 metric_settings: MetricSettings = MetricSettings(),
-                 plot_settings: PlotSettings = PlotSettings()) -> dict:
+def write_report(
+    mcap_path: str | Path,
+    out_dir: str | Path,
+    plots: bool = True,
+    metric_settings: MetricSettings = MetricSettings(),
+    plot_settings: PlotSettings = PlotSettings(),
+) -> dict:
     """Write out_dir/summary.json and out_dir/plots/*.png for a recording; return the summary."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -36,11 +40,15 @@ def write_report(mcap_path: str | Path, out_dir: str | Path, plots: bool = True,
 
 def result_table(summary: dict) -> str:
     """A plain-text table of the summary, one line per robot."""
-    head = (f"{summary['scenario']} ({summary['mode']}): {'SUCCESS' if summary['success'] else 'FAILED'}, "
-            f"{summary['collisions']} collisions, sim {summary['sim_time_s']:.2f} s, wall {summary['wall_time_s']:.2f} s, "
-            f"makespan {summary['makespan_s'] if summary['makespan_s'] is not None else '-'} s")
-    cols = f"{'robot':<12} {'reached':>7} {'t_goal s':>9} {'err m':>7} {'path m':>7} {'clr obs m':>9} {'clr rob m':>9} " \
-           f"{'coll':>4} {'steps':>6} {'fallb':>5} {'step p95 ms':>11} {'solve p95':>9} {'train p95':>9}"
+    head = (
+        f"{summary['scenario']} ({summary['mode']}): {'SUCCESS' if summary['success'] else 'FAILED'}, "
+        f"{summary['collisions']} collisions, sim {summary['sim_time_s']:.2f} s, wall {summary['wall_time_s']:.2f} s, "
+        f"makespan {summary['makespan_s'] if summary['makespan_s'] is not None else '-'} s"
+    )
+    cols = (
+        f"{'robot':<12} {'reached':>7} {'t_goal s':>9} {'err m':>7} {'path m':>7} {'clr obs m':>9} {'clr rob m':>9} "
+        f"{'coll':>4} {'steps':>6} {'fallb':>5} {'step p95 ms':>11} {'solve p95':>9} {'train p95':>9}"
+    )
     lines = [head, cols]
 
     def fmt(value, spec):
@@ -63,8 +71,12 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         "timing histograms, learned barrier heat maps) from an MCAP recording alone.",
     )
     parser.add_argument("mcap", type=Path, help="the recording (run.mcap)")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="output folder for summary.json and plots/ (default: the recording's folder)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output folder for summary.json and plots/ (default: the recording's folder)",
+    )
     parser.add_argument("--no-plots", action="store_true", help="write summary.json only")
     args = parser.parse_args(argv)
     if not args.mcap.exists():

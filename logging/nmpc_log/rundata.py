@@ -23,8 +23,18 @@ from nmpc_log.scene import Scene, marker_stamp
 
 log = logging.getLogger("report")
 
-DIAGNOSTIC_FIELDS = ("step", "step_ms", "solve_ms", "train_ms", "sample_ms", "solver_success",
-                     "fallbacks_total", "solver_failures_total", "goal_distance_m", "min_predicted_h")
+DIAGNOSTIC_FIELDS = (
+    "step",
+    "step_ms",
+    "solve_ms",
+    "train_ms",
+    "sample_ms",
+    "solver_success",
+    "fallbacks_total",
+    "solver_failures_total",
+    "goal_distance_m",
+    "min_predicted_h",
+)
 
 
 @dataclass
@@ -71,7 +81,9 @@ class RunData:
     scenes: list[tuple[float, Scene]] = field(default_factory=list)  # (stamp, scene), stamps ascending
     goal_poses: dict[str, tuple[float, float]] = field(default_factory=dict)
     subgoals: dict[str, np.ndarray] = field(default_factory=dict)  # (N, 3): t, x, y of nmpc/subgoal
-    local_paths: dict[str, list[tuple[float, np.ndarray]]] = field(default_factory=dict)  # (t, (N, 2)) per nmpc/local_path
+    local_paths: dict[str, list[tuple[float, np.ndarray]]] = field(
+        default_factory=dict
+    )  # (t, (N, 2)) per nmpc/local_path
     sim_time_max: float | None = None
     log_start: int | None = None
     log_end: int | None = None
@@ -178,8 +190,15 @@ def load_run(path: str | Path) -> RunData:
         suffix = m.key.partition("/")[2] if robot else m.key
         if robot is None and m.key not in (WORLD_EVENTS, WORLD_MARKERS):
             continue
-        if robot is not None and suffix not in ("ground_truth", "cmd_vel", "nmpc/diagnostics", "nmpc/barrier", "goal_pose",
-                                                "nmpc/subgoal", "nmpc/local_path"):
+        if robot is not None and suffix not in (
+            "ground_truth",
+            "cmd_vel",
+            "nmpc/diagnostics",
+            "nmpc/barrier",
+            "goal_pose",
+            "nmpc/subgoal",
+            "nmpc/local_path",
+        ):
             continue
         try:
             msg = decode(m.data, m.typename)
@@ -187,7 +206,9 @@ def load_run(path: str | Path) -> RunData:
             run.undecodable[m.key] += 1
             continue
         if m.key == WORLD_EVENTS:
-            run.events.append(Event(_seconds(msg.header.stamp), msg.kind, msg.robot, msg.other, msg.x, msg.y, msg.detail))
+            run.events.append(
+                Event(_seconds(msg.header.stamp), msg.kind, msg.robot, msg.other, msg.x, msg.y, msg.detail)
+            )
         elif m.key == WORLD_MARKERS:
             marker_arrays.append(msg)
         elif suffix == "ground_truth":
@@ -205,11 +226,15 @@ def load_run(path: str | Path) -> RunData:
             if msg.fallback:
                 fallbacks[robot][msg.fallback] += 1
         elif suffix == "nmpc/barrier":
-            run.barriers.setdefault(robot, []).append(Barrier(
-                _seconds(msg.header.stamp), tuple(int(n) for n in msg.layer_sizes),
-                np.asarray(msg.weights, dtype=np.float64), np.asarray(msg.input_offset, dtype=np.float64),
-                float(msg.input_scale),
-            ))
+            run.barriers.setdefault(robot, []).append(
+                Barrier(
+                    _seconds(msg.header.stamp),
+                    tuple(int(n) for n in msg.layer_sizes),
+                    np.asarray(msg.weights, dtype=np.float64),
+                    np.asarray(msg.input_offset, dtype=np.float64),
+                    float(msg.input_scale),
+                )
+            )
         elif suffix == "goal_pose":
             run.goal_poses[robot] = (msg.pose.position.x, msg.pose.position.y)
         elif suffix == "nmpc/subgoal":

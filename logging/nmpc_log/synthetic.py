@@ -19,9 +19,16 @@ from nmpc_lbf.wire.keys import CLOCK, WORLD_EVENTS, WORLD_MARKERS, RobotKeys
 from nmpc_log.mcap_io import RunWriter, WriterSettings
 
 _NUMPY = {
-    "float32": np.float32, "float64": np.float64, "int8": np.int8, "uint8": np.uint8,
-    "int16": np.int16, "uint16": np.uint16, "int32": np.int32, "uint32": np.uint32,
-    "int64": np.int64, "uint64": np.uint64,
+    "float32": np.float32,
+    "float64": np.float64,
+    "int8": np.int8,
+    "uint8": np.uint8,
+    "int16": np.int16,
+    "uint16": np.uint16,
+    "int32": np.int32,
+    "uint32": np.uint32,
+    "int64": np.int64,
+    "uint64": np.uint64,
 }
 
 
@@ -29,7 +36,9 @@ def _default(field):
     nodetype, detail = field
     if nodetype == Nodetype.BASE:
         kind = detail[0]
-        return "" if kind in ("string", "wstring") else False if kind == "bool" else 0.0 if kind.startswith("float") else 0
+        return (
+            "" if kind in ("string", "wstring") else False if kind == "bool" else 0.0 if kind.startswith("float") else 0
+        )
     if nodetype == Nodetype.NAME:
         return default_message(detail)
     element, length = detail
@@ -64,12 +73,15 @@ def _pose(x: float, y: float, yaw: float = 0.0):
 
 def odometry(t: float, x: float, y: float, yaw: float, v: float = 0.0, w: float = 0.0, child: str = "base_footprint"):
     return default_message(
-        "nav_msgs/msg/Odometry", header=header(t, "map"), child_frame_id=child,
-        pose=default_message("geometry_msgs/msg/PoseWithCovariance", pose=_pose(x, y, yaw),
-                             covariance=np.zeros(36)),
-        twist=default_message("geometry_msgs/msg/TwistWithCovariance",
-                              twist=msg_class("geometry_msgs/msg/Twist")(linear=_vec3(v), angular=_vec3(0, 0, w)),
-                              covariance=np.zeros(36)),
+        "nav_msgs/msg/Odometry",
+        header=header(t, "map"),
+        child_frame_id=child,
+        pose=default_message("geometry_msgs/msg/PoseWithCovariance", pose=_pose(x, y, yaw), covariance=np.zeros(36)),
+        twist=default_message(
+            "geometry_msgs/msg/TwistWithCovariance",
+            twist=msg_class("geometry_msgs/msg/Twist")(linear=_vec3(v), angular=_vec3(0, 0, w)),
+            covariance=np.zeros(36),
+        ),
     )
 
 
@@ -83,35 +95,67 @@ def twist_stamped(t: float, v: float, w: float):
 def laser_scan(t: float, ranges: Sequence[float], range_max: float = 3.5):
     n = len(ranges)
     return default_message(
-        "sensor_msgs/msg/LaserScan", header=header(t, "base_scan"), angle_min=0.0,
-        angle_max=float(2 * math.pi * (n - 1) / max(n, 1)), angle_increment=float(2 * math.pi / max(n, 1)),
-        range_min=0.12, range_max=range_max, ranges=np.asarray(ranges, dtype=np.float32),
+        "sensor_msgs/msg/LaserScan",
+        header=header(t, "base_scan"),
+        angle_min=0.0,
+        angle_max=float(2 * math.pi * (n - 1) / max(n, 1)),
+        angle_increment=float(2 * math.pi / max(n, 1)),
+        range_min=0.12,
+        range_max=range_max,
+        ranges=np.asarray(ranges, dtype=np.float32),
         intensities=np.zeros(0, dtype=np.float32),
     )
 
 
-def world_event(t: float, kind: str, robot: str = "", other: str = "", x: float = 0.0, y: float = 0.0, detail: str = ""):
+def world_event(
+    t: float, kind: str, robot: str = "", other: str = "", x: float = 0.0, y: float = 0.0, detail: str = ""
+):
     return msg_class("nmpc_lbf_msgs/msg/WorldEvent")(
         header=header(t, "map"), kind=kind, robot=robot, other=other, x=float(x), y=float(y), detail=detail
     )
 
 
-def diagnostics(t: float, step: int, *, step_ms: float, solve_ms: float, train_ms: float,
-                fallback: str = "", solver_success: bool = True, fallbacks_total: int = 0,
-                solver_failures_total: int = 0, goal_distance_m: float = 0.0, phase: str = "navigating"):
+def diagnostics(
+    t: float,
+    step: int,
+    *,
+    step_ms: float,
+    solve_ms: float,
+    train_ms: float,
+    fallback: str = "",
+    solver_success: bool = True,
+    fallbacks_total: int = 0,
+    solver_failures_total: int = 0,
+    goal_distance_m: float = 0.0,
+    phase: str = "navigating",
+):
     return default_message(
-        "nmpc_lbf_msgs/msg/NmpcDiagnostics", header=header(t, "map"), step=step, phase=phase,
-        step_ms=step_ms, solve_ms=solve_ms, train_ms=train_ms, solver_status="Solve_Succeeded" if solver_success else "Failed",
-        solver_success=solver_success, fallback=fallback, fallbacks_total=fallbacks_total,
-        solver_failures_total=solver_failures_total, goal_distance_m=goal_distance_m, barrier_trusted=True,
+        "nmpc_lbf_msgs/msg/NmpcDiagnostics",
+        header=header(t, "map"),
+        step=step,
+        phase=phase,
+        step_ms=step_ms,
+        solve_ms=solve_ms,
+        train_ms=train_ms,
+        solver_status="Solve_Succeeded" if solver_success else "Failed",
+        solver_success=solver_success,
+        fallback=fallback,
+        fallbacks_total=fallbacks_total,
+        solver_failures_total=solver_failures_total,
+        goal_distance_m=goal_distance_m,
+        barrier_trusted=True,
     )
 
 
 def barrier_weights(t: float, layer_sizes: Sequence[int], weights: np.ndarray, offset=(0.0, 0.0), scale: float = 1.0):
     return default_message(
-        "nmpc_lbf_msgs/msg/BarrierWeights", header=header(t, "map"),
-        layer_sizes=np.asarray(layer_sizes, dtype=np.uint32), weights=np.asarray(weights, dtype=np.float32),
-        input_offset=np.asarray(offset, dtype=np.float64), input_scale=float(scale), activation="tanh",
+        "nmpc_lbf_msgs/msg/BarrierWeights",
+        header=header(t, "map"),
+        layer_sizes=np.asarray(layer_sizes, dtype=np.uint32),
+        weights=np.asarray(weights, dtype=np.float32),
+        input_offset=np.asarray(offset, dtype=np.float64),
+        input_scale=float(scale),
+        activation="tanh",
     )
 
 
@@ -124,11 +168,29 @@ def path_msg(t: float, points: Sequence[tuple[float, float]]):
 MARKER_CUBE, MARKER_SPHERE, MARKER_CYLINDER, MARKER_LINE_STRIP, MARKER_LINE_LIST = 1, 2, 3, 4, 5
 
 
-def marker(t: float, ns: str, mid: int, mtype: int, *, x=0.0, y=0.0, yaw=0.0, sx=0.0, sy=0.0,
-           points: Sequence[tuple[float, float]] = (), text: str = ""):
+def marker(
+    t: float,
+    ns: str,
+    mid: int,
+    mtype: int,
+    *,
+    x=0.0,
+    y=0.0,
+    yaw=0.0,
+    sx=0.0,
+    sy=0.0,
+    points: Sequence[tuple[float, float]] = (),
+    text: str = "",
+):
     return default_message(
-        "visualization_msgs/msg/Marker", header=header(t, "map"), ns=ns, id=mid, type=mtype, action=0,
-        pose=_pose(x, y, yaw), scale=_vec3(sx, sy, 0.3),
+        "visualization_msgs/msg/Marker",
+        header=header(t, "map"),
+        ns=ns,
+        id=mid,
+        type=mtype,
+        action=0,
+        pose=_pose(x, y, yaw),
+        scale=_vec3(sx, sy, 0.3),
         color=msg_class("std_msgs/msg/ColorRGBA")(r=0.5, g=0.5, b=0.5, a=1.0),
         points=[msg_class("geometry_msgs/msg/Point")(x=float(px), y=float(py), z=0.0) for px, py in points],
         text=text,
@@ -161,8 +223,16 @@ def marker_array(markers):
     return msg_class("visualization_msgs/msg/MarkerArray")(markers=list(markers))
 
 
-def fitted_barrier(t: float, center: tuple[float, float], scene, *, half_width: float = 1.5,
-                   delta: float = 0.2, hidden: int = 48, seed: int = 0):
+def fitted_barrier(
+    t: float,
+    center: tuple[float, float],
+    scene,
+    *,
+    half_width: float = 1.5,
+    delta: float = 0.2,
+    hidden: int = 48,
+    seed: int = 0,
+):
     """BarrierWeights of a one-hidden-layer tanh network fitted (least squares on random tanh
     features) to h = clearance to the scene's obstacles - delta around `center`: a barrier that
     looks like a learned one, for plots and tests, with the wire layout and input transform."""
@@ -205,13 +275,22 @@ def write_straight_past_circle(
     wall0 = time.time_ns()
     cx, cy, radius = circle
     with RunWriter(path, settings) as writer:
+
         def put(key, msg, typename, t):
             writer.write(key, encode(msg, typename), wall0 + int(t * 1e9))
 
-        put(WORLD_EVENTS, world_event(0.0, "world_started", detail=f"{scenario} lockstep"),
-            "nmpc_lbf_msgs/msg/WorldEvent", 0.0)
-        put(WORLD_MARKERS, marker_array([circle_marker(0.0, 0, cx, cy, radius), goal_marker(0.0, 0, robot, gx, gy)]),
-            "visualization_msgs/msg/MarkerArray", 0.0)
+        put(
+            WORLD_EVENTS,
+            world_event(0.0, "world_started", detail=f"{scenario} lockstep"),
+            "nmpc_lbf_msgs/msg/WorldEvent",
+            0.0,
+        )
+        put(
+            WORLD_MARKERS,
+            marker_array([circle_marker(0.0, 0, cx, cy, radius), goal_marker(0.0, 0, robot, gx, gy)]),
+            "visualization_msgs/msg/MarkerArray",
+            0.0,
+        )
         reached_at = None
         for k in range(n_total + 1):
             t = k * dt
@@ -221,21 +300,49 @@ def write_straight_past_circle(
             put(CLOCK, msg_class("rosgraph_msgs/msg/Clock")(clock=header(t).stamp), "rosgraph_msgs/msg/Clock", t)
             put(keys.ground_truth, odometry(t, x, y, yaw, speed if moving else 0.0), "nav_msgs/msg/Odometry", t)
             put(keys.odom, odometry(t, x, y, yaw, speed if moving else 0.0), "nav_msgs/msg/Odometry", t)
-            put(keys.cmd_vel, twist_stamped(t, speed if moving else 0.0, 0.0), "geometry_msgs/msg/TwistStamped", t + 0.002)
+            put(
+                keys.cmd_vel,
+                twist_stamped(t, speed if moving else 0.0, 0.0),
+                "geometry_msgs/msg/TwistStamped",
+                t + 0.002,
+            )
             # at the goal the agent holds without solving: solve_ms 0 and solver_success false, as the real one
-            put(keys.diagnostics, diagnostics(t, k, step_ms=4.0 + (k % 5), solve_ms=3.0 + (k % 3) if moving else 0.0,
-                                              train_ms=1.0, solver_success=moving, phase="navigating" if moving else "reached",
-                                              goal_distance_m=math.hypot(gx - x, gy - y)),
-                "nmpc_lbf_msgs/msg/NmpcDiagnostics", t + 0.003)
+            put(
+                keys.diagnostics,
+                diagnostics(
+                    t,
+                    k,
+                    step_ms=4.0 + (k % 5),
+                    solve_ms=3.0 + (k % 3) if moving else 0.0,
+                    train_ms=1.0,
+                    solver_success=moving,
+                    phase="navigating" if moving else "reached",
+                    goal_distance_m=math.hypot(gx - x, gy - y),
+                ),
+                "nmpc_lbf_msgs/msg/NmpcDiagnostics",
+                t + 0.003,
+            )
             if k == n_drive and reached_at is None:
                 reached_at = t
-                put(WORLD_EVENTS, world_event(t, "goal_reached", robot=robot, x=x, y=y),
-                    "nmpc_lbf_msgs/msg/WorldEvent", t + 0.001)
+                put(
+                    WORLD_EVENTS,
+                    world_event(t, "goal_reached", robot=robot, x=x, y=y),
+                    "nmpc_lbf_msgs/msg/WorldEvent",
+                    t + 0.001,
+                )
         t_end = n_total * dt
-        put(WORLD_EVENTS, world_event(t_end, "run_finished", detail="all_reached"), "nmpc_lbf_msgs/msg/WorldEvent", t_end)
+        put(
+            WORLD_EVENTS,
+            world_event(t_end, "run_finished", detail="all_reached"),
+            "nmpc_lbf_msgs/msg/WorldEvent",
+            t_end,
+        )
     # the robot passes the circle's centre abscissa on the line y = y0 (start and goal share y here)
-    closest = abs(cy - y0) if min(x0, gx) <= cx <= max(x0, gx) else min(
-        math.hypot(cx - x0, cy - y0), math.hypot(cx - gx, cy - gy))
+    closest = (
+        abs(cy - y0)
+        if min(x0, gx) <= cx <= max(x0, gx)
+        else min(math.hypot(cx - x0, cy - y0), math.hypot(cx - gx, cy - gy))
+    )
     return {
         "path_length_m": n_drive * speed * dt,
         "min_clearance_obstacle_m": closest - radius - 0.105,
@@ -245,8 +352,14 @@ def write_straight_past_circle(
     }
 
 
-def write_two_robots_passing(path: str | Path, *, collide: bool = False, speed: float = 0.2, dt: float = 0.05,
-                             settings: WriterSettings = WriterSettings()) -> dict:
+def write_two_robots_passing(
+    path: str | Path,
+    *,
+    collide: bool = False,
+    speed: float = 0.2,
+    dt: float = 0.05,
+    settings: WriterSettings = WriterSettings(),
+) -> dict:
     """Two robots on parallel lines 0.3 m apart driving in opposite directions past a rotated box
     (above), a triangle (below), a segment obstacle (left) inside walls, with 1 Hz barriers and
     wobbling commands. With `collide`, both report a robot-robot collision when they meet and stop.
@@ -263,13 +376,15 @@ def write_two_robots_passing(path: str | Path, *, collide: bool = False, speed: 
     bounds = (-1.5, -1.0, 1.5, 1.0)
     xmin, ymin, xmax, ymax = bounds
     walls = [(xmin, ymin), (xmax, ymin), (xmax, ymax), (xmin, ymax), (xmin, ymin)]
-    markers = marker_array([
-        box_marker(0.0, 0, **box),
-        polygon_marker(0.0, 1, triangle),
-        marker(0.0, "obstacles", 2, MARKER_LINE_STRIP, points=segment, sx=0.02, text="segment"),
-        marker(0.0, "walls", 0, MARKER_LINE_STRIP, points=walls, sx=0.02),
-        *[goal_marker(0.0, i, name, *lanes[name][1]) for i, name in enumerate(names)],
-    ])
+    markers = marker_array(
+        [
+            box_marker(0.0, 0, **box),
+            polygon_marker(0.0, 1, triangle),
+            marker(0.0, "obstacles", 2, MARKER_LINE_STRIP, points=segment, sx=0.02, text="segment"),
+            marker(0.0, "walls", 0, MARKER_LINE_STRIP, points=walls, sx=0.02),
+            *[goal_marker(0.0, i, name, *lanes[name][1]) for i, name in enumerate(names)],
+        ]
+    )
     scene = Scene()
     scene.apply(markers)
     n_drive = int(round(2.0 / (speed * dt)))
@@ -277,11 +392,16 @@ def write_two_robots_passing(path: str | Path, *, collide: bool = False, speed: 
     n_total = n_drive + 20
     wall0 = time.time_ns()
     with RunWriter(path, settings) as writer:
+
         def put(key, msg, typename, t):
             writer.write(key, encode(msg, typename), wall0 + int(t * 1e9))
 
-        put(WORLD_EVENTS, world_event(0.0, "world_started", detail="scenario=two_robots_passing mode=lockstep e_ref=0.1"),
-            "nmpc_lbf_msgs/msg/WorldEvent", 0.0)
+        put(
+            WORLD_EVENTS,
+            world_event(0.0, "world_started", detail="scenario=two_robots_passing mode=lockstep e_ref=0.1"),
+            "nmpc_lbf_msgs/msg/WorldEvent",
+            0.0,
+        )
         put(WORLD_MARKERS, markers, "visualization_msgs/msg/MarkerArray", 0.0)
         for k in range(n_total + 1):
             t = k * dt
@@ -297,33 +417,65 @@ def write_two_robots_passing(path: str | Path, *, collide: bool = False, speed: 
                 w = 0.4 * math.sin(0.8 * t + i) if moving else 0.0
                 put(keys.ground_truth, odometry(t, x, y, yaw, v, w), "nav_msgs/msg/Odometry", t)
                 put(keys.cmd_vel, twist_stamped(t, v, w), "geometry_msgs/msg/TwistStamped", t + 0.002)
-                put(keys.diagnostics, diagnostics(
-                    t, k, step_ms=5.0 + 2.0 * math.sin(k), solve_ms=3.5 + (k % 7) * 0.3, train_ms=2.0 + (k % 4) * 0.5,
-                    fallback="brake" if k == 7 and i == 1 else "", fallbacks_total=int(k >= 7 and i == 1),
-                    goal_distance_m=math.hypot(gx - x, gy - y)), "nmpc_lbf_msgs/msg/NmpcDiagnostics", t + 0.003)
+                put(
+                    keys.diagnostics,
+                    diagnostics(
+                        t,
+                        k,
+                        step_ms=5.0 + 2.0 * math.sin(k),
+                        solve_ms=3.5 + (k % 7) * 0.3,
+                        train_ms=2.0 + (k % 4) * 0.5,
+                        fallback="brake" if k == 7 and i == 1 else "",
+                        fallbacks_total=int(k >= 7 and i == 1),
+                        goal_distance_m=math.hypot(gx - x, gy - y),
+                    ),
+                    "nmpc_lbf_msgs/msg/NmpcDiagnostics",
+                    t + 0.003,
+                )
                 if k % 20 == 0:
-                    put(keys.barrier, fitted_barrier(t, (x, y), scene, seed=k), "nmpc_lbf_msgs/msg/BarrierWeights", t + 0.004)
+                    put(
+                        keys.barrier,
+                        fitted_barrier(t, (x, y), scene, seed=k),
+                        "nmpc_lbf_msgs/msg/BarrierWeights",
+                        t + 0.004,
+                    )
                 if collide and k == n_meet:
                     other = names[1 - i]
-                    put(WORLD_EVENTS, world_event(t, "collision", robot=name, other=other, x=x, y=y),
-                        "nmpc_lbf_msgs/msg/WorldEvent", t + 0.001)
+                    put(
+                        WORLD_EVENTS,
+                        world_event(t, "collision", robot=name, other=other, x=x, y=y),
+                        "nmpc_lbf_msgs/msg/WorldEvent",
+                        t + 0.001,
+                    )
                 if not collide and k == n_drive:
-                    put(WORLD_EVENTS, world_event(t, "goal_reached", robot=name, x=x, y=y, detail="error 0.000 m"),
-                        "nmpc_lbf_msgs/msg/WorldEvent", t + 0.001)
+                    put(
+                        WORLD_EVENTS,
+                        world_event(t, "goal_reached", robot=name, x=x, y=y, detail="error 0.000 m"),
+                        "nmpc_lbf_msgs/msg/WorldEvent",
+                        t + 0.001,
+                    )
         t_end = n_total * dt
-        put(WORLD_EVENTS, world_event(t_end, "run_finished", detail="collided" if collide else "all_reached"),
-            "nmpc_lbf_msgs/msg/WorldEvent", t_end)
+        put(
+            WORLD_EVENTS,
+            world_event(t_end, "run_finished", detail="collided" if collide else "all_reached"),
+            "nmpc_lbf_msgs/msg/WorldEvent",
+            t_end,
+        )
     c, s = math.cos(box["yaw"]), math.sin(box["yaw"])
     half_x, half_y = box["sx"] / 2, box["sy"] / 2
     box_bottom = box["cy"] + min(dx * s + dy * c for dx in (-half_x, half_x) for dy in (-half_y, half_y))
     segment_gap = -1.0 - segment[0][0]  # both lanes end or start at x = -1, the segment is at x = -1.3
     wall_gap = xmax - 1.0
     return {
-        "tb3_1": {"min_clearance_obstacle_m": min(box_bottom - 0.15, segment_gap, wall_gap) - 0.105,
-                  "path_length_m": (n_meet if collide else n_drive) * speed * dt},
-        "tb3_2": {"min_clearance_obstacle_m": min(-0.15 - triangle[0][1], wall_gap,
-                                                  math.inf if collide else segment_gap) - 0.105,
-                  "path_length_m": (n_meet if collide else n_drive) * speed * dt},
+        "tb3_1": {
+            "min_clearance_obstacle_m": min(box_bottom - 0.15, segment_gap, wall_gap) - 0.105,
+            "path_length_m": (n_meet if collide else n_drive) * speed * dt,
+        },
+        "tb3_2": {
+            "min_clearance_obstacle_m": min(-0.15 - triangle[0][1], wall_gap, math.inf if collide else segment_gap)
+            - 0.105,
+            "path_length_m": (n_meet if collide else n_drive) * speed * dt,
+        },
         "min_clearance_robot_m": 0.3 - 2 * 0.105,
         "time_to_goal_s": None if collide else n_drive * dt,
         "sim_time_s": n_total * dt,

@@ -8,10 +8,10 @@ from nmpc_lbf.wire.codec import (
     TYPESTORE,
     decode,
     encode,
-    msgdef,
-    stamp_from_seconds,
-    seconds_from_stamp,
     header,
+    msgdef,
+    seconds_from_stamp,
+    stamp_from_seconds,
 )
 from nmpc_lbf.wire.keys import (
     CLOCK,
@@ -26,7 +26,22 @@ from nmpc_lbf.wire.keys import (
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session, session_config
 
 __all__ = [
-    "TYPESTORE", "decode", "encode", "msgdef", "stamp_from_seconds", "seconds_from_stamp", "header",
-    "CLOCK", "TF", "WORLD_EVENTS", "WORLD_MARKERS", "WORLD_SERVER_TOKEN", "RobotKeys",
-    "robot_of_key", "type_of_key", "DEFAULT_ENDPOINT", "open_session", "session_config",
+    "TYPESTORE",
+    "decode",
+    "encode",
+    "msgdef",
+    "stamp_from_seconds",
+    "seconds_from_stamp",
+    "header",
+    "CLOCK",
+    "TF",
+    "WORLD_EVENTS",
+    "WORLD_MARKERS",
+    "WORLD_SERVER_TOKEN",
+    "RobotKeys",
+    "robot_of_key",
+    "type_of_key",
+    "DEFAULT_ENDPOINT",
+    "open_session",
+    "session_config",
 ]

@@ -47,8 +47,7 @@ class RobotKeys:
     def __post_init__(self) -> None:
         if not ROBOT_NAME.match(self.name):
             raise ValueError(
-                f"robot name {self.name!r} is not a valid ROS 2 name "
-                "(a letter, then letters, digits or underscores)"
+                f"robot name {self.name!r} is not a valid ROS 2 name (a letter, then letters, digits or underscores)"
             )
 
     @property

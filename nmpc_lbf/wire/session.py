@@ -50,9 +50,11 @@ def session_config(
 def add_config_argument(parser) -> None:
     """`--config FILE` of every subcommand that opens a session (and `--connect` overrides its endpoint)."""
     parser.add_argument(
-        "--config", default=None, metavar="FILE",
+        "--config",
+        default=None,
+        metavar="FILE",
         help="Zenoh client config, e.g. an identity DIR/secrets/NAME.json5 of `nmpc-lbf run` or a client "
-             "config of `nmpc-lbf secure init` (credentials, TLS); --connect, if given, replaces its endpoint",
+        "config of `nmpc-lbf secure init` (credentials, TLS); --connect, if given, replaces its endpoint",
     )
 
 
