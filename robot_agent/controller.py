@@ -61,7 +61,7 @@ from robot_agent import barrier_export
 from robot_agent.barrier import BarrierLearner
 from robot_agent.local_planner import LocalPlanner
 from robot_agent.nmpc import BarrierModel, NetworkBarrier, Nmpc, lookahead_state
-from robot_agent.observation import Pose, Scan
+from robot_agent.observation import Pose, Scan, checked_goal
 from robot_agent.sampling import sample_scan
 from robot_agent.scan_barrier import ScanBarrier
 from robot_agent.settings import ControllerSettings
@@ -159,10 +159,7 @@ class Controller:
 
     def set_goal(self, goal: tuple[float, ...] | None) -> None:
         """(x, y) or (x, y, theta) in the odometry frame; None stops the robot (phase "idle")."""
-        if goal is not None:
-            goal = tuple(float(g) for g in goal)
-            if len(goal) not in (2, 3) or not all(math.isfinite(g) for g in goal):
-                raise ValueError(f"goal must be 2 or 3 finite numbers (x, y[, theta]), got {goal}")
+        goal = checked_goal(goal)
         if goal != self.goal:
             self.goal = goal
             self._reached = False

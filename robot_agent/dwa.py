@@ -57,7 +57,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from robot_agent.controller import PHASE_IDLE, PHASE_NAVIGATING, PHASE_REACHED, Diagnostics, StepResult
-from robot_agent.observation import Pose, Scan
+from robot_agent.observation import Pose, Scan, checked_goal
 from robot_agent.sampling import nearest_distances
 from robot_agent.scan_barrier import scan_returns
 from robot_agent.settings import ControllerSettings, DwaSettings
@@ -228,10 +228,7 @@ class DwaController:
 
     def set_goal(self, goal: tuple[float, ...] | None) -> None:
         """(x, y) or (x, y, theta) in the odometry frame (the heading is not used); None stops."""
-        if goal is not None:
-            goal = tuple(float(g) for g in goal)
-            if len(goal) not in (2, 3) or not all(math.isfinite(g) for g in goal):
-                raise ValueError(f"goal must be 2 or 3 finite numbers (x, y[, theta]), got {goal}")
+        goal = checked_goal(goal)
         if goal != self.goal:
             self.goal = goal
             self._reached = False

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,3 +35,13 @@ class Pose:
     y: float
     theta: float
     stamp: float = 0.0
+
+
+def checked_goal(goal) -> tuple[float, ...] | None:
+    """A goal as (x, y) or (x, y, theta) floats, None kept; ValueError for anything else."""
+    if goal is None:
+        return None
+    goal = tuple(float(g) for g in goal)
+    if len(goal) not in (2, 3) or not all(math.isfinite(g) for g in goal):
+        raise ValueError(f"goal must be 2 or 3 finite numbers (x, y[, theta]), got {goal}")
+    return goal
