@@ -27,7 +27,7 @@ def plot_success(summary: dict, path: Path) -> Path:
     families = summary["families"] + [TOTAL]
     methods = summary["methods"]
     width = 0.8 / max(1, len(methods))
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(families) * max(1, len(methods)) * 0.45 + 2), 4))
+    fig, ax = plt.subplots(figsize=(min(18.0, 2.0 + 0.9 * len(families)), 4.5))
     x = np.arange(len(families))
     for i, method in enumerate(methods):
         cells = [summary["results"][method].get(f) for f in families]
