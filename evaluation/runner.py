@@ -333,11 +333,12 @@ def _result_or_error(future, task: Task, options: RunOptions) -> dict:
 
 
 def tasks_of(episodes: Iterable[Episode], methods: tuple[str, ...]) -> list[Task]:
-    """Every (episode, method) pair, with a family's own `methods` restricting the suite's."""
+    """Every (episode, method) pair, with a family's own `methods` restricting the suite's (a
+    variant NAME:key=value runs wherever NAME does)."""
     tasks = []
     for episode in episodes:
         for method in methods:
-            if episode.methods is None or method in episode.methods:
+            if episode.methods is None or parse_method(method)[0] in episode.methods:
                 tasks.append(Task(episode, method))
     return tasks
 

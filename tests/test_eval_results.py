@@ -99,3 +99,21 @@ def test_results_file_resume_drops_error_rows_and_torn_lines(tmp_path):
 
     tasks = [FakeTask(("a/000", "m")), FakeTask(("a/001", "m")), FakeTask(("a/000", "n"))]
     assert [t.key for t in pending_tasks(tasks, rows)] == [("a/001", "m"), ("a/000", "n")]
+
+
+def test_a_variant_runs_wherever_its_method_does():
+    from evaluation.runner import tasks_of
+
+    class FakeEpisode:
+        def __init__(self, methods):
+            self.methods = methods
+
+    restricted, free = FakeEpisode(("nmpc_lbf", "dwa")), FakeEpisode(None)
+    tasks = tasks_of([restricted, free], ("nmpc_lbf", "nmpc_lbf:epochs=10", "paper"))
+    assert [(t.episode is restricted, t.method) for t in tasks] == [
+        (True, "nmpc_lbf"),
+        (True, "nmpc_lbf:epochs=10"),
+        (False, "nmpc_lbf"),
+        (False, "nmpc_lbf:epochs=10"),
+        (False, "paper"),
+    ]
