@@ -180,7 +180,9 @@ class Launch:
         self.logs.mkdir(parents=True, exist_ok=True)
         for old in [self.mcap, self.out / "summary.json", *self.logs.glob("*.log")]:
             old.unlink(missing_ok=True)
-        shutil.copyfile(self.settings.scenario, self.out / "scenario.toml")
+        copy = self.out / "scenario.toml"
+        if not (copy.exists() and copy.samefile(self.settings.scenario)):  # `run DIR/scenario.toml --out DIR`
+            shutil.copyfile(self.settings.scenario, copy)
 
     def identity(self, name: str) -> Path | None:
         """The Zenoh config file `name` connects with (the router's own for "router"); None if insecure."""
