@@ -10,7 +10,7 @@ and import deploy/foxglove/nmpc_lbf.json as the layout.
   e.g. `/tb3_1/nmpc/diagnostics.solve_ms`), tf, clock, world/markers (a MarkerArray the 3D panel
   draws: obstacles, walls, goals) and world/events; also `<robot>/tf` and `<robot>/tf_static`,
   where zenoh-bridge-ros2dds puts a real robot's tf. Other keys outside the contract are not
-  forwarded.
+  forwarded, nor is a payload over its key's size limit (nmpc_lbf.wire.limits, `--size-limit`).
 - Derived per robot, from each `<robot>/nmpc/barrier` (about 1 Hz): `/<robot>/nmpc/barrier_map`,
   a nav_msgs/OccupancyGrid of the learned barrier around the robot for the 3D panel (cost 100 is
   h <= -1, 50 the boundary h = 0, 0 safe), and `/<robot>/nmpc/barrier_image`, a sensor_msgs/Image
@@ -44,6 +44,7 @@ from nmpc_log.mcap_io import MESSAGE_ENCODING, SCHEMA_ENCODING, header_stamp_ns,
 from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.codec import decode, encode, msg_class, msgdef
 from nmpc_lbf.wire.keys import CLOCK, ROBOT_NAME, type_of_key
+from nmpc_lbf.wire.limits import SizeLimit, SizeLimitError, add_size_limit_argument, parse_size_limits
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session
 
 log = logging.getLogger("view")
@@ -68,6 +69,7 @@ class ViewSettings:
     barrier_h_scale: float = 1.0  # |h| at which the heat map's colour saturates
     queue: int = 8192  # samples the ring channel keeps while the viewer lags (then drops the oldest)
     poll_s: float = 0.01  # how long the draining thread sleeps when the ring is empty
+    size_limits: tuple[tuple[str, int], ...] = ()  # overrides of nmpc_lbf.wire.limits.DEFAULT_LIMITS
 
 
 def robot_frame(robot: str, frame: str) -> str:
@@ -178,6 +180,7 @@ class Viewer:
         self.stopped = threading.Event()
         self.forwarded = 0
         self.last_clock_ns = 0
+        self.size_limit = SizeLimit(settings.size_limits, logger=log)
         self.worker = threading.Thread(target=self._work, name="view-worker", daemon=True)
         self.worker.start()
 
@@ -216,8 +219,8 @@ class Viewer:
         typename = self.type_of(key)
         if typename is None:
             return
-        data = sample.payload.to_bytes()
-        if not looks_like_cdr(data):
+        data = self.size_limit.payload(sample)  # None: over its key's size limit, dropped uncopied
+        if data is None or not looks_like_cdr(data):
             return
         try:
             self.forward(key, typename, data)
@@ -330,11 +333,21 @@ def parse_args(argv: list[str]) -> ViewSettings:
         default=d.cmd_vel_type,
         help="what <robot>/cmd_vel carries, as the agents' --cmd-vel-type (default %(default)s)",
     )
+    add_size_limit_argument(parser)
     args = parser.parse_args(argv)
     if not 0 <= args.port <= 65535:
         parser.error("--port must be 0..65535")
+    try:
+        size_limits = tuple(parse_size_limits(args.size_limit).items())
+    except SizeLimitError as exc:
+        parser.error(str(exc))
     return ViewSettings(
-        connect=args.connect, config=args.config, host=args.host, port=args.port, cmd_vel_type=args.cmd_vel_type
+        connect=args.connect,
+        config=args.config,
+        host=args.host,
+        port=args.port,
+        cmd_vel_type=args.cmd_vel_type,
+        size_limits=size_limits,
     )
 
 

@@ -20,9 +20,11 @@ Decisions:
 - Each observation stamp is answered at most once: the world's re-publications of a step it is
   waiting for, and anything older than the last answer, are skipped. If the clock jumps back by
   more than `restart_jump_s` (a new world), the agent forgets its last answer and starts over.
-- Garbage (undecodable bytes, NaN ranges or poses, inconsistent scan geometry) and stale
-  observations (older than `stale_after_s` of simulation time behind `clock`) are logged, rate
-  limited, and skipped. A controller exception answers that observation with (0, 0) (brake).
+- A payload over its key's size limit (nmpc_lbf.wire.limits, `--size-limit`) is dropped before
+  it is copied or decoded. Garbage (undecodable bytes, NaN ranges or poses, inconsistent scan
+  geometry) and stale observations (older than `stale_after_s` of simulation time behind
+  `clock`) are logged, rate limited, and skipped. A controller exception answers that
+  observation with (0, 0) (brake).
   A command is always finite: anything else is replaced by (0, 0) before it is published.
 - SIGINT/SIGTERM: stop the worker, publish (0, 0) answering the newest observation seen,
   undeclare the token, close the session, exit 0.
@@ -51,6 +53,7 @@ import numpy as np  # noqa: E402
 from nmpc_lbf.processes import stop_event_on_signals  # noqa: E402
 from nmpc_lbf.wire.codec import decode, encode, header, msg_class, seconds_from_stamp, stamp_key  # noqa: E402
 from nmpc_lbf.wire.keys import CLOCK, RobotKeys  # noqa: E402
+from nmpc_lbf.wire.limits import SizeLimit, SizeLimitError, add_size_limit_argument, parse_size_limits  # noqa: E402
 from nmpc_lbf.wire.session import (  # noqa: E402
     DEFAULT_ENDPOINT,
     add_config_argument,
@@ -98,6 +101,8 @@ class NodeSettings:
     """Unpaired scans (and odoms) kept while waiting for their partner."""
     cmd_vel_type: str = "twist_stamped"
     """What `<robot>/cmd_vel` carries: "twist_stamped" or "twist" (a key of CMD_VEL_TYPES)."""
+    size_limits: tuple[tuple[str, int], ...] = ()
+    """Overrides of nmpc_lbf.wire.limits.DEFAULT_LIMITS: larger payloads are dropped undecoded."""
 
 
 # ---- decoding and validation (transport-free) --------------------------------------------------
@@ -367,6 +372,7 @@ class AgentNode:
         self.settings = settings
         self.keys = RobotKeys(settings.robot)
         self.warn = Throttled(settings.warn_period_s)
+        self.size_limit = SizeLimit(settings.size_limits)
         self.pairer = ObservationPairer(settings.pending_slots)
         self.stop = threading.Event()
         self.clock = -math.inf  # newest simulation time seen on `clock`, s
@@ -397,7 +403,9 @@ class AgentNode:
     def _guarded(self, what: str, handler: Callable[[bytes], None]):
         def callback(sample) -> None:
             try:
-                handler(sample.payload.to_bytes())
+                payload = self.size_limit.payload(sample)  # None: over its size limit, dropped undecoded
+                if payload is not None:
+                    handler(payload)
             except Exception as exc:  # noqa: BLE001 - bad input must never kill the agent
                 self.warn(
                     f"{what}:{type(exc).__name__}",
@@ -594,6 +602,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="what NAME/cmd_vel carries: geometry_msgs/msg/TwistStamped, or Twist as a TurtleBot3 "
         "on ROS 2 Humble takes (default %(default)s)",
     )
+    add_size_limit_argument(parser)
     add_settings_arguments(parser)
     return parser
 
@@ -604,7 +613,8 @@ def main(argv: list[str]) -> int:
     try:
         goal = parse_goal(args.goal) if args.goal else None
         RobotKeys(args.robot)
-    except (argparse.ArgumentTypeError, ValueError) as exc:
+        size_limits = tuple(parse_size_limits(args.size_limit).items())
+    except (argparse.ArgumentTypeError, SizeLimitError, ValueError) as exc:
         parser.error(str(exc))
     from robot_agent.methods import build_controller, method_settings
     from robot_agent.settings import SettingsError, overrides_from_args
@@ -621,6 +631,7 @@ def main(argv: list[str]) -> int:
         config=args.config,
         stale_after_s=args.stale_after,
         cmd_vel_type=args.cmd_vel_type,
+        size_limits=size_limits,
     )
 
     stop = stop_event_on_signals()

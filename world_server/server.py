@@ -5,7 +5,8 @@ perfect odometry) and `<robot>/ground_truth` (frame "map"), and globally `clock`
 `<robot>/odom` -> `<robot>/base_footprint` -> `<robot>/base_scan`), `world/markers` (at start and
 at 2 Hz of simulation time) and `world/events`; every stamp is the simulation time of the step.
 It subscribes `<robot>/cmd_vel` (TwistStamped, or with --cmd-vel-type twist a plain Twist as a
-TurtleBot3 base on ROS 2 Humble takes) and watches the `<robot>/agent` liveliness tokens.
+TurtleBot3 base on ROS 2 Humble takes) and watches the `<robot>/agent` liveliness tokens; a
+cmd_vel over its size limit (nmpc_lbf.wire.limits, `--size-limit`) is dropped undecoded.
 
 lockstep: publish step k, wait until every robot with a live agent token has sent a cmd_vel
 stamped with step k's stamp (or --step-timeout passes), then step; robots without a live agent
@@ -37,6 +38,7 @@ import zenoh
 from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.codec import decode, encode, header, stamp_key
 from nmpc_lbf.wire.keys import CLOCK, TF, WORLD_EVENTS, WORLD_MARKERS, WORLD_SERVER_TOKEN, RobotKeys
+from nmpc_lbf.wire.limits import SizeLimit, SizeLimitError, add_size_limit_argument, parse_size_limits
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, add_config_argument, declare_publisher, endpoint_of, open_session
 from world_server import messages as msgs
 from world_server.scenario import Scenario, ScenarioError, load_scenario
@@ -59,6 +61,7 @@ class ServerSettings:
     marker_period: float = 0.5  # s of simulation time between world/markers (2 Hz)
     progress_period: float = 5.0  # s of simulation time between progress log lines
     linger: float = 0.5  # s, keep the session open after run_finished so recorders get it
+    size_limits: tuple[tuple[str, int], ...] = ()  # overrides of nmpc_lbf.wire.limits.DEFAULT_LIMITS
 
 
 @dataclass
@@ -72,9 +75,10 @@ class Command:
 class Inbox:
     """What arrives from Zenoh threads: commands and agent liveliness, guarded by one condition."""
 
-    def __init__(self, robots: list[str], cmd_vel_type: str = "twist_stamped"):
+    def __init__(self, robots: list[str], cmd_vel_type: str = "twist_stamped", size_limit: SizeLimit | None = None):
         self.robots = set(robots)
         self.cmd_vel_type = CMD_VEL_TYPES[cmd_vel_type]
+        self.size_limit = size_limit or SizeLimit(logger=log)
         self.cond = threading.Condition()
         self.latest: dict[str, Command] = {}
         self.alive: set[str] = set()
@@ -85,8 +89,11 @@ class Inbox:
         robot = str(sample.key_expr).partition("/")[0]
         if robot not in self.robots:
             return
+        payload = self.size_limit.payload(sample)
+        if payload is None:  # over its size limit: dropped undecoded (and logged, rate limited)
+            return
         try:
-            command = parse_command(sample.payload.to_bytes(), self.cmd_vel_type)
+            command = parse_command(payload, self.cmd_vel_type)
         except Exception as exc:  # noqa: BLE001 - any bad payload is logged and ignored
             self.reject(robot, str(exc) or type(exc).__name__)
             return
@@ -153,7 +160,7 @@ class WorldServer:
         self.session = session
         self.settings = settings
         self.scenario = world.scenario
-        self.inbox = Inbox(world.names, settings.cmd_vel_type)
+        self.inbox = Inbox(world.names, settings.cmd_vel_type, SizeLimit(settings.size_limits, logger=log))
         self.step_published = time.monotonic()  # when the current step was first published
         self.stop = stop or threading.Event()
         self.keys = {name: RobotKeys(name) for name in world.names}
@@ -376,7 +383,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         help="what <robot>/cmd_vel carries: geometry_msgs/msg/TwistStamped, or Twist as a "
         "TurtleBot3 on ROS 2 Humble takes (default %(default)s)",
     )
-    return parser.parse_args(argv)
+    add_size_limit_argument(parser)
+    args = parser.parse_args(argv)
+    try:
+        args.size_limits = tuple(parse_size_limits(args.size_limit).items())
+    except SizeLimitError as exc:
+        parser.error(str(exc))
+    return args
 
 
 def scenario_with_overrides(args: argparse.Namespace) -> Scenario:
@@ -410,6 +423,7 @@ def main(argv: list[str]) -> int:
         step_timeout=args.step_timeout,
         wait_agents=args.wait_agents,
         cmd_vel_type=args.cmd_vel_type,
+        size_limits=args.size_limits,
     )
     world = World(scenario)
     stop = stop_event_on_signals()

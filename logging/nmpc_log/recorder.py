@@ -3,6 +3,7 @@
 How it works:
 - One Zenoh subscriber on `--keys` (default `**`). Its callback only stamps the receive time and
   puts (key, bytes, time) on an unbounded queue, so a slow disk never makes Zenoh drop or block;
+  a payload over its key's size limit (nmpc_lbf.wire.limits) is dropped before it is copied;
   one writer thread appends to the file (nmpc_log.mcap_io.RunWriter: typed channels for the
   wire contract's keys, schemaless ones for any other key, never a key dropped).
 - A liveliness subscriber (with history) on `*/agent` turns agents appearing and disappearing into
@@ -31,6 +32,7 @@ import zenoh
 from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.codec import encode, msg_class, stamp_from_seconds
 from nmpc_lbf.wire.keys import CLOCK, WORLD_EVENTS
+from nmpc_lbf.wire.limits import SizeLimit, SizeLimitError, add_size_limit_argument, parse_size_limits
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, add_config_argument, endpoint_of, open_session
 from nmpc_log.mcap_io import RunWriter, WriterSettings, header_stamp_ns
 
@@ -49,6 +51,7 @@ class RecorderSettings:
     keys: str = "**"  # Zenoh key expression to record
     flush_period_s: float = 0.5  # a chunk is closed and written at least this often
     report_period_s: float = 5.0  # progress line period
+    size_limits: tuple[tuple[str, int], ...] = ()  # overrides of nmpc_lbf.wire.limits.DEFAULT_LIMITS
     writer: WriterSettings = field(default_factory=WriterSettings)
 
 
@@ -79,6 +82,7 @@ class Recorder:
     def __init__(self, settings: RecorderSettings):
         self.settings = settings
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.size_limit = SizeLimit(settings.size_limits, logger=log)
         self.writer = RunWriter(settings.out, settings.writer)
         self.record_events = zenoh.KeyExpr(settings.keys).intersects(zenoh.KeyExpr(WORLD_EVENTS))
         self.sim_time_ns = 0  # newest clock seen
@@ -91,7 +95,9 @@ class Recorder:
         if sample.kind == zenoh.SampleKind.DELETE:  # a key deleted: no message to record
             self.queue.put((str(sample.key_expr), _DELETED, time.time_ns()))
             return
-        self.queue.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        payload = self.size_limit.payload(sample)
+        if payload is not None:  # None: over its key's size limit, dropped (logged, rate limited)
+            self.queue.put((str(sample.key_expr), payload, time.time_ns()))
 
     def on_liveliness(self, sample: zenoh.Sample) -> None:
         kind = "agent_up" if sample.kind == zenoh.SampleKind.PUT else "agent_down"
@@ -229,7 +235,12 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         type=Path,
         help="rebuild OUT from every complete chunk of the truncated file IN, then exit",
     )
+    add_size_limit_argument(parser)
     args = parser.parse_args(argv)
+    try:
+        args.size_limits = tuple(parse_size_limits(args.size_limit).items())
+    except SizeLimitError as exc:
+        parser.error(str(exc))
     if args.recover is None and args.out is None:
         parser.error("--out is required (or --recover IN OUT)")
     if args.flush_period <= 0:
@@ -251,6 +262,7 @@ def main(argv: list[str]) -> int:
         config=args.config,
         keys=args.keys,
         flush_period_s=args.flush_period,
+        size_limits=args.size_limits,
         writer=WriterSettings(
             compression=args.compression,
             cmd_vel_type={"twist": "geometry_msgs/msg/Twist", "twist_stamped": "geometry_msgs/msg/TwistStamped"}[
