@@ -3,7 +3,8 @@
 A thin shell around a controller of robot_agent.methods (`--method`, default nmpc_lbf: the
 NMPC-LBF `robot_agent.controller.Controller`). It sees only its own robot:
 
-    subscribes  <robot>/scan, <robot>/odom, <robot>/goal_pose, clock
+    subscribes  <robot>/scan, <robot>/odom, <robot>/goal_pose, clock (every key under
+                `--key-prefix NS/` if given, as a zenoh-bridge-ros2dds namespace maps topics)
     publishes   <robot>/cmd_vel (TwistStamped, header.stamp = the scan stamp it answers; or with
                 --cmd-vel-type twist a plain Twist, as a TurtleBot3 base on ROS 2 Humble takes),
                 <robot>/nmpc/plan (Path), <robot>/nmpc/diagnostics, <robot>/nmpc/barrier (~1 Hz,
@@ -12,11 +13,20 @@ NMPC-LBF `robot_agent.controller.Controller`). It sees only its own robot:
                 local planner (StepResult.subgoal not None)
     declares    the liveliness token <robot>/agent, once the solver is built ("agent ready")
 
+Every header it publishes is in the robot's odometry frame `<robot>/odom` (REP 105 with the
+robot's prefix; cmd_vel in `<robot>/base_footprint`).
+
 Decisions:
 - Zenoh callbacks only decode, validate and file the message; the control step runs on one
-  worker thread, always on the NEWEST complete observation (scan and odom with equal stamps);
-  older pending observations are dropped. After the command (and the plan and diagnostics) is
-  out, the same thread runs `controller.learn()`: the barrier update is off the latency path.
+  worker thread, always on the NEWEST complete observation; older pending observations are
+  dropped. An observation is a scan and the odometry nearest to it in stamp (ObservationPairer):
+  in simulation both carry the step's stamp and a scan waits for exactly that odometry; a real
+  robot stamps them apart (scan about 5 Hz, odometry about 30 Hz), so a scan takes the nearest of
+  the recent odometries once one stamped after it is in. A scan whose nearest odometry is more
+  than `--pair-tolerance` (0.1 s) away is skipped with a rate-limited warning, not used: at
+  2.84 rad/s a 0.1 s older heading already turns a return 3 m away by 0.85 m.
+  After the command (and the plan and diagnostics) is out, the same thread runs
+  `controller.learn()`: the barrier update is off the latency path.
 - Each observation stamp is answered at most once: the world's re-publications of a step it is
   waiting for, and anything older than the last answer, are skipped. If the clock jumps back by
   more than `restart_jump_s` (a new world), the agent forgets its last answer and starts over.
@@ -39,6 +49,7 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import bisect  # noqa: E402
 import dataclasses  # noqa: E402
 import logging  # noqa: E402
 import math  # noqa: E402
@@ -52,7 +63,7 @@ import numpy as np  # noqa: E402
 
 from nmpc_lbf.processes import stop_event_on_signals  # noqa: E402
 from nmpc_lbf.wire.codec import decode, encode, header, msg_class, seconds_from_stamp, stamp_key  # noqa: E402
-from nmpc_lbf.wire.keys import CLOCK, RobotKeys  # noqa: E402
+from nmpc_lbf.wire.keys import GlobalKeys, RobotKeys, add_key_prefix_argument, key_prefix  # noqa: E402
 from nmpc_lbf.wire.limits import SizeLimit, SizeLimitError, add_size_limit_argument, parse_size_limits  # noqa: E402
 from nmpc_lbf.wire.session import (  # noqa: E402
     DEFAULT_ENDPOINT,
@@ -80,6 +91,11 @@ POINT_STAMPED = "geometry_msgs/msg/PointStamped"
 PLAN_FRAME = "odom"  # the plan and the barrier are in the odometry frame, where the agent lives
 
 
+def odom_frame(robot: str) -> str:
+    """The robot's odometry frame as REP 105 names it with the robot's prefix: `tb3_1/odom`."""
+    return f"{robot}/{PLAN_FRAME}"
+
+
 @dataclass(frozen=True)
 class NodeSettings:
     """How the agent shell around the controller behaves (not the controller itself)."""
@@ -98,7 +114,13 @@ class NodeSettings:
     warn_period_s: float = 5.0
     """Wall time between two log lines about the same kind of bad input."""
     pending_slots: int = 8
-    """Unpaired scans (and odoms) kept while waiting for their partner."""
+    """Unpaired scans kept while waiting for their odometry."""
+    odom_slots: int = 32
+    """Recent odometries kept to pair scans with (about 1 s of a TurtleBot3's 30 Hz odometry)."""
+    pair_tolerance_s: float = 0.1
+    """A scan whose nearest odometry is farther than this in stamp is skipped (with a warning)."""
+    key_prefix: str = ""
+    """Every key under `key_prefix/` (a zenoh-bridge-ros2dds namespace); "" for none."""
     cmd_vel_type: str = "twist_stamped"
     """What `<robot>/cmd_vel` carries: "twist_stamped" or "twist" (a key of CMD_VEL_TYPES)."""
     size_limits: tuple[tuple[str, int], ...] = ()
@@ -208,31 +230,31 @@ def cmd_vel_msg(robot: str, key: int, command: tuple[float, float]):
     return msg_class(TWIST_STAMPED)(header=_header(key, f"{robot}/base_footprint"), twist=twist)
 
 
-def _pose_stamped(t: float, x: float, y: float, theta: float):
+def _pose_stamped(t: float, x: float, y: float, theta: float, frame: str = PLAN_FRAME):
     point = msg_class("geometry_msgs/msg/Point")(x=float(x), y=float(y), z=0.0)
     quat = msg_class("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=math.sin(theta / 2), w=math.cos(theta / 2))
     return msg_class(POSE_STAMPED)(
-        header=header(t, PLAN_FRAME), pose=msg_class("geometry_msgs/msg/Pose")(position=point, orientation=quat)
+        header=header(t, frame), pose=msg_class("geometry_msgs/msg/Pose")(position=point, orientation=quat)
     )
 
 
-def plan_msg(key: int, plan: np.ndarray, dt: float):
-    """The predicted poses as a Path, pose i stamped i * dt after the observation."""
+def plan_msg(key: int, plan: np.ndarray, dt: float, frame: str = PLAN_FRAME):
+    """The predicted poses as a Path in `frame`, pose i stamped i * dt after the observation."""
     t0 = key * 1e-9
     rows = np.asarray(plan, dtype=np.float64).reshape(-1, 3)
     rows = rows[np.isfinite(rows).all(axis=1)]
-    poses = [_pose_stamped(t0 + i * dt, *row) for i, row in enumerate(rows)]
-    return msg_class(PATH)(header=_header(key, PLAN_FRAME), poses=poses)
+    poses = [_pose_stamped(t0 + i * dt, *row, frame) for i, row in enumerate(rows)]
+    return msg_class(PATH)(header=_header(key, frame), poses=poses)
 
 
-def subgoal_msg(key: int, subgoal) -> object:
+def subgoal_msg(key: int, subgoal, frame: str = PLAN_FRAME) -> object:
     """The local planner's subgoal (x, y) as a PointStamped in the odometry frame."""
     x, y = (float(v) for v in subgoal)
     point = msg_class("geometry_msgs/msg/Point")(x=x, y=y, z=0.0)
-    return msg_class(POINT_STAMPED)(header=_header(key, PLAN_FRAME), point=point)
+    return msg_class(POINT_STAMPED)(header=_header(key, frame), point=point)
 
 
-def local_path_msg(key: int, path) -> object:
+def local_path_msg(key: int, path, frame: str = PLAN_FRAME) -> object:
     """The local planner's path (N, 2) as a Path, every pose stamped with the observation, headings
     along the path."""
     rows = np.asarray(path, dtype=np.float64).reshape(-1, 2)
@@ -240,21 +262,21 @@ def local_path_msg(key: int, path) -> object:
     headings = np.arctan2(*np.diff(rows, axis=0).T[::-1]) if len(rows) > 1 else np.zeros(0)
     headings = np.append(headings, headings[-1] if len(headings) else 0.0)
     t0 = key * 1e-9
-    poses = [_pose_stamped(t0, x, y, th) for (x, y), th in zip(rows, headings)]
-    return msg_class(PATH)(header=_header(key, PLAN_FRAME), poses=poses)
+    poses = [_pose_stamped(t0, x, y, th, frame) for (x, y), th in zip(rows, headings)]
+    return msg_class(PATH)(header=_header(key, frame), poses=poses)
 
 
-def diagnostics_msg(key: int, diagnostics) -> object:
+def diagnostics_msg(key: int, diagnostics, frame: str = PLAN_FRAME) -> object:
     fields = dataclasses.asdict(diagnostics)
     for name, value in fields.items():
         if isinstance(value, float) and not math.isfinite(value):
             fields[name] = 0.0
-    return msg_class(DIAGNOSTICS)(header=_header(key, PLAN_FRAME), **fields)
+    return msg_class(DIAGNOSTICS)(header=_header(key, frame), **fields)
 
 
-def barrier_msg(snapshot) -> object:
+def barrier_msg(snapshot, frame: str = PLAN_FRAME) -> object:
     return msg_class(BARRIER)(
-        header=header(max(0.0, float(snapshot.stamp)), PLAN_FRAME),
+        header=header(max(0.0, float(snapshot.stamp)), frame),
         layer_sizes=np.asarray(snapshot.layer_sizes, dtype=np.uint32),
         weights=np.asarray(snapshot.weights, dtype=np.float32).ravel(),
         input_offset=np.asarray(snapshot.input_offset, dtype=np.float64).ravel(),
@@ -289,46 +311,93 @@ class Throttled:
 
 
 class ObservationPairer:
-    """Pairs scans and odometry by equal stamp; hands out only the newest unanswered pair.
+    """Pairs each scan with the odometry nearest in stamp; hands out only the newest unanswered pair.
+
+    Simulation stamps a step's scan and odometry equally, and a scan waits for the odometry of its
+    own stamp (lockstep behaves exactly as with pairing by equal stamps). A real robot stamps them
+    apart: a scan is paired with the nearest of the last `odom_slots` odometries as soon as one
+    stamped at or after it is in (odometry comes in stamp order: nothing nearer can follow). If
+    that nearest is more than `tolerance_s` away, the scan is skipped and `on_far(scan_key,
+    odom_key)` told. The pair's pose keeps its own stamp; the pair's key is the scan's.
 
     Thread-safe: Zenoh callbacks call add_scan/add_odom, the worker calls wait_newest.
     """
 
-    def __init__(self, slots: int = 8):
+    def __init__(
+        self,
+        slots: int = 8,
+        odom_slots: int = 32,
+        tolerance_s: float = 0.1,
+        on_far: Callable[[int, int], None] | None = None,
+    ):
         self.slots = slots
+        self.odom_slots = odom_slots
+        self.tolerance = round(tolerance_s * 1e9)  # ns, as the stamp keys
+        self.on_far = on_far
         self.cond = threading.Condition()
-        self.scans: dict[int, Scan] = {}
-        self.odoms: dict[int, Pose] = {}
+        self.scans: dict[int, Scan] = {}  # waiting for their odometry
+        self.odoms: list[tuple[int, Pose]] = []  # the recent odometries, ascending stamps
         self.ready: tuple[int, Scan, Pose] | None = None
         self.answered = -1  # stamp key of the newest observation handed out
         self.newest_seen = -1  # stamp key of the newest scan or odom received
+        self.far = 0  # scans skipped: no odometry within the tolerance
         self.closed = False
 
     def add_scan(self, key: int, scan: Scan) -> bool:
-        return self._add(key, scan, self.scans, self.odoms, scan_first=True)
-
-    def add_odom(self, key: int, pose: Pose) -> bool:
-        return self._add(key, pose, self.odoms, self.scans, scan_first=False)
-
-    def _add(self, key: int, item, mine: dict, theirs: dict, scan_first: bool) -> bool:
-        """False if the observation is a duplicate or older than the last answered one."""
+        """False if the scan is a duplicate or older than the last answered one."""
         with self.cond:
             self.newest_seen = max(self.newest_seen, key)
-            if key <= self.answered or (self.ready is not None and key <= self.ready[0]):
+            if self._done(key) or key in self.scans:
                 return False
-            partner = theirs.pop(key, None)
-            if partner is None:
-                mine[key] = item
-                while len(mine) > self.slots:
-                    del mine[min(mine)]
-                return True
-            scan, pose = (item, partner) if scan_first else (partner, item)
-            self.ready = (key, scan, pose)
-            for pending in (self.scans, self.odoms):  # anything older than the newest pair is stale
-                for old in [k for k in pending if k < key]:
-                    del pending[old]
-            self.cond.notify_all()
+            self.scans[key] = scan
+            while len(self.scans) > self.slots:
+                del self.scans[min(self.scans)]
+            self._pair()
             return True
+
+    def add_odom(self, key: int, pose: Pose) -> bool:
+        """False if the odometry is a duplicate (or, with nothing kept, older than the last answer)."""
+        with self.cond:
+            self.newest_seen = max(self.newest_seen, key)
+            i = bisect.bisect_left(self.odoms, key, key=lambda item: item[0])
+            if (i < len(self.odoms) and self.odoms[i][0] == key) or (not self.odoms and self._done(key)):
+                return False
+            self.odoms.insert(i, (key, pose))
+            del self.odoms[: -self.odom_slots]
+            self._pair()
+            return True
+
+    def _done(self, key: int) -> bool:
+        return key <= self.answered or (self.ready is not None and key <= self.ready[0])
+
+    def _nearest_odom(self, key: int) -> tuple[int, Pose] | None:
+        """The odometry nearest to a scan stamped `key`, once none nearer can come; else None."""
+        i = bisect.bisect_left(self.odoms, key, key=lambda item: item[0])
+        if i == len(self.odoms):
+            return None  # every odometry is older: a nearer one may still come
+        after = self.odoms[i]
+        if after[0] == key or i == 0:
+            return after
+        before = self.odoms[i - 1]
+        return after if after[0] - key < key - before[0] else before
+
+    def _pair(self) -> None:
+        """Make the newest scan that can be paired ready, and drop every scan older than it."""
+        for key in sorted(self.scans, reverse=True):
+            odom = self._nearest_odom(key)
+            if odom is None:
+                continue
+            scan = self.scans[key]
+            for old in [k for k in self.scans if k <= key]:
+                del self.scans[old]
+            if abs(odom[0] - key) > self.tolerance:
+                self.far += 1
+                if self.on_far is not None:
+                    self.on_far(key, odom[0])
+                return
+            self.ready = (key, scan, odom[1])
+            self.cond.notify_all()
+            return
 
     def wait_newest(self, timeout: float) -> tuple[int, Scan, Pose] | None:
         """The newest complete pair not yet handed out, waiting up to `timeout` s; None if none."""
@@ -370,10 +439,13 @@ class AgentNode:
         self.session = session
         self.controller = controller
         self.settings = settings
-        self.keys = RobotKeys(settings.robot)
+        self.keys = RobotKeys(settings.robot, key_prefix(settings.key_prefix))
+        self.frame = odom_frame(settings.robot)
         self.warn = Throttled(settings.warn_period_s)
         self.size_limit = SizeLimit(settings.size_limits)
-        self.pairer = ObservationPairer(settings.pending_slots)
+        self.pairer = ObservationPairer(
+            settings.pending_slots, settings.odom_slots, settings.pair_tolerance_s, self._unpaired
+        )
         self.stop = threading.Event()
         self.clock = -math.inf  # newest simulation time seen on `clock`, s
         self.goal_lock = threading.Lock()
@@ -395,7 +467,7 @@ class AgentNode:
             session.declare_subscriber(keys.scan, self._guarded("scan", self.on_scan)),
             session.declare_subscriber(keys.odom, self._guarded("odom", self.on_odom)),
             session.declare_subscriber(keys.goal_pose, self._guarded("goal_pose", self.on_goal)),
-            session.declare_subscriber(CLOCK, self._guarded("clock", self.on_clock)),
+            session.declare_subscriber(GlobalKeys(self.keys.key_prefix).clock, self._guarded("clock", self.on_clock)),
         ]
         self.worker = threading.Thread(target=self._work, name=f"{settings.robot}-control", daemon=True)
 
@@ -448,6 +520,17 @@ class AgentNode:
             self.last_barrier_t = -math.inf
         self.clock = t
 
+    def _unpaired(self, scan_key: int, odom_key: int) -> None:
+        self.warn(
+            "unpaired",
+            "scan stamped %.3f s: the nearest odometry (%.3f s) is %.3f s away, more than "
+            "--pair-tolerance %.3f s: skipped",
+            scan_key * 1e-9,
+            odom_key * 1e-9,
+            abs(odom_key - scan_key) * 1e-9,
+            self.settings.pair_tolerance_s,
+        )
+
     def _stale(self, key: int, what: str) -> bool:
         t = key * 1e-9
         if t < self.clock - self.settings.stale_after_s:
@@ -499,19 +582,19 @@ class AgentNode:
         self.publish_command(key, command)
         self.steps += 1
         try:
-            self.plan_pub.put(encode(plan_msg(key, result.plan, self.dt), PATH))
-            self.diag_pub.put(encode(diagnostics_msg(key, result.diagnostics), DIAGNOSTICS))
+            self.plan_pub.put(encode(plan_msg(key, result.plan, self.dt, self.frame), PATH))
+            self.diag_pub.put(encode(diagnostics_msg(key, result.diagnostics, self.frame), DIAGNOSTICS))
             if getattr(result, "subgoal", None) is not None:
-                self.subgoal_pub.put(encode(subgoal_msg(key, result.subgoal), POINT_STAMPED))
+                self.subgoal_pub.put(encode(subgoal_msg(key, result.subgoal, self.frame), POINT_STAMPED))
                 path = getattr(result, "local_path", None)
                 if path is not None and path is not self.last_local_path:  # new only at the planner's rate
                     self.last_local_path = path
-                    self.local_path_pub.put(encode(local_path_msg(key, path), PATH))
+                    self.local_path_pub.put(encode(local_path_msg(key, path, self.frame), PATH))
             if key * 1e-9 - self.last_barrier_t >= self.settings.barrier_period_s:
                 self.last_barrier_t = key * 1e-9
                 snapshot = self.controller.barrier_snapshot()
                 if snapshot is not None:
-                    self.barrier_pub.put(encode(barrier_msg(snapshot), BARRIER))
+                    self.barrier_pub.put(encode(barrier_msg(snapshot, self.frame), BARRIER))
         except Exception as exc:  # noqa: BLE001 - the command is out; telemetry must not kill the loop
             self.warn("telemetry", "could not publish plan/diagnostics/barrier: %r", exc)
         self.learn()
@@ -602,6 +685,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="what NAME/cmd_vel carries: geometry_msgs/msg/TwistStamped, or Twist as a TurtleBot3 "
         "on ROS 2 Humble takes (default %(default)s)",
     )
+    parser.add_argument(
+        "--pair-tolerance",
+        type=float,
+        default=d.pair_tolerance_s,
+        metavar="S",
+        help="skip a scan whose nearest odometry is more than S s away in stamp (default %(default)s)",
+    )
+    add_key_prefix_argument(parser)
     add_size_limit_argument(parser)
     add_settings_arguments(parser)
     return parser
@@ -616,6 +707,8 @@ def main(argv: list[str]) -> int:
         size_limits = tuple(parse_size_limits(args.size_limit).items())
     except (argparse.ArgumentTypeError, SizeLimitError, ValueError) as exc:
         parser.error(str(exc))
+    if not args.pair_tolerance >= 0:
+        parser.error("--pair-tolerance must be >= 0")
     from robot_agent.methods import build_controller, method_settings
     from robot_agent.settings import SettingsError, overrides_from_args
 
@@ -631,6 +724,8 @@ def main(argv: list[str]) -> int:
         config=args.config,
         stale_after_s=args.stale_after,
         cmd_vel_type=args.cmd_vel_type,
+        pair_tolerance_s=args.pair_tolerance,
+        key_prefix=args.key_prefix,
         size_limits=size_limits,
     )
 

@@ -225,10 +225,12 @@ def test_node_answers_each_stamp_once_off_the_callback_thread_and_takes_new_goal
         assert cmd.twist.linear.x == pytest.approx(0.1)
         plan = inbox.get(keys.plan, "nav_msgs/msg/Path")
         assert len(plan.poses) == 4 and stamp_key(plan.header.stamp) == stamp_key(header(0.05).stamp)
+        assert {plan.header.frame_id, plan.poses[0].header.frame_id} == {"tb3_9/odom"}, "REP 105, robot prefix"
         diag = inbox.get(keys.diagnostics, "nmpc_lbf_msgs/msg/NmpcDiagnostics")
         assert diag.min_predicted_h == 0.0 and diag.step == 1
         barrier = inbox.get(keys.barrier, "nmpc_lbf_msgs/msg/BarrierWeights")
         assert list(barrier.layer_sizes) == [2, 1] and barrier.activation == "tanh"
+        assert diag.header.frame_id == barrier.header.frame_id == "tb3_9/odom"
 
         publish_observation(world, keys, 0.05)  # the world re-publishing the step it waits for
         assert inbox.empty(keys.cmd_vel)
@@ -306,6 +308,8 @@ def test_agent_process_survives_garbage_and_nan_and_never_publishes_nan(processe
             "0.0",
             "--connect",
             router,
+            "--pair-tolerance",  # below 0.05 s: scan 0.10 and odometry 0.15 below are no observation
+            "0.02",
             ready="agent ready",
             timeout=120,
         )
@@ -348,3 +352,75 @@ def test_agent_process_survives_garbage_and_nan_and_never_publishes_nan(processe
         assert agent.poll() is None
         log = processes.log("agent")
         assert "NaN" in log and "skipping a bad message" in log
+
+
+# ---- pairing a real robot's scans and odometry, stamped apart ------------------------------------
+
+
+def test_pairer_takes_the_nearest_odometry_once_a_later_one_is_in_and_skips_a_far_one():
+    far = []
+    p = ObservationPairer(tolerance_s=0.1, on_far=lambda scan, odom: far.append((scan, odom)))
+    ms = 1_000_000
+    for t in (0, 33, 66):
+        p.add_odom(t * ms, Pose(t, 0, 0, t * 1e-3))
+    p.add_scan(80 * ms, _scan(0.08))
+    assert p.wait_newest(0) is None, "every odometry is older: a nearer one may still come"
+    p.add_odom(99 * ms, Pose(99, 0, 0, 0.099))
+    key, _, pose = p.wait_newest(0)
+    assert key == 80 * ms and pose.x == 66, "66 ms is nearer to 80 ms than 99 ms"
+    p.add_scan(95 * ms, _scan(0.095))  # a later odometry (99) is already in: paired at once
+    key, _, pose = p.wait_newest(0)
+    assert (key, pose.x) == (95 * ms, 99)
+    # the odometry stops for 0.5 s: a scan in the gap is not placed with a pose from elsewhere
+    p.add_scan(300 * ms, _scan(0.3))
+    p.add_odom(600 * ms, Pose(600, 0, 0, 0.6))
+    assert p.wait_newest(0) is None and far == [(300 * ms, 99 * ms)] and p.far == 1  # 99 is the nearer
+    assert p.add_scan(310 * ms, _scan(0.31)) and p.wait_newest(0) is None and p.far == 2
+
+
+class PoseRecordingController(StandInController):
+    def __init__(self):
+        super().__init__()
+        self.poses = []
+
+    def step(self, scan, pose):
+        self.poses.append(pose.stamp)
+        return super().step(scan, pose)
+
+
+@pytest.mark.integration
+def test_node_pairs_each_scan_with_the_nearest_odometry_of_a_faster_offset_stream(router, caplog):
+    """A real robot through zenoh-bridge-ros2dds: odometry at 30 Hz stamped 7 ms off the scan's 5 Hz
+    grid, each scan arriving 60 ms after its stamp (after two newer odometries)."""
+    keys = RobotKeys("tb3_7")
+    controller = PoseRecordingController()
+    odom_stamps = [0.007 + i / 30 for i in range(46)]  # 0.007 .. 1.507 s
+    scan_stamps = [0.2 * j for j in range(1, 8)]  # 0.2 .. 1.4 s
+    events = sorted(
+        [(t, "odom", t) for t in odom_stamps] + [(t + 0.06, "scan", t) for t in scan_stamps]
+    )  # (arrival, kind, stamp)
+    with open_session(router) as agent_session, open_session(router) as robot:
+        inbox = Inbox(robot, [keys.cmd_vel])
+        agent = AgentNode(agent_session, controller, NodeSettings(robot="tb3_7"))
+        agent.start()
+        time.sleep(0.3)
+        start = time.monotonic()
+        for arrival, kind, t in events:
+            time.sleep(max(0.0, start + arrival - time.monotonic()))
+            if kind == "odom":
+                robot.put(keys.odom, encode(synthetic.odometry(t, t, 0.0, 0.0), ODOM))
+            else:
+                robot.put(keys.scan, encode(synthetic.laser_scan(t, np.full(360, 2.0)), SCAN))
+        answered = [stamp_key(inbox.get(keys.cmd_vel, TWIST).header.stamp) for _ in scan_stamps]
+        assert answered == [stamp_key(header(t).stamp) for t in scan_stamps], "each scan answered, by its stamp"
+        for scan_t, pose_t in zip(controller.steps, controller.poses):
+            nearest = min(odom_stamps, key=lambda t: abs(t - scan_t))
+            assert pose_t == pytest.approx(nearest, abs=1e-6), f"scan {scan_t}: pose {pose_t}, nearest {nearest}"
+
+        # the odometry stops for 0.5 s: the scan in the gap is skipped with a warning, not answered
+        with caplog.at_level("WARNING", logger="agent"):
+            robot.put(keys.scan, encode(synthetic.laser_scan(1.8, np.full(360, 2.0)), SCAN))
+            robot.put(keys.odom, encode(synthetic.odometry(2.1, 2.1, 0.0, 0.0), ODOM))
+            assert inbox.empty(keys.cmd_vel, wait=0.5)
+        assert agent.pairer.far == 1 and "pair-tolerance" in caplog.text
+        agent.shutdown()
