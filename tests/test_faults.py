@@ -2,19 +2,27 @@
 
 1. The router killed with SIGKILL and restarted on the same endpoint, in realtime mode, under
    access control: every client reconnects with its identity; during the outage the world's
-   watchdog stops the robots; the run completes; the recording has both sides of the gap.
+   watchdog stops the robots; the run completes; the recording has both sides of the gap, and
+   `nmpc-lbf report` says where the gap is (summary.json and its text) and shades it in the plots.
 2. An agent frozen with SIGSTOP, then resumed with SIGCONT, in lockstep: the world steps after
    the step timeout with that robot stopped (commands (0, 0)) while the other robot goes on; the
    resumed agent rejoins and the run completes.
 3. A flood of 10x the normal rate on one robot's scan key: that agent's scan-to-command latency
    stays bounded, the other agent's is unaffected.
+4. The world killed with SIGKILL and restarted: the agents survive, publish nothing meanwhile and
+   drive in the new world.
+5. The recorder killed with SIGKILL mid-run: `nmpc-lbf record --recover` rebuilds a valid file
+   that lacks at most the last second before the kill; a restarted recorder records the rest.
 The figures (outage, steps lost, distance moved while stopped, latencies) are printed with -s.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -122,6 +130,22 @@ def test_router_killed_and_restarted_in_realtime_the_run_completes(processes, tm
         )
         assert moved < 0.15, f"{robot} drove {moved:.3f} m while the router was down (the watchdog should stop it)"
         assert steps[0] < steps[i] and steps[i + 1] < steps[-1], "the recording keeps both sides of the gap"
+
+    report = subprocess.run(
+        [sys.executable, "-m", "nmpc_lbf.cli", "report", str(mcap), "--out", str(tmp_path / "report")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert report.returncode == 0, report.stderr
+    gaps = json.loads((tmp_path / "report" / "summary.json").read_text())["gaps"]
+    print(f"report: {report.stdout.splitlines()[-2]}")
+    assert gaps["count"] >= 1 and gaps["longest_s"] >= 1.0, gaps
+    assert gaps["longest_s"] <= outage + 1.0, f"a {outage:.1f} s outage reported as {gaps}"
+    text = report.stdout
+    assert f"gaps: {gaps['count']}, longest {gaps['longest_s']:.2f} s" in text, text
+    assert f"at t={gaps['longest_at_s']:.2f} s" in text, text
+    assert (tmp_path / "report" / "plots" / "goal_distance.png").exists()
 
 
 def test_a_frozen_agent_is_stepped_past_and_rejoins_in_lockstep(processes, router, tmp_path):
@@ -321,3 +345,74 @@ def test_the_world_killed_and_restarted_the_agents_survive_and_pick_up_the_new_w
     assert "all_reached" in processes.log("world_restarted")
     for robot in ROBOTS:
         assert "a new world, starting over" in processes.log(robot)
+
+
+class Clocks:
+    """Every clock stamp on the wire with its wall time of arrival (what a recorder should have)."""
+
+    def __init__(self, session):
+        self.lock = threading.Lock()
+        self.seen: list[tuple[float, int]] = []  # (when, stamp ns)
+        self.sub = session.declare_subscriber("clock", self._on_clock)
+
+    def _on_clock(self, sample) -> None:
+        stamp = decode(sample.payload.to_bytes(), "rosgraph_msgs/msg/Clock").clock
+        with self.lock:
+            self.seen.append((time.monotonic(), stamp.sec * 10**9 + stamp.nanosec))
+
+    def before(self, when: float) -> list[int]:
+        with self.lock:
+            return [stamp for t, stamp in self.seen if t < when]
+
+
+def test_the_recorder_killed_loses_at_most_the_last_second(processes, router, tmp_path):
+    """A lockstep run; the recorder is killed with SIGKILL mid-run and started again on a new file.
+    `nmpc-lbf record --recover` turns the cut file into a valid one holding every clock that
+    reached the wire up to at most 1 s before the kill; the run is not disturbed."""
+    from nmpc_log.mcap_io import header_stamp_ns, iter_messages
+
+    first, second = tmp_path / "run.mcap", tmp_path / "run_after.mcap"
+    with open_session(router) as session:
+        watch, clocks = Watch(session), Clocks(session)
+        recorder = processes.start(
+            "recorder", "record", "--out", str(first), "--connect", router, ready="recorder ready"
+        )
+        for robot in ROBOTS:
+            processes.start(robot, *agent_args(robot, "--connect", router), ready="agent ready", timeout=180)
+        world = processes.start("world", "world", str(SCENARIO), "--connect", router, ready="world ready")
+        watch.wait_moved("tb3_1", -1.0, 0.3)
+        recorder.send_signal(signal.SIGKILL)
+        killed = time.monotonic()
+        recorder.wait(5)
+        wire = clocks.before(killed)
+        recorder_after = processes.start(
+            "recorder_after", "record", "--out", str(second), "--connect", router, ready="recorder ready"
+        )
+        assert world.wait(240) == 0, processes.log("world")
+    recorder_after.send_signal(signal.SIGINT)
+    recorder_after.wait(30)
+
+    fixed = tmp_path / "recovered.mcap"
+    out = subprocess.run(
+        [sys.executable, "-m", "nmpc_lbf.cli", "record", "--recover", str(first), str(fixed)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    recovered = {
+        header_stamp_ns(m.data, m.typename) for m in iter_messages(fixed) if m.key == "clock"
+    }  # fmt: skip
+    with clocks.lock:
+        arrival = {stamp: t for t, stamp in clocks.seen}
+    missing = [stamp for stamp in wire if stamp not in recovered]
+    lost_wall = killed - min((arrival[s] for s in missing), default=killed)
+    assert all(arrival[s] >= killed - 1.0 for s in missing), f"lost {lost_wall:.2f} s before the kill"
+    lost_steps = len(missing)
+    print(
+        f"\nrecorder killed: recovered {len(recovered)} of the {len(wire)} clocks sent before the kill; "
+        f"lost the last {lost_steps} steps ({lost_wall:.2f} s wall before the kill); {out.stdout.strip()}"
+    )
+    assert recovered and max(recovered) <= max(wire)
+    after = read_mcap(second, {"world/events": EVENT})
+    assert finished(after) == ["all_reached"], "the restarted recorder has the end of the run"

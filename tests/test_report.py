@@ -22,7 +22,7 @@ from nmpc_log.synthetic import (
     write_two_robots_passing,
 )
 
-TOP_KEYS = ["scenario", "mode", "sim_time_s", "wall_time_s", "success", "collisions", "makespan_s", "robots"]
+TOP_KEYS = ["scenario", "mode", "sim_time_s", "wall_time_s", "success", "collisions", "makespan_s", "robots", "gaps"]
 ROBOT_KEYS = [
     "reached",
     "time_to_goal_s",
@@ -42,8 +42,9 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 
 def assert_design_shape(summary: dict) -> None:
-    """Exactly the keys of DESIGN section 7, JSON-serializable (no NaN or inf)."""
+    """Exactly the keys of DESIGN section 7 (and gaps), JSON-serializable (no NaN or inf)."""
     assert list(summary) == TOP_KEYS
+    assert list(summary["gaps"]) == ["count", "longest_s", "longest_at_s", "total_s", "list"]
     for robot in summary["robots"].values():
         assert list(robot) == ROBOT_KEYS
         assert list(robot["step_ms"]) == ["p50", "p95", "max"]
@@ -233,3 +234,38 @@ def test_world_started_detail_forms():
     assert parse_detail("s1 realtime e_ref=0.15") == {"scenario": "s1", "mode": "realtime", "e_ref": "0.15"}
     assert parse_detail('{"scenario": "a", "mode": "lockstep"}') == {"scenario": "a", "mode": "lockstep"}
     assert parse_detail("") == {}
+
+
+def test_a_recording_with_nothing_recorded_for_a_while_reports_the_gap_and_shades_it(tmp_path):
+    """A router down for 2.3 s: the recorder hears nothing; the summary, the text and the plots say where."""
+    from nmpc_log.mcap_io import RunWriter, iter_messages
+    from nmpc_log.report import result_table
+
+    write_straight_past_circle(tmp_path / "full.mcap")
+    whole = write_report(tmp_path / "full.mcap", tmp_path / "full", plots=False)
+    assert whole["gaps"] == {"count": 0, "longest_s": None, "longest_at_s": None, "total_s": 0.0, "list": []}
+    assert "gaps: none" in result_table(whole)
+    messages = list(iter_messages(tmp_path / "full.mcap"))
+    t0 = messages[0].log_time
+    with RunWriter(tmp_path / "gap.mcap") as writer:  # nothing received from 4.0 s to 6.3 s after the start
+        for m in messages:
+            if not 4.0e9 < m.log_time - t0 < 6.3e9:
+                writer.write(m.key, m.data, m.log_time, m.publish_time)
+    summary = write_report(tmp_path / "gap.mcap", tmp_path / "gap")
+    assert_design_shape(summary)
+    gaps = summary["gaps"]
+    assert gaps["count"] == 1 and gaps["longest_at_s"] == pytest.approx(4.0, abs=0.051)
+    assert gaps["longest_s"] == pytest.approx(2.3, abs=0.051) and gaps["total_s"] == gaps["longest_s"]
+    assert gaps["list"][0]["wall_s"] == pytest.approx(2.3, abs=0.051)
+    line = result_table(summary).splitlines()[-1]
+    assert line.startswith(f"gaps: 1, longest {gaps['longest_s']:.2f} s")
+    assert f"at t={gaps['longest_at_s']:.2f} s" in line
+    assert (tmp_path / "gap" / "plots" / "goal_distance.png").read_bytes().startswith(PNG)
+    from matplotlib.figure import Figure
+    from nmpc_log.plots import mark_gaps
+    from nmpc_log.rundata import load_run
+
+    ax = Figure().add_subplot()
+    mark_gaps(ax, load_run(tmp_path / "gap.mcap"))  # what goal_distance.png and controls.png shade
+    (shade,) = ax.patches
+    assert (shade.get_x(), shade.get_width()) == pytest.approx((gaps["longest_at_s"], gaps["longest_s"]), abs=1e-3)

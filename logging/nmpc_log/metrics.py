@@ -20,6 +20,11 @@ Decisions (each is what the summary means):
 - sim_time_s: the newest simulation stamp (clock, ground truth, events) minus the run start;
   wall_time_s: last minus first receive time; makespan_s: the largest time to goal when every
   robot reached, else null; success: at least one robot, all reached, zero collisions.
+- gaps (after the keys of DESIGN section 7): stretches of simulation time longer than `gap_s`
+  (0.5 s, the realtime watchdog) between two consecutive recorded `clock` messages (ground-truth
+  stamps without a clock): the recorder heard nothing meanwhile (a router down, a link cut, a
+  recorder restarted). `count`, `longest_s`, `longest_at_s` (run time where it starts),
+  `total_s`, and `list` of {at_s, duration_s, wall_s (receive time across it; null without clock)}.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from nmpc_log.scene import ROBOT_RADIUS
 class MetricSettings:
     robot_radius: float = ROBOT_RADIUS  # m
     e_ref: float = 0.1  # m, goal tolerance when the recording does not say
+    gap_s: float = 0.5  # s of simulation time without a recorded clock that count as a gap in the recording
 
 
 def _percentiles(values: np.ndarray, with_max: bool = False) -> dict:
@@ -118,6 +124,46 @@ def robot_clearances(run: RunData, settings: MetricSettings) -> dict[str, float 
             best[robots[i]] = min(best[robots[i]], value)
             best[robots[j]] = min(best[robots[j]], value)
     return {r: (v if math.isfinite(v) else None) for r, v in best.items()}
+
+
+Gap = tuple[float, float, float | None]  # start, end (simulation time, s), receive time across it (s)
+
+
+def recording_gaps(run: RunData, settings: MetricSettings = MetricSettings()) -> list[Gap]:
+    """(start, end, wall s) in simulation time of every stretch over `gap_s` with nothing recorded.
+
+    Consecutive recorded clocks in receive order (a world restarted makes the clock go back: not a
+    gap); without any clock, the robots' ground-truth stamps."""
+    if len(run.clock) >= 2:
+        t, log_ns = run.clock[:, 0], run.clock[:, 1]
+        wall = np.diff(log_ns) * 1e-9
+    else:
+        stamps = [traj.t for traj in run.ground_truth.values()]
+        t = np.unique(np.concatenate(stamps)) if stamps else np.zeros(0)
+        wall = None
+    if t.size < 2:
+        return []
+    jumps = np.diff(t)
+    return [
+        (float(t[i]), float(t[i + 1]), None if wall is None else float(wall[i]))
+        for i in np.flatnonzero(jumps > settings.gap_s)
+    ]
+
+
+def gaps_summary(run: RunData, settings: MetricSettings, t0: float) -> dict:
+    gaps = recording_gaps(run, settings)
+    listed = [
+        {"at_s": round(start - t0, 3), "duration_s": round(end - start, 3), "wall_s": _round(wall, 3)}
+        for start, end, wall in gaps
+    ]
+    longest = max(listed, key=lambda g: g["duration_s"], default=None)
+    return {
+        "count": len(listed),
+        "longest_s": longest["duration_s"] if longest else None,
+        "longest_at_s": longest["at_s"] if longest else None,
+        "total_s": round(sum(g["duration_s"] for g in listed), 3),
+        "list": listed,
+    }
 
 
 def count_collisions(run: RunData) -> tuple[int, dict[str, int]]:
@@ -212,4 +258,5 @@ def summarize(run: RunData, settings: MetricSettings = MetricSettings()) -> dict
         "collisions": total_collisions,
         "makespan_s": _round(makespan),
         "robots": robots,
+        "gaps": gaps_summary(run, settings, t0),
     }

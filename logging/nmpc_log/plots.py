@@ -4,6 +4,7 @@
   local planner's subgoals (dots) and last path (dashed) where the agent published them;
 - goal_distance.png: distance of each robot to its goal over simulation time, with e_ref;
 - controls.png: commanded v and w over time per robot (the paper's figs. 4 and 6), with limits;
+  both shade the recording's gaps (nmpc_log.metrics.recording_gaps: nothing recorded, e.g. a router down);
 - timings.png: histograms of NMPC solve and barrier update (train) times with p50/p95;
 - barrier_<robot>.png: the learned barrier h_hat around a robot at a few instants, h = 0 contour.
 """
@@ -26,7 +27,7 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Circle as CirclePatch  # noqa: E402
 from matplotlib.patches import Polygon as PolygonPatch  # noqa: E402
 
-from nmpc_log.metrics import goal_distance  # noqa: E402
+from nmpc_log.metrics import goal_distance, recording_gaps  # noqa: E402
 from nmpc_log.rundata import RunData  # noqa: E402
 from nmpc_log.scene import ROBOT_RADIUS, WALL_NS, Circle, Polygon, Scene, Segments  # noqa: E402
 from robot_agent.barrier_export import BarrierSnapshot, evaluate_snapshot  # noqa: E402
@@ -210,6 +211,13 @@ def _draw_local_planner(ax, run: RunData, robot: str, goal, color) -> None:
             ax.plot(path[:, 0], path[:, 1], "--", color=color, linewidth=0.8, alpha=0.7, zorder=2)
 
 
+def mark_gaps(ax, run: RunData) -> None:
+    """Shade every gap in the recording (simulation time with nothing recorded, e.g. a router down)."""
+    for i, (start, end, _) in enumerate(recording_gaps(run)):
+        label = None if i else "recording gap"
+        ax.axvspan(start, end, facecolor="0.88", edgecolor="0.55", hatch="//", zorder=0, label=label)
+
+
 def plot_goal_distance(run: RunData, e_ref: float, path: Path, settings: PlotSettings) -> Path:
     colors = robot_colors(run.robots)
     fig = Figure(figsize=(8, 4.5))
@@ -219,6 +227,7 @@ def plot_goal_distance(run: RunData, e_ref: float, path: Path, settings: PlotSet
         if series is not None:
             ax.plot(series[0], series[1], color=colors[robot], label=robot, linewidth=1.5)
     ax.axhline(e_ref, color="black", linestyle="--", linewidth=1, label=f"e_ref = {e_ref:g} m")
+    mark_gaps(ax, run)
     ax.set_xlabel("simulation time [s]")
     ax.set_ylabel("distance to goal [m]")
     ax.set_ylim(bottom=0)
@@ -240,6 +249,7 @@ def plot_controls(run: RunData, path: Path, settings: PlotSettings) -> Path:
         ax_v.step(cmd[:, 0], cmd[:, 1], where="post", color=colors[robot], label=robot, linewidth=1.3)
         ax_w.step(cmd[:, 0], cmd[:, 2], where="post", color=colors[robot], label=robot, linewidth=1.3)
     for ax, limit, name in ((ax_v, V_MAX, "v [m/s]"), (ax_w, W_MAX, "\u03c9 [rad/s]")):
+        mark_gaps(ax, run)
         ax.axhline(limit, color="0.4", linestyle=":", linewidth=1)
         ax.axhline(-limit, color="0.4", linestyle=":", linewidth=1)
         ax.set_ylabel(name)

@@ -61,7 +61,20 @@ def result_table(summary: dict) -> str:
             f"{fmt(r['min_clearance_robot_m'], '9.3f')} {r['collisions']:>4} {r['steps']:>6} {r['fallbacks']:>5} "
             f"{r['step_ms']['p95']:>11.2f} {r['solve_ms']['p95']:>9.2f} {r['train_ms']['p95']:>9.2f}"
         )
+    lines.append(gaps_line(summary.get("gaps")))
     return "\n".join(lines)
+
+
+def gaps_line(gaps: dict | None) -> str:
+    """`gaps: 1, longest 2.30 s at t=5.10 s, 2.30 s in all` (simulation time with nothing recorded)."""
+    if not gaps or not gaps["count"]:
+        return "gaps: none in the recording"
+    longest = next(g for g in gaps["list"] if g["at_s"] == gaps["longest_at_s"])
+    wall = f" ({longest['wall_s']:.2f} s wall)" if longest["wall_s"] is not None else ""
+    return (
+        f"gaps: {gaps['count']}, longest {gaps['longest_s']:.2f} s{wall} at t={gaps['longest_at_s']:.2f} s, "
+        f"{gaps['total_s']:.2f} s in all (simulation time with nothing recorded)"
+    )
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:

@@ -84,6 +84,7 @@ class RunData:
     local_paths: dict[str, list[tuple[float, np.ndarray]]] = field(
         default_factory=dict
     )  # (t, (N, 2)) per nmpc/local_path
+    clock: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (N, 2): sim t s, log time ns; log order
     sim_time_max: float | None = None
     log_start: int | None = None
     log_end: int | None = None
@@ -174,6 +175,7 @@ def load_run(path: str | Path) -> RunData:
     fallbacks: dict[str, Counter] = defaultdict(Counter)
     subgoals: dict[str, list] = defaultdict(list)
     marker_arrays = []
+    clock = []
     sim_max = -math.inf
     for m in iter_messages(path, log_time_order=False):
         run.messages += 1
@@ -185,6 +187,7 @@ def load_run(path: str | Path) -> RunData:
             stamp = header_stamp_ns(m.data, m.typename)
             if stamp is not None:
                 sim_max = max(sim_max, stamp * 1e-9)
+                clock.append((m.log_time, stamp * 1e-9))
             continue
         robot = robot_of_key(m.key)
         suffix = m.key.partition("/")[2] if robot else m.key
@@ -255,6 +258,7 @@ def load_run(path: str | Path) -> RunData:
         columns = list(zip(*rows))
         run.diagnostics[robot] = {f: np.asarray(c, dtype=float) for f, c in zip(DIAGNOSTIC_FIELDS, columns)}
     run.fallback_kinds = dict(fallbacks)
+    run.clock = np.array([(t, log_ns) for log_ns, t in sorted(clock)], dtype=float).reshape(-1, 2)
     for robot in run.barriers:
         run.barriers[robot].sort(key=lambda b: b.t)
     run.events.sort(key=lambda e: e.t)
