@@ -10,8 +10,9 @@ the agent's --flags) go on top of it.
 - paper: the paper's configuration, everything else as nmpc_lbf: its labeling
   |d_rs - d_lidar| - delta along each ray ("paper"), its training (20 full-batch Adam steps on
   the newest scan), its order (train on the scan, then solve: Algorithm 1) and its cost without
-  the project's deadlock breaking (detour_angle 0, side_bias 0) and without its local planner
-  (planner "none": the NMPC heads straight for the goal). The paper's Np, Ts, Q, R, gamma,
+  the project's deadlock breaking (detour_angle 0, side_bias 0), without its local planner
+  (planner "none": the NMPC heads straight for the goal) and without tracked moving obstacles
+  (track_slots 0). The paper's Np, Ts, Q, R, gamma,
   delta, S, network, learning rate and epochs are already the defaults. Kept from the project,
   because the paper leaves them open or DESIGN requires them: the start-up hold until the barrier
   is trusted, the fallback when a solve fails, the slack on the barrier condition, the modified
@@ -47,10 +48,17 @@ _BASE: dict[str, dict[str, Any]] = {
         "detour_angle": 0.0,
         "side_bias": 0.0,
         "planner": "none",
+        "track_slots": 0,
     },
     "scan_cbf": {"barrier_source": "scan"},
     "dwa": {},
-    "no_barrier": {"barrier_source": "none", "barrier_condition": False, "detour_angle": 0.0, "planner": "none"},
+    "no_barrier": {
+        "barrier_source": "none",
+        "barrier_condition": False,
+        "detour_angle": 0.0,
+        "planner": "none",
+        "track_slots": 0,
+    },
 }
 assert tuple(_BASE) == METHODS
 

@@ -12,6 +12,13 @@ with p(k+1) written as the function of (x(k), u(k)) it is, so the condition is l
 condition is locally infeasible on a few percent of steps when h_hat is slightly negative at the
 robot.
 
+Moving obstacles (track_slots > 0): per tracked obstacle j, with centre c_j + v_j t predicted at
+constant velocity and radius R_j (its own plus delta), g_j(k) = |p(k) - c_j - v_j k Ts| - R_j and
+    g_j(k+1) - g_j(k) + track_gamma g_j(k) + s(k) >= 0
+at every stage, with the same slack. The learned barrier is a snapshot of the world as the last
+scan saw it; this condition is what lets the plan step out of an obstacle's way instead of
+fleeing along its path. Unused slots are discs of radius 0 a kilometre away.
+
 Cost: sum_k ||x(k) - x_ref||_Q^2 + ||u(k)||_R^2 + slack_weight * s(k), plus, where enabled, a small
 deadlock-breaking side bias (see NmpcSettings.side_bias) that prefers turning right where the
 barrier is close to active. The state cost runs over x(1)..x(Np) (x(0) is fixed, so the paper's
@@ -108,6 +115,28 @@ def barrier_condition_values(h: np.ndarray, gamma: float) -> np.ndarray:
     return h[1:] - (1.0 - gamma) * h[:-1]
 
 
+#: A tracked obstacle's row in the NMPC's parameters: centre x, y (now), velocity vx, vy, radius R
+#: (the obstacle's plus delta). An unused slot is a disc of radius 0 far away (INACTIVE_TRACK_OFFSET).
+TRACK_FIELDS = 5
+INACTIVE_TRACK_OFFSET = 1e3
+
+
+def track_distances(points: np.ndarray, times: np.ndarray, tracks: np.ndarray) -> np.ndarray:
+    """g = |p - (c + v t)| - R for every track (K, 5) at points (N, 2) at times (N,): (K, N)."""
+    tracks = np.asarray(tracks, dtype=float).reshape(-1, TRACK_FIELDS)
+    cx = tracks[:, 0:1] + tracks[:, 2:3] * times[None, :]
+    cy = tracks[:, 1:2] + tracks[:, 3:4] * times[None, :]
+    return np.hypot(points[None, :, 0] - cx, points[None, :, 1] - cy) - tracks[:, 4:5]
+
+
+def inactive_tracks(state: np.ndarray, count: int) -> np.ndarray:
+    """`count` unused track rows: radius 0, INACTIVE_TRACK_OFFSET m beside the state, at rest."""
+    rows = np.zeros((count, TRACK_FIELDS))
+    rows[:, 0] = state[0] + INACTIVE_TRACK_OFFSET
+    rows[:, 1] = state[1]
+    return rows
+
+
 def batched_barrier(layer_sizes: Sequence[int], points: casadi.MX, params: casadi.MX) -> casadi.MX:
     """h_hat at the columns of points (2 x N) as a 1 x N row, in barrier_export's parameter layout
     (each layer's weight out x in row-major then bias; then offset_x, offset_y, scale)."""
@@ -197,7 +226,10 @@ class Nmpc:
         q_theta = casadi.MX.sym("q_theta")
         q_scale = casadi.MX.sym("q_scale")
         wb = casadi.MX.sym("barrier", self.n_barrier_params)
-        params = casadi.vertcat(x_c, x_ref, q_theta, q_scale, wb)
+        #: tracked moving obstacles, each with its own time-varying barrier condition (see track_slots)
+        self.n_tracks = s.track_slots if with_cbc else 0
+        tp = casadi.MX.sym("tracks", TRACK_FIELDS * self.n_tracks)
+        params = casadi.vertcat(x_c, x_ref, q_theta, q_scale, wb, tp)
 
         xs = [casadi.MX.sym(f"x{k}", NX) for k in range(n + 1)]
         us = [casadi.MX.sym(f"u{k}", NU) for k in range(n)]
@@ -246,6 +278,7 @@ class Nmpc:
             s_mat = casadi.horzcat(*ss)
         else:
             h_now = s_mat = casadi.DM.zeros(1, n)
+        track_now, track_next = self._track_distances(xs, x_mat, x_next_mat, tp)
         cost = casadi.sum2(
             stage_cost.map(n)(
                 casadi.horzcat(*xs[1:]), u_mat, s_mat, casadi.reshape(h_now, 1, n), x_ref, q_theta, q_scale
@@ -277,6 +310,9 @@ class Nmpc:
                 add_constraint(x - x_c, 0.0, 0.0, True)
             if with_cbc:
                 add_constraint(h_next[k] - (1.0 - s.gamma) * h_now[k] + ss[k], 0.0, inf, False)
+            if self.n_tracks:
+                conditions = [g1[k] - (1.0 - s.track_gamma) * g0[k] + ss[k] for g0, g1 in zip(track_now, track_next)]
+                add_constraint(casadi.vertcat(*conditions), 0.0, inf, False)
         variables.append(xs[n])
         lbx += bx_lo
         ubx += bx_hi
@@ -316,6 +352,29 @@ class Nmpc:
         self._solver = casadi.nlpsol("nmpc_lbf", s.solver, nlp, options)
         self._nw = nlp["x"].shape[0]
         self._ng = nlp["g"].shape[0]
+
+    def _track_distances(self, xs, x_mat, x_next_mat, tp) -> tuple[list, list]:
+        """Per track slot, g at the stage's point now (time k Ts) and next ((k + 1) Ts): 1 x Np rows.
+        As the learned barrier, stage-local for fatrop (next from stage k's own dynamics)."""
+        s, n = self.settings, self.settings.horizon
+        if not self.n_tracks:
+            return [], []
+        p, t, trk = casadi.SX.sym("p", 2), casadi.SX.sym("t"), casadi.SX.sym("trk", TRACK_FIELDS)
+        centre = trk[0:2] + t * trk[2:4]
+        g = casadi.sqrt(casadi.sumsqr(p - centre) + 1e-12) - trk[4]
+        distance = casadi.Function("track_distance", [p, t, trk], [g])
+        times = casadi.DM(np.arange(n + 1, dtype=float)[None, :] * s.dt)
+        now, nxt = [], []
+        for j in range(self.n_tracks):
+            row = tp[TRACK_FIELDS * j : TRACK_FIELDS * (j + 1)]
+            if s.solver == "fatrop":
+                now.append(distance.map(n)(x_mat[:2, :], times[:, :n], casadi.repmat(row, 1, n)))
+                nxt.append(distance.map(n)(x_next_mat[:2, :], times[:, 1:], casadi.repmat(row, 1, n)))
+            else:
+                g_all = distance.map(n + 1)(casadi.horzcat(x_mat, xs[n])[:2, :], times, casadi.repmat(row, 1, n + 1))
+                now.append(g_all[:n])
+                nxt.append(g_all[1:])
+        return now, nxt
 
     # ---- packing -----------------------------------------------------------------------------
 
@@ -360,13 +419,19 @@ class Nmpc:
         """h at every state's (px, py) with the given barrier parameters."""
         return self.barrier.evaluate(barrier_params, states[:, :2])
 
-    def _plan_satisfies_condition(self, states: np.ndarray, barrier_params: np.ndarray | None) -> bool:
-        if not self.settings.barrier_condition or barrier_params is None:
+    def _plan_satisfies_condition(
+        self, states: np.ndarray, barrier_params: np.ndarray | None, tracks: np.ndarray | None = None
+    ) -> bool:
+        """The learned barrier's condition and every tracked obstacle's hold along the plan."""
+        s = self.settings
+        if not s.barrier_condition or barrier_params is None:
             return True
         h = self.barrier_along(states, barrier_params)
-        return bool(
-            np.all(np.isfinite(h)) and np.all(barrier_condition_values(h, self.settings.gamma) >= -_CBC_TOLERANCE)
-        )
+        ok = np.all(np.isfinite(h)) and np.all(barrier_condition_values(h, s.gamma) >= -_CBC_TOLERANCE)
+        if ok and tracks is not None and len(tracks):
+            g = track_distances(states[:, :2], np.arange(len(states)) * s.dt, tracks)
+            ok = all(np.all(barrier_condition_values(row, s.track_gamma) >= -_CBC_TOLERANCE) for row in g)
+        return bool(ok)
 
     def _usable(self, states: np.ndarray, inputs: np.ndarray, slack: np.ndarray) -> bool:
         s = self.settings
@@ -387,6 +452,7 @@ class Nmpc:
         barrier_params: np.ndarray | None,
         heading_weight: float = 0.0,
         position_weight_scale: float = 1.0,
+        tracks: np.ndarray | None = None,
     ) -> NmpcResult:
         """Solve from `state` (px, py, theta) towards `reference` (px, py, theta).
 
@@ -394,6 +460,8 @@ class Nmpc:
         None only when the barrier condition is switched off. heading_weight: Q's theta weight,
         0 when the goal has no heading. position_weight_scale: multiplies Q's position weights
         (the controller raises it near the goal, see ControllerSettings.goal_gain_radius).
+        tracks: up to track_slots rows (cx, cy, vx, vy, R) of moving obstacles now (track_distances);
+        the rest of the slots are unused.
         """
         s = self.settings
         state = np.asarray(state, dtype=float).reshape(NX)
@@ -408,9 +476,10 @@ class Nmpc:
         if barrier_params.size != self.n_barrier_params or not np.all(np.isfinite(barrier_params)):
             raise ValueError(f"barrier_params must be {self.n_barrier_params} finite values")
 
+        tracks = self._track_rows(state, tracks)
         guess_states, guess_inputs = self._initial_guess(state)
         w0 = self._pack(guess_states, guess_inputs, np.zeros(s.horizon))
-        p = np.concatenate([state, reference, [heading_weight, position_weight_scale], barrier_params])
+        p = np.concatenate([state, reference, [heading_weight, position_weight_scale], barrier_params, tracks.ravel()])
         args = dict(x0=w0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
         if s.solver == "ipopt" and self._prev_inputs is not None:
             args.update(lam_x0=self._lam_x, lam_g0=self._lam_g)
@@ -447,9 +516,19 @@ class Nmpc:
                 min_predicted_h=float(np.min(h)),
                 fallback=FALLBACK_NONE,
             )
-        return self._fall_back(state, barrier_params, status, iterations, solve_ms)
+        return self._fall_back(state, barrier_params, status, iterations, solve_ms, tracks)
 
-    def _fall_back(self, state, barrier_params, status, iterations, solve_ms) -> NmpcResult:
+    def _track_rows(self, state: np.ndarray, tracks: np.ndarray | None) -> np.ndarray:
+        """The given tracks (at most n_tracks of them, finite) padded with inactive rows: (n_tracks, 5)."""
+        rows = (
+            np.zeros((0, TRACK_FIELDS)) if tracks is None else np.asarray(tracks, dtype=float).reshape(-1, TRACK_FIELDS)
+        )
+        if not np.all(np.isfinite(rows)):
+            raise ValueError("tracks must be finite")
+        rows = rows[: self.n_tracks]
+        return np.vstack([rows, inactive_tracks(state, self.n_tracks - len(rows))])
+
+    def _fall_back(self, state, barrier_params, status, iterations, solve_ms, tracks=None) -> NmpcResult:
         """Solver failed: reset the warm start; shifted previous plan if still safe, else brake."""
         s = self.settings
         self.solver_failures += 1
@@ -459,7 +538,7 @@ class Nmpc:
         if previous is not None:
             inputs = np.vstack([previous[1:], np.zeros((1, NU))])
             states = rollout(state, inputs, s.dt, s.lookahead)
-            if self._plan_satisfies_condition(states, barrier_params):
+            if self._plan_satisfies_condition(states, barrier_params, tracks):
                 self._prev_inputs = inputs  # keep shifting it if the next solve fails too
                 return self._fallback_result(
                     states, inputs, barrier_params, FALLBACK_SHIFTED, status, iterations, solve_ms

@@ -62,7 +62,15 @@ from typing import Callable  # noqa: E402
 import numpy as np  # noqa: E402
 
 from nmpc_lbf.processes import stop_event_on_signals  # noqa: E402
-from nmpc_lbf.wire.codec import decode, encode, header, msg_class, seconds_from_stamp, stamp_key  # noqa: E402
+from nmpc_lbf.wire.codec import (  # noqa: E402
+    decode,
+    default_msg,
+    encode,
+    header,
+    msg_class,
+    seconds_from_stamp,
+    stamp_key,
+)
 from nmpc_lbf.wire.keys import GlobalKeys, RobotKeys, add_key_prefix_argument, key_prefix  # noqa: E402
 from nmpc_lbf.wire.limits import SizeLimit, SizeLimitError, add_size_limit_argument, parse_size_limits  # noqa: E402
 from nmpc_lbf.wire.session import (  # noqa: E402
@@ -87,6 +95,8 @@ PATH = "nav_msgs/msg/Path"
 DIAGNOSTICS = "nmpc_lbf_msgs/msg/NmpcDiagnostics"
 BARRIER = "nmpc_lbf_msgs/msg/BarrierWeights"
 POINT_STAMPED = "geometry_msgs/msg/PointStamped"
+MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
+MARKER = "visualization_msgs/msg/Marker"
 
 PLAN_FRAME = "odom"  # the plan and the barrier are in the odometry frame, where the agent lives
 
@@ -264,6 +274,31 @@ def local_path_msg(key: int, path, frame: str = PLAN_FRAME) -> object:
     t0 = key * 1e-9
     poses = [_pose_stamped(t0, x, y, th, frame) for (x, y), th in zip(rows, headings)]
     return msg_class(PATH)(header=_header(key, frame), poses=poses)
+
+
+def tracks_msg(key: int, tracks, frame: str = PLAN_FRAME, lifetime_s: float = 0.5) -> object:
+    """The tracked moving obstacles as a MarkerArray: a DELETEALL first (tracks that ended vanish),
+    then per track a cylinder (ns "tracks", id = track id, its radius) and an arrow from its centre
+    to where it will be in 1 s (ns "velocities"). Each marker expires after lifetime_s."""
+    stamp = _header(key, frame)
+    lifetime = msg_class("builtin_interfaces/msg/Duration")(sec=0, nanosec=int(lifetime_s * 1e9))
+    point = msg_class("geometry_msgs/msg/Point")
+    vector = msg_class("geometry_msgs/msg/Vector3")
+    color = msg_class("std_msgs/msg/ColorRGBA")(r=1.0, g=0.5, b=0.0, a=0.7)
+    markers = [default_msg(MARKER, header=stamp, action=3)]
+    for track in tracks:
+        (x, y), (vx, vy), r = track.position, track.velocity, float(track.radius)
+        if not all(math.isfinite(float(v)) for v in (x, y, vx, vy, r)):
+            continue
+        common = dict(header=stamp, id=int(track.ident), action=0, color=color, lifetime=lifetime)
+        pose = _pose_stamped(0.0, x, y, 0.0).pose
+        markers.append(
+            default_msg(MARKER, ns="tracks", type=3, pose=pose, scale=vector(x=2 * r, y=2 * r, z=0.3), **common)
+        )
+        ends = [point(x=float(x), y=float(y), z=0.3), point(x=float(x + vx), y=float(y + vy), z=0.3)]
+        arrow = vector(x=0.03, y=0.06, z=0.0)
+        markers.append(default_msg(MARKER, ns="velocities", type=0, points=ends, scale=arrow, **common))
+    return msg_class(MARKER_ARRAY)(markers=markers)
 
 
 def diagnostics_msg(key: int, diagnostics, frame: str = PLAN_FRAME) -> object:
@@ -463,6 +498,8 @@ class AgentNode:
         self.barrier_pub = declare_publisher(session, keys.barrier)
         self.subgoal_pub = declare_publisher(session, keys.subgoal)
         self.local_path_pub = declare_publisher(session, keys.local_path)
+        self.tracks_pub = declare_publisher(session, keys.tracks)
+        self.had_tracks = False
         self.subs = [
             session.declare_subscriber(keys.scan, self._guarded("scan", self.on_scan)),
             session.declare_subscriber(keys.odom, self._guarded("odom", self.on_odom)),
@@ -590,6 +627,10 @@ class AgentNode:
                 if path is not None and path is not self.last_local_path:  # new only at the planner's rate
                     self.last_local_path = path
                     self.local_path_pub.put(encode(local_path_msg(key, path, self.frame), PATH))
+            tracks = getattr(result, "tracks", ())
+            if tracks or self.had_tracks:  # once more when they end, so the viewer clears them
+                self.tracks_pub.put(encode(tracks_msg(key, tracks, self.frame), MARKER_ARRAY))
+            self.had_tracks = bool(tracks)
             if key * 1e-9 - self.last_barrier_t >= self.settings.barrier_period_s:
                 self.last_barrier_t = key * 1e-9
                 snapshot = self.controller.barrier_snapshot()

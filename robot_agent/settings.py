@@ -30,6 +30,7 @@ from typing import Any, Literal, Mapping
 from robot_agent.barrier import BarrierSettings
 from robot_agent.local_planner import LocalPlannerSettings
 from robot_agent.sampling import SamplingSettings
+from robot_agent.tracker import TrackerSettings
 
 
 class SettingsError(ValueError):
@@ -80,6 +81,14 @@ class NmpcSettings:
     """Barrier value below which the side bias is (smoothly) switched on."""
     side_bias_h_width: float = 0.05
     """Width of the smooth switch of the side bias, in barrier units."""
+    track_slots: int = 4
+    """Moving obstacles (robot_agent.tracker, other robots included) the NMPC keeps clear of, each by
+    a discrete barrier condition on its predicted (constant-velocity) position along the horizon,
+    beside the learned static barrier. Needs the barrier condition and the local planner's grid
+    (the tracker tells moving from static by it). 0 gives the paper's problem."""
+    track_gamma: float = 0.2
+    """Decay rate of the tracked obstacles' condition g(k+1) - g(k) + track_gamma g(k) >= 0, with g
+    the look-ahead point's distance to the obstacle's predicted disc inflated by delta."""
     solver: str = "ipopt"
     """"ipopt" (default: warm-started primal and dual, 2 iterations a step) or "fatrop" (stage-wise
     structure, but it does not warm start its duals: 8-9 iterations). Measured on the bench
@@ -101,6 +110,7 @@ class NmpcSettings:
             (self.v_max > 0 and self.w_max > 0, "v_max and w_max must be > 0"),
             (self.slack_weight > 0, "slack_weight must be > 0"),
             (self.side_bias >= 0 and self.side_bias_h_width > 0, "side_bias >= 0, side_bias_h_width > 0"),
+            (self.track_slots >= 0 and 0 < self.track_gamma <= 1, "track_slots >= 0, 0 < track_gamma <= 1"),
             (self.solver in ("fatrop", "ipopt"), "solver must be 'fatrop' or 'ipopt'"),
             (self.max_iterations >= 1 and self.tolerance > 0, "max_iterations >= 1, tolerance > 0"),
             (self.state_bounds is None or len(self.state_bounds) == 4, "state_bounds: 4 values or None"),
@@ -232,6 +242,8 @@ class ControllerSettings:
     local_planner: LocalPlannerSettings = field(default_factory=LocalPlannerSettings)
     """Subgoals for the NMPC from the robot's own scans (robot_agent.local_planner); planner "none"
     heads straight for the goal as the paper does."""
+    tracker: TrackerSettings = field(default_factory=TrackerSettings)
+    """Moving obstacles from the robot's own scans (robot_agent.tracker), for the NMPC's track_slots."""
     barrier_source: BarrierSource = "learned"
     """Where the NMPC's barrier comes from: "learned" (NMPC-LBF: the network trained online on the
     scans), "scan" (the scan_cbf method: h computed from this scan's returns, no learning, see
@@ -273,7 +285,7 @@ class ControllerSettings:
 
 
 #: The dataclass groups of ControllerSettings; their leaf fields are flat settings too.
-GROUPS = ("nmpc", "sampling", "barrier", "scan_barrier", "dwa", "local_planner")
+GROUPS = ("nmpc", "sampling", "barrier", "scan_barrier", "dwa", "local_planner", "tracker")
 _GROUPS = GROUPS
 
 

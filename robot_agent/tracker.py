@@ -1,17 +1,23 @@
-"""Moving obstacles from the robot's own scans: returns that land where the scans saw free space,
-clustered along the scan, tracked with a constant-velocity Kalman filter (issue 9, part 2).
+"""Moving obstacles from the robot's own scans, tracked with a constant-velocity Kalman filter, for
+the NMPC's time-varying barrier condition per track (issue 9, part 2; robot_agent.nmpc):
 
-    scan, pose, static grid -> dynamic returns (in a cell the grid holds as free) -> clusters
-    (consecutive rays, gap < cluster_gap) -> tracks (nearest neighbour within gate, CV filter)
+    scan, pose -> clusters of consecutive returns (gap < track_cluster_gap, small: not a wall)
+               -> dynamic: a share of the cluster's returns lands where the static grid (the local
+                  planner's, before this scan) has seen free space -> new tracks
+               -> every small cluster may update the track it is nearest to (within the gate)
+               -> tracks moving faster than track_min_speed, nearest first, for the NMPC
 
-Only estimation: the NMPC does not use the tracks yet (the time-varying barrier condition per
-track is not built). Nothing is communicated: other robots are tracks like any moving obstacle.
+Why whole clusters: a disc crossing at 0.15 m/s moves 3 cm between two grid updates (cells of
+10 cm), so only its leading edge lands in free cells; judged return by return its centroid and
+size were those of the edge. Nothing is communicated: other robots are tracks like any moving
+obstacle.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -20,20 +26,41 @@ from robot_agent.observation import Pose, Scan
 
 @dataclass(frozen=True)
 class TrackerSettings:
-    cluster_gap: float = 0.25
+    """The moving-obstacle tracker (robot_agent.tracker); the NMPC uses at most track_slots of its tracks."""
+
+    track_cluster_gap: float = 0.25
     """Two returns of consecutive rays farther apart than this, m, start a new cluster."""
-    min_points: int = 3
+    track_min_points: int = 3
     """Clusters of fewer returns are noise."""
-    gate: float = 0.5
+    track_max_radius: float = 0.5
+    """Clusters reaching farther than this from their centroid, m, are walls, not objects."""
+    track_dynamic_share: float = 0.2
+    """A cluster with at least this share of its returns in cells the grid has seen free is moving."""
+    track_free_evidence: float = -0.5
+    """A cell whose evidence is below this has been seen free (a ray's miss removes 0.7)."""
+    track_gate: float = 0.5
     """A cluster farther than this from a track's prediction, m, does not update it."""
-    lifetime_s: float = 1.0
+    track_lifetime_s: float = 1.0
     """A track not updated for this long is dropped."""
-    confirm: int = 3
+    track_confirm: int = 3
     """Updates before a track is reported."""
-    accel_std: float = 0.5
+    track_accel_std: float = 0.5
     """Process noise: white acceleration, m/s^2."""
-    measurement_std: float = 0.05
+    track_measurement_std: float = 0.05
     """Centroid noise, m."""
+    track_min_speed: float = 0.05
+    """Tracks slower than this, m/s, are left to the learned (static) barrier."""
+    track_range: float = 3.0
+    """Tracks farther than this from the robot, m, are not given to the NMPC."""
+
+    def __post_init__(self) -> None:
+        positive = (self.track_cluster_gap, self.track_max_radius, self.track_gate, self.track_lifetime_s)
+        if not all(v > 0 for v in positive) or self.track_min_points < 1 or self.track_confirm < 1:
+            raise ValueError("track_cluster_gap, track_max_radius, track_gate, track_lifetime_s > 0; counts >= 1")
+        if not (0.0 <= self.track_dynamic_share <= 1.0 and self.track_min_speed >= 0 and self.track_range > 0):
+            raise ValueError("0 <= track_dynamic_share <= 1, track_min_speed >= 0, track_range > 0")
+        if not (self.track_accel_std > 0 and self.track_measurement_std > 0):
+            raise ValueError("track_accel_std and track_measurement_std must be > 0")
 
 
 @dataclass
@@ -61,64 +88,96 @@ class Track:
 
 
 def clusters(points: np.ndarray, settings: TrackerSettings) -> list[np.ndarray]:
-    """Split returns (in ray order) where consecutive ones are farther apart than cluster_gap."""
+    """Split returns (in ray order) where consecutive ones are farther apart than track_cluster_gap."""
     if len(points) == 0:
         return []
-    gaps = np.hypot(*np.diff(points, axis=0).T) > settings.cluster_gap
+    gaps = np.hypot(*np.diff(points, axis=0).T) > settings.track_cluster_gap
     parts = np.split(points, np.nonzero(gaps)[0] + 1)
-    if len(parts) > 1 and math.dist(parts[0][0], parts[-1][-1]) <= settings.cluster_gap:  # wraps around
+    if len(parts) > 1 and math.dist(parts[0][0], parts[-1][-1]) <= settings.track_cluster_gap:  # wraps around
         parts[0] = np.vstack([parts.pop(), parts[0]])
-    return [p for p in parts if len(p) >= settings.min_points]
+    return [p for p in parts if len(p) >= settings.track_min_points]
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One small cluster of this scan: its centroid, the radius that holds its returns, and whether
+    it is seen moving (may start a track) or only may update a track it is near."""
+
+    centre: np.ndarray
+    radius: float
+    dynamic: bool
+
+
+def scan_points(scan: Scan, pose: Pose) -> np.ndarray:
+    """The scan's valid returns in the odometry frame, in ray order: (N, 2)."""
+    ranges = np.asarray(scan.ranges, dtype=np.float64)
+    ok = np.isfinite(ranges) & (ranges >= scan.range_min) & (ranges <= scan.range_max)
+    angles = scan.angles[ok] + pose.theta
+    return np.column_stack([pose.x + ranges[ok] * np.cos(angles), pose.y + ranges[ok] * np.sin(angles)])
+
+
+def measurements(points: np.ndarray, is_free: Callable[[np.ndarray], np.ndarray], s: TrackerSettings) -> list:
+    """Small clusters of the returns as Measurements; dynamic when enough of them are in free cells."""
+    found = []
+    for cluster in clusters(points, s):
+        centre = cluster.mean(axis=0)
+        radius = float(np.max(np.hypot(*(cluster - centre).T)))
+        if radius <= s.track_max_radius:
+            dynamic = float(np.mean(is_free(cluster))) >= s.track_dynamic_share
+            found.append(Measurement(centre, radius, dynamic))
+    return found
 
 
 class Tracker:
     """`step(scan, pose, is_free) -> confirmed tracks`; is_free(points) says which world points the
-    static grid holds as free (before this scan)."""
+    static grid holds as seen free (before this scan)."""
 
     def __init__(self, settings: TrackerSettings = TrackerSettings()):
         self.s = settings
         self.tracks: list[Track] = []
         self._next = 0
 
-    def step(self, scan: Scan, pose: Pose, is_free) -> list[Track]:
-        ranges = np.asarray(scan.ranges, dtype=np.float64)
-        ok = np.isfinite(ranges) & (ranges >= scan.range_min)
-        angles = scan.angles[ok] + pose.theta
-        points = np.column_stack([pose.x + ranges[ok] * np.cos(angles), pose.y + ranges[ok] * np.sin(angles)])
-        dynamic = points[is_free(points)] if len(points) else points
-        return self.update(
-            [(c.mean(axis=0), float(np.max(np.hypot(*(c - c.mean(axis=0)).T)))) for c in clusters(dynamic, self.s)],
-            scan.stamp,
-        )
+    def reset(self) -> None:
+        self.tracks = []
 
-    def update(self, measurements: list[tuple[np.ndarray, float]], t: float) -> list[Track]:
-        """Predict every track to t, associate each measurement (centroid, radius) with the nearest
-        prediction within the gate (greedy, nearest first), correct, start tracks for the rest."""
+    def step(self, scan: Scan, pose: Pose, is_free: Callable[[np.ndarray], np.ndarray]) -> list[Track]:
+        return self.update(measurements(scan_points(scan, pose), is_free, self.s), scan.stamp)
+
+    def update(self, found: list[Measurement], t: float) -> list[Track]:
+        """Predict every track to t, associate each measurement with the nearest prediction within
+        the gate (greedy, nearest first), correct; dynamic measurements left over start tracks."""
         for track in self.tracks:
             self._predict(track, t)
-        free = set(range(len(self.tracks)))
         pairs = sorted(
-            (
-                (math.dist(m[0], tr.position), i, j)
-                for j, m in enumerate(measurements)
-                for i, tr in enumerate(self.tracks)
-            ),
-            key=lambda p: p[0],
+            (math.dist(m.centre, tr.position), i, j)
+            for j, m in enumerate(found)
+            for i, tr in enumerate(self.tracks)
+            if math.dist(m.centre, tr.position) <= self.s.track_gate
         )
-        used = set()
-        for distance, i, j in pairs:
-            if distance > self.s.gate or i not in free or j in used:
-                continue
-            free.discard(i)
-            used.add(j)
-            self._correct(self.tracks[i], *measurements[j], t)
-        for j, (centre, radius) in enumerate(measurements):
-            if j not in used:
-                covariance = np.diag([self.s.measurement_std**2] * 2 + [1.0, 1.0])
-                self.tracks.append(Track(self._next, np.array([*centre, 0.0, 0.0]), covariance, radius, t, t))
+        free, used = set(range(len(self.tracks))), set()
+        for _, i, j in pairs:
+            if i in free and j not in used:
+                free.discard(i)
+                used.add(j)
+                self._correct(self.tracks[i], found[j], t)
+        for j, m in enumerate(found):
+            if j not in used and m.dynamic:
+                covariance = np.diag([self.s.track_measurement_std**2] * 2 + [1.0, 1.0])
+                self.tracks.append(Track(self._next, np.array([*m.centre, 0.0, 0.0]), covariance, m.radius, t, t))
                 self._next += 1
-        self.tracks = [tr for tr in self.tracks if t - tr.stamp <= self.s.lifetime_s]
-        return [tr for tr in self.tracks if tr.updates >= self.s.confirm]
+        self.tracks = [tr for tr in self.tracks if t - tr.stamp <= self.s.track_lifetime_s]
+        return [tr for tr in self.tracks if tr.updates >= self.s.track_confirm]
+
+    def moving(self, x: float, y: float, slots: int) -> list[Track]:
+        """The confirmed tracks faster than track_min_speed within track_range of (x, y), nearest
+        first, at most `slots` of them: what the NMPC constrains."""
+        near = [
+            (math.hypot(tr.position[0] - x, tr.position[1] - y) - tr.radius, tr)
+            for tr in self.tracks
+            if tr.updates >= self.s.track_confirm and float(np.hypot(*tr.velocity)) >= self.s.track_min_speed
+        ]
+        near = sorted((d, tr.ident, tr) for d, tr in near if d <= self.s.track_range)
+        return [tr for _, _, tr in near[:slots]]
 
     def _predict(self, track: Track, t: float) -> None:
         dt = t - track.t
@@ -126,7 +185,7 @@ class Tracker:
             return
         f = np.eye(4)
         f[0, 2] = f[1, 3] = dt
-        q = self.s.accel_std**2 * np.array(
+        q = self.s.track_accel_std**2 * np.array(
             [
                 [dt**4 / 4, 0, dt**3 / 2, 0],
                 [0, dt**4 / 4, 0, dt**3 / 2],
@@ -138,14 +197,14 @@ class Tracker:
         track.covariance = f @ track.covariance @ f.T + q
         track.t = t
 
-    def _correct(self, track: Track, centre: np.ndarray, radius: float, t: float) -> None:
+    def _correct(self, track: Track, m: Measurement, t: float) -> None:
         h = np.zeros((2, 4))
         h[0, 0] = h[1, 1] = 1.0
-        innovation = np.asarray(centre) - h @ track.state
-        s = h @ track.covariance @ h.T + np.eye(2) * self.s.measurement_std**2
+        innovation = np.asarray(m.centre) - h @ track.state
+        s = h @ track.covariance @ h.T + np.eye(2) * self.s.track_measurement_std**2
         gain = track.covariance @ h.T @ np.linalg.inv(s)
         track.state = track.state + gain @ innovation
         track.covariance = (np.eye(4) - gain @ h) @ track.covariance
-        track.radius = max(0.5 * track.radius, radius)
+        track.radius = max(m.radius, 0.9 * track.radius)  # a partial view shrinks it slowly
         track.stamp = t
         track.updates += 1

@@ -1,7 +1,9 @@
-"""Navigation through a local minimum end to end: deploy/scenarios/u_trap.toml through `nmpc-lbf run`
-(router, world, agent, recorder as real processes), checked from the MCAP: the robot reached its goal,
-no collision, and its agent published the local planner's subgoal (nmpc/subgoal), which left the
-straight line to the goal (the cup is across it)."""
+"""Navigation end to end: each of issue 9's scenes through `nmpc-lbf run` (router, world, agents,
+recorder as real processes), checked from the MCAP: every robot reached its goal, no collision, and
+what got it there was recorded:
+- u_trap: the local planner's subgoal (nmpc/subgoal) left the straight line (the cup is across it);
+- doorway: robots from both sides of a wall with one door all crossed it;
+- fast_crossing: discs sweeping at 0.15 m/s were tracked (nmpc/tracks) at their speed and size."""
 
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ import os
 import signal
 import subprocess
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,7 +21,7 @@ from nmpc_log.rundata import load_run
 
 from nmpc_lbf.processes import nmpc_lbf_command
 
-SCENARIO = REPO / "deploy" / "scenarios" / "u_trap.toml"
+SCENARIOS = REPO / "deploy" / "scenarios"
 E_REF = 0.1
 
 pytestmark = pytest.mark.integration
@@ -39,10 +42,10 @@ def _stop(process: subprocess.Popen) -> None:
     process.wait(5)
 
 
-def test_u_trap_through_nmpc_lbf_run_reaches_the_goal_around_the_cup(tmp_path):
-    out = tmp_path / "run"
+def _run(scenario: Path, out: Path):
+    """`nmpc-lbf run` on the scenario; its recording, after checking success from the MCAP."""
     process = subprocess.Popen(
-        [*nmpc_lbf_command("run", str(SCENARIO), "--out", str(out), "--quiet")],
+        [*nmpc_lbf_command("run", str(scenario), "--out", str(out), "--quiet")],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -53,15 +56,20 @@ def test_u_trap_through_nmpc_lbf_run_reaches_the_goal_around_the_cup(tmp_path):
     finally:
         _stop(process)
     assert process.returncode == 0, f"run exited {process.returncode}:\n{stdout}\n{stderr}"
-
-    scenario = tomllib.loads(SCENARIO.read_text())
     run = load_run(out / "run.mcap")
     assert not [e for e in run.events if e.kind == "collision"]
     assert [e.detail for e in run.events if e.kind == "run_finished"] == ["all_reached"]
-    for robot in scenario["robots"]:
-        name, goal, start = robot["name"], robot["goal"][:2], robot["start"][:2]
-        traj = run.ground_truth[name]
+    robots = tomllib.loads(scenario.read_text())["robots"]
+    for robot in robots:
+        traj, goal = run.ground_truth[robot["name"]], robot["goal"][:2]
         assert math.hypot(traj.x[-1] - goal[0], traj.y[-1] - goal[1]) <= E_REF
+    return run, robots
+
+
+def test_u_trap_through_nmpc_lbf_run_reaches_the_goal_around_the_cup(tmp_path):
+    run, robots = _run(SCENARIOS / "u_trap.toml", tmp_path / "run")
+    for robot in robots:
+        name, goal, start = robot["name"], robot["goal"][:2], robot["start"][:2]
         subgoals = run.subgoals.get(name)
         assert subgoals is not None and len(subgoals) > 100, "nmpc/subgoal was not recorded"
         assert run.local_paths.get(name), "nmpc/local_path was not recorded"
@@ -70,3 +78,25 @@ def test_u_trap_through_nmpc_lbf_run_reaches_the_goal_around_the_cup(tmp_path):
         rel = subgoals[:, 1:] - np.asarray(start)
         offsets = np.abs(line[0] * rel[:, 1] - line[1] * rel[:, 0])
         assert offsets.max() > 0.5
+
+
+def test_doorway_from_both_sides_through_nmpc_lbf_run_every_robot_crosses(tmp_path):
+    run, robots = _run(SCENARIOS / "doorway.toml", tmp_path / "run")
+    sides = {np.sign(r["start"][0]) for r in robots}
+    assert sides == {-1.0, 1.0}, "the scene must have robots on both sides of the wall (x = 0)"
+    for robot in robots:
+        traj = run.ground_truth[robot["name"]]
+        assert np.sign(traj.x[-1]) == -np.sign(robot["start"][0])
+
+
+def test_fast_crossing_discs_are_tracked_and_avoided_through_nmpc_lbf_run(tmp_path):
+    scenario = SCENARIOS / "fast_crossing.toml"
+    run, robots = _run(scenario, tmp_path / "run")
+    discs = tomllib.loads(scenario.read_text())["obstacles"]
+    speed, radii = discs[0]["speed"], [d["radius"] for d in discs]
+    for robot in robots:
+        tracks = run.tracks.get(robot["name"])
+        assert tracks is not None and len(tracks) > 100, "nmpc/tracks was not recorded"
+        # The discs dominate the tracks: their median speed and radius are the discs' own.
+        assert abs(np.median(np.hypot(tracks[:, 4], tracks[:, 5])) - speed) < 0.03
+        assert min(radii) - 0.05 < np.median(tracks[:, 6]) < max(radii) + 0.05

@@ -18,8 +18,10 @@ from robot_agent.nmpc import (
     Nmpc,
     barrier_condition_values,
     batched_barrier,
+    inactive_tracks,
     lookahead_state,
     rollout,
+    track_distances,
 )
 from robot_agent.observation import Pose, Scan
 from robot_agent.sampling import sample_scan
@@ -144,3 +146,52 @@ def test_non_finite_inputs_are_rejected_clearly(wall_barrier):
         nmpc.solve(np.zeros(3), np.ones(3), np.full_like(wall_barrier, np.inf))
     with pytest.raises(ValueError, match="required"):
         nmpc.solve(np.zeros(3), np.ones(3), None)
+
+
+@pytest.fixture(scope="module")
+def open_barrier() -> np.ndarray:
+    """Barrier parameters learned from a wall 3 m ahead: free space around the robot."""
+    torch.set_num_threads(1)
+    learner = BarrierLearner(BarrierSettings())
+    samples = sample_scan(wall_scan(3.0), Pose(0.0, 0.0, 0.0))
+    for _ in range(200):
+        learner.update(samples, 0.0)
+        if learner.trusted:
+            break
+    return barrier_export.barrier_parameters(learner.snapshot())
+
+
+def test_track_distances_follow_the_constant_velocity_prediction():
+    tracks = np.array([[1.0, 0.0, -0.5, 0.0, 0.3], *inactive_tracks(np.zeros(3), 1)])
+    points = np.array([[0.0, 0.0], [0.0, 0.0]])
+    g = track_distances(points, np.array([0.0, 1.0]), tracks)
+    np.testing.assert_allclose(g[0], [1.0 - 0.3, 0.5 - 0.3])
+    assert np.all(g[1] > 900)  # an unused slot never constrains
+
+
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+def test_an_oncoming_tracked_obstacle_is_kept_clear_along_its_predicted_path(solver, open_barrier):
+    """A disc (R = 0.4 with delta) comes head-on at 0.15 m/s: the learned barrier sees only free space,
+    the track condition holds along every plan, and the closed loop never enters the moving disc."""
+    settings = NmpcSettings(solver=solver)
+    nmpc = Nmpc(settings, SIZES)
+    state = lookahead_state(0.0, 0.0, 0.0, settings.lookahead)
+    obstacle = np.array([1.2, 0.02, -0.15, 0.0, 0.4])
+    closest = math.inf
+    for _ in range(60):
+        result = nmpc.solve(state, np.array([2.5, 0.0, 0.0]), open_barrier, tracks=obstacle[None, :])
+        assert result.success
+        g = track_distances(result.states[:, :2], np.arange(settings.horizon + 1) * settings.dt, obstacle[None, :])[0]
+        assert np.all(barrier_condition_values(g, settings.track_gamma) >= -result.max_slack - 1e-6)
+        state = result.states[1]
+        obstacle[:2] += settings.dt * obstacle[2:4]
+        closest = min(closest, math.dist(state[:2], obstacle[:2]) - obstacle[4])
+    assert closest > -1e-3
+    without = Nmpc(NmpcSettings(solver=solver, track_slots=0), SIZES)
+    state, obstacle = lookahead_state(0.0, 0.0, 0.0, settings.lookahead), np.array([1.2, 0.02, -0.15, 0.0, 0.4])
+    closest = math.inf
+    for _ in range(60):
+        state = without.solve(state, np.array([2.5, 0.0, 0.0]), open_barrier).states[1]
+        obstacle[:2] += settings.dt * obstacle[2:4]
+        closest = min(closest, math.dist(state[:2], obstacle[:2]) - obstacle[4])
+    assert closest < -0.2  # without the track the robot drives into it

@@ -1,13 +1,17 @@
 """The moving-obstacle tracker on synthetic scans: a crossing disc is tracked with its velocity, the
-static wall beside it (free in the grid: no) makes no track, and a vanished obstacle is dropped."""
+static wall beside it (free in the grid: no) makes no track, a vanished obstacle is dropped, a
+cluster counts as moving by its share of free returns (and is measured whole), and the NMPC gets the
+nearest moving tracks within range; the tracker against a real occupancy grid tells a crossing disc
+from a pillar."""
 
 from __future__ import annotations
 
 import numpy as np
 from test_local_planner import cast
 
+from robot_agent.local_planner import OccupancyGrid
 from robot_agent.observation import Pose
-from robot_agent.tracker import Tracker, TrackerSettings, clusters
+from robot_agent.tracker import Measurement, Tracker, TrackerSettings, clusters, measurements
 
 WALL = [(2.5, -2.0, 2.5, 2.0)]
 
@@ -27,7 +31,7 @@ def test_a_crossing_disc_is_tracked_with_its_velocity_and_the_wall_is_not():
 
 
 def test_a_vanished_obstacle_is_dropped_after_its_lifetime():
-    tracker, pose = Tracker(TrackerSettings(lifetime_s=0.5)), Pose(0.0, 0.0, 0.0)
+    tracker, pose = Tracker(TrackerSettings(track_lifetime_s=0.5)), Pose(0.0, 0.0, 0.0)
     for k in range(10):
         tracker.step(cast(pose, [], [(1.0, 0.0, 0.15)], stamp=0.05 * k), pose, not_the_wall)
     assert tracker.tracks
@@ -40,3 +44,42 @@ def test_clusters_split_at_gaps_and_drop_specks():
     points = np.array([[0, 0], [0.05, 0], [0.1, 0], [1.0, 0], [1.05, 0], [1.1, 0], [1.15, 0], [3, 3]], float)
     parts = clusters(points, TrackerSettings())
     assert [len(p) for p in parts] == [3, 4]
+
+
+def test_a_cluster_is_moving_by_its_share_of_free_returns_and_measured_whole():
+    arc = np.column_stack([np.full(10, 2.0), np.linspace(-0.15, 0.15, 10)])  # 10 returns, 3.3 cm apart
+    leading_edge_free = lambda points: points[:, 1] > 0.1  # noqa: E731 - 2 of 10 in free cells
+    (m,) = measurements(arc, leading_edge_free, TrackerSettings(track_dynamic_share=0.2))
+    assert m.dynamic
+    np.testing.assert_allclose(m.centre, (2.0, 0.0), atol=1e-12)  # the whole cluster, not its edge
+    assert abs(m.radius - 0.15) < 1e-9
+    (m,) = measurements(arc, leading_edge_free, TrackerSettings(track_dynamic_share=0.3))
+    assert not m.dynamic
+    wall = np.column_stack([np.full(60, 2.0), np.linspace(-1.5, 1.5, 60)])
+    assert measurements(wall, lambda points: np.ones(len(points), bool), TrackerSettings()) == []
+
+
+def test_the_nmpc_gets_the_nearest_moving_tracks_within_range():
+    tracker = Tracker(TrackerSettings(track_confirm=1, track_range=3.0, track_min_speed=0.05))
+    found = [Measurement(np.array(c, float), 0.1, True) for c in [(1.0, 0.0), (2.0, 0.0), (5.0, 0.0), (0.0, 1.5)]]
+    tracker.update(found, 0.0)
+    for track, velocity in zip(tracker.tracks, [(0.2, 0), (0.2, 0), (0.2, 0), (0.01, 0)]):
+        track.state[2:] = velocity
+    assert [tr.ident for tr in tracker.moving(0.0, 0.0, slots=4)] == [0, 1]  # 5 m is out, 0.01 m/s is static
+    assert [tr.ident for tr in tracker.moving(0.0, 0.0, slots=1)] == [0]
+
+
+def test_against_a_real_grid_a_crossing_disc_is_tracked_and_a_pillar_is_not():
+    grid, tracker, pose = OccupancyGrid(), Tracker(), Pose(0.0, 0.0, 0.0)
+    pillar = (1.5, 1.2, 0.15)
+    is_free = lambda points: grid.seen_free(points, TrackerSettings().track_free_evidence)  # noqa: E731
+    for k in range(60):  # 3 s at 20 Hz; the grid integrates at 5 Hz as the planner does
+        t = 0.05 * k
+        scan = cast(pose, WALL, [pillar, (1.8, -0.9 + 0.15 * t, 0.18)], stamp=t)
+        tracks = tracker.step(scan, pose, is_free) if grid.stamp is not None else []
+        if k % 4 == 0:
+            grid.integrate(scan, pose)
+    moving = tracker.moving(0.0, 0.0, slots=4)
+    assert len(moving) == 1 and len(tracks) >= 1
+    np.testing.assert_allclose(moving[0].velocity, (0.0, 0.15), atol=0.04)
+    assert abs(moving[0].position[1] - (-0.9 + 0.15 * 2.95)) < 0.15

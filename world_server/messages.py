@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from nmpc_lbf.wire.codec import TYPESTORE, header, msg_class, stamp_from_seconds
+from nmpc_lbf.wire.codec import default_msg, header, msg_class, stamp_from_seconds
 from world_server.geometry import Scene
 from world_server.scenario import ROBOT_RADIUS, LidarSettings, Scenario
 from world_server.sim import Event, Observation
@@ -19,52 +19,6 @@ CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
 WORLD_EVENT = "nmpc_lbf_msgs/msg/WorldEvent"
-
-_NUMPY = {
-    "bool": np.bool_,
-    "byte": np.uint8,
-    "char": np.uint8,
-    "octet": np.uint8,
-    "int8": np.int8,
-    "uint8": np.uint8,
-    "int16": np.int16,
-    "uint16": np.uint16,
-    "int32": np.int32,
-    "uint32": np.uint32,
-    "int64": np.int64,
-    "uint64": np.uint64,
-    "float32": np.float32,
-    "float64": np.float64,
-}
-
-
-def default_msg(typename: str, **fields):
-    """A message of `typename` with every field zero / empty, then `fields` set."""
-    _, fielddefs = TYPESTORE.fielddefs[typename]
-    values = {}
-    for name, (nodetype, spec) in fielddefs:
-        if name in fields:
-            values[name] = fields[name]
-        else:
-            values[name] = _default_value(int(nodetype), spec)
-    unknown = set(fields) - set(values)
-    if unknown:
-        raise TypeError(f"{typename} has no field {sorted(unknown)}")
-    return msg_class(typename)(**values)
-
-
-def _default_value(nodetype: int, spec):
-    if nodetype == 1:  # BASE
-        kind = spec[0]
-        return "" if kind in ("string", "wstring") else (False if kind == "bool" else 0)
-    if nodetype == 2:  # NAME
-        return default_msg(spec)
-    (inner_type, inner_spec), length = spec
-    if int(inner_type) == 1 and inner_spec[0] in _NUMPY:
-        return np.zeros(length if nodetype == 3 else 0, dtype=_NUMPY[inner_spec[0]])
-    if nodetype == 3:  # fixed ARRAY of strings or messages
-        return [_default_value(int(inner_type), inner_spec) for _ in range(length)]
-    return []  # SEQUENCE
 
 
 def quaternion_from_yaw(yaw: float):

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from nmpc_lbf.wire.codec import decode
-from nmpc_lbf.wire.keys import CLOCK, WORLD_EVENTS, WORLD_MARKERS, robot_of_key
+from nmpc_lbf.wire.keys import CLOCK, WORLD_EVENTS, WORLD_MARKERS, contract_key, robot_of_key
 from nmpc_log.mcap_io import header_stamp_ns, iter_messages
 from nmpc_log.scene import Scene, marker_stamp
 
@@ -84,6 +84,7 @@ class RunData:
     local_paths: dict[str, list[tuple[float, np.ndarray]]] = field(
         default_factory=dict
     )  # (t, (N, 2)) per nmpc/local_path
+    tracks: dict[str, np.ndarray] = field(default_factory=dict)  # (N, 7): t, id, x, y, vx, vy, radius
     clock: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (N, 2): sim t s, log time ns; log order
     sim_time_max: float | None = None
     log_start: int | None = None
@@ -158,6 +159,19 @@ def parse_detail(detail: str) -> dict:
     return info
 
 
+def _track_rows(msg) -> list[tuple]:
+    """(t, id, x, y, vx, vy, radius) per track of an nmpc/tracks MarkerArray: its "tracks" cylinder
+    (diameter = scale.x) with the end of its "velocities" arrow (the position 1 s ahead)."""
+    arrows = {m.id: m.points for m in msg.markers if m.ns == "velocities" and len(m.points) == 2}
+    rows = []
+    for m in msg.markers:
+        if m.ns == "tracks" and m.id in arrows:
+            start, end = arrows[m.id]
+            t = _seconds(m.header.stamp)
+            rows.append((t, m.id, start.x, start.y, end.x - start.x, end.y - start.y, m.scale.x / 2))
+    return rows
+
+
 def _seconds(stamp) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
 
@@ -174,6 +188,7 @@ def load_run(path: str | Path) -> RunData:
     diags: dict[str, list] = defaultdict(list)
     fallbacks: dict[str, Counter] = defaultdict(Counter)
     subgoals: dict[str, list] = defaultdict(list)
+    tracks: dict[str, list] = {}
     marker_arrays = []
     clock = []
     sim_max = -math.inf
@@ -183,15 +198,16 @@ def load_run(path: str | Path) -> RunData:
         run.log_end = m.log_time if run.log_end is None else max(run.log_end, m.log_time)
         if m.typename is None:
             continue
-        if m.key == CLOCK:
+        key = contract_key(m.key) or m.key  # without a --key-prefix: fleet/tb3_1/scan is tb3_1/scan
+        if key == CLOCK:
             stamp = header_stamp_ns(m.data, m.typename)
             if stamp is not None:
                 sim_max = max(sim_max, stamp * 1e-9)
                 clock.append((m.log_time, stamp * 1e-9))
             continue
-        robot = robot_of_key(m.key)
-        suffix = m.key.partition("/")[2] if robot else m.key
-        if robot is None and m.key not in (WORLD_EVENTS, WORLD_MARKERS):
+        robot = robot_of_key(key)
+        suffix = key.partition("/")[2] if robot else key
+        if robot is None and key not in (WORLD_EVENTS, WORLD_MARKERS):
             continue
         if robot is not None and suffix not in (
             "ground_truth",
@@ -201,6 +217,7 @@ def load_run(path: str | Path) -> RunData:
             "goal_pose",
             "nmpc/subgoal",
             "nmpc/local_path",
+            "nmpc/tracks",
         ):
             continue
         try:
@@ -208,11 +225,11 @@ def load_run(path: str | Path) -> RunData:
         except Exception:  # a publisher that sent bad bytes: count, go on
             run.undecodable[m.key] += 1
             continue
-        if m.key == WORLD_EVENTS:
+        if key == WORLD_EVENTS:
             run.events.append(
                 Event(_seconds(msg.header.stamp), msg.kind, msg.robot, msg.other, msg.x, msg.y, msg.detail)
             )
-        elif m.key == WORLD_MARKERS:
+        elif key == WORLD_MARKERS:
             marker_arrays.append(msg)
         elif suffix == "ground_truth":
             p = msg.pose.pose
@@ -245,6 +262,8 @@ def load_run(path: str | Path) -> RunData:
         elif suffix == "nmpc/local_path":
             path = np.array([(p.pose.position.x, p.pose.position.y) for p in msg.poses], dtype=float).reshape(-1, 2)
             run.local_paths.setdefault(robot, []).append((_seconds(msg.header.stamp), path))
+        elif suffix == "nmpc/tracks":
+            tracks.setdefault(robot, []).extend(_track_rows(msg))
     for robot, rows in poses.items():
         a = np.array(sorted(rows))
         run.ground_truth[robot] = Trajectory(a[:, 0], a[:, 1], a[:, 2], a[:, 3])
@@ -254,6 +273,8 @@ def load_run(path: str | Path) -> RunData:
         run.subgoals[robot] = np.array(sorted(rows), dtype=float).reshape(-1, 3)
     for robot in run.local_paths:
         run.local_paths[robot].sort(key=lambda item: item[0])
+    for robot, rows in tracks.items():
+        run.tracks[robot] = np.array(sorted(rows), dtype=float).reshape(-1, 7)
     for robot, rows in diags.items():
         columns = list(zip(*rows))
         run.diagnostics[robot] = {f: np.asarray(c, dtype=float) for f, c in zip(DIAGNOSTIC_FIELDS, columns)}

@@ -12,49 +12,11 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from rosbags.typesys.base import Nodetype
 
-from nmpc_lbf.wire.codec import TYPESTORE, encode, header, msg_class
+from nmpc_lbf.wire.codec import default_msg as default_message
+from nmpc_lbf.wire.codec import encode, header, msg_class
 from nmpc_lbf.wire.keys import CLOCK, WORLD_EVENTS, WORLD_MARKERS, RobotKeys
 from nmpc_log.mcap_io import RunWriter, WriterSettings
-
-_NUMPY = {
-    "float32": np.float32,
-    "float64": np.float64,
-    "int8": np.int8,
-    "uint8": np.uint8,
-    "int16": np.int16,
-    "uint16": np.uint16,
-    "int32": np.int32,
-    "uint32": np.uint32,
-    "int64": np.int64,
-    "uint64": np.uint64,
-}
-
-
-def _default(field):
-    nodetype, detail = field
-    if nodetype == Nodetype.BASE:
-        kind = detail[0]
-        return (
-            "" if kind in ("string", "wstring") else False if kind == "bool" else 0.0 if kind.startswith("float") else 0
-        )
-    if nodetype == Nodetype.NAME:
-        return default_message(detail)
-    element, length = detail
-    if nodetype == Nodetype.SEQUENCE:
-        length = 0
-    if element[0] == Nodetype.BASE and element[1][0] in _NUMPY:
-        return np.zeros(length, dtype=_NUMPY[element[1][0]])
-    return [_default(element) for _ in range(length)]
-
-
-def default_message(typename: str, **fields):
-    """A message of `typename` with zeros, empty strings and empty sequences, `fields` overriding."""
-    _consts, defs = TYPESTORE.fielddefs[typename]
-    values = {name: _default(field) for name, field in defs}
-    values.update(fields)
-    return msg_class(typename)(**values)
 
 
 def _vec3(x=0.0, y=0.0, z=0.0):

@@ -36,6 +36,7 @@ ROBOT_TOPIC_TYPES = {
     "nmpc/barrier": "nmpc_lbf_msgs/msg/BarrierWeights",
     "nmpc/subgoal": "geometry_msgs/msg/PointStamped",
     "nmpc/local_path": "nav_msgs/msg/Path",
+    "nmpc/tracks": "visualization_msgs/msg/MarkerArray",
 }
 
 GLOBAL_TOPIC_TYPES = {
@@ -198,6 +199,11 @@ class RobotKeys:
     def local_path(self) -> str:
         """The agent's local planner's path, robot first."""
         return f"{self.base}/nmpc/local_path"
+
+    @property
+    def tracks(self) -> str:
+        """The moving obstacles the agent tracks from its own scans (discs and velocity arrows)."""
+        return f"{self.base}/nmpc/tracks"
 
     @property
     def agent_token(self) -> str:
