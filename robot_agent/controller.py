@@ -33,6 +33,11 @@ Decisions the paper leaves open:
   the goal (the goal itself whenever the straight line to it is free). While it heads for a
   subgoal off the straight line, the right-hand detour is off (the subgoal is already the way
   around; rotating it aimed the robot at the obstacle's corner). planner "none" is the paper.
+- Moving obstacles (other robots among them): robot_agent.tracker finds small clusters of the
+  scan whose returns land where the planner's grid has seen free space, tracks them with a
+  constant-velocity filter, and the NMPC keeps clear of the nearest track_slots of them along
+  their predicted paths (a time-varying barrier condition each, see robot_agent.nmpc). Without
+  the planner's grid (planner "none") nothing is tracked: the paper's problem.
 - Heading: theta is unwrapped across steps so warm starts never jump by 2 pi; a goal heading, if
   given, is taken modulo 2 pi nearest the current heading, and its weight is 0 otherwise.
 - Failures never reach the robot: the command is always finite and within bounds (see Nmpc).
@@ -65,6 +70,7 @@ from robot_agent.observation import Pose, Scan, checked_goal
 from robot_agent.sampling import sample_scan
 from robot_agent.scan_barrier import ScanBarrier
 from robot_agent.settings import ControllerSettings
+from robot_agent.tracker import Track, Tracker
 
 PHASE_IDLE, PHASE_LEARNING, PHASE_NAVIGATING, PHASE_REACHED = "idle", "learning", "navigating", "reached"
 
@@ -107,6 +113,7 @@ class StepResult:
     diagnostics: Diagnostics
     subgoal: tuple[float, float] | None = None  # where the NMPC heads (the local planner's), None = no planner
     local_path: np.ndarray | None = None  # (N, 2) the local planner's path, robot first; None = no planner
+    tracks: tuple[Track, ...] = ()  # the moving obstacles the NMPC kept clear of in this step
 
 
 def _finite(value: float) -> float:
@@ -132,6 +139,9 @@ class Controller:
         self.planner = (
             LocalPlanner(self.settings.local_planner) if self.settings.local_planner.planner == "grid" else None
         )
+        #: moving obstacles from this robot's scans (robot_agent.tracker); needs the planner's grid
+        self.tracker = Tracker(self.settings.tracker) if self.nmpc.n_tracks and self.planner is not None else None
+        self.tracks: list[Track] = []
         self.subgoal: tuple[float, float] | None = None
         self.local_path: np.ndarray | None = None
         self.goal: tuple[float, ...] | None = None
@@ -236,6 +246,7 @@ class Controller:
         goal_distance = self._goal_distance(axle)
 
         phase = self._phase(goal_distance, ready)
+        self._track(scan, pose)
         if self.planner is not None and self.goal is not None:
             t_plan = time.perf_counter()
             planned = self.planner.step(scan, pose, self.goal)
@@ -251,7 +262,14 @@ class Controller:
         elif phase == PHASE_NAVIGATING:
             reference, heading_weight = self._reference(theta, self._heading_point())
             reference = self._detour(reference, state, params, goal_distance)
-            solve = self.nmpc.solve(state, reference, params, heading_weight, self._position_scale(goal_distance))
+            solve = self.nmpc.solve(
+                state,
+                reference,
+                params,
+                heading_weight,
+                self._position_scale(goal_distance),
+                self._track_rows(),
+            )
             command = solve.command
             plan = self._axle_plan(solve.states)
         else:
@@ -302,9 +320,28 @@ class Controller:
             diagnostics=diagnostics,
             subgoal=self.subgoal if self.subgoal is not None else (self.goal[:2] if self.goal else None),
             local_path=self.local_path,
+            tracks=tuple(self.tracks),
         )
 
     # ---- helpers -------------------------------------------------------------------------------
+
+    def _track(self, scan: Scan, pose: Pose) -> None:
+        """Update the moving-obstacle tracks from this scan against the planner's grid as it was
+        before this scan (its free cells are where a return means motion)."""
+        if self.tracker is None:
+            return
+        grid, below = self.planner.grid, self.settings.tracker.track_free_evidence
+        if grid.stamp is not None:
+            self.tracker.step(scan, pose, lambda points: grid.seen_free(points, below))
+        self.tracks = self.tracker.moving(pose.x, pose.y, self.nmpc.n_tracks)
+
+    def _track_rows(self) -> np.ndarray | None:
+        """The NMPC's rows (cx, cy, vx, vy, R) of the tracks: R = the track's radius + delta, the
+        clearance the learned barrier keeps from a static return."""
+        if not self.tracks:
+            return None
+        delta = self.settings.sampling.delta
+        return np.array([[*tr.position, *tr.velocity, tr.radius + delta] for tr in self.tracks])
 
     def _unwrap(self, theta: float) -> float:
         if self._theta is None:
