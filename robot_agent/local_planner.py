@@ -25,6 +25,9 @@ Decisions a reader would otherwise question:
   (1 + planner_hysteresis) times the new best plus 0.3 m, so the subgoal does not flip between
   the two sides of an obstacle.
 - No path (the robot boxed in): no subgoal, the controller heads for the goal as without planner.
+- A goal or pose of any finite size costs what a near one does: lines are sampled only inside the
+  window (line_free), cell indices are clipped, and a goal beyond the window is reached through
+  the border search.
 """
 
 from __future__ import annotations
@@ -123,7 +126,7 @@ class OccupancyGrid:
 
     def cell_of(self, points: np.ndarray) -> np.ndarray:
         """(N, 2) points -> (N, 2) local cell indices (possibly outside 0..n-1)."""
-        return np.floor(np.asarray(points, dtype=np.float64) / self.res).astype(np.int64) - self.origin_index
+        return _cell_index(np.asarray(points, dtype=np.float64), self.res) - self.origin_index
 
     def centre_of(self, cells: np.ndarray) -> np.ndarray:
         return (np.asarray(cells, dtype=np.float64) + self.origin_index + 0.5) * self.res
@@ -133,7 +136,7 @@ class OccupancyGrid:
 
     def recentre(self, x: float, y: float) -> None:
         """Shift the window (whole cells, forgetting what falls out) so (x, y) is near its centre."""
-        want = np.floor(np.array([x, y]) / self.res).astype(np.int64) - self.n // 2
+        want = _cell_index(np.array([x, y], dtype=np.float64), self.res) - self.n // 2
         shift = want - self.origin_index
         if self.stamp is not None and np.all(np.abs(shift) <= self.n // 8):
             return
@@ -200,6 +203,15 @@ class OccupancyGrid:
         if not occupied.any():
             return np.full((self.n, self.n), np.inf)
         return ndimage.distance_transform_edt(~occupied) * self.res
+
+
+_CELL_LIMIT = 2.0**60  # cell indices are clipped here: a pose of 1e30 m must not overflow int64
+
+
+def _cell_index(points: np.ndarray, res: float) -> np.ndarray:
+    """Global cell indices of points (any finite coordinates), clipped to +-_CELL_LIMIT."""
+    with np.errstate(over="ignore"):  # +-inf is clipped
+        return np.clip(np.floor(points / res), -_CELL_LIMIT, _CELL_LIMIT).astype(np.int64)
 
 
 def _shifted(array: np.ndarray, shift: np.ndarray, fill) -> np.ndarray:
@@ -412,13 +424,52 @@ class LocalPlanner:
         inside the window (outside it nothing is known: free). The cells within that distance of a
         are skipped: the robot itself may be nearer a wall than that."""
         keep = self.s.planner_sight if keep is None else keep
+        a, b = np.asarray(a, dtype=np.float64), _within(a, np.asarray(b, dtype=np.float64), _FAR)
         length = math.dist(a, b)
         count = max(2, int(math.ceil(length / (0.5 * self.grid.res))) + 1)
-        points = a + np.linspace(0.0, 1.0, count)[:, None] * (np.asarray(b) - a)
+        # The samples a + k / (count - 1) * (b - a) that fall in the window, and only those: a goal
+        # 1e6 m away must not make 2e7 points (outside the window nothing is known: free).
+        span = _clip_to_box(a, b, self.grid.origin, self.grid.origin + self.grid.n * self.grid.res)
+        if span is None:
+            return True
+        k = np.arange(math.floor(span[0] * (count - 1)), math.ceil(span[1] * (count - 1)) + 1)
+        points = a + (k * (1.0 / (count - 1)))[:, None] * (b - a)
         points = points[np.hypot(*(points - a).T) > keep]
         cells = self.grid.cell_of(points)
         cells = cells[self.grid.inside(cells)]
         return bool(np.all(clearance[cells[:, 0], cells[:, 1]] >= keep)) if len(cells) else True
+
+
+_FAR = 1e6  # m: a line's far end beyond this is brought in along the line (its cells in the window are the same)
+
+
+def _within(a: np.ndarray, b: np.ndarray, far: float) -> np.ndarray:
+    """b, or the point `far` from a toward b if b is farther (no overflow for any finite a, b)."""
+    half = b / 2 - a / 2  # (b - a) / 2 cannot overflow
+    scale = float(np.max(np.abs(half)))
+    if 2 * scale <= far:
+        return b
+    direction = half / scale
+    return a + direction / float(np.hypot(*direction)) * far
+
+
+def _clip_to_box(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[float, float] | None:
+    """Parameters t0 <= t1 in [0, 1] of the part of segment a-b inside the box lo..hi (Liang-Barsky),
+    widened by about 1 m so rounding never drops a border sample; None if the segment misses the box."""
+    d = b - a
+    t0, t1 = 0.0, 1.0
+    for k in range(2):
+        if d[k] == 0.0:
+            if not lo[k] <= a[k] <= hi[k]:
+                return None
+            continue
+        with np.errstate(over="ignore"):  # +-inf is a valid bound here
+            u0, u1 = sorted(((lo[k] - a[k]) / d[k], (hi[k] - a[k]) / d[k]))
+        t0, t1 = max(t0, u0), min(t1, u1)
+        if t0 > t1:
+            return None
+    margin = 1.0 / max(float(np.hypot(*d)), 1e-12)  # about 1 m of slack along the segment
+    return max(0.0, t0 - margin), min(1.0, t1 + margin)
 
 
 def _goal_in(grid: OccupancyGrid, goal: np.ndarray) -> bool:

@@ -7,6 +7,9 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import settings as hypothesis_settings
+from hypothesis import strategies as st
 
 from robot_agent.local_planner import LocalPlanner, LocalPlannerSettings, OccupancyGrid, search
 from robot_agent.observation import Pose, Scan
@@ -170,3 +173,54 @@ def test_of_two_equal_ways_around_the_search_takes_the_right_one():
     integrate(planner, Pose(0.0, 0.0, 0.0), BLOCK)
     plan = planner.plan(np.array([0.0, 0.0]), np.array([3.0, 0.0]))
     assert plan.path[np.argmin(np.abs(plan.path[:, 0] - 1.0)), 1] < 0  # heading +x, the right is -y
+
+
+def line_free_by_every_sample(planner: LocalPlanner, a, b, clearance, keep: float) -> bool:
+    """line_free as it was before the window clipping: every half-cell sample of the whole segment."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    count = max(2, int(math.ceil(math.dist(a, b) / (0.5 * planner.grid.res))) + 1)
+    points = a + np.linspace(0.0, 1.0, count)[:, None] * (b - a)
+    points = points[np.hypot(*(points - a).T) > keep]
+    cells = planner.grid.cell_of(points)
+    cells = cells[planner.grid.inside(cells)]
+    return bool(np.all(clearance[cells[:, 0], cells[:, 1]] >= keep)) if len(cells) else True
+
+
+COORDINATE = st.floats(-40.0, 40.0, allow_nan=False)
+
+
+@hypothesis_settings(max_examples=60, deadline=None, database=None)
+@given(ax=COORDINATE, ay=COORDINATE, bx=COORDINATE, by=COORDINATE, keep=st.sampled_from([0.0, 0.2, 0.35]))
+def test_line_free_samples_only_the_window_and_answers_as_sampling_the_whole_line(ax, ay, bx, by, keep):
+    planner = LocalPlanner()
+    integrate(planner, Pose(0.0, 0.0, 0.0), box(-1.5, -1.5, 1.5, 1.5) + BLOCK, times=4)
+    clearance = planner.grid.clearance()
+    a, b = np.array([ax, ay]), np.array([bx, by])
+    assert planner.line_free(a, b, clearance, keep) == line_free_by_every_sample(planner, a, b, clearance, keep)
+
+
+HUGE = st.one_of(
+    st.sampled_from([1e6, -1e9, 1e18, -1e18, 1e300, -1.7e308, 1.7e308, 5e-324]),
+    st.floats(allow_nan=False, allow_infinity=False),
+)
+
+
+@hypothesis_settings(max_examples=40, deadline=None, database=None)
+@given(gx=HUGE, gy=HUGE, px=HUGE, py=st.floats(-1e12, 1e12))
+def test_an_absurd_goal_or_pose_allocates_nothing_big_and_gives_a_finite_subgoal(gx, gy, px, py):
+    """A goal or pose of any finite size: no allocation over a few MB (a goal 1e6 m away used to
+    make a line of 2e7 samples, 1e9 m a 211 GiB one), a plan in milliseconds, no NaN subgoal."""
+    import tracemalloc
+
+    planner = LocalPlanner()
+    scan = cast(Pose(0.0, 0.0, 0.0), BLOCK)
+    tracemalloc.start()
+    try:
+        for pose in (Pose(0.0, 0.0, 0.0), Pose(px, py, 0.5)):
+            plan = planner.step(scan, pose, (gx, gy))
+            assert plan.subgoal is None or np.isfinite(plan.subgoal).all(), plan
+            planner._count = 0  # plan again on the next step
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 32 * 2**20, f"{peak / 2**20:.0f} MB for goal ({gx}, {gy}), pose ({px}, {py})"
