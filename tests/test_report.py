@@ -129,6 +129,13 @@ def test_cli_writes_the_same_summary_and_copes_with_a_cut_file(tmp_path):
     cli.pop("wall_time_s"), expected.pop("wall_time_s")
     assert cli == expected
 
+    # a run folder stands for its run.mcap; a folder without one is a clear error, not a traceback
+    report = [sys.executable, "-m", "nmpc_lbf.cli", "report", "--no-plots"]
+    folder = subprocess.run([*report, str(tmp_path), "--out", str(tmp_path / "dir")], capture_output=True, text=True)
+    assert folder.returncode == 0 and (tmp_path / "dir" / "summary.json").is_file(), folder.stderr
+    empty = subprocess.run([*report, str(tmp_path / "cli")], capture_output=True, text=True)
+    assert empty.returncode == 2 and "without run.mcap" in empty.stderr and "Traceback" not in empty.stderr
+
     data = (tmp_path / "run.mcap").read_bytes()
     (tmp_path / "cut.mcap").write_bytes(data[: len(data) // 2])
     cut = write_report(tmp_path / "cut.mcap", tmp_path / "cut", plots=False)

@@ -153,6 +153,7 @@ def plot_trajectories(run: RunData, summary: dict, path: Path, settings: PlotSet
         if goal is not None:
             ax.plot(*goal, marker="*", color=color, markersize=14, markeredgecolor="black", zorder=5, linestyle="none")
         _draw_local_planner(ax, run, robot, goal, color)
+        _draw_tracks(ax, run, robot, color)
     collisions = [e for e in run.events if e.kind == "collision"]
     if collisions:
         ax.plot(
@@ -209,6 +210,18 @@ def _draw_local_planner(ax, run: RunData, robot: str, goal, color) -> None:
         path = paths[-1][1]
         if len(path) > 1:
             ax.plot(path[:, 0], path[:, 1], "--", color=color, linewidth=0.8, alpha=0.7, zorder=2)
+
+
+def _draw_tracks(ax, run: RunData, robot: str, color, every_s: float = 0.5) -> None:
+    """The moving obstacles the robot tracked (nmpc/tracks): each track's estimated centre every
+    every_s seconds as a small cross, so a tracked disc leaves a dotted trace along its path."""
+    tracks = run.tracks.get(robot)
+    if tracks is None or not len(tracks):
+        return
+    buckets = np.floor(tracks[:, 0] / every_s).astype(np.int64)
+    _, first = np.unique(np.column_stack([tracks[:, 1].astype(np.int64), buckets]), axis=0, return_index=True)
+    shown = tracks[first]
+    ax.plot(shown[:, 2], shown[:, 3], "x", color=color, markersize=3, alpha=0.5, zorder=2)
 
 
 def mark_gaps(ax, run: RunData) -> None:

@@ -83,7 +83,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         description="Compute summary.json and the plots (trajectories, distance to goal, control inputs, "
         "timing histograms, learned barrier heat maps) from an MCAP recording alone.",
     )
-    parser.add_argument("mcap", type=Path, help="the recording (run.mcap)")
+    parser.add_argument("mcap", type=Path, help="the recording (run.mcap), or a run folder holding one")
     parser.add_argument(
         "--out",
         type=Path,
@@ -92,6 +92,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     )
     parser.add_argument("--no-plots", action="store_true", help="write summary.json only")
     args = parser.parse_args(argv)
+    if args.mcap.is_dir():
+        if not (args.mcap / "run.mcap").is_file():
+            parser.error(f"{args.mcap} is a folder without run.mcap")
+        args.mcap = args.mcap / "run.mcap"
     if not args.mcap.exists():
         parser.error(f"{args.mcap} does not exist")
     return args
