@@ -7,6 +7,8 @@ and last the world (--wait-agents), waiting for each one's "<name> ready" line. 
 DIR/logs/<name>.log. With --view, `nmpc-lbf view` (Foxglove WebSocket on 127.0.0.1:--view-port)
 starts after the recorder and is stopped with it. --cmd-vel-type twist makes the agents publish,
 and the world and the recorder take, geometry_msgs/msg/Twist on cmd_vel (a TurtleBot3 on Humble).
+--key-prefix NS puts every key of the run under NS/ (NS/tb3_1/scan, NS/clock: a zenoh-bridge-ros2dds
+namespace), for every process, the access rules and the recording's topics.
 
 While it runs, one progress line (simulation time, robots at goal, collisions, steps/s) from the
 launcher's own subscription to `clock` and `world/events`. The run ends when the world reports
@@ -51,6 +53,7 @@ from nmpc_lbf_deploy.progress import RunMonitor, progress_line
 
 from nmpc_lbf.processes import endpoint, free_port, kill_group, nmpc_lbf_command, spawn, stop_all
 from nmpc_lbf.secure import RunSecrets, identities, write_run_secrets
+from nmpc_lbf.wire.keys import add_key_prefix_argument
 from nmpc_lbf.wire.session import open_session
 
 log = logging.getLogger("launch")
@@ -85,6 +88,7 @@ class LaunchSettings:
     view: bool = False  # also start `nmpc-lbf view` (Foxglove WebSocket server)
     view_port: int = 8765  # its port on 127.0.0.1
     cmd_vel_type: str = "twist_stamped"  # or "twist": what the agents publish and the world takes on cmd_vel
+    key_prefix: str = ""  # every key under key_prefix/ (a checked nmpc_lbf.wire.keys.key_prefix)
 
 
 @dataclass(frozen=True)
@@ -167,7 +171,7 @@ class Launch:
         self.mcap = self.out / "run.mcap"
         self.children: list[Child] = []
         self.endpoint = endpoint(free_port())
-        self.monitor = RunMonitor([r.name for r in plan.scenario.robots])
+        self.monitor = RunMonitor([r.name for r in plan.scenario.robots], key_prefix=settings.key_prefix)
         self.session = None
         self.secrets: RunSecrets | None = None  # DIR/secrets/: each process's identity
         self.crashed: list[Child] = []
@@ -225,27 +229,30 @@ class Launch:
             f"router {self.endpoint}, output {self.out}"
         )
         if not s.insecure:
-            self.secrets = write_run_secrets(self.out / "secrets", [r.name for r in scenario.robots], self.endpoint)
+            robots = [r.name for r in scenario.robots]
+            self.secrets = write_run_secrets(self.out / "secrets", robots, self.endpoint, s.key_prefix)
         router = self.spawn("router", "router", "router", "--listen", self.endpoint)
         if not self.wait_ready([router], "router ready"):
             return False
         self.session = open_session(self.endpoint, file=self.identity("launcher"))
         self.monitor.attach(self.session)
-        cmd_vel = ["--cmd-vel-type", s.cmd_vel_type]
+        wire_flags = ["--cmd-vel-type", s.cmd_vel_type]
+        if s.key_prefix:  # every process on the wire, the same prefix
+            wire_flags += ["--key-prefix", s.key_prefix]
         recorder = self.spawn(
-            "recorder", "recorder", "record", "--out", str(self.mcap), "--connect", self.endpoint, *cmd_vel
+            "recorder", "recorder", "record", "--out", str(self.mcap), "--connect", self.endpoint, *wire_flags
         )
         if not self.wait_ready([recorder], "recorder ready"):
             return False
         if s.view:
             viewer = self.spawn(
-                "view", "viewer", "view", "--connect", self.endpoint, "--port", str(s.view_port), *cmd_vel
+                "view", "viewer", "view", "--connect", self.endpoint, "--port", str(s.view_port), *wire_flags
             )
             if not self.wait_ready([viewer], "view ready"):
                 return False
             self.say(f"live view: Foxglove, open connection ws://127.0.0.1:{s.view_port}")
         agents = [
-            self.spawn(name, "agent", "agent", *args, "--connect", self.endpoint, *cmd_vel)
+            self.spawn(name, "agent", "agent", *args, "--connect", self.endpoint, *wire_flags)
             for name, args in self.plan.agent_args.items()
         ]
         if not self.wait_ready(agents, "agent ready"):
@@ -263,7 +270,7 @@ class Launch:
             str(s.ready_timeout),
             "--step-timeout",
             str(s.step_timeout),
-            *cmd_vel,
+            *wire_flags,
         )
         self.world = world
         return self.wait_ready([world], "world ready")
@@ -457,6 +464,7 @@ def parse_args(argv: list[str]) -> LaunchSettings:
         help="what cmd_vel carries, for agents, world and recorder: TwistStamped, or Twist as a "
         "TurtleBot3 on ROS 2 Humble takes (default %(default)s)",
     )
+    add_key_prefix_argument(parser)
     args = parser.parse_args(argv)
     if args.timeout_wall is not None and args.timeout_wall <= 0:
         parser.error("--timeout-wall must be > 0")
@@ -474,6 +482,7 @@ def parse_args(argv: list[str]) -> LaunchSettings:
         view=args.view,
         view_port=args.view_port,
         cmd_vel_type=args.cmd_vel_type,
+        key_prefix=args.key_prefix,
     )
 
 

@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass, field
 
 from nmpc_lbf.wire.codec import decode, seconds_from_stamp
-from nmpc_lbf.wire.keys import CLOCK, WORLD_EVENTS
+from nmpc_lbf.wire.keys import GlobalKeys
 
 log = logging.getLogger("launch")
 
@@ -36,8 +36,9 @@ class RunState:
 class RunMonitor:
     """Counters of one run, fed by Zenoh callbacks on `clock` and `world/events`."""
 
-    def __init__(self, robots: list[str], rate_window_s: float = 3.0):
+    def __init__(self, robots: list[str], rate_window_s: float = 3.0, key_prefix: str = ""):
         self.robots = list(robots)
+        self.wire = GlobalKeys(key_prefix)  # `clock` and `world/events` under the run's --key-prefix
         self.state = RunState()
         self.lock = threading.Lock()
         self.finished = threading.Event()
@@ -47,8 +48,8 @@ class RunMonitor:
 
     def attach(self, session) -> "RunMonitor":
         self._subs = [
-            session.declare_subscriber(CLOCK, self._on_clock),
-            session.declare_subscriber(WORLD_EVENTS, self._on_event),
+            session.declare_subscriber(self.wire.clock, self._on_clock),
+            session.declare_subscriber(self.wire.world_events, self._on_event),
         ]
         return self
 

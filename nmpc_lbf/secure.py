@@ -29,12 +29,11 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from nmpc_lbf.wire.keys import CLOCK, TF, WORLD_EVENTS, WORLD_MARKERS, WORLD_SERVER_TOKEN, RobotKeys
+from nmpc_lbf.wire.keys import GlobalKeys, RobotKeys, add_key_prefix_argument
 
 WORLD, RECORDER, VIEW, LAUNCHER, ROUTER = "world", "recorder", "view", "launcher", "router"
 SERVICES = (WORLD, RECORDER, VIEW, LAUNCHER)
 RESERVED = (*SERVICES, ROUTER)
-AGENT_TOKENS = "*/agent"
 WATCH_TOKENS = ["declare_liveliness_subscriber", "liveliness_query"]  # a liveliness subscriber with history
 
 COMMON_NETWORK = {
@@ -47,41 +46,45 @@ def rule(rule_id: str, flow: str, messages: list[str], key_exprs: list[str]) -> 
     return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": key_exprs}
 
 
-def rules_for(name: str) -> list[dict]:
-    """The allow rules of identity `name`: a robot's name, `world`, `recorder` or `launcher`."""
+def rules_for(name: str, prefix: str = "") -> list[dict]:
+    """The allow rules of identity `name`: a robot's name, `world`, `recorder` or `launcher`; every
+    key under `prefix` (a checked nmpc_lbf.wire.keys.key_prefix, as the processes' --key-prefix)."""
+    wire = GlobalKeys(prefix)
     routing = rule(f"{name}/learn_subscriptions", "egress", ["declare_subscriber"], ["**"])
+    agent_tokens = wire.agent_tokens
     if name == WORLD:
-        published = ["*/scan", "*/odom", "*/ground_truth", CLOCK, TF, WORLD_MARKERS, WORLD_EVENTS]
+        published = [*(wire.robots(k) for k in ("scan", "odom", "ground_truth")), wire.clock, wire.tf]
+        published += [wire.world_markers, wire.world_events]
         return [
             rule(f"{name}/publish", "ingress", ["put"], published),
-            rule(f"{name}/token", "ingress", ["liveliness_token"], [WORLD_SERVER_TOKEN]),
-            rule(f"{name}/subscribe", "ingress", ["declare_subscriber"], ["*/cmd_vel"]),
-            rule(f"{name}/receive", "egress", ["put"], ["*/cmd_vel"]),
-            rule(f"{name}/watch_agents", "ingress", WATCH_TOKENS, [AGENT_TOKENS]),
-            rule(f"{name}/agent_tokens", "egress", ["liveliness_token", "reply"], [AGENT_TOKENS]),
+            rule(f"{name}/token", "ingress", ["liveliness_token"], [wire.world_server_token]),
+            rule(f"{name}/subscribe", "ingress", ["declare_subscriber"], [wire.robots("cmd_vel")]),
+            rule(f"{name}/receive", "egress", ["put"], [wire.robots("cmd_vel")]),
+            rule(f"{name}/watch_agents", "ingress", WATCH_TOKENS, [agent_tokens]),
+            rule(f"{name}/agent_tokens", "egress", ["liveliness_token", "reply"], [agent_tokens]),
             routing,
         ]
-    if name in (RECORDER, VIEW):  # read everything (but the admin space), publish nothing
+    if name in (RECORDER, VIEW):  # read everything under the prefix (but the admin space), publish nothing
         return [
-            rule(f"{name}/subscribe", "ingress", ["declare_subscriber"], ["**"]),
-            rule(f"{name}/receive", "egress", ["put", "delete"], ["**"]),
-            rule(f"{name}/watch_agents", "ingress", WATCH_TOKENS, [AGENT_TOKENS]),
-            rule(f"{name}/agent_tokens", "egress", ["liveliness_token", "reply"], [AGENT_TOKENS]),
+            rule(f"{name}/subscribe", "ingress", ["declare_subscriber"], [wire.everything]),
+            rule(f"{name}/receive", "egress", ["put", "delete"], [wire.everything]),
+            rule(f"{name}/watch_agents", "ingress", WATCH_TOKENS, [agent_tokens]),
+            rule(f"{name}/agent_tokens", "egress", ["liveliness_token", "reply"], [agent_tokens]),
             routing,
         ]
     if name == LAUNCHER:
         return [
-            rule(f"{name}/subscribe", "ingress", ["declare_subscriber"], [CLOCK, WORLD_EVENTS]),
-            rule(f"{name}/receive", "egress", ["put"], [CLOCK, WORLD_EVENTS]),
-            rule(f"{name}/publish", "ingress", ["put"], ["*/goal_pose"]),  # the operator's way to move a goal
+            rule(f"{name}/subscribe", "ingress", ["declare_subscriber"], [wire.clock, wire.world_events]),
+            rule(f"{name}/receive", "egress", ["put"], [wire.clock, wire.world_events]),
+            rule(f"{name}/publish", "ingress", ["put"], [wire.robots("goal_pose")]),  # an operator moving a goal
             routing,
         ]
     if name == ROUTER:
         raise ValueError("the router is not a client identity")
-    keys = RobotKeys(name)  # validates the name
-    read = [keys.scan, keys.odom, keys.goal_pose, CLOCK]
+    keys = wire.robot(name)  # validates the name
+    read = [keys.scan, keys.odom, keys.goal_pose, wire.clock]
     return [
-        rule(f"{name}/publish", "ingress", ["put"], [keys.cmd_vel, f"{name}/nmpc/**"]),
+        rule(f"{name}/publish", "ingress", ["put"], [keys.cmd_vel, f"{keys.base}/nmpc/**"]),
         rule(f"{name}/token", "ingress", ["liveliness_token"], [keys.agent_token]),
         rule(f"{name}/subscribe", "ingress", ["declare_subscriber"], read),
         rule(f"{name}/receive", "egress", ["put"], read),
@@ -100,19 +103,26 @@ def identities(robots: list[str]) -> list[str]:
     return [*SERVICES, *robots]
 
 
-def access_control(names: list[str], subject: str) -> dict:
+def access_control(names: list[str], subject: str, prefix: str = "") -> dict:
     """The router's access_control section; `subject` is `usernames` or `cert_common_names`."""
+    rules = {name: rules_for(name, prefix) for name in names}
     return {
         "enabled": True,
         "default_permission": "deny",
-        "rules": [r for name in names for r in rules_for(name)],
+        "rules": [r for name in names for r in rules[name]],
         "subjects": [{"id": name, subject: [name]} for name in names],
-        "policies": [{"id": name, "rules": [r["id"] for r in rules_for(name)], "subjects": [name]} for name in names],
+        "policies": [{"id": name, "rules": [r["id"] for r in rules[name]], "subjects": [name]} for name in names],
     }
 
 
 def router_config(
-    listen: str, names: list[str], *, subject: str, auth: dict | None = None, tls: dict | None = None
+    listen: str,
+    names: list[str],
+    *,
+    subject: str,
+    auth: dict | None = None,
+    tls: dict | None = None,
+    prefix: str = "",
 ) -> dict:
     transport: dict = {"shared_memory": {"enabled": False}}
     if auth:
@@ -126,7 +136,7 @@ def router_config(
         "scouting": COMMON_NETWORK["scouting"],
         "transport": transport,
         "adminspace": {"enabled": True, "permissions": {"read": True, "write": False}},
-        "access_control": access_control(names, subject),
+        "access_control": access_control(names, subject, prefix),
     }
 
 
@@ -191,8 +201,9 @@ class RunSecrets:
         return self.clients[name]
 
 
-def write_run_secrets(folder: Path, robots: list[str], endpoint: str) -> RunSecrets:
-    """Fresh random passwords for every process of one run, in `folder` (mode 0700)."""
+def write_run_secrets(folder: Path, robots: list[str], endpoint: str, prefix: str = "") -> RunSecrets:
+    """Fresh random passwords for every process of one run, in `folder` (mode 0700); the access
+    rules are for keys under `prefix` (the run's --key-prefix)."""
     names = identities(robots)
     folder.mkdir(parents=True, exist_ok=True)
     os.chmod(folder, 0o700)
@@ -203,7 +214,7 @@ def write_run_secrets(folder: Path, robots: list[str], endpoint: str) -> RunSecr
     auth = {"usrpwd": {"dictionary_file": str(dictionary.resolve())}}
     router = write_config(
         folder / "router.json5",
-        router_config(endpoint, names, subject="usernames", auth=auth),
+        router_config(endpoint, names, subject="usernames", auth=auth, prefix=prefix),
         "Zenoh router of one nmpc-lbf run: user/password authentication, access control",
     )
     clients = {
@@ -345,6 +356,7 @@ def secure_init(
     endpoint: str = "tls/localhost:7447",
     router_hosts: list[str] = (),
     install_dir: Path | None = None,
+    prefix: str = "",
 ) -> Deployment:
     """CA, router and per-process certificates, the mTLS router config (rules by certificate
     common name) and one client config per process, all in `out`. Paths inside the configs are
@@ -375,7 +387,11 @@ def secure_init(
     router = write_config(
         out / "router.json5",
         router_config(
-            f"tls/{'[' + host + ']' if ':' in host else host}:{port}", names, subject="cert_common_names", tls=tls
+            f"tls/{'[' + host + ']' if ':' in host else host}:{port}",
+            names,
+            subject="cert_common_names",
+            tls=tls,
+            prefix=prefix,
         ),
         "Zenoh router: mTLS (client certificates required), access control by certificate CN",
     )
@@ -424,6 +440,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         default=None,
         help="folder the files will be in on every host (default: --out, absolute)",
     )
+    add_key_prefix_argument(init)  # the access rules are for the keys under it
     return parser.parse_args(argv)
 
 
@@ -435,7 +452,12 @@ def main(argv: list[str]) -> int:
         return 2
     try:
         deployment = secure_init(
-            robots, args.out, endpoint=args.endpoint, router_hosts=args.router_host, install_dir=args.install_dir
+            robots,
+            args.out,
+            endpoint=args.endpoint,
+            router_hosts=args.router_host,
+            install_dir=args.install_dir,
+            prefix=args.key_prefix,
         )
     except ValueError as exc:
         print(f"nmpc-lbf secure init: {exc}", file=sys.stderr)

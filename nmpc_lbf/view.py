@@ -16,8 +16,10 @@ and import deploy/foxglove/nmpc_lbf.json as the layout.
   h <= -1, 50 the boundary h = 0, 0 safe), and `/<robot>/nmpc/barrier_image`, a sensor_msgs/Image
   heat map (red unsafe, green safe, white the boundary) for an Image panel. Both are evaluated
   with robot_agent.barrier_export's numpy network, only while a client subscribes to them.
-- The agent publishes its plan in the frame "odom"; the viewer re-frames it as `<robot>/odom`
-  (REP 105 with the robot's prefix, which the world's tf connects to `map`).
+- The agent publishes its plan in `<robot>/odom` (REP 105 with the robot's prefix, which the
+  world's tf connects to `map`); a plan in a bare "odom" (an older recording) is re-framed so.
+- `--key-prefix NS` (a zenoh-bridge-ros2dds namespace) serves only the keys under NS/, under the
+  contract's topic names without NS (`NS/tb3_1/scan` is `/tb3_1/scan`), so the shipped layout fits.
 - The server's time (Foxglove's Time capability) follows `clock`: panels show simulation time.
 
 Nothing here ever blocks the wire: every project publisher uses congestion control BLOCK, so a
@@ -43,7 +45,7 @@ from nmpc_log.mcap_io import MESSAGE_ENCODING, SCHEMA_ENCODING, header_stamp_ns,
 
 from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.codec import decode, encode, msg_class, msgdef
-from nmpc_lbf.wire.keys import CLOCK, ROBOT_NAME, type_of_key
+from nmpc_lbf.wire.keys import CLOCK, ROBOT_NAME, GlobalKeys, add_key_prefix_argument, type_of_key
 from nmpc_lbf.wire.limits import SizeLimit, SizeLimitError, add_size_limit_argument, parse_size_limits
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session
 
@@ -70,6 +72,7 @@ class ViewSettings:
     queue: int = 8192  # samples the ring channel keeps while the viewer lags (then drops the oldest)
     poll_s: float = 0.01  # how long the draining thread sleeps when the ring is empty
     size_limits: tuple[tuple[str, int], ...] = ()  # overrides of nmpc_lbf.wire.limits.DEFAULT_LIMITS
+    key_prefix: str = ""  # serve the keys under key_prefix/, without it ("" for every key)
 
 
 def robot_frame(robot: str, frame: str) -> str:
@@ -216,6 +219,8 @@ class Viewer:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         key = str(sample.key_expr)
+        if self.settings.key_prefix:  # subscribed under it: serve the contract's names
+            key = key[len(self.settings.key_prefix) + 1 :]
         typename = self.type_of(key)
         if typename is None:
             return
@@ -293,7 +298,9 @@ def view(settings: ViewSettings, stop: threading.Event) -> None:
     viewer = Viewer(settings)
     try:
         with open_session(settings.connect, file=settings.config) as session:
-            subscriber = session.declare_subscriber("**", zenoh.handlers.RingChannel(settings.queue))
+            subscriber = session.declare_subscriber(
+                GlobalKeys(settings.key_prefix).everything, zenoh.handlers.RingChannel(settings.queue)
+            )
             print(
                 f"view ready: ws://{settings.host}:{viewer.port} (Foxglove: Open connection, "
                 f"Foxglove WebSocket) from {settings.connect}",
@@ -334,6 +341,7 @@ def parse_args(argv: list[str]) -> ViewSettings:
         help="what <robot>/cmd_vel carries, as the agents' --cmd-vel-type (default %(default)s)",
     )
     add_size_limit_argument(parser)
+    add_key_prefix_argument(parser)
     args = parser.parse_args(argv)
     if not 0 <= args.port <= 65535:
         parser.error("--port must be 0..65535")
@@ -348,6 +356,7 @@ def parse_args(argv: list[str]) -> ViewSettings:
         port=args.port,
         cmd_vel_type=args.cmd_vel_type,
         size_limits=size_limits,
+        key_prefix=args.key_prefix,
     )
 
 

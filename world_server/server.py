@@ -5,7 +5,8 @@ perfect odometry) and `<robot>/ground_truth` (frame "map"), and globally `clock`
 `<robot>/odom` -> `<robot>/base_footprint` -> `<robot>/base_scan`), `world/markers` (at start and
 at 2 Hz of simulation time) and `world/events`; every stamp is the simulation time of the step.
 It subscribes `<robot>/cmd_vel` (TwistStamped, or with --cmd-vel-type twist a plain Twist as a
-TurtleBot3 base on ROS 2 Humble takes) and watches the `<robot>/agent` liveliness tokens; a
+TurtleBot3 base on ROS 2 Humble takes) and watches the `<robot>/agent` liveliness tokens (with
+`--key-prefix NS` every key and token is under NS/, as a zenoh-bridge-ros2dds namespace); a
 cmd_vel over its size limit (nmpc_lbf.wire.limits, `--size-limit`) is dropped undecoded.
 
 lockstep: publish step k, wait until every robot with a live agent token has sent a cmd_vel
@@ -37,7 +38,7 @@ import zenoh
 
 from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.codec import decode, encode, header, stamp_key
-from nmpc_lbf.wire.keys import CLOCK, TF, WORLD_EVENTS, WORLD_MARKERS, WORLD_SERVER_TOKEN, RobotKeys
+from nmpc_lbf.wire.keys import GlobalKeys, add_key_prefix_argument
 from nmpc_lbf.wire.limits import SizeLimit, SizeLimitError, add_size_limit_argument, parse_size_limits
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, add_config_argument, declare_publisher, endpoint_of, open_session
 from world_server import messages as msgs
@@ -54,6 +55,7 @@ CMD_VEL_TYPES = {"twist_stamped": msgs.TWIST_STAMPED, "twist": msgs.TWIST}
 class ServerSettings:
     mode: str = "lockstep"  # "lockstep" or "realtime"
     cmd_vel_type: str = "twist_stamped"  # what <robot>/cmd_vel carries: a key of CMD_VEL_TYPES
+    key_prefix: str = ""  # every key under key_prefix/ (a zenoh-bridge-ros2dds namespace); "" for none
     step_timeout: float = 1.0  # s of wall time a lockstep step waits for the live agents' commands
     wait_agents: float = 0.0  # s of wall time step 0 waits for every robot's agent token (0: do not wait)
     republish_period: float = 0.25  # s, re-publish the waiting step's scan and odom this often
@@ -86,7 +88,7 @@ class Inbox:
         self.events: list[Event] = []  # to publish from the main loop
 
     def on_cmd_vel(self, sample: zenoh.Sample) -> None:
-        robot = str(sample.key_expr).partition("/")[0]
+        robot = str(sample.key_expr).rsplit("/", 2)[-2]  # [NS/]<robot>/cmd_vel or [NS/]<robot>/agent
         if robot not in self.robots:
             return
         payload = self.size_limit.payload(sample)
@@ -111,7 +113,7 @@ class Inbox:
             log.warning("%s/cmd_vel: ignoring a bad command (%s); further ones are ignored silently", robot, reason)
 
     def on_agent_token(self, sample: zenoh.Sample) -> None:
-        robot = str(sample.key_expr).partition("/")[0]
+        robot = str(sample.key_expr).rsplit("/", 2)[-2]  # [NS/]<robot>/cmd_vel or [NS/]<robot>/agent
         if robot not in self.robots:
             return
         up = sample.kind == zenoh.SampleKind.PUT
@@ -163,20 +165,23 @@ class WorldServer:
         self.inbox = Inbox(world.names, settings.cmd_vel_type, SizeLimit(settings.size_limits, logger=log))
         self.step_published = time.monotonic()  # when the current step was first published
         self.stop = stop or threading.Event()
-        self.keys = {name: RobotKeys(name) for name in world.names}
+        wire = GlobalKeys(settings.key_prefix)
+        self.keys = {name: wire.robot(name) for name in world.names}
         fast = dict(express=True)
         self.pub = {
             (name, kind): declare_publisher(session, getattr(keys, kind), **fast)
             for name, keys in self.keys.items()
             for kind in ("scan", "odom", "ground_truth")
         }
-        self.clock_pub = declare_publisher(session, CLOCK, **fast)
-        self.tf_pub = declare_publisher(session, TF)
-        self.markers_pub = declare_publisher(session, WORLD_MARKERS)
-        self.events_pub = declare_publisher(session, WORLD_EVENTS)
-        self.token = session.liveliness().declare_token(WORLD_SERVER_TOKEN)
-        self.cmd_sub = session.declare_subscriber("*/cmd_vel", self.inbox.on_cmd_vel)
-        self.agent_sub = session.liveliness().declare_subscriber("*/agent", self.inbox.on_agent_token, history=True)
+        self.clock_pub = declare_publisher(session, wire.clock, **fast)
+        self.tf_pub = declare_publisher(session, wire.tf)
+        self.markers_pub = declare_publisher(session, wire.world_markers)
+        self.events_pub = declare_publisher(session, wire.world_events)
+        self.token = session.liveliness().declare_token(wire.world_server_token)
+        self.cmd_sub = session.declare_subscriber(wire.robots("cmd_vel"), self.inbox.on_cmd_vel)
+        self.agent_sub = session.liveliness().declare_subscriber(
+            wire.agent_tokens, self.inbox.on_agent_token, history=True
+        )
         self.marker_every = max(1, round(settings.marker_period / world.dt))
         self.progress_every = max(1, round(settings.progress_period / world.dt))
         self.wall_start = time.monotonic()
@@ -383,6 +388,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         help="what <robot>/cmd_vel carries: geometry_msgs/msg/TwistStamped, or Twist as a "
         "TurtleBot3 on ROS 2 Humble takes (default %(default)s)",
     )
+    add_key_prefix_argument(parser)
     add_size_limit_argument(parser)
     args = parser.parse_args(argv)
     try:
@@ -423,6 +429,7 @@ def main(argv: list[str]) -> int:
         step_timeout=args.step_timeout,
         wait_agents=args.wait_agents,
         cmd_vel_type=args.cmd_vel_type,
+        key_prefix=args.key_prefix,
         size_limits=args.size_limits,
     )
     world = World(scenario)

@@ -1,12 +1,13 @@
 """`nmpc-lbf record`: every key on the wire to an MCAP file, bytes unchanged; and `--recover`.
 
 How it works:
-- One Zenoh subscriber on `--keys` (default `**`). Its callback only stamps the receive time and
+- One Zenoh subscriber on `--keys` (default `**`, or `NS/**` with `--key-prefix NS`: every key
+  and token of the fleet is then under NS/, and recorded with it). Its callback only stamps the receive time and
   puts (key, bytes, time) on an unbounded queue, so a slow disk never makes Zenoh drop or block;
   a payload over its key's size limit (nmpc_lbf.wire.limits) is dropped before it is copied;
   one writer thread appends to the file (nmpc_log.mcap_io.RunWriter: typed channels for the
   wire contract's keys, schemaless ones for any other key, never a key dropped).
-- A liveliness subscriber (with history) on `*/agent` turns agents appearing and disappearing into
+- A liveliness subscriber (with history) on `[NS/]*/agent` turns agents appearing and disappearing into
   `world/events` messages of kind "agent_up" / "agent_down" (robot = the name, stamped with the
   newest `clock` seen), encoded here.
 - The writer closes a chunk at least every `flush_period_s` (0.5 s) and hands it to the OS, so a
@@ -31,14 +32,13 @@ import zenoh
 
 from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.codec import encode, msg_class, stamp_from_seconds
-from nmpc_lbf.wire.keys import CLOCK, WORLD_EVENTS
+from nmpc_lbf.wire.keys import GlobalKeys, add_key_prefix_argument
 from nmpc_lbf.wire.limits import SizeLimit, SizeLimitError, add_size_limit_argument, parse_size_limits
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, add_config_argument, endpoint_of, open_session
 from nmpc_log.mcap_io import RunWriter, WriterSettings, header_stamp_ns
 
 log = logging.getLogger("recorder")
 
-AGENT_TOKENS = "*/agent"
 _DELETED = object()
 EVENT_TYPE = "nmpc_lbf_msgs/msg/WorldEvent"
 
@@ -48,7 +48,8 @@ class RecorderSettings:
     out: Path
     connect: str = DEFAULT_ENDPOINT
     config: str | None = None  # Zenoh client config file (identity, TLS)
-    keys: str = "**"  # Zenoh key expression to record
+    keys: str | None = None  # Zenoh key expression to record; None: every key under the prefix
+    key_prefix: str = ""  # the fleet's keys are under key_prefix/ (a zenoh-bridge-ros2dds namespace)
     flush_period_s: float = 0.5  # a chunk is closed and written at least this often
     report_period_s: float = 5.0  # progress line period
     size_limits: tuple[tuple[str, int], ...] = ()  # overrides of nmpc_lbf.wire.limits.DEFAULT_LIMITS
@@ -84,7 +85,9 @@ class Recorder:
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self.size_limit = SizeLimit(settings.size_limits, logger=log)
         self.writer = RunWriter(settings.out, settings.writer)
-        self.record_events = zenoh.KeyExpr(settings.keys).intersects(zenoh.KeyExpr(WORLD_EVENTS))
+        self.wire = GlobalKeys(settings.key_prefix)
+        self.keys = settings.keys or self.wire.everything
+        self.record_events = zenoh.KeyExpr(self.keys).intersects(zenoh.KeyExpr(self.wire.world_events))
         self.sim_time_ns = 0  # newest clock seen
         self.stampless_cmd_vel = settings.writer.cmd_vel_type == "geometry_msgs/msg/Twist"
         self.written = 0
@@ -101,7 +104,7 @@ class Recorder:
 
     def on_liveliness(self, sample: zenoh.Sample) -> None:
         kind = "agent_up" if sample.kind == zenoh.SampleKind.PUT else "agent_down"
-        robot = str(sample.key_expr).rsplit("/", 1)[0]
+        robot = str(sample.key_expr).rsplit("/", 2)[-2]  # [NS/]<robot>/agent
         self.queue.put((None, (kind, robot), time.time_ns()))
 
     def stop(self) -> None:
@@ -122,8 +125,8 @@ class Recorder:
                 return
             kind, robot = payload
             log.info("%s %s", kind, robot)
-            key, payload = WORLD_EVENTS, agent_event(kind, robot, self.sim_time_ns)
-        elif key == CLOCK:
+            key, payload = self.wire.world_events, agent_event(kind, robot, self.sim_time_ns)
+        elif key == self.wire.clock:
             self.sim_time_ns = header_stamp_ns(payload, "rosgraph_msgs/msg/Clock") or self.sim_time_ns
         elif self.stampless_cmd_vel and key.endswith("/cmd_vel"):
             publish_time = self.sim_time_ns  # a Twist has no stamp: the newest clock stands for it
@@ -184,10 +187,12 @@ def record(settings: RecorderSettings, stop: threading.Event) -> dict[str, int]:
     writer_thread.start()
     try:
         with open_session(settings.connect, file=settings.config) as session:
-            subscriber = session.declare_subscriber(settings.keys, recorder.on_sample)
-            tokens = session.liveliness().declare_subscriber(AGENT_TOKENS, recorder.on_liveliness, history=True)
-            log.info("recording %s from %s to %s", settings.keys, settings.connect, settings.out)
-            print(f"recorder ready: {settings.keys} -> {settings.out}", flush=True)
+            subscriber = session.declare_subscriber(recorder.keys, recorder.on_sample)
+            tokens = session.liveliness().declare_subscriber(
+                recorder.wire.agent_tokens, recorder.on_liveliness, history=True
+            )
+            log.info("recording %s from %s to %s", recorder.keys, settings.connect, settings.out)
+            print(f"recorder ready: {recorder.keys} -> {settings.out}", flush=True)
             stop.wait()
             tokens.undeclare()
             subscriber.undeclare()
@@ -211,7 +216,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         "--connect", default=None, help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})"
     )
     add_config_argument(parser)
-    parser.add_argument("--keys", default="**", help="Zenoh key expression to record (default %(default)s)")
+    parser.add_argument(
+        "--keys", default=None, help="Zenoh key expression to record (default: **, under the --key-prefix if given)"
+    )
+    add_key_prefix_argument(parser)
     parser.add_argument(
         "--flush-period",
         type=float,
@@ -261,6 +269,7 @@ def main(argv: list[str]) -> int:
         connect=endpoint_of(args.connect, args.config),
         config=args.config,
         keys=args.keys,
+        key_prefix=args.key_prefix,
         flush_period_s=args.flush_period,
         size_limits=args.size_limits,
         writer=WriterSettings(
