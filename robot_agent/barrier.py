@@ -40,9 +40,11 @@ that contention than wall time):
   samples (every unsafe one, exact false-safe rates; a strided share of the safe ones, weighted).
 - Training by hand, measured on the bench sequence (`nmpc-lbf bench controller`, unloaded, CPU):
   the gradient of the weighted squared error is computed directly (no autograd graph; every
-  product writes into a view of one flat gradient vector), tanh is evaluated as 2 sigmoid(2z) - 1
-  (torch's CPU tanh was 5x slower than its sigmoid on 512 x 32), and one fused Adam step updates
-  the flat parameter vector that every layer's weight and bias is a view of. Same numbers as
+  product writes into a view of one flat gradient vector; each layer's views are seated once),
+  tanh in place (torch 2.13's CPU tanh is as fast as its sigmoid; the form 2 sigmoid(2z) - 1,
+  once 5x faster here, now costs twice as much per gradient: 0.36 vs 0.19 ms), the weights'
+  multiply left out when they are all 1 (the default), and one fused Adam step updates the flat
+  parameter vector that every layer's weight and bias is a view of. Same numbers as
   autograd and per-layer Adam (weights agree to 1e-4 after 120 updates, identical trust
   figures), train + judge 22.3/32.5 -> 12.8/15.6 ms (p50/p95) per update; bench barrier update
   (sample + train + judge), two runs each, interleaved: p50 24.0-24.1 -> 16.0-16.3 ms, p95
@@ -143,6 +145,11 @@ class BarrierSettings:
     fit_tolerance: float = 0.5
     """The check passes at most at this share of max_false_safe_rate and max_false_safe_rate_near:
     below 1, so that a subset's noise still leaves the whole scan within the trust thresholds."""
+    replay_skipped_scans: bool = False
+    """False: the check labels only what it needs (the unsafe samples' labels, from the returns
+    that can make a sample unsafe, and its random share), and a skipped scan does not enter the
+    replay buffer, which then holds the newest trained scans. True: every scan is labelled in
+    full and enters the replay buffer, skipped or not (the behaviour before)."""
     max_skipped_updates: int = 3
     """At most this many skipped updates in a row; the next scan is trained on whatever the check
     says, so the weights never lag the scans by more than this many."""
@@ -212,7 +219,7 @@ class BarrierNet(torch.nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # addmm rather than calling the modules: ~10% less per Adam step on this tiny network
         for linear in self.linears[:-1]:
-            x = _tanh_layer(linear, x)
+            x = torch.addmm(linear.bias, x, linear.weight.t()).tanh_()
         last = self.linears[-1]
         return torch.addmm(last.bias, x, last.weight.t())[:, 0]
 
@@ -238,7 +245,7 @@ class BarrierLearner:
         with torch.random.fork_rng(devices=[]):  # seeded weights without touching the global RNG
             torch.manual_seed(settings.seed)
             self.net = BarrierNet(settings.layer_sizes)
-        self._flat, self._grad = _flatten_parameters(self.net)
+        self._flat, self._grad, self._layers = _flatten_parameters(self.net)
         # Adam is elementwise: one fused step over the flat vector is the per-layer Adam, cheaper.
         self._optimizer = torch.optim.Adam([self._flat], lr=settings.learning_rate, fused=True)
         self._offset = np.zeros(2)
@@ -255,6 +262,7 @@ class BarrierLearner:
         self.epochs_total = 0
         self.epochs_to_ready: int | None = None
         self.last_stats: TrainStats | None = None
+        self._exported: tuple[tuple, np.ndarray, np.ndarray] | None = None  # see snapshot()
 
     # -- public API ---------------------------------------------------------------------------
 
@@ -271,20 +279,17 @@ class BarrierLearner:
             raise ValueError("no samples to learn from (a scan without one valid ray)")
         start = time.perf_counter()
         s = self.settings
-        if s.center_inputs:
-            self._recenter(samples.origin)
-        labels = torch.as_tensor(samples.labels, dtype=torch.float32)
-        weights = torch.where(labels < 0, s.unsafe_weight, 1.0) * torch.where(
-            torch.as_tensor(samples.distances <= s.near_radius), s.near_weight, 1.0
-        )
-        table = torch.cat([torch.as_tensor(samples.points, dtype=torch.float32), labels[:, None], weights[:, None]], 1)
-        self._replay = (self._replay + [table])[-(s.replay_scans if s.batching == "minibatch" else 1) :]
         self._stamp = float(samples.stamp if stamp is None else stamp)
-        stats = self._check_fit(samples) if self._may_skip() else None
+        may_skip = self._may_skip()
+        if s.replay_skipped_scans or not may_skip:
+            self._remember(samples)
+        stats = self._check_fit(samples) if may_skip else None
         if stats is not None:
             self._skipped_streak += 1
             self.skipped_total += 1
         else:
+            if may_skip and not s.replay_skipped_scans:
+                self._remember(samples)
             self._skipped_streak = 0
             epochs = s.epochs if self.ready else s.startup_epochs_per_call
             self._train(epochs)
@@ -308,10 +313,16 @@ class BarrierLearner:
 
     def snapshot(self) -> BarrierSnapshot:
         """The current network with its input transform, for export and for the wire."""
+        # Exported again only when the weights changed: by training, re-centring (both drop the
+        # cache) or from outside (a parameter's version counter moves); a skip changes nothing.
+        versions = tuple(p._version for p in self.net.parameters())
+        if self._exported is None or self._exported[0] != versions:
+            self._exported = (versions, self.net.flat_weights(), self._offset.copy())
+        _, weights, offset = self._exported
         return BarrierSnapshot(
             layer_sizes=self.settings.layer_sizes,
-            weights=self.net.flat_weights(),
-            input_offset=self._offset.copy(),
+            weights=weights,
+            input_offset=offset,
             input_scale=self.settings.input_scale,
             stamp=self._stamp,
         )
@@ -342,17 +353,17 @@ class BarrierLearner:
         """
         s = self.settings
         k, rng = s.fit_check_samples, self._check_rng
-        labels = samples.labels
-        unsafe = np.flatnonzero(labels < 0)
+        negative = samples.negative_labels()  # the unsafe samples' labels exactly, without the rest
+        unsafe = np.flatnonzero(negative < 0)
         near = unsafe[samples.distances[unsafe] <= s.near_radius]
         overall = unsafe if len(unsafe) <= k else rng.choice(unsafe, k, replace=False)
         near = near if len(near) <= k else rng.choice(near, k, replace=False)
-        uniform = rng.integers(len(labels), size=k)
+        uniform = rng.integers(len(samples), size=k)
         idx = np.concatenate([overall, near, uniform])
         with torch.no_grad():
             h = self.net(self._inputs(torch.as_tensor(samples.points[idx], dtype=torch.float32))).double().numpy()
         h_overall, h_near, h_uniform = np.split(h, [len(overall), len(overall) + len(near)])
-        l_overall, l_near, l_uniform = labels[overall], labels[near], labels[uniform]
+        l_overall, l_near = negative[overall], negative[near]
         deep_fsr = _false_safe_rate(h_overall, l_overall < -s.trust_margin)
         deep_fsr_near = _false_safe_rate(h_near, l_near < -s.trust_margin)
         if (
@@ -360,6 +371,7 @@ class BarrierLearner:
             or deep_fsr_near > s.fit_tolerance * s.max_false_safe_rate_near
         ):
             return None
+        l_uniform = samples.labels_at(uniform)  # only a skip needs them: loss and accuracy
         return TrainStats(
             loss=float(np.mean((h_uniform - l_uniform) ** 2)),
             accuracy=float(np.mean((h_uniform >= 0) == (l_uniform >= 0))),
@@ -373,6 +385,18 @@ class BarrierLearner:
             skipped=True,
         )
 
+    def _remember(self, samples: Samples) -> None:
+        """Label the scan in full, re-centre the inputs on it and put it into the replay buffer."""
+        s = self.settings
+        if s.center_inputs:
+            self._recenter(samples.origin)
+        labels = torch.as_tensor(samples.labels, dtype=torch.float32)
+        weights = torch.where(labels < 0, s.unsafe_weight, 1.0) * torch.where(
+            torch.as_tensor(samples.distances <= s.near_radius), s.near_weight, 1.0
+        )
+        table = torch.cat([torch.as_tensor(samples.points, dtype=torch.float32), labels[:, None], weights[:, None]], 1)
+        self._replay = (self._replay + [table])[-(s.replay_scans if s.batching == "minibatch" else 1) :]
+
     def _inputs(self, points: torch.Tensor) -> torch.Tensor:
         offset = torch.as_tensor(self._offset, dtype=torch.float32)
         return (points - offset) * self.settings.input_scale
@@ -383,6 +407,7 @@ class BarrierLearner:
         W ((p - o_new) s) + b' = W ((p - o_old) s) + b  <=>  b' = b + s W (o_new - o_old).
         """
         shift = np.asarray(origin, dtype=np.float64) - self._offset
+        self._exported = None
         first = self.net.linears[0]
         with torch.no_grad():
             first.bias += self.settings.input_scale * (first.weight.double() @ torch.as_tensor(shift)).float()
@@ -390,6 +415,7 @@ class BarrierLearner:
 
     def _train(self, epochs: int) -> None:
         s = self.settings
+        self._exported = None
         table = torch.cat(self._replay) if len(self._replay) > 1 else self._replay[0]
         if s.batching == "minibatch":
             draws = torch.randint(len(table), (epochs, min(s.batch_size, len(table))), generator=self._generator)
@@ -398,10 +424,11 @@ class BarrierLearner:
         else:
             batches = table[None].expand(epochs, *table.shape)
             inputs = self._inputs(table[:, :2])[None].expand(epochs, len(table), 2)
+        unit = s.unsafe_weight == 1.0 and s.near_weight == 1.0  # then every weight is 1: not multiplied
         with torch.no_grad():
             for epoch in range(epochs):
                 batch = batches[epoch]
-                _weighted_mse_gradient(self.net, inputs[epoch], batch[:, 2], batch[:, 3], self._grad)
+                _weighted_mse_gradient(self._layers, inputs[epoch], batch[:, 2], None if unit else batch[:, 3])
                 self._optimizer.step()
 
     def _judge(self, samples: Samples, epochs: int) -> TrainStats:
@@ -447,53 +474,62 @@ class BarrierLearner:
         return idx, share
 
 
-def _tanh_layer(linear: torch.nn.Linear, x: torch.Tensor) -> torch.Tensor:
-    """tanh(x W^T + b) as 2 sigmoid(2 (x W^T + b)) - 1: torch's CPU tanh measured 5x slower than
-    its sigmoid here (48 vs 9 us on 512 x 32); the absolute difference is below 1e-7."""
-    return torch.sigmoid(torch.addmm(linear.bias, x, linear.weight.t(), beta=2.0, alpha=2.0)).mul_(2.0).sub_(1.0)
-
-
-def _flatten_parameters(net: BarrierNet) -> tuple[torch.nn.Parameter, torch.Tensor]:
+def _flatten_parameters(net: BarrierNet) -> tuple[torch.nn.Parameter, torch.Tensor, list[_Layer]]:
     """Re-seat every weight and bias of net as a view into one flat parameter (export order), and
-    return it with a gradient buffer of the same layout, whose views are each layer's gradients."""
+    return it with a gradient buffer of the same layout and, per layer, the tensors a training step
+    uses (weight, bias, weight transposed, and their gradients' views into the buffer)."""
     params = [t for lin in net.linears for t in (lin.weight, lin.bias)]
     flat = torch.nn.Parameter(torch.cat([t.detach().reshape(-1) for t in params]))
     flat.grad = torch.zeros_like(flat)
-    k = 0
+    layers, k = [], 0
     for lin in net.linears:
+        views = {}
         for name in ("weight", "bias"):
             t = getattr(lin, name)
-            view = flat.data[k : k + t.numel()].view(t.shape)
-            setattr(lin, name, torch.nn.Parameter(view))
-            lin._flat_grad_views = getattr(lin, "_flat_grad_views", {})
-            lin._flat_grad_views[name] = flat.grad[k : k + t.numel()].view(t.shape)
+            setattr(lin, name, torch.nn.Parameter(flat.data[k : k + t.numel()].view(t.shape)))
+            views[name] = flat.grad[k : k + t.numel()].view(t.shape)
             k += t.numel()
-    return flat, flat.grad
+        weight, bias = lin.weight.detach(), lin.bias.detach()
+        layers.append(_Layer(weight, bias, weight.t(), views["weight"], views["bias"]))
+    return flat, flat.grad, layers
+
+
+@dataclass(frozen=True)
+class _Layer:
+    """One linear layer's tensors for a training step: views of the flat parameter and gradient,
+    seated once (every update writes them in place, so they stay valid)."""
+
+    weight: torch.Tensor
+    bias: torch.Tensor
+    weight_t: torch.Tensor
+    grad_weight: torch.Tensor
+    grad_bias: torch.Tensor
 
 
 def _weighted_mse_gradient(
-    net: BarrierNet, x: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor, grad: torch.Tensor
+    layers: list[_Layer], x: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None
 ) -> None:
-    """Gradient of mean(weights * (net(x) - labels)^2) into the flat buffer grad, by hand.
+    """Gradient of mean(weights * (net(x) - labels)^2) into the layers' gradient views, by hand
+    (weights None: all 1).
 
     The same numbers as autograd (tests compare them) at about half the per-step cost on this tiny
     network: no graph is recorded, and every product writes straight into its gradient view.
     """
-    linears = net.linears
     activations = [x]
-    for linear in linears[:-1]:
-        x = _tanh_layer(linear, x)
+    for layer in layers[:-1]:
+        x = torch.addmm(layer.bias, x, layer.weight_t).tanh_()
         activations.append(x)
-    last = linears[-1]
-    out = torch.addmm(last.bias, x, last.weight.t())
-    delta = (out[:, 0] - labels).mul_(weights).mul_(2.0 / len(labels))[:, None]  # d loss / d out
-    for layer in range(len(linears) - 1, -1, -1):
-        linear, a_in = linears[layer], activations[layer]
-        views = linear._flat_grad_views
-        torch.mm(delta.t(), a_in, out=views["weight"])
-        torch.sum(delta, 0, out=views["bias"])
-        if layer:
-            delta = torch.ops.aten.tanh_backward(torch.mm(delta, linear.weight), a_in)  # * (1 - a^2)
+    last = layers[-1]
+    delta = torch.addmm(last.bias, x, last.weight_t).sub_(labels[:, None])  # (B, 1)
+    if weights is not None:
+        delta.mul_(weights[:, None])
+    delta.mul_(2.0 / len(labels))  # d loss / d out
+    for i in range(len(layers) - 1, -1, -1):
+        layer, a_in = layers[i], activations[i]
+        torch.mm(delta.t(), a_in, out=layer.grad_weight)
+        torch.sum(delta, 0, out=layer.grad_bias)
+        if i:
+            delta = torch.ops.aten.tanh_backward(torch.mm(delta, layer.weight), a_in)  # * (1 - a^2)
 
 
 def _false_safe_rate(h: np.ndarray, unsafe: np.ndarray) -> float:

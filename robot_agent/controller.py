@@ -192,14 +192,17 @@ class Controller:
         if self.learner is None:
             return
         t0 = time.perf_counter()
-        samples = sample_scan(scan, pose, self.settings.sampling)
+        samples = sample_scan(scan, pose, self.settings.sampling)  # labelled as far as the learner asks
         t1 = time.perf_counter()
         # A scan without one valid ray teaches nothing: keep the previous barrier (it ages).
         stats = self.learner.update(samples, scan.stamp) if len(samples) else None
         t2 = time.perf_counter()
-        self._last_update = (stats, 1000 * (t1 - t0), 1000 * (t2 - t1))
-        self._snapshot = self.learner.snapshot()  # exported here, off the latency path
-        self._params = barrier_export.barrier_parameters(self._snapshot)
+        label_ms = samples.label_ms  # labelling happens inside update: count it as sampling
+        self._last_update = (stats, 1000 * (t1 - t0) + label_ms, 1000 * (t2 - t1) - label_ms)
+        snapshot = self.learner.snapshot()  # exported here, off the latency path
+        if self._snapshot is None or snapshot.weights is not self._snapshot.weights:
+            self._params = barrier_export.barrier_parameters(snapshot)  # a skip keeps the weights
+        self._snapshot = snapshot
 
     def close(self) -> None:
         """Release the learner's resources (a background thread, if any)."""

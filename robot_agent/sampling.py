@@ -31,16 +31,22 @@ Decisions on readings (REP-117):
   without crossing that band).
 
 Speed (one thread, 360 rays x 50 samples = 18,000 samples): nearest_return labels by a blocked
-float32 |a|^2 + |b|^2 - 2ab distance (error < 2e-4 m), one BLAS product of the augmented points
-(x, y, 1) per block; it beat naive numpy broadcasting, scipy's cKDTree (and scipy is not a
-dependency), torch.cdist and torch addmm + amin (figures in docs/decisions.md). Paper labels
-are far cheaper. `label_bound_stride` skips the distances of labels a bound proves clipped:
-worth it in open space only.
+float32 |a|^2 + |b|^2 - 2ab distance (error < 2e-4 m), one BLAS product of the returns by the
+augmented points (x, y, 1) per block, reduced along its fast axis; per group of sample distances
+only the returns whose range can give a label below label_clip take part (a return at range r is
+at least |d - r| from a sample at distance d), which gives the same labels. It beat naive numpy
+broadcasting, scipy's cKDTree (and scipy is not a dependency), torch.cdist and torch addmm + amin
+(figures in docs/decisions.md). Labels are computed when asked for (`Samples`): a learner that
+only checks its network on the scan asks for min(h, 0), which the returns within delta of a
+sample's distance decide, at about half the cost. Paper labels are far cheaper.
+`label_bound_stride` skips the distances of labels a bound proves clipped: worth it in open
+space only.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -49,11 +55,15 @@ from robot_agent.observation import Pose, Scan
 
 Labeling = Literal["nearest_return", "paper"]
 
-#: Rows of samples per block in the nearest-return distance (keeps the block in cache).
-_DISTANCE_BLOCK_ROWS = 512
+#: Elements of the (targets x points) block in the nearest-return distance (keeps it in cache).
+_DISTANCE_BLOCK_ELEMENTS = 160_000
 #: Metres added to the clipping distance before a bound may call a label clipped: five times the
 #: float32 distance's error, so a label given by the bound is the one the full computation gives.
 _BOUND_MARGIN = 1e-3
+#: Sample distances per group in nearest_return_negative_labels (each group its window of returns).
+_NEGATIVE_GROUP_COLUMNS = 5
+#: The same for the full labels (a wider window: delta + label_clip).
+_LABEL_GROUP_COLUMNS = 10
 
 
 @dataclass(frozen=True)
@@ -90,14 +100,18 @@ class SamplingSettings:
             raise ValueError(f"labeling must be 'nearest_return' or 'paper', got {self.labeling!r}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Samples:
-    """Labelled samples of one scan. N = (valid rays) x S; rows ray by ray, near to far."""
+    """Labelled samples of one scan. N = (valid rays) x S; rows ray by ray, near to far.
+
+    The labels are computed when first asked for, and only as far as asked: `labels` (all of
+    them), `labels_at(idx)` (a subset) or `negative_labels()` (min(h, 0), which only the returns
+    that can make a sample unsafe decide). A learner whose network already fits the scan checks
+    it on a few hundred samples and never pays for the rest (robot_agent.barrier, fit_check).
+    """
 
     points: np.ndarray
     """(N, 2) global positions, metres."""
-    labels: np.ndarray
-    """(N,) barrier labels h, >= 0 safe."""
     distances: np.ndarray
     """(N,) distance of each sample from the robot (the scan origin), metres."""
     origin: np.ndarray
@@ -106,9 +120,28 @@ class Samples:
     """(M, 2) global positions of the LiDAR returns used for labelling."""
     stamp: float
     """The scan's stamp, seconds."""
+    _labeler: _Labeler = field(repr=False)
+
+    @property
+    def labels(self) -> np.ndarray:
+        """(N,) barrier labels h, >= 0 safe (computed on first use, then kept)."""
+        return self._labeler.labels()
+
+    def labels_at(self, idx: np.ndarray) -> np.ndarray:
+        """labels[idx], computing only those (equal to the full computation within float32 rounding)."""
+        return self._labeler.labels_at(np.asarray(idx))
+
+    def negative_labels(self) -> np.ndarray:
+        """(N,) min(labels, 0): exact where a sample is unsafe, 0 where it is safe; cheaper than labels."""
+        return self._labeler.negative_labels()
+
+    @property
+    def label_ms(self) -> float:
+        """Wall time spent labelling so far, milliseconds (the rest of sample_scan is geometry)."""
+        return self._labeler.label_ms
 
     def __len__(self) -> int:
-        return len(self.labels)
+        return len(self.distances)
 
 
 @dataclass(frozen=True)
@@ -131,25 +164,31 @@ def _valid_rays(scan: Scan, pose: Pose) -> _Rays:
 def nearest_distances(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """Euclidean distance from each of points (N, 2) to the nearest of targets (M, 2); inf if M = 0.
 
-    |a|^2 + |b|^2 - 2 a.b in float32, blocked: per block one BLAS product of the points
-    augmented with a 1, (x, y, 1), by the targets' (-2 bx, -2 by, |b|^2), which gives
-    |b|^2 - 2 a.b in one pass over the block (then its row minimum), instead of an (N, M, 2)
+    |a|^2 + |b|^2 - 2 a.b in float32, blocked: per block of points one BLAS product of the
+    targets' (-2 bx, -2 by, |b|^2) by the points augmented with a 1, (x, y, 1) as columns, which
+    gives |b|^2 - 2 a.b as an (M, block) array whose column minimum (an elementwise minimum of
+    its rows, the fast direction of a numpy reduction) is the block's, instead of an (N, M, 2)
     temporary. Coordinates should be small (relative to the robot): the cancellation error is
     then below 2e-4 m, and only where the distance itself is near zero.
     """
     if len(targets) == 0:
         return np.full(len(points), np.inf)
-    augmented = np.ones((len(points), 3), dtype=np.float32)
-    augmented[:, :2] = points
+    points = np.asarray(points)
+    augmented = np.ones((3, len(points)), dtype=np.float32)
+    augmented[:2] = points.T
     targets = np.asarray(targets, dtype=np.float32)
-    coefficients = np.empty((3, len(targets)), dtype=np.float32)
-    coefficients[:2] = -2.0 * targets.T
-    coefficients[2] = np.einsum("ij,ij->i", targets, targets)
+    coefficients = np.empty((len(targets), 3), dtype=np.float32)
+    coefficients[:, :2] = -2.0 * targets
+    coefficients[:, 2] = np.einsum("ij,ij->i", targets, targets)
+    columns = int(np.clip(_DISTANCE_BLOCK_ELEMENTS // len(targets), 64, 4096))
+    product = np.empty((len(targets), min(columns, len(points))), dtype=np.float32)
     best = np.empty(len(points), dtype=np.float32)
-    for start in range(0, len(points), _DISTANCE_BLOCK_ROWS):
-        block = augmented[start : start + _DISTANCE_BLOCK_ROWS]
-        np.min(block @ coefficients, axis=1, out=best[start : start + len(block)])
-    best += np.einsum("ij,ij->i", augmented[:, :2], augmented[:, :2])
+    for start in range(0, len(points), columns):
+        block = augmented[:, start : start + columns]
+        out = product[:, : block.shape[1]]
+        np.matmul(coefficients, block, out=out)
+        np.min(out, axis=0, out=best[start : start + block.shape[1]])
+    best += np.einsum("ij,ij->j", augmented[:2], augmented[:2])
     return np.sqrt(np.maximum(best, 0.0)).astype(np.float64)
 
 
@@ -196,8 +235,129 @@ def bounded_nearest_return_labels(
     return labels
 
 
+def windowed_nearest_distances(
+    local_points: np.ndarray,
+    sample_d: np.ndarray,
+    local_returns: np.ndarray,
+    return_ranges: np.ndarray,
+    reach: float,
+    group_columns: int,
+) -> np.ndarray:
+    """nearest_distances of samples laid out ray by ray (rows r * S + s, at sample_d[s] from the
+    robot), where it is below reach; elsewhere possibly a larger value (inf: no return near).
+
+    A return at range r from the robot is at least |d - r| from a sample at distance d. Per group
+    of group_columns sample distances only the returns whose range is within reach of the group
+    take part: a sample's nearest return, where it is nearer than reach, is among them, and its
+    distance is computed as in nearest_distances (the same products, the same float32 values).
+    """
+    n_per_ray = len(sample_d)
+    grid = local_points.reshape(-1, n_per_ray, 2)
+    out = np.full((len(grid), n_per_ray), np.inf)
+    if len(local_returns) == 0 or len(grid) == 0:
+        return out.ravel()
+    order = np.argsort(return_ranges, kind="stable")
+    ranges, returns = return_ranges[order], local_returns[order]
+    for start in range(0, n_per_ray, group_columns):
+        stop = min(start + group_columns, n_per_ray)
+        lo = np.searchsorted(ranges, sample_d[start] - reach, side="left")
+        hi = np.searchsorted(ranges, sample_d[stop - 1] + reach, side="right")
+        if hi > lo:
+            d = nearest_distances(grid[:, start:stop].reshape(-1, 2), returns[lo:hi])
+            out[:, start:stop] = d.reshape(len(grid), stop - start)
+    return out.ravel()
+
+
+def windowed_nearest_return_labels(
+    local_points: np.ndarray,
+    sample_d: np.ndarray,
+    local_returns: np.ndarray,
+    return_ranges: np.ndarray,
+    settings: SamplingSettings,
+) -> np.ndarray:
+    """nearest_return_labels of samples laid out ray by ray, each from the returns that can give it
+    a label below label_clip (range within delta + label_clip of its distance): the same labels."""
+    reach = settings.delta + settings.label_clip + _BOUND_MARGIN
+    d = windowed_nearest_distances(local_points, sample_d, local_returns, return_ranges, reach, _LABEL_GROUP_COLUMNS)
+    return np.minimum(d - settings.delta, settings.label_clip)
+
+
+def nearest_return_negative_labels(
+    local_points: np.ndarray,
+    sample_d: np.ndarray,
+    local_returns: np.ndarray,
+    return_ranges: np.ndarray,
+    settings: SamplingSettings,
+) -> np.ndarray:
+    """min(nearest_return_labels, 0) of samples laid out ray by ray, from only the returns that can
+    make a sample unsafe (range within delta of its distance): exact where h < 0, else 0."""
+    reach = settings.delta + _BOUND_MARGIN
+    d = windowed_nearest_distances(local_points, sample_d, local_returns, return_ranges, reach, _NEGATIVE_GROUP_COLUMNS)
+    return np.minimum(d - settings.delta, 0.0)
+
+
+class _Labeler:
+    """The labels of one scan's samples, computed on demand: all, a subset, or min(h, 0)."""
+
+    def __init__(self, local, sample_d, hit_ranges, local_returns, return_ranges, settings):
+        self._local, self._sample_d, self._hit_ranges = local, sample_d, hit_ranges
+        self._returns, self._return_ranges, self._settings = local_returns, return_ranges, settings
+        self._labels: np.ndarray | None = None
+        self._negative: np.ndarray | None = None
+        self.label_ms = 0.0
+
+    def labels(self) -> np.ndarray:
+        if self._labels is None:
+            start, s = time.perf_counter(), self._settings
+            if s.labeling == "paper":
+                labels = paper_labels(self._sample_d, self._hit_ranges, s)
+            elif s.label_bound_stride > 1:
+                labels = bounded_nearest_return_labels(self._local, self._returns, len(self._sample_d), s)
+            else:
+                labels = windowed_nearest_return_labels(
+                    self._local, self._sample_d, self._returns, self._return_ranges, s
+                )
+            if s.labeling != "paper":
+                labels = self._shadowed(labels, slice(None))
+            self._labels = labels
+            self.label_ms += 1e3 * (time.perf_counter() - start)
+        return self._labels
+
+    def labels_at(self, idx: np.ndarray) -> np.ndarray:
+        if self._labels is not None or self._settings.labeling == "paper":
+            return self.labels()[idx]
+        start = time.perf_counter()
+        labels = self._shadowed(nearest_return_labels(self._local[idx], self._returns, self._settings), idx)
+        self.label_ms += 1e3 * (time.perf_counter() - start)
+        return labels
+
+    def negative_labels(self) -> np.ndarray:
+        if self._negative is None:
+            if self._labels is not None or self._settings.labeling == "paper":
+                self._negative = np.minimum(self.labels(), 0.0)
+            else:
+                start = time.perf_counter()
+                negative = nearest_return_negative_labels(
+                    self._local, self._sample_d, self._returns, self._return_ranges, self._settings
+                )
+                self._negative = self._shadowed(negative, slice(None))
+                self.label_ms += 1e3 * (time.perf_counter() - start)
+        return self._negative
+
+    def _shadowed(self, labels: np.ndarray, idx) -> np.ndarray:
+        """occluded_unsafe: samples beyond their own ray's return at most -delta."""
+        s = self._settings
+        if not s.occluded_unsafe:
+            return labels
+        n_per_ray = len(self._sample_d)
+        flat = np.arange(len(self._local))[idx]
+        shadow = self._sample_d[flat % n_per_ray] > self._hit_ranges[flat // n_per_ray]
+        labels[shadow] = np.minimum(labels[shadow], -s.delta)
+        return labels
+
+
 def sample_scan(scan: Scan, pose: Pose, settings: SamplingSettings = SamplingSettings()) -> Samples:
-    """Samples and labels of one scan taken at pose (Algorithm 2, vectorized)."""
+    """Samples of one scan taken at pose (Algorithm 2, vectorized); labelled when asked (Samples)."""
     rays = _valid_rays(scan, pose)
     directions = np.stack([np.cos(rays.angles), np.sin(rays.angles)], axis=1)  # (R, 2) global
     sample_d = settings.d_max * np.arange(1, settings.samples_per_ray + 1) / settings.samples_per_ray
@@ -206,22 +366,17 @@ def sample_scan(scan: Scan, pose: Pose, settings: SamplingSettings = SamplingSet
 
     has_return = np.isfinite(rays.hit_ranges)
     local_returns = directions[has_return] * rays.hit_ranges[has_return, None]
-    if settings.labeling == "paper":
-        labels = paper_labels(sample_d, rays.hit_ranges, settings)
-    else:
-        reach = settings.d_max + settings.delta + settings.label_clip
-        near = rays.hit_ranges[has_return] <= reach
-        labels = bounded_nearest_return_labels(local, local_returns[near], settings.samples_per_ray, settings)
-        if settings.occluded_unsafe:
-            shadow = (sample_d[None, :] > rays.hit_ranges[:, None]).ravel()
-            labels[shadow] = np.minimum(labels[shadow], -settings.delta)
-
+    reach = settings.d_max + settings.delta + settings.label_clip
+    near = rays.hit_ranges[has_return] <= reach
+    labeler = _Labeler(
+        local, sample_d, rays.hit_ranges, local_returns[near], rays.hit_ranges[has_return][near], settings
+    )
     origin = np.array([pose.x, pose.y], dtype=np.float64)
     return Samples(
         points=local + origin,
-        labels=labels,
         distances=distances.copy(),
         origin=origin,
         returns=local_returns + origin,
         stamp=float(scan.stamp),
+        _labeler=labeler,
     )

@@ -211,3 +211,78 @@ def test_skipped_updates_keep_the_controller_barrier_within_two_periods():
             ages.append(d.barrier_age_s)
     assert skips > 0 and ages
     assert max(ages) <= 2 * controller.settings.nmpc.dt + 1e-9
+
+
+def test_the_fit_check_on_partly_labelled_samples_decides_as_on_fully_labelled_ones():
+    # the check labels only the unsafe samples (from the returns that can make one unsafe) and its
+    # random share; the decision and the figures are those of the check on every label
+    import copy
+
+    learner, _ = ready_learner()
+    decisions = []
+    for dx, dy, center in ((0.0, 0.0, CENTER), (0.03, 0.01, CENTER), (0.1, -0.05, CENTER), (0.0, 0.0, [0.5, 1.05])):
+        pose = Pose(POSE.x + dx, POSE.y + dy, POSE.theta, stamp=POSE.stamp)
+        scan = circle_scan(pose, center=np.asarray(center))
+        full = sample_scan(scan, pose, SamplingSettings())
+        full.labels  # noqa: B018 -- every label computed up front
+        part = sample_scan(scan, pose, SamplingSettings())
+        rng = copy.deepcopy(learner._check_rng)
+        on_full = learner._check_fit(full)
+        learner._check_rng = rng
+        on_part = learner._check_fit(part)
+        assert (on_full is None) == (on_part is None)
+        if on_full is not None:
+            rates = ("false_safe_rate", "false_safe_rate_near", "deep_false_safe_rate", "deep_false_safe_rate_near")
+            for name in rates:
+                assert getattr(on_part, name) == getattr(on_full, name)
+            assert on_part.loss == pytest.approx(on_full.loss, abs=1e-9)
+            assert on_part.accuracy == on_full.accuracy
+        decisions.append(on_full is not None)
+    assert decisions[0] and not decisions[-1]  # both outcomes were compared
+
+
+def test_a_skipped_scan_is_not_labelled_in_full_nor_replayed():
+    learner, samples = ready_learner()
+    replay = list(learner._replay)
+    fresh = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
+    assert learner.update(fresh, stamp=POSE.stamp + 0.05).skipped
+    assert fresh._labeler._labels is None  # only what the check needed
+    assert len(learner._replay) == len(replay) and all(a is b for a, b in zip(learner._replay, replay))
+    # the behaviour before: every scan labelled and replayed
+    before, _ = ready_learner(replay_skipped_scans=True)
+    last = before._replay[-1]
+    fresh = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
+    assert before.update(fresh, stamp=POSE.stamp + 0.05).skipped
+    assert fresh._labeler._labels is not None and before._replay[-1] is not last
+
+
+def test_the_snapshot_is_exported_again_only_when_the_weights_change():
+    learner, samples = ready_learner()
+    first = learner.snapshot()
+    assert learner.update(samples, stamp=POSE.stamp + 0.05).skipped
+    second = learner.snapshot()
+    assert second.weights is first.weights and second.stamp == POSE.stamp + 0.05
+    with torch.no_grad():
+        learner.net.linears[-1].bias.add_(0.1)  # changed from outside: seen
+    assert learner.snapshot().weights[-1] == pytest.approx(first.weights[-1] + 0.1, abs=1e-6)
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_the_gradient_by_hand_is_autograd_s(weighted):
+    from robot_agent.barrier import _weighted_mse_gradient
+
+    learner, samples = ready_learner()
+    rng = np.random.default_rng(2)
+    idx = rng.integers(len(samples), size=512)
+    x = learner._inputs(torch.as_tensor(samples.points[idx], dtype=torch.float32))
+    labels = torch.as_tensor(samples.labels[idx], dtype=torch.float32)
+    weights = torch.as_tensor(rng.uniform(0.5, 3.0, 512), dtype=torch.float32) if weighted else None
+    with torch.no_grad():
+        _weighted_mse_gradient(learner._layers, x, labels, weights)
+    by_hand = learner._grad.clone()
+    params = list(learner.net.parameters())
+    for p in params:
+        p.grad = None
+    loss = ((learner.net(x) - labels) ** 2 * (1.0 if weights is None else weights)).mean()
+    expected = torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, params)])
+    np.testing.assert_allclose(by_hand.numpy(), expected.numpy(), rtol=1e-4, atol=1e-7)

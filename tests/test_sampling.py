@@ -144,3 +144,41 @@ def test_label_bound_keeps_every_sample_and_its_label(stride):
         np.testing.assert_array_equal(bounded.labels, full.labels)
         clipped.append(np.mean(full.labels == SamplingSettings().label_clip))
     assert clipped[0] > 0.5 and clipped[1] < 0.5  # both paths were taken
+
+
+def cluttered_scans():
+    rng = np.random.default_rng(11)
+    open_room = np.full(360, 3.0) / np.maximum(np.abs(np.cos(np.deg2rad(np.arange(360)))), 0.5)
+    for ranges in (open_room, *(rng.uniform(0.05, 4.0, 360) for _ in range(3))):
+        ranges = ranges.copy()
+        ranges[rng.random(360) < 0.2] = np.inf
+        yield Scan(ranges, -np.pi, np.deg2rad(1.0), 0.12, 3.5, stamp=0.0), Pose(-0.4, 0.7, 2.0)
+
+
+@pytest.mark.parametrize("occluded_unsafe", [False, True])
+def test_labels_computed_in_part_are_the_full_labels(occluded_unsafe):
+    # negative_labels (only the returns within delta of a sample's distance) is min(labels, 0)
+    # bitwise; labels_at a subset equals labels there; windowed full labels equal the brute force
+    settings = SamplingSettings(occluded_unsafe=occluded_unsafe)
+    for scan, pose in cluttered_scans():
+        full = sample_scan(scan, pose, settings).labels
+        part = sample_scan(scan, pose, settings)
+        np.testing.assert_array_equal(part.negative_labels(), np.minimum(full, 0.0))
+        idx = np.random.default_rng(0).integers(len(part), size=300)
+        np.testing.assert_allclose(part.labels_at(idx), full[idx], atol=1e-6)
+        assert part.label_ms > 0
+        np.testing.assert_array_equal(part.labels, full)
+        # once all labels exist, the parts are read from them
+        np.testing.assert_array_equal(part.labels_at(idx), full[idx])
+
+
+def test_windowed_labels_equal_every_return_labels():
+    from robot_agent.sampling import nearest_return_labels
+
+    settings = SamplingSettings()
+    for scan, pose in cluttered_scans():
+        samples = sample_scan(scan, pose, settings)
+        local = samples.points - samples.origin
+        returns = samples.returns - samples.origin
+        near = np.hypot(*returns.T) <= settings.d_max + settings.delta + settings.label_clip
+        np.testing.assert_array_equal(samples.labels, nearest_return_labels(local, returns[near], settings))
