@@ -124,7 +124,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
     from robot_agent.controller import Controller
 
     controller = Controller(settings, sequence.goal)
-    control, update, sample, solve, iterations = [], [], [], [], []
+    control, update, sample, solve, iterations, planner, tracker = [], [], [], [], [], [], []
     control_cpu, update_cpu, step_cpu, false_safe, skipped, untrusted = [], [], [], [], 0, 0
     fallbacks = failures = navigating = 0
     try:
@@ -146,6 +146,8 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
                 control.append(1000 * (t1 - t0))
                 control_cpu.append(1000 * (c1 - c0))
                 solve.append(d.solve_ms)
+                planner.append(controller.plan_ms)  # the grid and the search run every planner_period steps
+                tracker.append(controller.track_ms)
                 iterations.append(d.solver_iterations)
                 step_cpu.append(1000 * (p2 - p0))
                 stats = getattr(controller.learner, "last_stats", None)
@@ -173,6 +175,8 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
         "untrusted_steps": untrusted,
         "false_safe_rate": _stats(false_safe),
         "solve_ms": _stats(solve),
+        "planner_ms": _stats(planner),
+        "tracker_ms": _stats(tracker),
         "sample_ms": _stats(sample),
         "iterations": _stats(iterations),
         "rss_mb": memory.rss / 2**20,
@@ -231,6 +235,10 @@ def _table(results: dict[str, dict]) -> str:
         ("update CPU p95 ms", lambda r: r["update_cpu_ms"]["p95"]),
         ("sampling p50 ms", lambda r: r["sample_ms"]["p50"]),
         ("sampling p95 ms", lambda r: r["sample_ms"]["p95"]),
+        ("local planner mean ms", lambda r: r["planner_ms"]["mean"]),
+        ("local planner p95 ms", lambda r: r["planner_ms"]["p95"]),
+        ("tracker mean ms", lambda r: r["tracker_ms"]["mean"]),
+        ("tracker p95 ms", lambda r: r["tracker_ms"]["p95"]),
         ("iterations p50", lambda r: r["iterations"]["p50"]),
         ("skipped updates", lambda r: r["skipped_updates"]),
         ("untrusted steps", lambda r: r["untrusted_steps"]),

@@ -156,6 +156,7 @@ class Controller:
         self._params = barrier_export.barrier_parameters(self._snapshot) if self._snapshot is not None else None
         self.detour = 0.0  # 0..1, share of detour_angle applied now
         self.plan_ms = 0.0  # wall time of the last local planner call, ms
+        self.track_ms = 0.0  # wall time of the last tracker update, ms
         self._last_update: tuple[object, float, float] = (None, 0.0, 0.0)
         if goal is not None:
             self.set_goal(goal)
@@ -333,10 +334,12 @@ class Controller:
         before this scan (its free cells are where a return means motion)."""
         if self.tracker is None:
             return
+        t0 = time.perf_counter()
         grid, below = self.planner.grid, self.settings.tracker.track_free_evidence
         if grid.stamp is not None:
             self.tracker.step(scan, pose, lambda points: grid.seen_free(points, below))
         self.tracks = self.tracker.moving(pose.x, pose.y, self.nmpc.n_tracks)
+        self.track_ms = 1000 * (time.perf_counter() - t0)
 
     def _track_rows(self) -> np.ndarray | None:
         """The NMPC's rows (cx, cy, vx, vy, R) of the tracks: R = the track's radius + delta, the
