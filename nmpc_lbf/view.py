@@ -1,8 +1,8 @@
 """`nmpc-lbf view [--connect EP] [--port 8765] [--host 127.0.0.1]`: the live system in Foxglove.
 
-A Zenoh client subscribed to `**` that serves what it hears over Foxglove's WebSocket protocol
-(foxglove-sdk), on 127.0.0.1 by default: open Foxglove, "Open connection", ws://127.0.0.1:8765,
-and import deploy/foxglove/nmpc_lbf.json as the layout.
+A Zenoh client subscribed to `**` (`NS/**` with `--key-prefix NS`) that serves what it hears
+over Foxglove's WebSocket protocol (foxglove-sdk), on 127.0.0.1 by default: open Foxglove, "Open
+connection", ws://127.0.0.1:8765, and import deploy/foxglove/nmpc_lbf.json as the layout.
 
 - Every key of the wire contract (nmpc_lbf.wire.keys) becomes a channel "/" + key carrying its CDR
   bytes unchanged, with the ROS 2 msg definition as schema (ros2msg, the same schema text the MCAP

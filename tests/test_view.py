@@ -227,3 +227,25 @@ def test_the_viewer_forwards_the_contract_and_a_bridged_robots_tf():
         assert viewer.type_of("tb3_1/rosout") is None and viewer.type_of("@/admin") is None
     finally:
         viewer.close()
+
+
+def test_the_viewer_serves_keys_under_its_prefix_by_the_contracts_topic_names():
+    from types import SimpleNamespace
+
+    import zenoh
+    from nmpc_log import synthetic
+
+    from nmpc_lbf.view import Viewer, ViewSettings
+    from nmpc_lbf.wire.codec import encode
+
+    class Payload(bytes):
+        def to_bytes(self) -> bytes:
+            return bytes(self)
+
+    viewer = Viewer(ViewSettings(port=0, key_prefix="fleet"))
+    try:
+        scan = Payload(encode(synthetic.laser_scan(1.0, np.full(360, 2.0)), "sensor_msgs/msg/LaserScan"))
+        viewer.on_sample(SimpleNamespace(kind=zenoh.SampleKind.PUT, key_expr="fleet/tb3_1/scan", payload=scan))
+        assert set(viewer.channels) == {"/tb3_1/scan"} and viewer.forwarded == 1, "the layout's topic names"
+    finally:
+        viewer.close()
