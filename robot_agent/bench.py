@@ -125,6 +125,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
 
     controller = Controller(settings, sequence.goal)
     control, update, sample, solve, iterations, planner, tracker = [], [], [], [], [], [], []
+    train = []  # the update's training share (training, checking and judging), wall ms
     control_cpu, update_cpu, step_cpu, false_safe, skipped, untrusted = [], [], [], [], 0, 0
     fallbacks = failures = navigating = 0
     try:
@@ -138,9 +139,9 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
             if not all(map(math.isfinite, result.command)):
                 raise RuntimeError(f"non-finite command {result.command}")
             if settings.train_before_solve:
-                update_ms, sample_ms = d.sample_ms + d.train_ms, d.sample_ms
+                update_ms, sample_ms, train_ms = d.sample_ms + d.train_ms, d.sample_ms, d.train_ms
             else:
-                update_ms, sample_ms = 1000 * (t2 - t1), controller._last_update[1]
+                update_ms, (_, sample_ms, train_ms) = 1000 * (t2 - t1), controller._last_update
             if d.phase == "navigating":
                 navigating += 1
                 control.append(1000 * (t1 - t0))
@@ -157,6 +158,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
             update.append(update_ms)
             update_cpu.append(1000 * ((c1 - c0) if settings.train_before_solve else (c2 - c1)))
             sample.append(sample_ms)
+            train.append(train_ms)
             fallbacks, failures = d.fallbacks_total, d.solver_failures_total
         memory = psutil.Process().memory_full_info()
     finally:
@@ -178,6 +180,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
         "planner_ms": _stats(planner),
         "tracker_ms": _stats(tracker),
         "sample_ms": _stats(sample),
+        "train_ms": _stats(train),
         "iterations": _stats(iterations),
         "rss_mb": memory.rss / 2**20,
         "pss_mb": getattr(memory, "pss", memory.rss) / 2**20,
@@ -235,6 +238,8 @@ def _table(results: dict[str, dict]) -> str:
         ("update CPU p95 ms", lambda r: r["update_cpu_ms"]["p95"]),
         ("sampling p50 ms", lambda r: r["sample_ms"]["p50"]),
         ("sampling p95 ms", lambda r: r["sample_ms"]["p95"]),
+        ("training p50 ms", lambda r: r["train_ms"]["p50"]),
+        ("training p95 ms", lambda r: r["train_ms"]["p95"]),
         ("local planner mean ms", lambda r: r["planner_ms"]["mean"]),
         ("local planner p95 ms", lambda r: r["planner_ms"]["p95"]),
         ("tracker mean ms", lambda r: r["tracker_ms"]["mean"]),
