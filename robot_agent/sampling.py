@@ -361,7 +361,11 @@ def sample_scan(scan: Scan, pose: Pose, settings: SamplingSettings = SamplingSet
     rays = _valid_rays(scan, pose)
     directions = np.stack([np.cos(rays.angles), np.sin(rays.angles)], axis=1)  # (R, 2) global
     sample_d = settings.d_max * np.arange(1, settings.samples_per_ray + 1) / settings.samples_per_ray
-    local = (directions[:, None, :] * sample_d[None, :, None]).reshape(-1, 2)
+    # x and y each as one outer product (a broadcast over the last axis of 2 was 4x slower)
+    local = np.empty((len(rays.angles), len(sample_d), 2))
+    np.multiply(directions[:, 0, None], sample_d[None, :], out=local[:, :, 0])
+    np.multiply(directions[:, 1, None], sample_d[None, :], out=local[:, :, 1])
+    local = local.reshape(-1, 2)
     distances = np.broadcast_to(sample_d, (len(rays.angles), len(sample_d))).ravel()
 
     has_return = np.isfinite(rays.hit_ranges)
@@ -372,8 +376,11 @@ def sample_scan(scan: Scan, pose: Pose, settings: SamplingSettings = SamplingSet
         local, sample_d, rays.hit_ranges, local_returns[near], rays.hit_ranges[has_return][near], settings
     )
     origin = np.array([pose.x, pose.y], dtype=np.float64)
+    points = np.empty_like(local)
+    np.add(local[:, 0], origin[0], out=points[:, 0])
+    np.add(local[:, 1], origin[1], out=points[:, 1])
     return Samples(
-        points=local + origin,
+        points=points,
         distances=distances.copy(),
         origin=origin,
         returns=local_returns + origin,
