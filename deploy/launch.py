@@ -51,6 +51,7 @@ from pathlib import Path
 
 from nmpc_lbf_deploy.progress import RunMonitor, progress_line
 
+from nmpc_lbf.arguments import port, positive
 from nmpc_lbf.processes import endpoint, free_port, kill_group, nmpc_lbf_command, spawn, stop_all
 from nmpc_lbf.secure import RunSecrets, identities, write_run_secrets
 from nmpc_lbf.wire.keys import add_key_prefix_argument
@@ -87,6 +88,7 @@ class LaunchSettings:
     insecure: bool = False  # True: no authentication, no access control (anyone on the router may do anything)
     view: bool = False  # also start `nmpc-lbf view` (Foxglove WebSocket server)
     view_port: int = 8765  # its port on 127.0.0.1
+    view_niceness: int = 5  # the viewer runs this much lower in priority: off the lockstep's critical path
     cmd_vel_type: str = "twist_stamped"  # or "twist": what the agents publish and the world takes on cmd_vel
     key_prefix: str = ""  # every key under key_prefix/ (a checked nmpc_lbf.wire.keys.key_prefix)
 
@@ -133,8 +135,13 @@ def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf") ->
         raise LaunchError(str(exc)) from None
     overrides = dict(scenario.agent)
     world_dt = scenario.world.dt
-    if "dt" in overrides and abs(float(overrides["dt"]) - world_dt) > 1e-12:
-        raise LaunchError(f"{scenario_path}: [agent] dt = {overrides['dt']} must equal [world] dt = {world_dt}")
+    if "dt" in overrides:
+        try:
+            agent_dt = float(overrides["dt"])
+        except (TypeError, ValueError):
+            raise LaunchError(f"{scenario_path}: [agent] dt: expected a number, got {overrides['dt']!r}") from None
+        if not abs(agent_dt - world_dt) <= 1e-12:  # NaN too
+            raise LaunchError(f"{scenario_path}: [agent] dt = {overrides['dt']} must equal [world] dt = {world_dt}")
     overrides.setdefault("dt", world_dt)
     try:
         method_settings(method, overrides)
@@ -198,7 +205,8 @@ class Launch:
         log_path = self.logs / f"{name}.log"
         if self.secrets is not None:
             args = (*args, "--config", str(self.identity(name)))
-        child = Child(name, role, spawn(nmpc_lbf_command(*args), log_path), log_path)
+        niceness = self.settings.view_niceness if role == "viewer" else 0
+        child = Child(name, role, spawn(nmpc_lbf_command(*args), log_path, niceness=niceness), log_path)
         self.children.append(child)
         return child
 
@@ -425,14 +433,14 @@ def parse_args(argv: list[str]) -> LaunchSettings:
     )
     parser.add_argument(
         "--timeout-wall",
-        type=float,
+        type=positive,
         default=None,
         metavar="S",
         help="stop after S s of wall time (default: 20 x world.duration + 60)",
     )
     parser.add_argument(
         "--step-timeout",
-        type=float,
+        type=positive,
         default=LaunchSettings.step_timeout,
         metavar="S",
         help="lockstep: s the world waits for each live agent's command (default %(default)s)",
@@ -452,7 +460,7 @@ def parse_args(argv: list[str]) -> LaunchSettings:
     )
     parser.add_argument(
         "--view-port",
-        type=int,
+        type=port,
         default=LaunchSettings.view_port,
         metavar="PORT",
         help="the viewer's WebSocket port (default %(default)s)",

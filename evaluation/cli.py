@@ -32,6 +32,7 @@ from evaluation.runner import (
     read_rows,
     tasks_of,
 )
+from nmpc_lbf.arguments import nonnegative, number
 
 EXIT_OK, EXIT_ERRORS, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -51,7 +52,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--families", help="comma-separated family names: run only these")
     parser.add_argument(
         "--workers",
-        type=int,
+        type=number(minimum=1, integer=True),
         default=os.cpu_count() or 1,
         help="local worker processes (default: the core count, %(default)s)",
     )
@@ -73,7 +74,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     )
     parser.add_argument(
         "--rerun-failures",
-        type=int,
+        type=number(minimum=-1, integer=True),
         default=5,
         metavar="N",
         help="re-run up to N failed episodes of the default method through the real runtime into "
@@ -81,7 +82,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     )
     parser.add_argument(
         "--stall-s",
-        type=float,
+        type=nonnegative,
         default=EpisodeSettings.stall_s,
         metavar="S",
         help="end an episode early when every unfinished robot stood still S s in a static "

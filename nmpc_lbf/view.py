@@ -43,6 +43,7 @@ import numpy as np
 import zenoh
 from nmpc_log.mcap_io import MESSAGE_ENCODING, SCHEMA_ENCODING, header_stamp_ns, looks_like_cdr, topic_of_key
 
+from nmpc_lbf.arguments import port
 from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.codec import decode, encode, msg_class, msgdef
 from nmpc_lbf.wire.keys import CLOCK, ROBOT_NAME, GlobalKeys, add_key_prefix_argument, type_of_key
@@ -332,7 +333,7 @@ def parse_args(argv: list[str]) -> ViewSettings:
     )
     parser.add_argument("--host", default=d.host, help="address the WebSocket server binds (default %(default)s)")
     parser.add_argument(
-        "--port", type=int, default=d.port, help="WebSocket port (default %(default)s; 0 picks a free one)"
+        "--port", type=port, default=d.port, help="WebSocket port (default %(default)s; 0 picks a free one)"
     )
     parser.add_argument(
         "--cmd-vel-type",

@@ -44,6 +44,7 @@ from scipy.sparse.csgraph import dijkstra
 from robot_agent.observation import Pose, Scan
 
 PlannerKind = Literal["grid", "none"]
+MAX_WINDOW_CELLS = 1000  # a side: 1e6 cells; the default is 80 (8 m at 0.1 m)
 _SQRT2 = math.sqrt(2.0)
 _NEIGHBOURS = ((0, 1, 1.0), (1, 0, 1.0), (1, 1, _SQRT2), (1, -1, _SQRT2))  # each undirected edge once
 
@@ -94,6 +95,8 @@ class LocalPlannerSettings:
             self.planner_resolution > 0 and self.planner_window >= 10 * self.planner_resolution
         ):
             raise ValueError("planner_period >= 1, planner_resolution > 0, planner_window >= 10 cells")
+        if self.planner_window > MAX_WINDOW_CELLS * self.planner_resolution:
+            raise ValueError(f"planner_window is at most {MAX_WINDOW_CELLS} cells of planner_resolution a side")
         if not (self.planner_memory_s > 0 and self.planner_miss >= 0 and self.planner_occupied > 0):
             raise ValueError("planner_memory_s > 0, planner_miss >= 0, planner_occupied > 0")
         if self.planner_right_bias < 0:

@@ -61,6 +61,7 @@ from typing import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from nmpc_lbf.arguments import positive  # noqa: E402
 from nmpc_lbf.processes import stop_event_on_signals  # noqa: E402
 from nmpc_lbf.wire.codec import (  # noqa: E402
     decode,
@@ -715,7 +716,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = NodeSettings(robot="x")
     parser.add_argument(
         "--stale-after",
-        type=float,
+        type=positive,
         default=d.stale_after_s,
         help="skip observations older than this behind `clock`, s (default %(default)s)",
     )

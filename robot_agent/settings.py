@@ -22,6 +22,7 @@ import ast
 import dataclasses
 import functools
 import inspect
+import math
 import textwrap
 import typing
 from dataclasses import dataclass, field
@@ -335,6 +336,38 @@ def _default(f: dataclasses.Field) -> Any:
     return None
 
 
+#: Upper bounds of the settings whose size sets an agent's memory or time: a scenario's [agent]
+#: table or a command line must not make it allocate without end (horizon = 1e9 builds no NMPC).
+MAXIMA = {
+    "horizon": 1000,
+    "samples_per_ray": 10_000,
+    "epochs": 100_000,
+    "startup_epochs_per_call": 100_000,
+    "batch_size": 1 << 20,
+    "replay_scans": 10_000,
+    "eval_samples": 1 << 20,
+    "fit_check_samples": 1 << 20,
+    "max_iterations": 1_000_000,
+    "track_slots": 256,
+    "scan_max_returns": 16_384,
+    "dwa_vx_samples": 1000,
+    "dwa_vtheta_samples": 1000,
+    "label_bound_stride": 100_000,
+    "layer_sizes": 4096,  # neurons a layer
+}
+MAX_INTEGER = 10**9  # any other integer setting
+
+
+def _checked_number(name: str, value: float | int) -> float | int:
+    """value if finite and within MAXIMA (or MAX_INTEGER), else ValueError."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError("expected a finite number")
+    limit = MAXIMA.get(name, MAX_INTEGER if isinstance(value, int) else None)
+    if limit is not None and value > limit:
+        raise ValueError(f"expected at most {limit}")
+    return value
+
+
 def _coerce(name: str, kind: Any, value: Any) -> Any:
     """value converted to the field's type, or SettingsError naming the key."""
     origin = typing.get_origin(kind)
@@ -362,11 +395,11 @@ def _coerce(name: str, kind: Any, value: Any) -> Any:
         if kind is int:
             if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
                 raise ValueError("expected an integer")
-            return int(value)
+            return _checked_number(name, int(value))
         if kind is float:
             if isinstance(value, bool):
                 raise ValueError("expected a number")
-            return float(value)
+            return _checked_number(name, float(value))
         if kind is str:
             if not isinstance(value, str):
                 raise ValueError("expected a string")

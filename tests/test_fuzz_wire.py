@@ -7,8 +7,9 @@ not match, zero or negative angle increments, NaN and inf in every float field, 
 past or future, some with the stamp of the step being answered. Then: no process died, nothing
 the world or an agent published is non-finite (the fuzzer's own puts carry an attachment and are
 told apart), and both agents still answer and the world still steps.
-Not yet checked: memory (no size limit on a message yet; an absurd goal or pose makes a control
-step try a huge allocation, which fails with MemoryError and brakes, see the agent's log).
+Memory is checked elsewhere: a payload over its key's size limit is dropped undecoded
+(tests/test_size_limit.py: 10 MB scans), and an absurd goal or pose costs the local planner what a
+near one does (tests/test_local_planner.py).
 """
 
 from __future__ import annotations

@@ -19,6 +19,8 @@ ROBOT_RADIUS = 0.105  # m, footprint circle around the axle centre
 MAX_LINEAR_SPEED = 0.22  # m/s, |v| limit
 MAX_ANGULAR_SPEED = 2.84  # rad/s, |w| limit
 DEFAULT_GOAL_TOLERANCE = 0.1  # m, the paper's e_ref, used when [agent].e_ref is absent
+MAX_DT = 1.0  # s: a control period beyond this is no control loop
+MAX_RAYS = 16_384  # a LiDAR with more would exceed the agents' scan size limit (nmpc_lbf.wire.limits)
 
 SHAPES = ("circle", "box", "polygon", "segment")
 MOTIONS = ("loop", "pingpong")
@@ -161,11 +163,13 @@ class _Parser:
             self.fail(key, f"expected a number >= 0, got {value}")
         return value
 
-    def integer(self, value: Any, key: str, minimum: int | None = None) -> int:
+    def integer(self, value: Any, key: str, minimum: int | None = None, maximum: int | None = None) -> int:
         if isinstance(value, bool) or not isinstance(value, int):
             self.fail(key, f"expected an integer, got {value_kind(value)}")
         if minimum is not None and value < minimum:
             self.fail(key, f"expected an integer >= {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            self.fail(key, f"expected an integer <= {maximum}, got {value}")
         return value
 
     def string(self, value: Any, key: str, choices: tuple[str, ...] | None = None) -> str:
@@ -223,6 +227,8 @@ class _Parser:
             self.fail("world.bounds", f"expected xmin < xmax and ymin < ymax, got {list(bounds)}")
         default = WorldSettings("", bounds)
         dt = self.number(data.get("dt", default.dt), "world.dt", positive=True)
+        if dt > MAX_DT:
+            self.fail("world.dt", f"expected a period <= {MAX_DT} s, got {dt}")
         duration = self.number(data.get("duration", default.duration), "world.duration", positive=True)
         if duration < dt:
             self.fail("world.duration", f"expected at least one period dt = {dt}, got {duration}")
@@ -240,13 +246,15 @@ class _Parser:
         self.table(data, "lidar", ("rays", "range_min", "range_max", "noise_std"))
         d = LidarSettings()
         lidar = LidarSettings(
-            rays=self.integer(data.get("rays", d.rays), "lidar.rays", minimum=4),
+            rays=self.integer(data.get("rays", d.rays), "lidar.rays", minimum=4, maximum=MAX_RAYS),
             range_min=self.number(data.get("range_min", d.range_min), "lidar.range_min", nonnegative=True),
             range_max=self.number(data.get("range_max", d.range_max), "lidar.range_max", positive=True),
             noise_std=self.number(data.get("noise_std", d.noise_std), "lidar.noise_std", nonnegative=True),
         )
         if lidar.range_max <= lidar.range_min:
             self.fail("lidar.range_max", f"expected > range_min = {lidar.range_min}, got {lidar.range_max}")
+        if lidar.noise_std > lidar.range_max:
+            self.fail("lidar.noise_std", f"expected at most range_max = {lidar.range_max} m, got {lidar.noise_std}")
         return lidar
 
     def agent(self, data: Any) -> dict:

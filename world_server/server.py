@@ -36,6 +36,7 @@ from pathlib import Path
 
 import zenoh
 
+from nmpc_lbf.arguments import nonnegative, number, positive
 from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.codec import decode, encode, header, stamp_key
 from nmpc_lbf.wire.keys import GlobalKeys, add_key_prefix_argument
@@ -369,18 +370,20 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     )
     parser.add_argument(
         "--step-timeout",
-        type=float,
+        type=positive,
         default=d.step_timeout,
         help="lockstep: s of wall time to wait for the live agents' commands (default %(default)s)",
     )
     parser.add_argument(
         "--wait-agents",
-        type=float,
+        type=nonnegative,
         default=d.wait_agents,
         help="lockstep: hold step 0 up to S s until every robot's agent token is up (default %(default)s)",
     )
-    parser.add_argument("--duration", type=float, default=None, help="override world.duration, s of simulation time")
-    parser.add_argument("--seed", type=int, default=None, help="override world.seed (LiDAR noise)")
+    parser.add_argument("--duration", type=positive, default=None, help="override world.duration, s of simulation time")
+    parser.add_argument(
+        "--seed", type=number(minimum=0, integer=True), default=None, help="override world.seed (LiDAR noise)"
+    )
     parser.add_argument(
         "--cmd-vel-type",
         choices=sorted(CMD_VEL_TYPES),

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import zenoh
 
+from nmpc_lbf.arguments import positive
 from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.codec import encode, msg_class, stamp_from_seconds
 from nmpc_lbf.wire.keys import GlobalKeys, add_key_prefix_argument
@@ -222,7 +223,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     add_key_prefix_argument(parser)
     parser.add_argument(
         "--flush-period",
-        type=float,
+        type=positive,
         default=RecorderSettings.flush_period_s,
         help="close and write a chunk at least every this many seconds (default %(default)s)",
     )

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from nmpc_lbf.arguments import positive
 from nmpc_lbf.processes import stop_event_on_signals
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, add_config_argument, declare_publisher, endpoint_of, open_session
 from nmpc_log.mcap_io import iter_messages, list_channels
@@ -146,7 +147,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         "--connect", default=None, help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})"
     )
     add_config_argument(parser)
-    parser.add_argument("--speed", type=float, default=1.0, help="playback speed factor (default %(default)s)")
+    parser.add_argument("--speed", type=positive, default=1.0, help="playback speed factor (default %(default)s)")
     parser.add_argument(
         "--keys",
         action="append",
