@@ -88,7 +88,6 @@ class LaunchSettings:
     insecure: bool = False  # True: no authentication, no access control (anyone on the router may do anything)
     view: bool = False  # also start `nmpc-lbf view` (Foxglove WebSocket server)
     view_port: int = 8765  # its port on 127.0.0.1
-    view_niceness: int = 5  # the viewer runs this much lower in priority: off the lockstep's critical path
     cmd_vel_type: str = "twist_stamped"  # or "twist": what the agents publish and the world takes on cmd_vel
     key_prefix: str = ""  # every key under key_prefix/ (a checked nmpc_lbf.wire.keys.key_prefix)
 
@@ -205,8 +204,7 @@ class Launch:
         log_path = self.logs / f"{name}.log"
         if self.secrets is not None:
             args = (*args, "--config", str(self.identity(name)))
-        niceness = self.settings.view_niceness if role == "viewer" else 0
-        child = Child(name, role, spawn(nmpc_lbf_command(*args), log_path, niceness=niceness), log_path)
+        child = Child(name, role, spawn(nmpc_lbf_command(*args), log_path), log_path)
         self.children.append(child)
         return child
 
