@@ -1,12 +1,13 @@
-"""Bad input on every key the world and an agent subscribe, fuzzed with hypothesis, on a live system.
+"""Bad input on every key the world, an agent, the recorder and the view subscribe, fuzzed with hypothesis.
 
-While a lockstep world and two agents run, a fuzzing session publishes random bytes and
+While a lockstep world, two agents, a recorder and a viewer run, a fuzzing session publishes random bytes and
 valid-but-absurd messages on `tb3_1/scan`, `tb3_1/odom`, `tb3_1/goal_pose`, `clock` (the agent's
 keys) and `tb3_1/cmd_vel`, `tb3_2/cmd_vel` (the world's): huge and empty arrays, lengths that do
 not match, zero or negative angle increments, NaN and inf in every float field, stamps far in the
 past or future, some with the stamp of the step being answered. Then: no process died, nothing
 the world or an agent published is non-finite (the fuzzer's own puts carry an attachment and are
-told apart), and both agents still answer and the world still steps.
+told apart), both agents still answer and the world still steps, and the recorder's file reads
+back with no payload over its key's size limit in it.
 Memory is checked elsewhere: a payload over its key's size limit is dropped undecoded
 (tests/test_size_limit.py: 10 MB scans), and an absurd goal or pose costs the local planner what a
 near one does (tests/test_local_planner.py).
@@ -14,7 +15,9 @@ near one does (tests/test_local_planner.py).
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import signal
 import threading
 import time
 
@@ -137,10 +140,22 @@ def payloads(draw, wire: Wire):
     return key, encode(msg, TYPES[key])
 
 
-def test_garbage_and_absurd_messages_on_every_key_crash_nothing_and_publish_no_nan(processes, router):
+def test_garbage_and_absurd_messages_on_every_key_crash_nothing_and_publish_no_nan(processes, router, tmp_path):
+    from nmpc_log.mcap_io import iter_messages
+
+    from nmpc_lbf.wire.limits import SizeLimit
+
+    mcap = tmp_path / "fuzz.mcap"
     with open_session(router) as observer, open_session(router) as fuzzer:
         wire = Wire(observer)
         procs = {
+            "recorder": processes.start(
+                "recorder", "record", "--out", str(mcap), "--connect", router, ready="recorder ready"
+            )
+        }
+        if importlib.util.find_spec("foxglove") is not None:
+            procs["view"] = processes.start("view", "view", "--connect", router, "--port", "0", ready="view ready")
+        procs |= {
             robot: processes.start(
                 robot, "agent", "--robot", robot, "--goal", *goal, "--connect", router, ready="agent ready", timeout=180
             )
@@ -186,3 +201,9 @@ def test_garbage_and_absurd_messages_on_every_key_crash_nothing_and_publish_no_n
     assert clock_after > clock_before, "the world stopped stepping"
     for key in ("tb3_1/cmd_vel", "tb3_2/cmd_vel"):
         assert answers_after.get(key, 0) > answers_before.get(key, 0), f"{key}: the agent stopped answering"
+    procs["recorder"].send_signal(signal.SIGINT)
+    assert procs["recorder"].wait(30) == 0, processes.log("recorder")
+    limit = SizeLimit()
+    recorded = [(m.key, len(m.data)) for m in iter_messages(mcap)]
+    assert sum(1 for key, _ in recorded if key in TYPES) > 100, "the recorder recorded the fuzz"
+    assert all(size <= limit.limit(key) for key, size in recorded), "an oversized payload was recorded"

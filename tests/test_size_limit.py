@@ -230,3 +230,29 @@ def test_ten_megabyte_payloads_are_dropped_and_the_agent_keeps_driving(processes
         assert len(lines) == 1, f"{name}: {lines or processes.log(name)[-3000:]}"
         assert f"over its {DEFAULT_LIMITS[key.partition('/')[2]]}-byte size limit" in lines[0]
     assert max(len(m.data) for m in iter_messages(mcap)) < DEFAULT_LIMITS["*"], "an oversized payload was recorded"
+
+
+def test_the_viewer_drops_an_oversized_payload_and_forwards_the_rest(caplog):
+    pytest.importorskip("foxglove")
+    from nmpc_log import synthetic
+
+    from nmpc_lbf.view import Viewer, ViewSettings
+
+    class Payload(bytes):
+        def to_bytes(self) -> bytes:
+            return bytes(self)
+
+    scan = Payload(encode(synthetic.laser_scan(1.0, np.full(360, 2.0)), LASER_SCAN))
+    huge = Payload(huge_scan(stamp_sec=1, size_bytes=2 * 1024 * 1024))
+    sample = lambda payload: SimpleNamespace(kind=zenoh.SampleKind.PUT, key_expr="tb3_1/scan", payload=payload)
+    viewer = Viewer(ViewSettings(port=0))
+    try:
+        with caplog.at_level(logging.WARNING, logger="view"):
+            for _ in range(5):
+                viewer.on_sample(sample(huge))
+            viewer.on_sample(sample(scan))
+        assert viewer.forwarded == 1, "the 360-ray scan only"
+        assert [r.getMessage()[:33] for r in caplog.records] == ["tb3_1/scan: dropped 1 payload(s) "]
+        assert viewer.size_limit.dropped == {"tb3_1/scan": 5}
+    finally:
+        viewer.close()
