@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from nmpc_lbf.wire.keys import GlobalKeys, RobotKeys, add_key_prefix_argument
+from nmpc_lbf.wire.limits import MAX_MESSAGE_SIZE
 
 WORLD, RECORDER, VIEW, LAUNCHER, ROUTER = "world", "recorder", "view", "launcher", "router"
 SERVICES = (WORLD, RECORDER, VIEW, LAUNCHER)
@@ -115,6 +116,9 @@ def access_control(names: list[str], subject: str, prefix: str = "") -> dict:
     }
 
 
+RECEIVE_LIMIT = {"rx": {"max_message_size": MAX_MESSAGE_SIZE}}  # Zenoh drops larger messages on receipt
+
+
 def router_config(
     listen: str,
     names: list[str],
@@ -124,11 +128,11 @@ def router_config(
     tls: dict | None = None,
     prefix: str = "",
 ) -> dict:
-    transport: dict = {"shared_memory": {"enabled": False}}
+    transport: dict = {"shared_memory": {"enabled": False}, "link": dict(RECEIVE_LIMIT)}
     if auth:
         transport["auth"] = auth
     if tls:
-        transport["link"] = {"tls": tls}
+        transport["link"]["tls"] = tls
     return {
         "mode": "router",
         "listen": {"endpoints": [listen]},
@@ -141,11 +145,11 @@ def router_config(
 
 
 def client_config(connect: str, *, auth: dict | None = None, tls: dict | None = None) -> dict:
-    transport: dict = {"shared_memory": {"enabled": False}}
+    transport: dict = {"shared_memory": {"enabled": False}, "link": dict(RECEIVE_LIMIT)}
     if auth:
         transport["auth"] = auth
     if tls:
-        transport["link"] = {"tls": tls}
+        transport["link"]["tls"] = tls
     return {
         **COMMON_NETWORK,
         "connect": {

@@ -256,3 +256,40 @@ def test_the_viewer_drops_an_oversized_payload_and_forwards_the_rest(caplog):
         assert viewer.size_limit.dropped == {"tb3_1/scan": 5}
     finally:
         viewer.close()
+
+
+def test_zenoh_drops_a_message_over_16_mib_on_receipt_in_every_project_config(tmp_path):
+    """Beneath the per-key limits: the router and clients of deploy/zenoh/ and every identity of
+    `nmpc-lbf run` drop a message over MAX_MESSAGE_SIZE before buffering it, and go on."""
+    import json
+
+    from nmpc_lbf.processes import endpoint, free_port
+    from nmpc_lbf.secure import write_run_secrets
+    from nmpc_lbf.wire.limits import MAX_MESSAGE_SIZE
+    from nmpc_lbf.wire.session import session_config
+
+    ep = endpoint(free_port())
+    secrets = write_run_secrets(tmp_path / "secrets", ["tb3_1"], ep)
+    for path in (secrets.router, secrets.client("tb3_1"), secrets.client("recorder")):
+        limit = json.loads(zenoh.Config.from_file(str(path)).get_json("transport/link/rx/max_message_size"))
+        assert limit == MAX_MESSAGE_SIZE, path
+    got: list[int] = []
+    with (
+        zenoh.open(session_config(mode="router", listen=ep, connect=None)),
+        zenoh.open(session_config(ep)) as subscriber_session,
+        zenoh.open(session_config(ep)) as publisher_session,
+    ):
+        sub = subscriber_session.declare_subscriber("big", lambda s: got.append(len(s.payload)))
+        time.sleep(0.5)
+        publisher = publisher_session.declare_publisher("big")
+        publisher.put(b"a" * 100)
+        for size in (MAX_MESSAGE_SIZE - 1024, MAX_MESSAGE_SIZE + 1024 * 1024, 10 * MAX_MESSAGE_SIZE // 8):
+            publisher.put(b"b" * size)
+        time.sleep(1.5)
+        publisher.put(b"c" * 100)
+        deadline = time.monotonic() + 10
+        while got[-1:] != [100] or len(got) < 3:
+            assert time.monotonic() < deadline, got
+            time.sleep(0.05)
+        sub.undeclare()
+    assert got == [100, MAX_MESSAGE_SIZE - 1024, 100]

@@ -11,6 +11,11 @@ The defaults are the largest legitimate message of each key with a wide margin (
 thousand obstacles. Keys are named by their suffix under the robot (`scan`, `nmpc/plan`) or in
 full for global keys (`clock`, `world/markers`); `*` is any other key. `--size-limit KEY=BYTES`
 (repeatable) changes one on the command line.
+
+Beneath these, Zenoh itself drops any message over MAX_MESSAGE_SIZE (16 MiB) on receipt
+(`transport.link.rx.max_message_size` in deploy/zenoh/*.json5 and every config nmpc_lbf.secure
+writes), so even a 1 GB put costs a subscriber or the router nothing: a limit set above that has
+no effect.
 """
 
 from __future__ import annotations
@@ -25,6 +30,8 @@ from nmpc_lbf.wire.keys import GLOBAL_TOPIC_TYPES, ROBOT_TOPIC_TYPES
 
 KIB = 1024
 MIB = 1024 * KIB
+
+MAX_MESSAGE_SIZE = 16 * MIB  # Zenoh's own receive limit in every project config (transport.link.rx)
 
 SMALL = 16 * KIB  # fixed-size messages (Odometry, Twist, Pose, Clock) with frame ids of any sane length
 DEFAULT_LIMITS: dict[str, int] = {
