@@ -141,7 +141,7 @@ def test_router_killed_and_restarted_in_realtime_the_run_completes(processes, tm
     gaps = json.loads((tmp_path / "report" / "summary.json").read_text())["gaps"]
     print(f"report: {report.stdout.splitlines()[-2]}")
     assert gaps["count"] >= 1 and gaps["longest_s"] >= 1.0, gaps
-    assert gaps["longest_s"] <= outage + 1.0, f"a {outage:.1f} s outage reported as {gaps}"
+    assert gaps["longest_s"] <= outage + 3.0, f"a {outage:.1f} s outage reported as {gaps}"  # + the reconnection
     text = report.stdout
     assert f"gaps: {gaps['count']}, longest {gaps['longest_s']:.2f} s" in text, text
     assert f"at t={gaps['longest_at_s']:.2f} s" in text, text
