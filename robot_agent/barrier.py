@@ -61,7 +61,12 @@ that contention than wall time):
   network fitted them before its update as well as after (see docs/decisions.md, "Cost per
   control step"). A skip is a fresh barrier: the snapshot's stamp becomes the checked scan's, so
   the controller's age (scan stamp - snapshot stamp) stays Ts; `trained_stamp` is the newest
-  trained scan, at most max_skipped_updates scans older.
+  trained scan, at most max_skipped_updates scans older. A skip costs about what its check
+  needs when `replay_skipped_scans` is off: the labels of the unsafe samples
+  (`Samples.negative_labels`, from the returns that can make a sample unsafe) and of its random
+  share, and the scan does not enter the replay buffer. On (the default) every scan is labelled
+  and replayed: a replay of trained scans only spans more time, and another robot's old
+  positions lingered in it (a stall in the quick suite).
 - No background training thread: with a stand-in IPOPT solve using h_hat, a training thread
   beside the solver doubled the solve time here (GIL and 2 shared cores). Recommended order, in
   one thread: solve with the snapshot of the previous scan, publish the command, then sample and
@@ -145,11 +150,13 @@ class BarrierSettings:
     fit_tolerance: float = 0.5
     """The check passes at most at this share of max_false_safe_rate and max_false_safe_rate_near:
     below 1, so that a subset's noise still leaves the whole scan within the trust thresholds."""
-    replay_skipped_scans: bool = False
-    """False: the check labels only what it needs (the unsafe samples' labels, from the returns
-    that can make a sample unsafe, and its random share), and a skipped scan does not enter the
-    replay buffer, which then holds the newest trained scans. True: every scan is labelled in
-    full and enters the replay buffer, skipped or not (the behaviour before)."""
+    replay_skipped_scans: bool = True
+    """True: every scan is labelled in full and enters the replay buffer, skipped or not. False:
+    the check labels only what it needs (the unsafe samples' labels, from the returns that can
+    make a sample unsafe, and its random share) and a skipped scan is not replayed, so the buffer
+    holds the newest trained scans, spread over up to 4 x (max_skipped_updates + 1) scans: a skip
+    costs 1.7 ms less, but another robot's old positions linger in the buffer longer (one
+    random-field episode of the quick suite stalls with it; docs/decisions.md)."""
     max_skipped_updates: int = 3
     """At most this many skipped updates in a row; the next scan is trained on whatever the check
     says, so the weights never lag the scans by more than this many."""
@@ -290,6 +297,8 @@ class BarrierLearner:
         else:
             if may_skip and not s.replay_skipped_scans:
                 self._remember(samples)
+            if s.center_inputs:  # only before training: a skip keeps the weights as exported
+                self._recenter(samples.origin)
             self._skipped_streak = 0
             epochs = s.epochs if self.ready else s.startup_epochs_per_call
             self._train(epochs)
@@ -386,10 +395,8 @@ class BarrierLearner:
         )
 
     def _remember(self, samples: Samples) -> None:
-        """Label the scan in full, re-centre the inputs on it and put it into the replay buffer."""
+        """Label the scan in full and put it into the replay buffer."""
         s = self.settings
-        if s.center_inputs:
-            self._recenter(samples.origin)
         labels = torch.as_tensor(samples.labels, dtype=torch.float32)
         weights = torch.where(labels < 0, s.unsafe_weight, 1.0) * torch.where(
             torch.as_tensor(samples.distances <= s.near_radius), s.near_weight, 1.0

@@ -241,15 +241,15 @@ def test_the_fit_check_on_partly_labelled_samples_decides_as_on_fully_labelled_o
     assert decisions[0] and not decisions[-1]  # both outcomes were compared
 
 
-def test_a_skipped_scan_is_not_labelled_in_full_nor_replayed():
-    learner, samples = ready_learner()
+def test_without_replay_of_skipped_scans_a_skip_labels_only_what_the_check_needs():
+    learner, samples = ready_learner(replay_skipped_scans=False)
     replay = list(learner._replay)
     fresh = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
     assert learner.update(fresh, stamp=POSE.stamp + 0.05).skipped
     assert fresh._labeler._labels is None  # only what the check needed
     assert len(learner._replay) == len(replay) and all(a is b for a, b in zip(learner._replay, replay))
-    # the behaviour before: every scan labelled and replayed
-    before, _ = ready_learner(replay_skipped_scans=True)
+    # the default: every scan labelled and replayed
+    before, _ = ready_learner()
     last = before._replay[-1]
     fresh = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
     assert before.update(fresh, stamp=POSE.stamp + 0.05).skipped
