@@ -22,7 +22,9 @@ Per collision pair it prints the last `window` seconds: clearance, each robot's 
 the closing speed each one drove, phase, fallback, slack, min_predicted_h, and the verdict on the
 candidate causes of issue 13 (a) static neighbour while both close, (b) the barrier's age, (c) a
 brake fallback, (d) right-hand detours converging, (e) slack, (f) occlusion, each with its number.
-`run_traced(..., controller_factory=...)` lets a script try a modified controller on the same scene.
+`run_traced(..., controller_factory=...)` lets a script try a modified controller on the same scene;
+three prototypes of issue 13's fixes come with it (`prototype_factory`: --robust-margin, --brake-on-slack,
+--hold-depth). What they measured is in docs/decisions.md, "Dense swaps: why they collide".
 """
 
 from __future__ import annotations
