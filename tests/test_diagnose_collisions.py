@@ -11,6 +11,7 @@ from evaluation.diagnose_collisions import (
     constraint_bounds,
     format_report,
     main,
+    prototype_factory,
     robust_condition_factory,
     run_traced,
     summarize,
@@ -82,3 +83,13 @@ def test_the_robust_condition_prototype_raises_only_the_barrier_rows():
             assert np.all(lbg[~barrier_rows] == 0.0)  # dynamics and the initial state: still equalities
     finally:
         controller.close()
+
+
+def test_brake_on_slack_stops_a_robot_whose_solve_needed_slack():
+    """With a threshold below any slack every solve counts as infeasible: nobody moves."""
+    scenario = parse_scenario(HEAD_ON, "head_on")
+    trace = run_traced(scenario, "scan_cbf", until=0.5, controller_factory=prototype_factory(brake_on_slack=-1.0))
+    assert np.all(trace.commands == 0.0)
+    assert set(trace.fallback.ravel()) == {"slack_brake"}
+    moved = run_traced(scenario, "scan_cbf", until=0.5, controller_factory=prototype_factory(hold_depth=True))
+    assert np.all(moved.commands[-1, :, 0] > 0.1)  # out of the band, hold depth is the plain condition
