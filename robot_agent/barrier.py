@@ -150,6 +150,11 @@ class BarrierSettings:
     fit_tolerance: float = 0.5
     """The check passes at most at this share of max_false_safe_rate and max_false_safe_rate_near:
     below 1, so that a subset's noise still leaves the whole scan within the trust thresholds."""
+    lazy_replay_labels: bool = True
+    """With replay_skipped_scans: a skipped scan enters the replay buffer unlabelled (its check
+    labels only what it needs) and a later update labels only the samples it draws from it, the
+    same labels as the full computation's (float32 rounding). False: a skipped scan is labelled
+    in full first (1.9 ms per skip on the bench)."""
     replay_skipped_scans: bool = True
     """True: every scan is labelled in full and enters the replay buffer, skipped or not. False:
     the check labels only what it needs (the unsafe samples' labels, from the returns that can
@@ -256,7 +261,8 @@ class BarrierLearner:
         # Adam is elementwise: one fused step over the flat vector is the per-layer Adam, cheaper.
         self._optimizer = torch.optim.Adam([self._flat], lr=settings.learning_rate, fused=True)
         self._offset = np.zeros(2)
-        self._replay: list[torch.Tensor] = []  # per scan an (N, 4) table: global x, y, label, weight
+        # per scan an (N, 4) table: global x, y, label, weight; or the unlabelled Samples of a skip
+        self._replay: list[torch.Tensor | Samples] = []
         self._stamp = float("nan")
         self.trusted = False
         self.ready = False
@@ -288,14 +294,17 @@ class BarrierLearner:
         s = self.settings
         self._stamp = float(samples.stamp if stamp is None else stamp)
         may_skip = self._may_skip()
-        if s.replay_skipped_scans or not may_skip:
+        lazy = s.replay_skipped_scans and s.lazy_replay_labels
+        if not may_skip or (s.replay_skipped_scans and not lazy):
             self._remember(samples)
         stats = self._check_fit(samples) if may_skip else None
         if stats is not None:
             self._skipped_streak += 1
             self.skipped_total += 1
+            if lazy:  # replayed unlabelled: an update labels only the samples it draws from it
+                self._replay = (self._replay + [samples])[-s.replay_scans :]
         else:
-            if may_skip and not s.replay_skipped_scans:
+            if may_skip and (lazy or not s.replay_skipped_scans):
                 self._remember(samples)
             if s.center_inputs:  # only before training: a skip keeps the weights as exported
                 self._recenter(samples.origin)
@@ -397,12 +406,35 @@ class BarrierLearner:
     def _remember(self, samples: Samples) -> None:
         """Label the scan in full and put it into the replay buffer."""
         s = self.settings
-        labels = torch.as_tensor(samples.labels, dtype=torch.float32)
+        self._replay = (self._replay + [self._table(samples)])[-(s.replay_scans if s.batching == "minibatch" else 1) :]
+
+    def _table(self, samples: Samples, rows: np.ndarray | None = None) -> torch.Tensor:
+        """(n, 4) float32 rows of the training table: global x, y, label, weight (all, or those rows)."""
+        s = self.settings
+        points = samples.points if rows is None else samples.points[rows]
+        distances = samples.distances if rows is None else samples.distances[rows]
+        labels = torch.as_tensor(samples.labels if rows is None else samples.labels_at(rows), dtype=torch.float32)
         weights = torch.where(labels < 0, s.unsafe_weight, 1.0) * torch.where(
-            torch.as_tensor(samples.distances <= s.near_radius), s.near_weight, 1.0
+            torch.as_tensor(distances <= s.near_radius), s.near_weight, 1.0
         )
-        table = torch.cat([torch.as_tensor(samples.points, dtype=torch.float32), labels[:, None], weights[:, None]], 1)
-        self._replay = (self._replay + [table])[-(s.replay_scans if s.batching == "minibatch" else 1) :]
+        return torch.cat([torch.as_tensor(points, dtype=torch.float32), labels[:, None], weights[:, None]], 1)
+
+    def _batches(self, draws: torch.Tensor) -> torch.Tensor:
+        """The replay rows drawn (indices into the scans one after the other), (*draws.shape, 4);
+        an unlabelled scan (a skipped one) is labelled only at the rows drawn from it."""
+        if all(isinstance(entry, torch.Tensor) for entry in self._replay):
+            table = torch.cat(self._replay) if len(self._replay) > 1 else self._replay[0]
+            return table[draws]  # one gather per update, then only the drawn points are transformed
+        flat = draws.reshape(-1)
+        out = torch.empty((len(flat), 4))
+        start = 0
+        for entry in self._replay:
+            n = len(entry)
+            where = torch.nonzero((flat >= start) & (flat < start + n)).squeeze(1)
+            rows = flat[where] - start
+            out[where] = entry[rows] if isinstance(entry, torch.Tensor) else self._table(entry, rows.numpy())
+            start += n
+        return out.reshape(*draws.shape, 4)
 
     def _inputs(self, points: torch.Tensor) -> torch.Tensor:
         offset = torch.as_tensor(self._offset, dtype=torch.float32)
@@ -423,12 +455,13 @@ class BarrierLearner:
     def _train(self, epochs: int) -> None:
         s = self.settings
         self._exported = None
-        table = torch.cat(self._replay) if len(self._replay) > 1 else self._replay[0]
         if s.batching == "minibatch":
-            draws = torch.randint(len(table), (epochs, min(s.batch_size, len(table))), generator=self._generator)
-            batches = table[draws]  # one gather per update, then only the drawn points are transformed
+            n = sum(len(entry) for entry in self._replay)
+            draws = torch.randint(n, (epochs, min(s.batch_size, n)), generator=self._generator)
+            batches = self._batches(draws)
             inputs = self._inputs(batches[..., :2])
         else:
+            table = self._replay[0]
             batches = table[None].expand(epochs, *table.shape)
             inputs = self._inputs(table[:, :2])[None].expand(epochs, len(table), 2)
         unit = s.unsafe_weight == 1.0 and s.near_weight == 1.0  # then every weight is 1: not multiplied

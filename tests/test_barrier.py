@@ -248,12 +248,14 @@ def test_without_replay_of_skipped_scans_a_skip_labels_only_what_the_check_needs
     assert learner.update(fresh, stamp=POSE.stamp + 0.05).skipped
     assert fresh._labeler._labels is None  # only what the check needed
     assert len(learner._replay) == len(replay) and all(a is b for a, b in zip(learner._replay, replay))
-    # the default: every scan labelled and replayed
-    before, _ = ready_learner()
-    last = before._replay[-1]
-    fresh = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
-    assert before.update(fresh, stamp=POSE.stamp + 0.05).skipped
-    assert fresh._labeler._labels is not None and before._replay[-1] is not last
+    # the default: every scan replayed, a skipped one unlabelled (lazy_replay_labels); without
+    # lazy labels it is labelled in full first
+    for lazy in (True, False):
+        before, _ = ready_learner(lazy_replay_labels=lazy)
+        fresh = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
+        assert before.update(fresh, stamp=POSE.stamp + 0.05).skipped
+        assert (fresh._labeler._labels is None) == lazy
+        assert before._replay[-1] is fresh if lazy else before._replay[-1] is not fresh
 
 
 def test_the_snapshot_is_exported_again_only_when_the_weights_change():
@@ -286,3 +288,22 @@ def test_the_gradient_by_hand_is_autograd_s(weighted):
     loss = ((learner.net(x) - labels) ** 2 * (1.0 if weights is None else weights)).mean()
     expected = torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, params)])
     np.testing.assert_allclose(by_hand.numpy(), expected.numpy(), rtol=1e-4, atol=1e-7)
+
+
+def test_a_skipped_scan_replayed_unlabelled_trains_as_a_labelled_one():
+    # lazy_replay_labels: the skipped scans enter the replay unlabelled, and the next update labels
+    # only the rows it draws from them: the same draws and labels, so the same weights
+    runs = []
+    for lazy in (True, False):
+        learner, _ = ready_learner(lazy_replay_labels=lazy)
+        skipped = []
+        for k in range(2):
+            samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
+            assert learner.update(samples, stamp=POSE.stamp + 0.05 * (k + 1)).skipped
+            skipped.append(samples)
+        moved = Pose(POSE.x, POSE.y, POSE.theta, stamp=POSE.stamp + 0.15)
+        scan = circle_scan(moved, center=np.array([0.5, 1.05]), radius=0.2)  # a new obstacle: trained
+        assert not learner.update(sample_scan(scan, moved, SamplingSettings()), stamp=moved.stamp).skipped
+        assert all((s._labeler._labels is None) == lazy for s in skipped)
+        runs.append(learner.snapshot().weights)
+    np.testing.assert_allclose(runs[0], runs[1], atol=1e-5)
