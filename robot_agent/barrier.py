@@ -65,8 +65,8 @@ that contention than wall time):
   needs when `replay_skipped_scans` is off: the labels of the unsafe samples
   (`Samples.negative_labels`, from the returns that can make a sample unsafe) and of its random
   share, and the scan does not enter the replay buffer. On (the default) every scan is labelled
-  and replayed: a replay of trained scans only spans more time, and another robot's old
-  positions lingered in it (a stall in the quick suite).
+  and replayed: with a replay of trained scans only (spread over up to 16 scans instead of 4),
+  2 of 8 random-field episodes stalled that replaying every scan completes (docs/decisions.md).
 - No background training thread: with a stand-in IPOPT solve using h_hat, a training thread
   beside the solver doubled the solve time here (GIL and 2 shared cores). Recommended order, in
   one thread: solve with the snapshot of the previous scan, publish the command, then sample and
@@ -150,18 +150,19 @@ class BarrierSettings:
     fit_tolerance: float = 0.5
     """The check passes at most at this share of max_false_safe_rate and max_false_safe_rate_near:
     below 1, so that a subset's noise still leaves the whole scan within the trust thresholds."""
-    lazy_replay_labels: bool = True
+    lazy_replay_labels: bool = False
     """With replay_skipped_scans: a skipped scan enters the replay buffer unlabelled (its check
     labels only what it needs) and a later update labels only the samples it draws from it, the
-    same labels as the full computation's (float32 rounding). False: a skipped scan is labelled
-    in full first (1.9 ms per skip on the bench)."""
+    same labels as the full computation's (float32 rounding). A skip then costs 0.9 ms less, but
+    the next training update about 3 ms more (up to 3 scans' drawn rows labelled there): p50
+    better, p95 worse, the mean the same (docs/decisions.md), so off: a skipped scan is labelled
+    in full."""
     replay_skipped_scans: bool = True
     """True: every scan is labelled in full and enters the replay buffer, skipped or not. False:
     the check labels only what it needs (the unsafe samples' labels, from the returns that can
     make a sample unsafe, and its random share) and a skipped scan is not replayed, so the buffer
     holds the newest trained scans, spread over up to 4 x (max_skipped_updates + 1) scans: a skip
-    costs 1.7 ms less, but another robot's old positions linger in the buffer longer (one
-    random-field episode of the quick suite stalls with it; docs/decisions.md)."""
+    costs 0.9 ms less, but 2 of 8 random-field episodes stalled with it (docs/decisions.md)."""
     max_skipped_updates: int = 3
     """At most this many skipped updates in a row; the next scan is trained on whatever the check
     says, so the weights never lag the scans by more than this many."""
