@@ -190,6 +190,20 @@ class NetworkBarrier:
         return barrier_export.evaluate_parameters(self.layer_sizes, params, points)
 
 
+@dataclass(frozen=True)
+class _Problem:
+    """One built NLP: its solver, constraint bounds and how many tracked-obstacle slots it has."""
+
+    solver: casadi.Function
+    lbg: np.ndarray
+    ubg: np.ndarray
+    n_tracks: int
+
+    @property
+    def ng(self) -> int:
+        return len(self.lbg)
+
+
 class Nmpc:
     """The NMPC-LBF solver for one robot. Build once; call `solve` every step.
 
@@ -210,12 +224,18 @@ class Nmpc:
         self.n_barrier_params = int(barrier.n_params)
         self.fallbacks = 0
         self.solver_failures = 0
-        self._build()
+        #: tracked moving obstacles the problem can take (track_slots; 0 without the barrier condition)
+        self.n_tracks = settings.track_slots if settings.barrier_condition else 0
+        # One problem without tracks and one with every slot: in open scenes (no track) the solve
+        # does not pay for unused slots (measured: control CPU p50 8.7 vs 6.7 ms with 4 idle slots).
+        self._problems = {k: self._build(k) for k in sorted({0, self.n_tracks})}
+        self._problem = self._problems[0]
         self.reset_warm_start()
 
     # ---- construction -------------------------------------------------------------------------
 
-    def _build(self) -> None:
+    def _build(self, n_tracks: int) -> _Problem:
+        """The NLP with n_tracks tracked-obstacle slots, and its solver."""
         s = self.settings
         n, dt, a = s.horizon, s.dt, s.lookahead
         with_cbc = s.barrier_condition
@@ -226,9 +246,7 @@ class Nmpc:
         q_theta = casadi.MX.sym("q_theta")
         q_scale = casadi.MX.sym("q_scale")
         wb = casadi.MX.sym("barrier", self.n_barrier_params)
-        #: tracked moving obstacles, each with its own time-varying barrier condition (see track_slots)
-        self.n_tracks = s.track_slots if with_cbc else 0
-        tp = casadi.MX.sym("tracks", TRACK_FIELDS * self.n_tracks)
+        tp = casadi.MX.sym("tracks", TRACK_FIELDS * n_tracks)
         params = casadi.vertcat(x_c, x_ref, q_theta, q_scale, wb, tp)
 
         xs = [casadi.MX.sym(f"x{k}", NX) for k in range(n + 1)]
@@ -278,7 +296,7 @@ class Nmpc:
             s_mat = casadi.horzcat(*ss)
         else:
             h_now = s_mat = casadi.DM.zeros(1, n)
-        track_now, track_next = self._track_distances(xs, x_mat, x_next_mat, tp)
+        track_now, track_next = self._track_distances(xs, x_mat, x_next_mat, tp, n_tracks)
         cost = casadi.sum2(
             stage_cost.map(n)(
                 casadi.horzcat(*xs[1:]), u_mat, s_mat, casadi.reshape(h_now, 1, n), x_ref, q_theta, q_scale
@@ -310,7 +328,7 @@ class Nmpc:
                 add_constraint(x - x_c, 0.0, 0.0, True)
             if with_cbc:
                 add_constraint(h_next[k] - (1.0 - s.gamma) * h_now[k] + ss[k], 0.0, inf, False)
-            if self.n_tracks:
+            if n_tracks:
                 conditions = [g1[k] - (1.0 - s.track_gamma) * g0[k] + ss[k] for g0, g1 in zip(track_now, track_next)]
                 add_constraint(casadi.vertcat(*conditions), 0.0, inf, False)
         variables.append(xs[n])
@@ -319,7 +337,6 @@ class Nmpc:
 
         nlp = {"x": casadi.vertcat(*variables), "p": params, "f": cost, "g": casadi.vertcat(*constraints)}
         self._lbx, self._ubx = np.array(lbx), np.array(ubx)
-        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
         self._stage = NX + NU + self.ns
         if s.solver == "fatrop":
             options = {
@@ -349,15 +366,15 @@ class Nmpc:
                     "acceptable_constr_viol_tol": 1e-6,
                 },
             }
-        self._solver = casadi.nlpsol("nmpc_lbf", s.solver, nlp, options)
         self._nw = nlp["x"].shape[0]
-        self._ng = nlp["g"].shape[0]
+        name = f"nmpc_lbf_{n_tracks}_tracks" if n_tracks else "nmpc_lbf"
+        return _Problem(casadi.nlpsol(name, s.solver, nlp, options), np.array(lbg), np.array(ubg), n_tracks)
 
-    def _track_distances(self, xs, x_mat, x_next_mat, tp) -> tuple[list, list]:
+    def _track_distances(self, xs, x_mat, x_next_mat, tp, n_tracks: int) -> tuple[list, list]:
         """Per track slot, g at the stage's point now (time k Ts) and next ((k + 1) Ts): 1 x Np rows.
         As the learned barrier, stage-local for fatrop (next from stage k's own dynamics)."""
         s, n = self.settings, self.settings.horizon
-        if not self.n_tracks:
+        if not n_tracks:
             return [], []
         p, t, trk = casadi.SX.sym("p", 2), casadi.SX.sym("t"), casadi.SX.sym("trk", TRACK_FIELDS)
         centre = trk[0:2] + t * trk[2:4]
@@ -365,7 +382,7 @@ class Nmpc:
         distance = casadi.Function("track_distance", [p, t, trk], [g])
         times = casadi.DM(np.arange(n + 1, dtype=float)[None, :] * s.dt)
         now, nxt = [], []
-        for j in range(self.n_tracks):
+        for j in range(n_tracks):
             row = tp[TRACK_FIELDS * j : TRACK_FIELDS * (j + 1)]
             if s.solver == "fatrop":
                 now.append(distance.map(n)(x_mat[:2, :], times[:, :n], casadi.repmat(row, 1, n)))
@@ -405,7 +422,7 @@ class Nmpc:
         self._prev_states: np.ndarray | None = None
         self._prev_inputs: np.ndarray | None = None
         self._lam_x = np.zeros(self._nw)
-        self._lam_g = np.zeros(self._ng)
+        self._lam_g = np.zeros(self._problem.ng)
 
     def _initial_guess(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = self.settings.horizon
@@ -477,17 +494,19 @@ class Nmpc:
             raise ValueError(f"barrier_params must be {self.n_barrier_params} finite values")
 
         tracks = self._track_rows(state, tracks)
+        self._select_problem(len(tracks))
         guess_states, guess_inputs = self._initial_guess(state)
         w0 = self._pack(guess_states, guess_inputs, np.zeros(s.horizon))
         p = np.concatenate([state, reference, [heading_weight, position_weight_scale], barrier_params, tracks.ravel()])
-        args = dict(x0=w0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
+        problem = self._problem
+        args = dict(x0=w0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=problem.lbg, ubg=problem.ubg)
         if s.solver == "ipopt" and self._prev_inputs is not None:
             args.update(lam_x0=self._lam_x, lam_g0=self._lam_g)
 
         t0 = time.perf_counter()
         try:
-            out = self._solver(**args)
-            stats = self._solver.stats()
+            out = problem.solver(**args)
+            stats = problem.solver.stats()
             converged = bool(stats.get("success", False))
             status = str(stats.get("return_status", stats.get("unified_return_status", "")))
             iterations = int(stats.get("iter_count", -1))
@@ -518,14 +537,25 @@ class Nmpc:
             )
         return self._fall_back(state, barrier_params, status, iterations, solve_ms, tracks)
 
+    def _select_problem(self, n_given: int) -> None:
+        """The problem with tracks if any is given, else the one without; switching keeps the primal
+        warm start (same variables) and restarts the constraint multipliers (other constraints)."""
+        problem = self._problems[self.n_tracks if n_given else 0]
+        if problem is not self._problem:
+            self._problem = problem
+            self._lam_g = np.zeros(problem.ng)
+
     def _track_rows(self, state: np.ndarray, tracks: np.ndarray | None) -> np.ndarray:
-        """The given tracks (at most n_tracks of them, finite) padded with inactive rows: (n_tracks, 5)."""
+        """The given tracks (at most n_tracks, finite) padded with inactive rows to n_tracks rows;
+        no rows at all (the problem without tracks) when none is given."""
         rows = (
             np.zeros((0, TRACK_FIELDS)) if tracks is None else np.asarray(tracks, dtype=float).reshape(-1, TRACK_FIELDS)
         )
         if not np.all(np.isfinite(rows)):
             raise ValueError("tracks must be finite")
         rows = rows[: self.n_tracks]
+        if not len(rows):
+            return rows
         return np.vstack([rows, inactive_tracks(state, self.n_tracks - len(rows))])
 
     def _fall_back(self, state, barrier_params, status, iterations, solve_ms, tracks=None) -> NmpcResult:

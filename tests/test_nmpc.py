@@ -3,6 +3,7 @@ the plan for the barrier used, and failures never reach the robot."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import casadi
@@ -96,6 +97,12 @@ def test_without_condition_the_plan_goes_through_the_wall(wall_barrier):
     assert state[0] > 0.6
 
 
+def replace_solver(nmpc: Nmpc, solver) -> None:
+    """Every problem of the NMPC (with and without tracks) solved by `solver` instead."""
+    nmpc._problems = {k: dataclasses.replace(p, solver=solver) for k, p in nmpc._problems.items()}
+    nmpc._problem = nmpc._problems[nmpc._problem.n_tracks]
+
+
 def test_failed_solve_falls_back_to_shifted_plan_then_brakes(wall_barrier):
     settings = NmpcSettings()
     nmpc = Nmpc(settings, SIZES)
@@ -106,7 +113,7 @@ def test_failed_solve_falls_back_to_shifted_plan_then_brakes(wall_barrier):
     def broken_solver(**_):
         raise RuntimeError("simulated solver crash")
 
-    nmpc._solver = broken_solver
+    replace_solver(nmpc, broken_solver)
     shifted = nmpc.solve(good.states[1], np.array([2.0, 0.0, 0.0]), wall_barrier)
     assert shifted.fallback == FALLBACK_SHIFTED and not shifted.success
     np.testing.assert_allclose(shifted.command, good.inputs[1], atol=1e-9)
@@ -122,7 +129,7 @@ def test_failed_solve_falls_back_to_shifted_plan_then_brakes(wall_barrier):
 
 def test_unusable_iterate_is_rejected(wall_barrier):
     nmpc = Nmpc(NmpcSettings(), SIZES)
-    real = nmpc._solver
+    real = nmpc._problem.solver
 
     class HugeIterate:
         def __call__(self, **kwargs):
@@ -132,7 +139,7 @@ def test_unusable_iterate_is_rejected(wall_barrier):
         def stats(self):
             return {"success": True, "return_status": "Solve_Succeeded", "iter_count": 3}
 
-    nmpc._solver = HugeIterate()
+    replace_solver(nmpc, HugeIterate())
     result = nmpc.solve(lookahead_state(0, 0, 0, 0.05), np.array([2.0, 0.0, 0.0]), wall_barrier)
     assert result.fallback == FALLBACK_BRAKE and all(map(math.isfinite, result.command))
     assert np.all(np.isfinite(result.states))
@@ -195,3 +202,18 @@ def test_an_oncoming_tracked_obstacle_is_kept_clear_along_its_predicted_path(sol
         obstacle[:2] += settings.dt * obstacle[2:4]
         closest = min(closest, math.dist(state[:2], obstacle[:2]) - obstacle[4])
     assert closest < -0.2  # without the track the robot drives into it
+
+
+def test_a_far_track_changes_nothing_and_switching_problems_keeps_solving(open_barrier):
+    """With a track far away the plan equals the one without tracks (the unused-slot problem and the
+    plain one are the same optimum); switching between them warm-starts the primal and succeeds."""
+    settings = NmpcSettings()
+    nmpc, plain = Nmpc(settings, SIZES), Nmpc(settings, SIZES)
+    state, goal = lookahead_state(0.0, 0.0, 0.0, settings.lookahead), np.array([2.0, 0.5, 0.0])
+    far = np.array([[-20.0, 0.0, 0.1, 0.0, 0.4]])
+    for k in range(6):
+        with_track = nmpc.solve(state, goal, open_barrier, tracks=far if k % 2 else None)
+        without = plain.solve(state, goal, open_barrier)
+        assert with_track.success and without.success
+        np.testing.assert_allclose(with_track.states, without.states, atol=2e-3)
+        state = without.states[1]
