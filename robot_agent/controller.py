@@ -34,7 +34,7 @@ Decisions the paper leaves open:
   subgoal off the straight line, the right-hand detour is off (the subgoal is already the way
   around; rotating it aimed the robot at the obstacle's corner). planner "none" is the paper.
 - Moving obstacles (other robots among them): robot_agent.tracker finds small clusters of the
-  scan whose returns land where the planner's grid has seen free space, tracks them with a
+  scan whose returns land where the planner's grid holds no settled obstacle, tracks them with a
   constant-velocity filter, and the NMPC keeps clear of the nearest track_slots of them along
   their predicted paths (a time-varying barrier condition each, see robot_agent.nmpc). Without
   the planner's grid (planner "none") nothing is tracked: the paper's problem.
@@ -331,13 +331,13 @@ class Controller:
 
     def _track(self, scan: Scan, pose: Pose) -> None:
         """Update the moving-obstacle tracks from this scan against the planner's grid as it was
-        before this scan (its free cells are where a return means motion)."""
+        before this scan (a return in a cell that is not a saturated obstacle may be moving)."""
         if self.tracker is None:
             return
         t0 = time.perf_counter()
-        grid, below = self.planner.grid, self.settings.tracker.track_free_evidence
+        grid = self.planner.grid
         if grid.stamp is not None:
-            self.tracker.step(scan, pose, lambda points: grid.seen_free(points, below))
+            self.tracker.step(scan, pose, grid.evidence_at)
         self.tracks = self.tracker.moving(pose.x, pose.y, self.nmpc.n_tracks)
         self.track_ms = 1000 * (time.perf_counter() - t0)
 

@@ -193,12 +193,12 @@ class OccupancyGrid:
     def occupied(self) -> np.ndarray:
         return self.evidence > self.s.planner_occupied
 
-    def seen_free(self, points: np.ndarray, below: float) -> np.ndarray:
-        """Per point (N, 2): its cell is in the window, seen, and its evidence is below `below`."""
+    def evidence_at(self, points: np.ndarray) -> np.ndarray:
+        """Per point (N, 2): the evidence of its cell, 0 (unknown) outside the window."""
         cells = self.cell_of(points)
         inside = self.inside(cells)
         i, j = np.clip(cells[:, 0], 0, self.n - 1), np.clip(cells[:, 1], 0, self.n - 1)
-        return inside & self.seen[i, j] & (self.evidence[i, j] < below)
+        return np.where(inside, self.evidence[i, j], 0.0)
 
     def clearance(self) -> np.ndarray:
         """Distance, m, from each cell centre to the nearest occupied cell centre (inf if none)."""

@@ -2,14 +2,17 @@
 the NMPC's time-varying barrier condition per track (issue 9, part 2; robot_agent.nmpc):
 
     scan, pose -> clusters of consecutive returns (gap < track_cluster_gap, small: not a wall)
-               -> dynamic: a share of the cluster's returns lands where the static grid (the local
-                  planner's, before this scan) has seen free space -> new tracks
+               -> dynamic: the mean evidence of the cells its returns land in (the local
+                  planner's grid, before this scan) is below track_static_evidence -> new tracks
                -> every small cluster may update the track it is nearest to (within the gate)
-               -> tracks moving faster than track_min_speed, nearest first, for the NMPC
+               -> tracks mostly updated by dynamic clusters and faster than track_min_speed,
+                  nearest first, for the NMPC
 
-Why whole clusters: a disc crossing at 0.15 m/s moves 3 cm between two grid updates (cells of
-10 cm), so only its leading edge lands in free cells; judged return by return its centroid and
-size were those of the edge. Nothing is communicated: other robots are tracks like any moving
+Why evidence, and whole clusters: a static pillar's cells saturate (evidence 6, a hit per grid
+update) within about a second; a disc crossing at 0.15 m/s never stays long enough in a 10 cm
+cell (measured mean evidence 2.0-3.4 against 6.0 for a pillar beside it). Judged by seen-free
+cells instead, only the disc's leading edge qualified (14 of 40 updates), and after one miss a
+pillar's grazed edge did too. Nothing is communicated: other robots are tracks like any moving
 obstacle.
 """
 
@@ -34,10 +37,9 @@ class TrackerSettings:
     """Clusters of fewer returns are noise."""
     track_max_radius: float = 0.5
     """Clusters reaching farther than this from their centroid, m, are walls, not objects."""
-    track_dynamic_share: float = 0.2
-    """A cluster with at least this share of its returns in cells the grid has seen free is moving."""
-    track_free_evidence: float = -0.5
-    """A cell whose evidence is below this has been seen free (a ray's miss removes 0.7)."""
+    track_static_evidence: float = 4.0
+    """A cluster whose returns land in cells of mean evidence at least this (the grid saturates at
+    6, a hit adds 1 per update) is static; below it, it may be moving."""
     track_gate: float = 0.5
     """A cluster farther than this from a track's prediction, m, does not update it."""
     track_lifetime_s: float = 1.0
@@ -50,6 +52,9 @@ class TrackerSettings:
     """Centroid noise, m."""
     track_min_speed: float = 0.05
     """Tracks slower than this, m/s, are left to the learned (static) barrier."""
+    track_dynamic_ratio: float = 0.5
+    """A track counts as moving only if at least this share of its updates came from clusters seen
+    moving: a pillar's edge lands in a grazed free cell now and then, a moving disc's every scan."""
     track_range: float = 3.0
     """Tracks farther than this from the robot, m, are not given to the NMPC."""
 
@@ -57,8 +62,10 @@ class TrackerSettings:
         positive = (self.track_cluster_gap, self.track_max_radius, self.track_gate, self.track_lifetime_s)
         if not all(v > 0 for v in positive) or self.track_min_points < 1 or self.track_confirm < 1:
             raise ValueError("track_cluster_gap, track_max_radius, track_gate, track_lifetime_s > 0; counts >= 1")
-        if not (0.0 <= self.track_dynamic_share <= 1.0 and self.track_min_speed >= 0 and self.track_range > 0):
-            raise ValueError("0 <= track_dynamic_share <= 1, track_min_speed >= 0, track_range > 0")
+        if not (self.track_min_speed >= 0 and self.track_range > 0):
+            raise ValueError("track_min_speed >= 0, track_range > 0")
+        if not 0.0 <= self.track_dynamic_ratio <= 1.0:
+            raise ValueError("0 <= track_dynamic_ratio <= 1")
         if not (self.track_accel_std > 0 and self.track_measurement_std > 0):
             raise ValueError("track_accel_std and track_measurement_std must be > 0")
 
@@ -74,6 +81,7 @@ class Track:
     stamp: float  # time of the last update
     t: float  # time the state is predicted to
     updates: int = 1
+    dynamic_updates: int = 1  # updates by a cluster that was itself seen moving
 
     @property
     def position(self) -> np.ndarray:
@@ -87,15 +95,33 @@ class Track:
         return self.state[:2] + dt * self.state[2:]
 
 
-def clusters(points: np.ndarray, settings: TrackerSettings) -> list[np.ndarray]:
-    """Split returns (in ray order) where consecutive ones are farther apart than track_cluster_gap."""
+def cluster_indices(points: np.ndarray, settings: TrackerSettings) -> list[np.ndarray]:
+    """Indices of the returns (in ray order) of each cluster: split where consecutive returns are
+    farther apart than track_cluster_gap; fewer than track_min_points is noise."""
     if len(points) == 0:
         return []
     gaps = np.hypot(*np.diff(points, axis=0).T) > settings.track_cluster_gap
-    parts = np.split(points, np.nonzero(gaps)[0] + 1)
-    if len(parts) > 1 and math.dist(parts[0][0], parts[-1][-1]) <= settings.track_cluster_gap:  # wraps around
-        parts[0] = np.vstack([parts.pop(), parts[0]])
+    parts = np.split(np.arange(len(points)), np.nonzero(gaps)[0] + 1)
+    if len(parts) > 1 and math.dist(points[0], points[-1]) <= settings.track_cluster_gap:  # wraps around
+        parts[0] = np.concatenate([parts.pop(), parts[0]])
     return [p for p in parts if len(p) >= settings.track_min_points]
+
+
+def clusters(points: np.ndarray, settings: TrackerSettings) -> list[np.ndarray]:
+    """The returns of each cluster (see cluster_indices)."""
+    return [points[i] for i in cluster_indices(points, settings)]
+
+
+def occluded(ranges: np.ndarray, rays: np.ndarray, first: int, last: int, margin: float = 0.1) -> bool:
+    """Whether the cluster spanning rays[first]..rays[last] is cut by something in front of it: the
+    ray just outside either end returns closer (by margin) than that end. A wall seen between two
+    pillars' shadows is such a piece, and its centroid slides as the shadows move."""
+    n = len(ranges)
+    for end, outside in ((rays[first], rays[first] - 1), (rays[last], rays[last] + 1)):
+        neighbour = ranges[outside % n]
+        if np.isfinite(neighbour) and neighbour < ranges[end] - margin:
+            return True
+    return False
 
 
 @dataclass(frozen=True)
@@ -108,29 +134,43 @@ class Measurement:
     dynamic: bool
 
 
-def scan_points(scan: Scan, pose: Pose) -> np.ndarray:
-    """The scan's valid returns in the odometry frame, in ray order: (N, 2)."""
+def scan_points(scan: Scan, pose: Pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The scan's valid returns in the odometry frame in ray order (N, 2), their ray indices, and
+    every ray's range (inf where it has no valid return)."""
     ranges = np.asarray(scan.ranges, dtype=np.float64)
     ok = np.isfinite(ranges) & (ranges >= scan.range_min) & (ranges <= scan.range_max)
     angles = scan.angles[ok] + pose.theta
-    return np.column_stack([pose.x + ranges[ok] * np.cos(angles), pose.y + ranges[ok] * np.sin(angles)])
+    points = np.column_stack([pose.x + ranges[ok] * np.cos(angles), pose.y + ranges[ok] * np.sin(angles)])
+    return points, np.nonzero(ok)[0], np.where(ok, ranges, np.inf)
 
 
-def measurements(points: np.ndarray, is_free: Callable[[np.ndarray], np.ndarray], s: TrackerSettings) -> list:
-    """Small clusters of the returns as Measurements; dynamic when enough of them are in free cells."""
+def measurements(
+    points: np.ndarray,
+    evidence: Callable[[np.ndarray], np.ndarray],
+    s: TrackerSettings,
+    rays: np.ndarray | None = None,
+    ranges: np.ndarray | None = None,
+) -> list:
+    """Small, unoccluded clusters of the returns as Measurements (with the rays and ranges of
+    scan_points, clusters cut by something in front are left out); dynamic when the mean evidence
+    of their cells (evidence(points): the static grid's, 0 where unknown) is below
+    track_static_evidence."""
     found = []
-    for cluster in clusters(points, s):
+    for index in cluster_indices(points, s):
+        if rays is not None and occluded(ranges, rays, index[0], index[-1]):
+            continue
+        cluster = points[index]
         centre = cluster.mean(axis=0)
         radius = float(np.max(np.hypot(*(cluster - centre).T)))
         if radius <= s.track_max_radius:
-            dynamic = float(np.mean(is_free(cluster))) >= s.track_dynamic_share
+            dynamic = float(np.mean(evidence(cluster))) < s.track_static_evidence
             found.append(Measurement(centre, radius, dynamic))
     return found
 
 
 class Tracker:
-    """`step(scan, pose, is_free) -> confirmed tracks`; is_free(points) says which world points the
-    static grid holds as seen free (before this scan)."""
+    """`step(scan, pose, evidence) -> confirmed tracks`; evidence(points) is the static grid's
+    evidence at world points (before this scan), 0 where unknown."""
 
     def __init__(self, settings: TrackerSettings = TrackerSettings()):
         self.s = settings
@@ -140,8 +180,9 @@ class Tracker:
     def reset(self) -> None:
         self.tracks = []
 
-    def step(self, scan: Scan, pose: Pose, is_free: Callable[[np.ndarray], np.ndarray]) -> list[Track]:
-        return self.update(measurements(scan_points(scan, pose), is_free, self.s), scan.stamp)
+    def step(self, scan: Scan, pose: Pose, evidence: Callable[[np.ndarray], np.ndarray]) -> list[Track]:
+        points, rays, ranges = scan_points(scan, pose)
+        return self.update(measurements(points, evidence, self.s, rays, ranges), scan.stamp)
 
     def update(self, found: list[Measurement], t: float) -> list[Track]:
         """Predict every track to t, associate each measurement with the nearest prediction within
@@ -174,7 +215,9 @@ class Tracker:
         near = [
             (math.hypot(tr.position[0] - x, tr.position[1] - y) - tr.radius, tr)
             for tr in self.tracks
-            if tr.updates >= self.s.track_confirm and float(np.hypot(*tr.velocity)) >= self.s.track_min_speed
+            if tr.updates >= self.s.track_confirm
+            and tr.dynamic_updates >= self.s.track_dynamic_ratio * tr.updates
+            and float(np.hypot(*tr.velocity)) >= self.s.track_min_speed
         ]
         near = sorted((d, tr.ident, tr) for d, tr in near if d <= self.s.track_range)
         return [tr for _, _, tr in near[:slots]]
@@ -208,3 +251,4 @@ class Tracker:
         track.radius = max(m.radius, 0.9 * track.radius)  # a partial view shrinks it slowly
         track.stamp = t
         track.updates += 1
+        track.dynamic_updates += int(m.dynamic)

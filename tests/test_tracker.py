@@ -1,7 +1,7 @@
 """The moving-obstacle tracker on synthetic scans: a crossing disc is tracked with its velocity, the
-static wall beside it (free in the grid: no) makes no track, a vanished obstacle is dropped, a
-cluster counts as moving by its share of free returns (and is measured whole), and the NMPC gets the
-nearest moving tracks within range; the tracker against a real occupancy grid tells a crossing disc
+static wall beside it (settled in the grid) makes no track, a vanished obstacle is dropped, a
+cluster counts as moving by the evidence of its cells (and is measured whole), and the NMPC gets the
+nearest moving tracks within range; against a real occupancy grid the tracker tells a crossing disc
 from a pillar."""
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ WALL = [(2.5, -2.0, 2.5, 2.0)]
 
 
 def not_the_wall(points: np.ndarray) -> np.ndarray:
-    return points[:, 0] < 2.4  # the static grid holds the wall as occupied, everything else as free
+    """The static grid's evidence: the wall settled (6), everything else unknown (0)."""
+    return np.where(points[:, 0] < 2.4, 0.0, 6.0)
 
 
 def test_a_crossing_disc_is_tracked_with_its_velocity_and_the_wall_is_not():
@@ -46,17 +47,17 @@ def test_clusters_split_at_gaps_and_drop_specks():
     assert [len(p) for p in parts] == [3, 4]
 
 
-def test_a_cluster_is_moving_by_its_share_of_free_returns_and_measured_whole():
+def test_a_cluster_is_moving_by_the_evidence_of_its_cells_and_measured_whole():
     arc = np.column_stack([np.full(10, 2.0), np.linspace(-0.15, 0.15, 10)])  # 10 returns, 3.3 cm apart
-    leading_edge_free = lambda points: points[:, 1] > 0.1  # noqa: E731 - 2 of 10 in free cells
-    (m,) = measurements(arc, leading_edge_free, TrackerSettings(track_dynamic_share=0.2))
+    crossing = lambda points: np.where(points[:, 1] > 0.1, -1.0, 3.0)  # noqa: E731 - mean 2.2: not settled
+    (m,) = measurements(arc, crossing, TrackerSettings())
     assert m.dynamic
     np.testing.assert_allclose(m.centre, (2.0, 0.0), atol=1e-12)  # the whole cluster, not its edge
     assert abs(m.radius - 0.15) < 1e-9
-    (m,) = measurements(arc, leading_edge_free, TrackerSettings(track_dynamic_share=0.3))
-    assert not m.dynamic
+    (m,) = measurements(arc, lambda points: np.full(len(points), 6.0), TrackerSettings())
+    assert not m.dynamic  # a saturated obstacle
     wall = np.column_stack([np.full(60, 2.0), np.linspace(-1.5, 1.5, 60)])
-    assert measurements(wall, lambda points: np.ones(len(points), bool), TrackerSettings()) == []
+    assert measurements(wall, lambda points: np.zeros(len(points)), TrackerSettings()) == []
 
 
 def test_the_nmpc_gets_the_nearest_moving_tracks_within_range():
@@ -72,11 +73,10 @@ def test_the_nmpc_gets_the_nearest_moving_tracks_within_range():
 def test_against_a_real_grid_a_crossing_disc_is_tracked_and_a_pillar_is_not():
     grid, tracker, pose = OccupancyGrid(), Tracker(), Pose(0.0, 0.0, 0.0)
     pillar = (1.5, 1.2, 0.15)
-    is_free = lambda points: grid.seen_free(points, TrackerSettings().track_free_evidence)  # noqa: E731
     for k in range(60):  # 3 s at 20 Hz; the grid integrates at 5 Hz as the planner does
         t = 0.05 * k
         scan = cast(pose, WALL, [pillar, (1.8, -0.9 + 0.15 * t, 0.18)], stamp=t)
-        tracks = tracker.step(scan, pose, is_free) if grid.stamp is not None else []
+        tracks = tracker.step(scan, pose, grid.evidence_at) if grid.stamp is not None else []
         if k % 4 == 0:
             grid.integrate(scan, pose)
     moving = tracker.moving(0.0, 0.0, slots=4)
