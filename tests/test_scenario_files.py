@@ -14,7 +14,17 @@ from world_server.scenario import ROBOT_RADIUS, load_scenario
 
 FILES = sorted(SCENARIOS.glob("*.toml"))
 MIN_PASSAGE = 0.6  # m
-EXPECTED = {"scenario1_static", "scenario2_four_robots", "moving_obstacle", "swap8"}
+EXPECTED = {
+    "scenario1_static",
+    "scenario2_four_robots",
+    "moving_obstacle",
+    "swap8",
+    "doorway",
+    "u_trap",
+    "fast_crossing",
+    "swap32",
+    "swap48",
+}
 
 
 def test_the_required_scenarios_exist():
