@@ -11,8 +11,9 @@ the agent's --flags) go on top of it.
   |d_rs - d_lidar| - delta along each ray ("paper"), its training (20 full-batch Adam steps on
   the newest scan), its order (train on the scan, then solve: Algorithm 1) and its cost without
   the project's deadlock breaking (detour_angle 0, side_bias 0), without its local planner
-  (planner "none": the NMPC heads straight for the goal) and without tracked moving obstacles
-  (track_slots 0). The paper's Np, Ts, Q, R, gamma,
+  (planner "none": the NMPC heads straight for the goal), without tracked moving obstacles
+  (track_slots 0) and with its soft condition (slack_tolerance 1e9: no brake on slack).
+  The paper's Np, Ts, Q, R, gamma,
   delta, S, network, learning rate and epochs are already the defaults. Kept from the project,
   because the paper leaves them open or DESIGN requires them: the start-up hold until the barrier
   is trusted, the fallback when a solve fails, the slack on the barrier condition, the modified
@@ -49,6 +50,7 @@ _BASE: dict[str, dict[str, Any]] = {
         "side_bias": 0.0,
         "planner": "none",
         "track_slots": 0,
+        "slack_tolerance": 1e9,
     },
     "scan_cbf": {"barrier_source": "scan"},
     "dwa": {},

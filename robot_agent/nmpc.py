@@ -47,11 +47,13 @@ vector changes.
 Parameters: current state, reference, heading weight and the barrier's parameters (the network's
 weights, or the scan's returns), so the solver is never rebuilt. Failures never reach the robot:
 a failed or unusable solve resets the warm start and falls back to the shifted previous plan if
-it still satisfies the condition under the current barrier, else brakes.
+it still satisfies the condition under the current barrier, else brakes; a solve that kept its
+condition only with more than slack_tolerance of slack brakes (fallback "slack_brake").
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -65,6 +67,7 @@ from robot_agent.settings import NmpcSettings
 
 NX, NU = 3, 2
 FALLBACK_NONE, FALLBACK_SHIFTED, FALLBACK_BRAKE = "", "shifted_plan", "brake"
+FALLBACK_SLACK = "slack_brake"  # converged, but only by giving up the barrier condition (slack_tolerance)
 _UNUSABLE = 1e3  # any state or input larger than this (m, rad, m/s) is a diverged iterate
 _CBC_TOLERANCE = 1e-4  # a plan "satisfies the condition" up to this, in barrier units
 
@@ -522,6 +525,9 @@ class Nmpc:
             if out is not None:
                 self._lam_x = np.asarray(out["lam_x"]).ravel()
                 self._lam_g = np.asarray(out["lam_g"]).ravel()
+            max_slack = float(np.max(slack, initial=0.0))
+            if max_slack > s.slack_tolerance:
+                return self._slack_brake(state, barrier_params, status, iterations, solve_ms, max_slack)
             h = self.barrier_along(states, barrier_params) if s.barrier_condition else np.full(len(states), np.nan)
             return NmpcResult(
                 command=self._clip(inputs[0]),
@@ -557,6 +563,16 @@ class Nmpc:
         if not len(rows):
             return rows
         return np.vstack([rows, inactive_tracks(state, self.n_tracks - len(rows))])
+
+    def _slack_brake(self, state, barrier_params, status, iterations, solve_ms, max_slack) -> NmpcResult:
+        """The solve kept its condition only with slack: brake instead of driving on through the band
+        (a braking robot is a static obstacle its neighbours' conditions handle exactly). The warm
+        start is kept: the next solve starts from this one."""
+        self.fallbacks += 1
+        inputs = np.zeros((self.settings.horizon, NU))
+        states = rollout(state, inputs, self.settings.dt, self.settings.lookahead)
+        result = self._fallback_result(states, inputs, barrier_params, FALLBACK_SLACK, status, iterations, solve_ms)
+        return dataclasses.replace(result, success=True, max_slack=max_slack)
 
     def _fall_back(self, state, barrier_params, status, iterations, solve_ms, tracks=None) -> NmpcResult:
         """Solver failed: reset the warm start; shifted previous plan if still safe, else brake."""

@@ -73,6 +73,12 @@ class NmpcSettings:
     slack_weight: float = 1e4
     """L1 weight on the barrier condition's slack (>= 0). A hard condition is locally infeasible on
     about 2% of steps when h_hat is slightly negative at the robot; 1e4 keeps the slack ~1e-3."""
+    slack_tolerance: float = 1e-3
+    """A solve that needed more slack than this (its barrier condition was infeasible: the robot is
+    inside the band and cannot climb out, typically boxed in by others) is not applied: the robot
+    brakes (fallback "slack_brake"), the warm start is kept. Driving on with the slack pushed the
+    neighbours deeper in dense swaps (docs/decisions.md, "Dense swaps"). A large value (1e9, the
+    paper method's) keeps the paper's soft condition."""
     side_bias: float = 0.3
     """Deadlock breaking without communication: a cost side_bias * w * sigma((h_on - h)/h_width)
     that, where the barrier is close to active, prefers turning right (w < 0: the look-ahead point
@@ -110,6 +116,7 @@ class NmpcSettings:
             (self.lookahead > 0, "lookahead a must be > 0 (w must enter the barrier condition)"),
             (self.v_max > 0 and self.w_max > 0, "v_max and w_max must be > 0"),
             (self.slack_weight > 0, "slack_weight must be > 0"),
+            (self.slack_tolerance >= 0, "slack_tolerance must be >= 0"),
             (self.side_bias >= 0 and self.side_bias_h_width > 0, "side_bias >= 0, side_bias_h_width > 0"),
             (self.track_slots >= 0 and 0 < self.track_gamma <= 1, "track_slots >= 0, 0 < track_gamma <= 1"),
             (self.solver in ("fatrop", "ipopt"), "solver must be 'fatrop' or 'ipopt'"),

@@ -61,7 +61,12 @@ def test_paper_settings_are_the_papers_and_keep_the_rest():
     assert paper.train_before_solve and paper.detour_angle == 0.0 and paper.nmpc.side_bias == 0.0
     assert paper.nmpc.track_slots == 0 and paper.local_planner.planner == "none"
     # everything else is the defaults (which are the paper's Np, Ts, Q, R, gamma, delta, S, network)
-    projects = dict(side_bias=default.nmpc.side_bias, track_slots=default.nmpc.track_slots)
+    assert paper.nmpc.slack_tolerance >= 1e9
+    projects = dict(
+        side_bias=default.nmpc.side_bias,
+        track_slots=default.nmpc.track_slots,
+        slack_tolerance=default.nmpc.slack_tolerance,
+    )
     assert dataclasses.replace(paper.nmpc, **projects) == default.nmpc
     assert paper.goal_gain_radius == default.goal_gain_radius and paper.barrier.epochs == 20
 

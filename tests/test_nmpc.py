@@ -16,6 +16,7 @@ from robot_agent.barrier import BarrierLearner, BarrierSettings
 from robot_agent.nmpc import (
     FALLBACK_BRAKE,
     FALLBACK_SHIFTED,
+    FALLBACK_SLACK,
     Nmpc,
     barrier_condition_values,
     batched_barrier,
@@ -217,3 +218,18 @@ def test_a_far_track_changes_nothing_and_switching_problems_keeps_solving(open_b
         assert with_track.success and without.success
         np.testing.assert_allclose(with_track.states, without.states, atol=2e-3)
         state = without.states[1]
+
+
+def test_a_solve_that_needs_slack_brakes_unless_the_tolerance_is_the_papers(wall_barrier):
+    """Inside the band (a barrier that calls everything unsafe) the condition holds only with slack:
+    the robot brakes (slack_brake, warm start kept, counted as a fallback); the paper's soft condition
+    (slack_tolerance 1e9) drives on."""
+    unsafe = wall_barrier.copy()
+    unsafe[barrier_export.n_weights(SIZES) - 1] -= 0.5  # output bias: h below -0.2 everywhere near
+    state, goal = lookahead_state(0.0, 0.0, 0.0, 0.05), np.array([0.5, 0.0, 0.0])
+    nmpc = Nmpc(NmpcSettings(), SIZES)
+    braked = nmpc.solve(state, goal, unsafe)
+    assert braked.fallback == FALLBACK_SLACK and braked.command == (0.0, 0.0) and braked.max_slack > 1e-3
+    assert nmpc.fallbacks == 1 and nmpc.solver_failures == 0 and nmpc._prev_inputs is not None
+    soft = Nmpc(NmpcSettings(slack_tolerance=1e9), SIZES).solve(state, goal, unsafe)
+    assert soft.fallback == "" and soft.success and abs(soft.command[0]) > 0.01  # backs away from the wall
