@@ -127,7 +127,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
     control, update, sample, solve, iterations, planner, tracker = [], [], [], [], [], [], []
     train = []  # the update's training share (training, checking and judging), wall ms
     control_cpu, update_cpu, step_cpu, false_safe, skipped, untrusted = [], [], [], [], 0, 0
-    fallbacks = failures = navigating = 0
+    fallbacks = failures = navigating = tracked = 0
     try:
         for scan, pose in zip(sequence.scans, sequence.poses):
             p0, c0, t0 = time.process_time(), time.thread_time(), time.perf_counter()
@@ -149,6 +149,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
                 solve.append(d.solve_ms)
                 planner.append(controller.plan_ms)  # the grid and the search run every planner_period steps
                 tracker.append(controller.track_ms)
+                tracked += bool(result.tracks)  # the scene is static: every moving track is a false one
                 iterations.append(d.solver_iterations)
                 step_cpu.append(1000 * (p2 - p0))
                 stats = getattr(controller.learner, "last_stats", None)
@@ -179,6 +180,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
         "solve_ms": _stats(solve),
         "planner_ms": _stats(planner),
         "tracker_ms": _stats(tracker),
+        "moving_track_steps": tracked,
         "sample_ms": _stats(sample),
         "train_ms": _stats(train),
         "iterations": _stats(iterations),
@@ -244,6 +246,7 @@ def _table(results: dict[str, dict]) -> str:
         ("local planner p95 ms", lambda r: r["planner_ms"]["p95"]),
         ("tracker mean ms", lambda r: r["tracker_ms"]["mean"]),
         ("tracker p95 ms", lambda r: r["tracker_ms"]["p95"]),
+        ("steps with moving tracks", lambda r: r.get("moving_track_steps", 0)),
         ("iterations p50", lambda r: r["iterations"]["p50"]),
         ("skipped updates", lambda r: r["skipped_updates"]),
         ("untrusted steps", lambda r: r["untrusted_steps"]),
