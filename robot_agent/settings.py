@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import difflib
 import functools
 import inspect
 import math
@@ -420,6 +421,13 @@ def _coerce(name: str, kind: Any, value: Any) -> Any:
     return value
 
 
+def _known_hint(key: str, leaves: Mapping[str, Any]) -> str:
+    """The closest known setting names (one line: there are over a hundred), and where all are."""
+    close = difflib.get_close_matches(str(key), list(leaves), n=3, cutoff=0.6)
+    where = f"`nmpc-lbf agent --help` lists all {len(leaves)}"
+    return f"did you mean {', '.join(close)}? ({where})" if close else where
+
+
 def settings_from_overrides(overrides: Mapping[str, Any], base: ControllerSettings | None = None) -> ControllerSettings:
     """`base` (default: the defaults) with flat overrides {field name: value} applied.
 
@@ -431,7 +439,7 @@ def settings_from_overrides(overrides: Mapping[str, Any], base: ControllerSettin
     changes: dict[str | None, dict[str, Any]] = {}
     for key, value in overrides.items():
         if key not in leaves:
-            raise SettingsError(f"unknown controller setting {key!r}; known: {', '.join(sorted(leaves))}")
+            raise SettingsError(f"unknown controller setting {key!r}; {_known_hint(key, leaves)}")
         group, f, kind = leaves[key]
         changes.setdefault(group, {})[key] = _coerce(key, kind, value)
     try:
