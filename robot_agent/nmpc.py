@@ -48,7 +48,9 @@ Parameters: current state, reference, heading weight and the barrier's parameter
 weights, or the scan's returns), so the solver is never rebuilt. Failures never reach the robot:
 a failed or unusable solve resets the warm start and falls back to the shifted previous plan if
 it still satisfies the condition under the current barrier, else brakes; a solve that kept its
-condition only with more than slack_tolerance of slack brakes (fallback "slack_brake").
+condition only with more than slack_tolerance of slack brakes (fallback "slack_brake"), unless a
+tracked obstacle, as predicted, would reach the robot standing still within the horizon (then the
+solve's evading plan is applied: braking in a disc's path was hit, standard moving/000).
 """
 
 from __future__ import annotations
@@ -526,7 +528,7 @@ class Nmpc:
                 self._lam_x = np.asarray(out["lam_x"]).ravel()
                 self._lam_g = np.asarray(out["lam_g"]).ravel()
             max_slack = float(np.max(slack, initial=0.0))
-            if max_slack > s.slack_tolerance:
+            if max_slack > s.slack_tolerance and not self._standing_is_hit(state, tracks):
                 return self._slack_brake(state, barrier_params, status, iterations, solve_ms, max_slack)
             h = self.barrier_along(states, barrier_params) if s.barrier_condition else np.full(len(states), np.nan)
             return NmpcResult(
@@ -563,6 +565,16 @@ class Nmpc:
         if not len(rows):
             return rows
         return np.vstack([rows, inactive_tracks(state, self.n_tracks - len(rows))])
+
+    def _standing_is_hit(self, state: np.ndarray, tracks: np.ndarray) -> bool:
+        """Whether a tracked obstacle, as predicted, reaches the robot within the horizon if it stands
+        still: then braking is no refuge and the solve's plan (evading, with slack) is applied."""
+        if not len(tracks):
+            return False
+        s = self.settings
+        times = np.arange(s.horizon + 1) * s.dt
+        g = track_distances(np.tile(state[:2], (s.horizon + 1, 1)), times, tracks)
+        return bool(np.any(g.min(axis=1) < 0.0) and np.any(g[:, -1] < g[:, 0]))
 
     def _slack_brake(self, state, barrier_params, status, iterations, solve_ms, max_slack) -> NmpcResult:
         """The solve kept its condition only with slack: brake instead of driving on through the band

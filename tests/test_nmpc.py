@@ -233,3 +233,15 @@ def test_a_solve_that_needs_slack_brakes_unless_the_tolerance_is_the_papers(wall
     assert nmpc.fallbacks == 1 and nmpc.solver_failures == 0 and nmpc._prev_inputs is not None
     soft = Nmpc(NmpcSettings(slack_tolerance=1e9), SIZES).solve(state, goal, unsafe)
     assert soft.fallback == "" and soft.success and abs(soft.command[0]) > 0.01  # backs away from the wall
+
+
+def test_no_slack_brake_where_standing_still_is_hit_by_a_tracked_obstacle(wall_barrier):
+    """Inside the band with a disc coming at the robot: braking would leave it in the disc's way,
+    so the solve's plan (with slack) is applied and the robot moves; without the disc it brakes."""
+    unsafe = wall_barrier.copy()
+    unsafe[barrier_export.n_weights(SIZES) - 1] -= 0.5
+    state, goal = lookahead_state(0.0, 0.0, 0.0, 0.05), np.array([0.5, 0.0, 0.0])
+    oncoming = np.array([[0.45, 0.0, -0.3, 0.0, 0.3]])  # reaches the standing robot in about 0.5 s
+    assert Nmpc(NmpcSettings(), SIZES).solve(state, goal, unsafe).fallback == FALLBACK_SLACK
+    evading = Nmpc(NmpcSettings(), SIZES).solve(state, goal, unsafe, tracks=oncoming)
+    assert evading.fallback == "" and evading.success and abs(evading.command[0]) > 0.01
