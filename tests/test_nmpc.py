@@ -41,18 +41,23 @@ def wall_scan(distance: float, rays: int = 360) -> Scan:
     return Scan(ranges, 0.0, 2 * math.pi / rays, 0.12, 3.5, 0.0)
 
 
-@pytest.fixture(scope="module")
-def wall_barrier() -> np.ndarray:
-    """Barrier parameters learned (until trusted) from a wall 0.6 m ahead of the robot."""
+def learned_wall_barrier(distance: float) -> np.ndarray:
+    """Barrier parameters learned (until trusted) from a wall `distance` m ahead of the robot."""
     torch.set_num_threads(1)
     learner = BarrierLearner(BarrierSettings())
-    samples = sample_scan(wall_scan(0.6), Pose(0.0, 0.0, 0.0))
+    samples = sample_scan(wall_scan(distance), Pose(0.0, 0.0, 0.0))
     for _ in range(200):
         learner.update(samples, 0.0)
         if learner.trusted:
             break
     assert learner.trusted, "the learner never trusted a plain wall"
     return barrier_export.barrier_parameters(learner.snapshot())
+
+
+@pytest.fixture(scope="module")
+def wall_barrier() -> np.ndarray:
+    """A wall 0.6 m ahead of the robot."""
+    return learned_wall_barrier(0.6)
 
 
 def test_batched_barrier_equals_exported_function():
@@ -158,15 +163,8 @@ def test_non_finite_inputs_are_rejected_clearly(wall_barrier):
 
 @pytest.fixture(scope="module")
 def open_barrier() -> np.ndarray:
-    """Barrier parameters learned from a wall 3 m ahead: free space around the robot."""
-    torch.set_num_threads(1)
-    learner = BarrierLearner(BarrierSettings())
-    samples = sample_scan(wall_scan(3.0), Pose(0.0, 0.0, 0.0))
-    for _ in range(200):
-        learner.update(samples, 0.0)
-        if learner.trusted:
-            break
-    return barrier_export.barrier_parameters(learner.snapshot())
+    """A wall 3 m ahead: free space around the robot."""
+    return learned_wall_barrier(3.0)
 
 
 def test_track_distances_follow_the_constant_velocity_prediction():
