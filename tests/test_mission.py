@@ -17,6 +17,7 @@ import tomllib
 
 import numpy as np
 import pytest
+import tomli_w
 from conftest import REPO
 from mcap.reader import make_reader
 
@@ -128,6 +129,13 @@ class GroundTruth:
 def test_killed_agent_stops_its_robot_the_other_reaches_and_a_restarted_agent_resumes(processes, router, tmp_path):
     mcap = tmp_path / "run.mcap"
     g = goals()
+    # Lockstep waits only for live agents: once tb3_2 has reached and answers at once, simulated time
+    # runs far ahead of the wall clock while tb3_1's agent restarts (a few seconds: torch, two NLPs,
+    # the start-up hold). A long duration leaves the restarted robot its drive to the goal.
+    scenario = tmp_path / "two_robots_long.toml"
+    data = tomllib.loads(SCENARIO.read_text())
+    data["world"]["duration"] = 400.0
+    scenario.write_text(tomli_w.dumps(data))
     agent = lambda robot: ("agent", "--robot", robot, "--goal", *map(str, g[robot]), "--connect", router)
     with open_session(router) as session:
         watch = GroundTruth(session)
@@ -137,7 +145,7 @@ def test_killed_agent_stops_its_robot_the_other_reaches_and_a_restarted_agent_re
         victim = processes.start("tb3_1", *agent("tb3_1"), ready="agent ready", timeout=120)
         processes.start("tb3_2", *agent("tb3_2"), ready="agent ready", timeout=120)
         world = processes.start(
-            "world", "world", str(SCENARIO), "--connect", router, "--wait-agents", "60", ready="world ready"
+            "world", "world", str(scenario), "--connect", router, "--wait-agents", "60", ready="world ready"
         )
         watch.wait_moved("tb3_1", -1.0, 0.4)
         victim.send_signal(signal.SIGKILL)
