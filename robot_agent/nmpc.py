@@ -452,7 +452,7 @@ class Nmpc:
         ok = np.all(np.isfinite(h)) and np.all(barrier_condition_values(h, s.gamma) >= -_CBC_TOLERANCE)
         if ok and tracks is not None and len(tracks):
             g = track_distances(states[:, :2], np.arange(len(states)) * s.dt, tracks)
-            ok = all(np.all(barrier_condition_values(row, s.track_gamma) >= -_CBC_TOLERANCE) for row in g)
+            ok = np.all(barrier_condition_values(g.T, s.track_gamma) >= -_CBC_TOLERANCE)
         return bool(ok)
 
     def _usable(self, states: np.ndarray, inputs: np.ndarray, slack: np.ndarray) -> bool:
@@ -539,7 +539,7 @@ class Nmpc:
                 status=status,
                 iterations=iterations,
                 solve_ms=solve_ms,
-                max_slack=float(np.max(slack, initial=0.0)),
+                max_slack=max_slack,
                 min_predicted_h=float(np.min(h)),
                 fallback=FALLBACK_NONE,
             )

@@ -107,11 +107,6 @@ def cluster_indices(points: np.ndarray, settings: TrackerSettings) -> list[np.nd
     return [p for p in parts if len(p) >= settings.track_min_points]
 
 
-def clusters(points: np.ndarray, settings: TrackerSettings) -> list[np.ndarray]:
-    """The returns of each cluster (see cluster_indices)."""
-    return [points[i] for i in cluster_indices(points, settings)]
-
-
 def occluded(ranges: np.ndarray, rays: np.ndarray, first: int, last: int, margin: float = 0.1) -> bool:
     """Whether the cluster spanning rays[first]..rays[last] is cut by something in front of it: the
     ray just outside either end returns closer (by margin) than that end. A wall seen between two
@@ -176,9 +171,6 @@ class Tracker:
         self.s = settings
         self.tracks: list[Track] = []
         self._next = 0
-
-    def reset(self) -> None:
-        self.tracks = []
 
     def step(self, scan: Scan, pose: Pose, evidence: Callable[[np.ndarray], np.ndarray]) -> list[Track]:
         points, rays, ranges = scan_points(scan, pose)

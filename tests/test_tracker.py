@@ -11,7 +11,7 @@ from test_local_planner import cast
 
 from robot_agent.local_planner import OccupancyGrid
 from robot_agent.observation import Pose
-from robot_agent.tracker import Measurement, Tracker, TrackerSettings, clusters, measurements
+from robot_agent.tracker import Measurement, Tracker, TrackerSettings, cluster_indices, measurements
 
 WALL = [(2.5, -2.0, 2.5, 2.0)]
 
@@ -43,7 +43,7 @@ def test_a_vanished_obstacle_is_dropped_after_its_lifetime():
 
 def test_clusters_split_at_gaps_and_drop_specks():
     points = np.array([[0, 0], [0.05, 0], [0.1, 0], [1.0, 0], [1.05, 0], [1.1, 0], [1.15, 0], [3, 3]], float)
-    parts = clusters(points, TrackerSettings())
+    parts = [points[i] for i in cluster_indices(points, TrackerSettings())]
     assert [len(p) for p in parts] == [3, 4]
 
 
