@@ -21,7 +21,10 @@ Decisions the paper leaves open:
   controls the look-ahead point p = axle + a (cos th, sin th). The reference for p is therefore the
   goal shifted by a along the current heading, so the axle (not p) converges to the goal. Within
   `reached_radius` (< e_ref) of the goal the robot stops and holds (phase "reached"); it resumes
-  only if it is pushed out beyond e_ref.
+  only if it is pushed out beyond e_ref. Within goal_align_radius the heading is also pulled onto
+  the goal's bearing (or its opposite, to back in): p's cost alone barely pays for the turn when
+  the goal is beside or behind the robot, which then crept past its goal (goal_align_weight 0 is
+  the paper).
 - Deadlocks (robots nose to nose, symmetric crossings): the right-hand rule, without any
   communication. While the straight path to the goal is blocked in the learned barrier, the goal
   direction is rotated clockwise (ControllerSettings.detour_angle), and the NMPC cost prefers
@@ -264,7 +267,7 @@ class Controller:
             self.nmpc.reset_warm_start()
             self.stale_brakes += 1
         elif phase == PHASE_NAVIGATING:
-            reference, heading_weight = self._reference(theta, self._heading_point())
+            reference, heading_weight = self._reference(axle, self._heading_point())
             reference = self._detour(reference, state, params, goal_distance)
             solve = self.nmpc.solve(
                 state,
@@ -378,19 +381,37 @@ class Controller:
             return self.goal
         return self.subgoal
 
-    def _reference(self, theta: float, target: tuple[float, ...] | None = None) -> tuple[np.ndarray, float]:
+    def _reference(self, axle: np.ndarray, target: tuple[float, ...] | None = None) -> tuple[np.ndarray, float]:
         """Reference for the look-ahead point: the target (default the goal) shifted by a along the
-        heading it will have. A subgoal (2 values) carries no heading."""
+        heading it will have. A subgoal (2 values) carries no heading; a goal without one, near
+        enough, the heading that faces it (see _goal_alignment)."""
         target = self.goal if target is None else target
+        theta = float(axle[2])
         a = self.settings.nmpc.lookahead
         if len(target) == 3:
             goal_theta = theta + math.remainder(target[2] - theta, 2 * math.pi)
             weight = self.settings.nmpc.q_weights[2]
         else:
-            goal_theta, weight = theta, 0.0
+            goal_theta, weight = self._goal_alignment(axle, target)
         return np.array(
             [target[0] + a * math.cos(goal_theta), target[1] + a * math.sin(goal_theta), goal_theta]
         ), weight
+
+    def _goal_alignment(self, axle: np.ndarray, target: tuple[float, ...]) -> tuple[float, float]:
+        """(heading, weight) that turn the robot's axis onto the goal when it is near
+        (e_ref < distance <= goal_align_radius) and the target is the goal itself: the bearing of
+        the goal, or its opposite when reversing is allowed and that is nearer (so it backs in).
+        Elsewhere (theta, 0): no heading cost."""
+        s, theta = self.settings, float(axle[2])
+        goal_distance = math.hypot(target[0] - axle[0], target[1] - axle[1])
+        near = s.nmpc.e_ref < goal_distance <= s.goal_align_radius
+        if s.goal_align_weight <= 0 or not near or self.goal is None or tuple(target[:2]) != tuple(self.goal[:2]):
+            return theta, 0.0
+        bearing = math.atan2(target[1] - axle[1], target[0] - axle[0])
+        error = math.remainder(bearing - theta, 2 * math.pi)
+        if s.nmpc.allow_reverse and abs(error) > math.pi / 2:
+            error = math.remainder(error + math.pi, 2 * math.pi)
+        return theta + error, s.goal_align_weight
 
     def _detour(self, reference, state, params, goal_distance) -> np.ndarray:
         """The right-hand rule: rotate the reference clockwise about the robot while the straight

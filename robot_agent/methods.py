@@ -12,7 +12,8 @@ the agent's --flags) go on top of it.
   the newest scan), its order (train on the scan, then solve: Algorithm 1) and its cost without
   the project's deadlock breaking (detour_angle 0, side_bias 0), without its local planner
   (planner "none": the NMPC heads straight for the goal), without tracked moving obstacles
-  (track_slots 0) and with its soft condition (slack_tolerance 1e9: no brake on slack).
+  (track_slots 0), with its soft condition (slack_tolerance 1e9: no brake on slack) and its
+  fixed Q near the goal (goal_align_weight 0: no pull of the heading onto the goal).
   The paper's Np, Ts, Q, R, gamma,
   delta, S, network, learning rate and epochs are already the defaults. Kept from the project,
   because the paper leaves them open or DESIGN requires them: the start-up hold until the barrier
@@ -51,6 +52,7 @@ _BASE: dict[str, dict[str, Any]] = {
         "planner": "none",
         "track_slots": 0,
         "slack_tolerance": 1e9,
+        "goal_align_weight": 0.0,
     },
     "scan_cbf": {"barrier_source": "scan"},
     "dwa": {},

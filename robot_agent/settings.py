@@ -268,6 +268,15 @@ class ControllerSettings:
     robot arriving sideways stalled 0.1-0.2 m from its goal (measured). 0 disables."""
     goal_gain_max: float = 16.0
     """Upper bound of that scale."""
+    goal_align_weight: float = 1.0
+    """Within goal_align_radius of the goal (and beyond e_ref), the NMPC's heading is pulled with
+    this weight toward the bearing of the goal (or its opposite, nearer, when reversing is
+    allowed), as Nav2 DWB's GoalAlign critic does. The look-ahead point's quadratic cost alone
+    barely rewards turning when the goal is beside or behind the robot: a robot 0.25 m past its
+    goal, the goal at 90 deg to its side, crept at 0.01 m/s for 20 s (corridor4/000, measured).
+    0 disables (the paper)."""
+    goal_align_radius: float = 0.6
+    """Axle distance to the goal, m, within which goal_align_weight applies."""
     detour_angle: float = 0.9
     """Deadlock breaking without communication, the right-hand rule (as in Zhou et al., buffered
     Voronoi cells, RA-L 2017): when the straight line to the goal is blocked in the learned
@@ -287,6 +296,8 @@ class ControllerSettings:
     after the command is out (Controller.learn), so the latency is the solve alone."""
 
     def __post_init__(self) -> None:
+        if not (self.goal_align_weight >= 0 and self.goal_align_radius >= 0):
+            raise SettingsError("goal_align_weight and goal_align_radius must be >= 0")
         if self.barrier_source not in ("learned", "scan", "none"):
             raise SettingsError(f"barrier_source must be 'learned', 'scan' or 'none', got {self.barrier_source!r}")
         if self.barrier_source == "none" and self.nmpc.barrier_condition:

@@ -121,3 +121,41 @@ def test_axle_within_reached_radius_holds_still():
     assert result.diagnostics.phase == "reached" and result.command == (0.0, 0.0)
     assert result.diagnostics.goal_distance_m == pytest.approx(0.03)
     assert 0.0 < result.diagnostics.barrier_age_s <= 0.1 + 1e-9  # the previous scan's barrier
+
+
+def drive(controller: Controller, seconds: float) -> float | None:
+    """Unicycle closed loop in an open ring (3 m all round) from (0, 0, 0): the simulated time at
+    which the controller says "reached", or None."""
+    x = y = theta = 0.0
+    dt = controller.settings.nmpc.dt
+    for k in range(int(seconds / dt)):
+        result = controller.step(ring_scan(3.0, stamp=dt * k), Pose(x, y, theta, dt * k))
+        controller.learn()
+        if result.diagnostics.phase == "reached":
+            return dt * k
+        v, w = result.command
+        x, y, theta = x + v * math.cos(theta) * dt, y + v * math.sin(theta) * dt, theta + w * dt
+    return None
+
+
+def test_goal_beside_the_robot_is_reached_by_turning_onto_it():
+    """A goal 0.4 m to the robot's right: the look-ahead point's cost alone barely pays for the turn
+    (measured 9.8 s, with the start-up hold); the goal alignment turns the robot's axis onto it."""
+    aligned = drive(Controller(settings_from_overrides({}), goal=(0.0, -0.4)), 4.0)
+    unaligned = drive(Controller(settings_from_overrides({"goal_align_weight": 0.0}), goal=(0.0, -0.4)), 4.0)
+    assert aligned is not None and unaligned is None
+
+
+def test_goal_alignment_faces_the_goal_or_backs_in_only_near_it():
+    controller = Controller(ControllerSettings(), goal=(0.0, 0.3))
+    axle = np.array([0.0, 0.0, 0.0])
+    reference, weight = controller._reference(axle)
+    assert weight == ControllerSettings().goal_align_weight and reference[2] == pytest.approx(math.pi / 2)
+    assert reference[:2] == pytest.approx([0.0, 0.3 + controller.settings.nmpc.lookahead])
+    behind = controller._reference(np.array([0.3, 0.3, 0.2]))  # goal at pi: reverse onto it
+    assert behind[1] > 0 and behind[0][2] == pytest.approx(0.0)
+    assert controller._reference(np.array([0.0, -1.0, 0.0]))[1] == 0.0  # beyond goal_align_radius
+    assert controller._reference(np.array([0.0, 0.25, 0.0]))[1] == 0.0  # within e_ref
+    assert controller._reference(axle, (1.0, 1.0))[1] == 0.0  # a subgoal: no heading
+    forward_only = Controller(settings_from_overrides({"allow_reverse": False}), goal=(0.0, 0.3))
+    assert forward_only._reference(np.array([0.3, 0.3, 0.2]))[0][2] == pytest.approx(math.pi)
