@@ -190,6 +190,8 @@ def test_the_shipped_layout_shows_what_the_viewer_serves():
     served = lambda topic: type_of_key(topic[1:]) is not None or topic.endswith(derived)  # noqa: E731
     three_d = next(v for k, v in panels.items() if k.startswith("3D!"))
     assert all(served(t) for t in three_d["topics"]) and "/world/markers" in three_d["topics"]
+    for shown in ("nmpc/plan", "nmpc/local_path", "nmpc/subgoal", "nmpc/tracks"):
+        assert f"/tb3_1/{shown}" in three_d["topics"], shown
     fields = {name for name, _ in TYPESTORE.fielddefs["nmpc_lbf_msgs/msg/NmpcDiagnostics"][1]}
     plotted = {p["value"] for k, v in panels.items() if k.startswith("Plot!") for p in v["paths"]}
     assert {p.rpartition(".")[2] for p in plotted} == {"goal_distance_m", "solve_ms"} <= fields
