@@ -281,7 +281,8 @@ def test_zenoh_drops_a_message_over_16_mib_on_receipt_in_every_project_config(tm
     ):
         sub = subscriber_session.declare_subscriber("big", lambda s: got.append(len(s.payload)))
         time.sleep(0.5)
-        publisher = publisher_session.declare_publisher("big")
+        # BLOCK: the default (drop when the queue is full) may drop the 16 MiB one on a loaded machine
+        publisher = publisher_session.declare_publisher("big", congestion_control=zenoh.CongestionControl.BLOCK)
         publisher.put(b"a" * 100)
         for size in (MAX_MESSAGE_SIZE - 1024, MAX_MESSAGE_SIZE + 1024 * 1024, 10 * MAX_MESSAGE_SIZE // 8):
             publisher.put(b"b" * size)
