@@ -73,7 +73,7 @@ from robot_agent.observation import Pose, Scan, checked_goal
 from robot_agent.sampling import sample_scan
 from robot_agent.scan_barrier import ScanBarrier
 from robot_agent.settings import ControllerSettings
-from robot_agent.tracker import Track, Tracker
+from robot_agent.tracker import Track, Tracker, scan_points
 
 PHASE_IDLE, PHASE_LEARNING, PHASE_NAVIGATING, PHASE_REACHED = "idle", "learning", "navigating", "reached"
 
@@ -158,6 +158,7 @@ class Controller:
         self._snapshot = self.learner.snapshot() if self.learner is not None else None
         self._params = barrier_export.barrier_parameters(self._snapshot) if self._snapshot is not None else None
         self.detour = 0.0  # 0..1, share of detour_angle applied now
+        self._returns: np.ndarray | None = None  # this scan's returns in the odometry frame (detour_ignores_static)
         self.plan_ms = 0.0  # wall time of the last local planner call, ms
         self.track_ms = 0.0  # wall time of the last tracker update, ms
         self._last_update: tuple[object, float, float] = (None, 0.0, 0.0)
@@ -254,6 +255,8 @@ class Controller:
 
         phase = self._phase(goal_distance, ready)
         self._track(scan, pose)
+        if self.settings.detour_ignores_static and self.planner is not None:
+            self._returns = scan_points(scan, pose)[0]
         if self.planner is not None and self.goal is not None:
             t_plan = time.perf_counter()
             planned = self.planner.step(scan, pose, self.goal)
@@ -428,8 +431,10 @@ class Controller:
         if distance > 1e-6 and goal_distance > 2 * s.nmpc.e_ref and not planned:
             reach = min(distance, s.detour_probe)
             probes = state[:2] + np.outer(np.linspace(0.1, 1.0, 8) * reach, to_goal / distance)
-            h_min = float(np.min(self.barrier_model.evaluate(params, probes)))
-            blocked = float(np.clip((s.detour_h_on - h_min) / s.detour_h_on, 0.0, 1.0))
+            h = np.asarray(self.barrier_model.evaluate(params, probes))
+            blocked = float(np.clip((s.detour_h_on - float(np.min(h))) / s.detour_h_on, 0.0, 1.0))
+            if blocked > 0 and self._blocked_by_static(probes[int(np.argmin(h))]):
+                blocked = 0.0
         self.detour = max(blocked, self.detour - s.detour_release)
         if self.detour <= 0.0:
             return reference
@@ -437,6 +442,17 @@ class Controller:
         c, si = math.cos(angle), math.sin(angle)
         rotated = state[:2] + np.array([c * to_goal[0] - si * to_goal[1], si * to_goal[0] + c * to_goal[1]])
         return np.array([rotated[0], rotated[1], reference[2]])
+
+    def _blocked_by_static(self, probe: np.ndarray) -> bool:
+        """Whether the scan's returns that make the barrier low at `probe` (within delta +
+        detour_h_on of it) are settled obstacles in the planner's grid (detour_ignores_static)."""
+        s, returns = self.settings, self._returns
+        if not s.detour_ignores_static or self.planner is None or returns is None or self.planner.grid.stamp is None:
+            return False
+        near = returns[np.hypot(*(returns - probe).T) <= s.sampling.delta + s.detour_h_on]
+        if not len(near):
+            return False
+        return float(np.mean(self.planner.grid.evidence_at(near))) >= s.tracker.track_static_evidence
 
     def _position_scale(self, goal_distance: float) -> float:
         s = self.settings
