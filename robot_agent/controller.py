@@ -30,9 +30,9 @@ Decisions the paper leaves open:
   direction is rotated clockwise (ControllerSettings.detour_angle), and the NMPC cost prefers
   w < 0 where the barrier is nearly active (NmpcSettings.side_bias). Every robot thus passes on
   the right and head-on pairs or crossings circulate. detour_angle = side_bias = 0 is the paper.
-  With the planner, returns its grid holds as settled (walls, door posts) do not count as
-  blocking (detour_ignores_static): the planner routes round those, and rotating the reference
-  into a door post stalled a robot in a narrow door.
+  Optionally (detour_ignores_static, off: it deadlocked a 32-robot swap), returns the planner's
+  grid holds as settled (walls, door posts) do not count as blocking: rotating the reference into
+  a door post stalled a robot in a narrow door.
 - Local minima (a wall with a door, a cup, an obstacle across the straight line): with planner
   "grid" (the default) robot_agent.local_planner builds an occupancy grid from this robot's own
   scans and gives a subgoal on a path to the goal; the NMPC's reference is that subgoal instead of

@@ -290,14 +290,15 @@ class ControllerSettings:
     """How far ahead along the straight path to the goal the barrier is probed, m."""
     detour_release: float = 0.02
     """Per step decay of the detour once the path clears, so it does not chatter (0.02: 2.5 s)."""
-    detour_ignores_static: bool = True
+    detour_ignores_static: bool = False
     """With the local planner: the straight path counts as blocked only by returns that the
     planner's grid does not hold as settled (mean evidence below track_static_evidence, the
     tracker's test). A door post or a wall the line passes within delta then never rotates the
-    reference into it (the planner routes round static obstacles); robots still do. Measured:
-    doorway_narrow/001, where a robot stood 15 s and more in the door with the detour full,
-    reaches in 21.2 s; the standard suite 61/61 against 60/61 without (docs/decisions.md, "Goal
-    approach"). False: every low barrier value on the line rotates the reference."""
+    reference into it (the planner routes round static obstacles); robots still do. Measured
+    (docs/decisions.md, "Goal approach"): doorway_narrow/001, where a robot stood 15 s and more in
+    the door with the detour full, reaches in 21.2 s, and every standard family but swap32 61/61
+    against 60/61; but swap32/000 deadlocks (31/32, one robot still for 20 s at 81.8 s; 32/32
+    without). Off until that is understood."""
     train_before_solve: bool = False
     """The paper's order: sample and train on the new scan, then solve (barrier age 0, latency =
     update + solve). Default false: solve with the barrier of the previous scan (age Ts) and train

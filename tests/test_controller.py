@@ -164,7 +164,7 @@ def test_goal_alignment_faces_the_goal_or_backs_in_only_near_it():
 def test_detour_ignores_a_blockage_the_grid_holds_as_static_but_not_a_new_one():
     """detour_ignores_static: returns in settled cells of the planner's grid (a wall seen for
     seconds) do not count as blocking the straight line; returns that just appeared (a robot) do."""
-    controller = Controller(ControllerSettings(), goal=(2.0, 0.0))  # the default
+    controller = Controller(settings_from_overrides({"detour_ignores_static": True}), goal=(2.0, 0.0))
     for k in range(60):  # a ring of returns 1 m round the robot, seen for 3 s: settled
         controller.step(ring_scan(1.0, stamp=0.05 * k), Pose(0.0, 0.0, 0.0, 0.05 * k))
         controller.learn()
@@ -174,6 +174,6 @@ def test_detour_ignores_a_blockage_the_grid_holds_as_static_but_not_a_new_one():
     ranges[-8:], ranges[:9] = 0.5, 0.5  # something new 0.5 m ahead
     controller.step(scan_with(ranges, stamp=3.0), Pose(0.0, 0.0, 0.0, 3.0))
     assert not controller._blocked_by_static(np.array([0.45, 0.0]))
-    plain = Controller(settings_from_overrides({"detour_ignores_static": False}), goal=(2.0, 0.0))
+    plain = Controller(ControllerSettings(), goal=(2.0, 0.0))  # off by default
     plain.step(ring_scan(1.0), Pose(0.0, 0.0, 0.0, 0.0))
     assert not plain._blocked_by_static(np.array([0.9, 0.0]))
