@@ -18,21 +18,26 @@ import time
 
 import pytest
 from conftest import REPO
+from nmpc_log.mcap_io import iter_messages
 from test_mission import EVENT, ODOMETRY, TWIST, read_mcap
 
 from nmpc_lbf.processes import free_port, nmpc_lbf_command, spawn, wait_for_line
 from nmpc_lbf.secure import secure_init
-from nmpc_lbf.wire.codec import seconds_from_stamp
 
 SCENARIO = REPO / "tests" / "data" / "two_robots.toml"
 ROBOTS = {"tb3_1": ("1.0", "0.5"), "tb3_2": ("1.0", "-0.5")}
-DT = 0.05
 CUT = 3.0  # s the agents' link is down
+CUT_MARGIN = 0.3  # s after the cut a command already on the wire may still arrive
 
 pytestmark = [
     pytest.mark.integration,
     pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None, reason="needs root and iproute2"),
 ]
+
+
+def receive_times(path, key: str) -> list[int]:
+    """Receive times (ns, wall clock) of the messages on `key`, in log-time order."""
+    return [m.log_time for m in iter_messages(path, keys=[key])]
 
 
 def ip(*args: str) -> None:
@@ -149,11 +154,13 @@ def test_three_hosts_over_mtls_survive_a_cut_link_to_the_agents(processes, hosts
         "sim", "world", "world", str(SCENARIO), *identity("world"), "--step-timeout", "0.5", ready="world ready"
     )
     wait_for_line(processes.log_dir / "world.log", "t=5.0 s", 120, world)
+    cut_from = time.time_ns()
     hosts.set_link("agents", "down")
     try:
         time.sleep(CUT)
     finally:
         hosts.set_link("agents", "up")
+        cut_to = time.time_ns()
     assert world.wait(240) == 0, processes.log("world")
     recorder.send_signal(2)
     recorder.wait(30)
@@ -166,25 +173,19 @@ def test_three_hosts_over_mtls_survive_a_cut_link_to_the_agents(processes, hosts
     run = read_mcap(mcap, topics)
     assert [e.detail for e in run["world/events"] if e.kind == "run_finished"] == ["all_reached"]
     assert "collision" not in [e.kind for e in run["world/events"]]
+    # Judged by receive time (wall clock) at the recorder, on the sim host: commands the agents
+    # send for scans that reach them late, after the link is up again, carry the old stamps, so
+    # stamps cannot tell which steps the world stepped without them.
+    inside = (cut_from + int(CUT_MARGIN * 1e9), cut_to)
     for robot in ROBOTS:
-        poses = {
-            round(seconds_from_stamp(m.header.stamp) / DT): (m.pose.pose.position.x, m.pose.pose.position.y)
-            for m in run[f"{robot}/ground_truth"]
-        }
-        answered = {round(seconds_from_stamp(m.header.stamp) / DT) for m in run[f"{robot}/cmd_vel"]}
-        steps = sorted(poses)
-        # the longest stretch of steps without an answer from this robot's agent: the cut
-        best, start_of = 0, None
-        run_start, length = None, 0
-        for step in steps[:-1]:
-            if step in answered:
-                run_start, length = None, 0
-                continue
-            run_start = step if run_start is None else run_start
-            length += 1
-            if length > best:
-                best, start_of = length, run_start
-        assert best >= 3, f"{robot}: no stretch of unanswered steps; the cut did not reach the agents"
-        moved = math.dist(poses[start_of], poses[start_of + best])
-        print(f"\n{robot}: link cut {CUT:.0f} s wall -> {best} steps without its commands, moved {moved:.4f} m")
+        late = [t for t in receive_times(mcap, f"{robot}/cmd_vel") if inside[0] <= t <= inside[1]]
+        assert not late, f"{robot}: {len(late)} commands arrived while its agent's link was down"
+        during = [
+            (m.pose.pose.position.x, m.pose.pose.position.y)
+            for m, t in zip(run[f"{robot}/ground_truth"], receive_times(mcap, f"{robot}/ground_truth"))
+            if inside[0] <= t <= inside[1]
+        ]
+        assert len(during) >= 3, f"{robot}: the world stepped {len(during)} times during the cut"
+        moved = math.dist(during[0], during[-1])
+        print(f"\n{robot}: link cut {CUT:.0f} s wall -> {len(during)} steps without its commands, moved {moved:.4f} m")
         assert moved < 0.02, f"{robot} moved {moved:.3f} m while its agent was cut off"
