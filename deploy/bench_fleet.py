@@ -14,7 +14,8 @@ time and no robot meets another), runs it with the launcher's machinery in realt
 - the agents' own step time (diagnostics step_ms) p95, and each agent process's RSS and PSS.
 - agent CPU per step: the agent processes' CPU time (user + system) per wall second and agent,
   divided by the steps it answered per wall second: the mean cost of a control step, everything
-  included (a p50 / p95 needs the agent to report its own per-step CPU time).
+  included; and cpu_ms_per_step p50 / p95, which each agent reports itself (diagnostics cpu_ms:
+  its process CPU time, every thread, from one control step's start to the next).
   `--compare KEY=VALUE ...` runs every fleet size again with those settings, in turn, and prints the ratios.
 
 The first `warmup_s` of simulation time (start-up, barrier learning with the robot held still)
@@ -69,6 +70,9 @@ class FleetResult:
     robots_moving: int  # robots that actually drove (so the agents were solving, not idling)
     cpu_cores: dict  # role -> CPU seconds per wall second (agents: all of them); "machine": every process's
     agent_cpu_ms_per_step: float = float("nan")  # mean agent process CPU time per control step (Ts of wall time)
+    # the agents' own measure (diagnostics cpu_ms: process CPU time, all threads, per control cycle)
+    cpu_ms_per_step_p50: float = float("nan")
+    cpu_ms_per_step_p95: float = float("nan")
     config: str = "default"  # the controller overrides this row ran with
 
 
@@ -113,6 +117,7 @@ def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
     scans: dict[str, dict[int, int]] = {r: {} for r in robots}  # stamp -> first receive time (ns)
     cmds: dict[str, dict[int, int]] = {r: {} for r in robots}
     step_ms: list[float] = []
+    cpu_ms: list[float] = []  # the agents' own process CPU time per control cycle (diagnostics cpu_ms)
     start: dict[str, tuple[float, float]] = {}
     last: dict[str, tuple[float, float]] = {}
     keys = [f"{r}/{k}" for r in robots for k in ("scan", "cmd_vel", "nmpc/diagnostics", "ground_truth")]
@@ -127,7 +132,10 @@ def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
         elif kind == "cmd_vel":
             cmds[robot].setdefault(stamp, m.log_time)
         elif kind == "nmpc/diagnostics" and stamp >= warmup_ns:
-            step_ms.append(decode(m.data, m.typename).step_ms)
+            diagnostics = decode(m.data, m.typename)
+            step_ms.append(diagnostics.step_ms)
+            if diagnostics.cpu_ms > 0:  # 0: the agent's first step, no cycle before it
+                cpu_ms.append(diagnostics.cpu_ms)
         elif kind == "ground_truth":
             p = decode(m.data, m.typename).pose.pose.position
             start.setdefault(robot, (p.x, p.y))
@@ -148,7 +156,13 @@ def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
                 answered_steps += 1
     moving = sum(1 for r in robots if r in start and np.hypot(*np.subtract(last[r], start[r])) > 0.2)
     return dict(
-        steps=steps, missed=missed, answered=answered_steps, latency_ms=latency_ms, step_ms=step_ms, moving=moving
+        steps=steps,
+        missed=missed,
+        answered=answered_steps,
+        latency_ms=latency_ms,
+        step_ms=step_ms,
+        cpu_ms=cpu_ms,
+        moving=moving,
     )
 
 
@@ -264,6 +278,8 @@ def run_fleet(n: int, settings: FleetBenchSettings, workdir: Path, interrupted: 
         agent_cpu_ms_per_step=round(1000 * TS * cores["agent"] / n / (a["answered"] / a["steps"]), 2)
         if "agent" in cores and a["answered"]
         else float("nan"),
+        cpu_ms_per_step_p50=round(percentile(a["cpu_ms"], 50), 2),
+        cpu_ms_per_step_p95=round(percentile(a["cpu_ms"], 95), 2),
         config=" ".join(f"{k}={v}" for k, v in settings.agent) or "default",
     )
 
@@ -286,14 +302,16 @@ def machine() -> dict:
 def table(results: list[FleetResult]) -> str:
     lines = [
         f"{'agents':>6} {'steps':>6} {'missed':>6} {'missed %':>8} {'lat p50 ms':>10} {'lat p95 ms':>10} "
-        f"{'lat max ms':>10} {'step p95 ms':>11} {'cpu ms/st':>9} {'RSS MB':>7} {'PSS MB':>7} {'moving':>6}  cores used"
+        f"{'lat max ms':>10} {'step p95 ms':>11} {'cpu ms/st':>9} {'cpu p50':>7} {'cpu p95':>7} {'RSS MB':>7} "
+        f"{'PSS MB':>7} {'moving':>6}  cores used"
     ]
     for r in results:
         pss = "-" if r.pss_mb_per_agent is None else f"{r.pss_mb_per_agent:.0f}"
         lines.append(
             f"{r.agents:>6} {r.steps:>6} {r.missed:>6} {100 * r.missed_fraction:>8.2f} {r.latency_ms_p50:>10.1f} "
             f"{r.latency_ms_p95:>10.1f} {r.latency_ms_max:>10.1f} {r.agent_step_ms_p95:>11.1f} "
-            f"{r.agent_cpu_ms_per_step:>9.1f} {r.rss_mb_per_agent:>7.0f} {pss:>7} {r.robots_moving:>6}  "
+            f"{r.agent_cpu_ms_per_step:>9.1f} {r.cpu_ms_per_step_p50:>7.1f} {r.cpu_ms_per_step_p95:>7.1f} "
+            f"{r.rss_mb_per_agent:>7.0f} {pss:>7} {r.robots_moving:>6}  "
             + " ".join(f"{role} {c:.2f}" for role, c in sorted(r.cpu_cores.items()))
             + f"  [{r.config}]"
         )
@@ -400,7 +418,8 @@ def main(argv: list[str]) -> int:
                 results.append(result)
                 print(
                     f"{n} agents [{result.config}]: {result.missed}/{result.steps} missed, latency p95 "
-                    f"{result.latency_ms_p95:.1f} ms, agent CPU {result.agent_cpu_ms_per_step:.1f} ms/step "
+                    f"{result.latency_ms_p95:.1f} ms, agent CPU {result.agent_cpu_ms_per_step:.1f} ms/step (mean), "
+                    f"cpu_ms_per_step p50/p95 {result.cpu_ms_per_step_p50:.1f}/{result.cpu_ms_per_step_p95:.1f} "
                     f"({time.monotonic() - t0:.0f} s)",
                     flush=True,
                 )
@@ -411,7 +430,9 @@ def main(argv: list[str]) -> int:
         if r.config != base and r.agents in first:
             print(
                 f"{r.agents} agents, [{r.config}] / [{base}]: agent CPU per step "
-                f"{r.agent_cpu_ms_per_step / first[r.agents].agent_cpu_ms_per_step:.2f}, latency p95 "
+                f"{r.agent_cpu_ms_per_step / first[r.agents].agent_cpu_ms_per_step:.2f}, cpu_ms_per_step p50 "
+                f"{r.cpu_ms_per_step_p50 / first[r.agents].cpu_ms_per_step_p50:.2f} p95 "
+                f"{r.cpu_ms_per_step_p95 / first[r.agents].cpu_ms_per_step_p95:.2f}, latency p95 "
                 f"{r.latency_ms_p95 / first[r.agents].latency_ms_p95:.2f}"
             )
     best = max((r.agents for r in results if r.missed == 0 and r.config == base), default=0)

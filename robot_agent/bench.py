@@ -127,9 +127,10 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
     control, update, sample, solve, iterations, planner, tracker = [], [], [], [], [], [], []
     train = []  # the update's training share (training, checking and judging), wall ms
     control_cpu, update_cpu, step_cpu, false_safe, skipped, untrusted = [], [], [], [], 0, 0
-    fallbacks = failures = navigating = tracked = 0
+    fallbacks = failures = navigating = tracked = learned = 0
     try:
         for scan, pose in zip(sequence.scans, sequence.poses):
+            updates = controller.updates
             p0, c0, t0 = time.process_time(), time.thread_time(), time.perf_counter()
             result = controller.step(scan, pose)
             c1, t1 = time.thread_time(), time.perf_counter()
@@ -153,7 +154,8 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
                 iterations.append(d.solver_iterations)
                 step_cpu.append(1000 * (p2 - p0))
                 stats = getattr(controller.learner, "last_stats", None)
-                skipped += bool(getattr(stats, "skipped", False))
+                skipped += controller.updates > updates and bool(getattr(stats, "skipped", False))
+                learned += controller.updates > updates
                 untrusted += not d.barrier_trusted
                 false_safe.append(d.false_safe_rate)
             update.append(update_ms)
@@ -174,6 +176,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
         # process CPU time (every thread) of step + learn, the agent's whole controller cost per step
         "cpu_ms_per_step": _stats(step_cpu),
         "skipped_updates": skipped,
+        "updates": learned,  # barrier updates run on navigating steps (trained or skipped)
         # how well the barrier in use fits (over the navigating steps): a speed-up must not lose it
         "untrusted_steps": untrusted,
         "false_safe_rate": _stats(false_safe),
@@ -248,6 +251,7 @@ def _table(results: dict[str, dict]) -> str:
         ("tracker p95 ms", lambda r: r["tracker_ms"]["p95"]),
         ("steps with moving tracks", lambda r: r.get("moving_track_steps", 0)),
         ("iterations p50", lambda r: r["iterations"]["p50"]),
+        ("barrier updates", lambda r: r["updates"]),
         ("skipped updates", lambda r: r["skipped_updates"]),
         ("untrusted steps", lambda r: r["untrusted_steps"]),
         ("false-safe rate p50 %", lambda r: 100 * r["false_safe_rate"]["p50"]),

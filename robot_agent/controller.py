@@ -110,6 +110,7 @@ class Diagnostics:
     fallbacks_total: int
     solver_failures_total: int
     goal_distance_m: float
+    cpu_ms: float = 0.0  # the agent process's CPU time of the previous control cycle (the node fills it in)
 
 
 @dataclass(frozen=True)
@@ -165,6 +166,7 @@ class Controller:
         self.plan_ms = 0.0  # wall time of the last local planner call, ms
         self.track_ms = 0.0  # wall time of the last tracker update, ms
         self._last_update: tuple[object, float, float] = (None, 0.0, 0.0)
+        self.updates = 0  # barrier updates run (trained or skipped by the fit check)
         if goal is not None:
             self.set_goal(goal)
         # The solver and torch leave a large heap of long-lived objects; the collector's older
@@ -204,6 +206,7 @@ class Controller:
         t1 = time.perf_counter()
         # A scan without one valid ray teaches nothing: keep the previous barrier (it ages).
         stats = self.learner.update(samples, scan.stamp) if len(samples) else None
+        self.updates += stats is not None
         t2 = time.perf_counter()
         label_ms = samples.label_ms  # labelling happens inside update: count it as sampling
         self._last_update = (stats, 1000 * (t1 - t0) + label_ms, 1000 * (t2 - t1) - label_ms)
@@ -211,6 +214,14 @@ class Controller:
         if self._snapshot is None or snapshot.weights is not self._snapshot.weights:
             self._params = barrier_export.barrier_parameters(snapshot)  # a skip keeps the weights
         self._snapshot = snapshot
+
+    def _learns_on(self, scan: Scan, ready: bool) -> bool:
+        """Whether `learn` trains on this scan: always during start-up; else when, without it, the
+        barrier would be more than learn_period Ts old at the next step (ControllerSettings)."""
+        period = self.settings.learn_period
+        if period == 1 or not ready or self._snapshot is None or not math.isfinite(self._snapshot.stamp):
+            return True
+        return scan.stamp - self._snapshot.stamp > (period - 1) * self.settings.nmpc.dt + 1e-9
 
     def close(self) -> None:
         """Release the learner's resources (a background thread, if any)."""
@@ -237,6 +248,7 @@ class Controller:
         theta = self._unwrap(pose.theta)
         axle = np.array([pose.x, pose.y, theta])
         stats, sample_ms, train_ms = self._last_update
+        self._last_update = (stats, 0.0, 0.0)  # each update's times are reported once
 
         if self.learner is not None:
             trusted = bool(self.learner.trusted)
@@ -297,7 +309,7 @@ class Controller:
             min_h = float(self.barrier_model.evaluate(params, state[None, :2])[0])
         else:
             min_h = 0.0
-        if not self.settings.train_before_solve:
+        if not self.settings.train_before_solve and self._learns_on(scan, ready):
             self._pending = (scan, pose)
         diagnostics = Diagnostics(
             step=self._step,

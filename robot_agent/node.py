@@ -302,12 +302,13 @@ def tracks_msg(key: int, tracks, frame: str = PLAN_FRAME, lifetime_s: float = 0.
     return msg_class(MARKER_ARRAY)(markers=markers)
 
 
-def diagnostics_msg(key: int, diagnostics, frame: str = PLAN_FRAME) -> object:
-    fields = dataclasses.asdict(diagnostics)
+def diagnostics_msg(key: int, diagnostics, frame: str = PLAN_FRAME, cpu_ms: float = 0.0) -> object:
+    """The controller's diagnostics (non-finite values as 0) and the node's cpu_ms of the last cycle."""
+    fields = dict(dataclasses.asdict(diagnostics), cpu_ms=cpu_ms)
     for name, value in fields.items():
         if isinstance(value, float) and not math.isfinite(value):
             fields[name] = 0.0
-    return msg_class(DIAGNOSTICS)(header=_header(key, frame), **fields)
+    return default_msg(DIAGNOSTICS, header=_header(key, frame), **fields)
 
 
 def barrier_msg(snapshot, frame: str = PLAN_FRAME) -> object:
@@ -489,6 +490,7 @@ class AgentNode:
         self.last_barrier_t = -math.inf
         self.last_local_path = None
         self.steps = 0
+        self.cycle_cpu_start: float | None = None  # process CPU time at the start of the last control step
         self.dt = float(getattr(getattr(getattr(controller, "settings", None), "nmpc", None), "dt", 0.05))
         self.token = None
         fast = dict(express=True)
@@ -608,6 +610,7 @@ class AgentNode:
                 self.warn("goal", "goal %s rejected: %s", goal, exc)
 
     def control_step(self, key: int, scan: Scan, pose: Pose) -> None:
+        cpu_ms = self._cycle_cpu_ms()
         try:
             result = self.controller.step(scan, pose)
         except Exception as exc:  # noqa: BLE001 - brake rather than die or stay silent
@@ -621,7 +624,7 @@ class AgentNode:
         self.steps += 1
         try:
             self.plan_pub.put(encode(plan_msg(key, result.plan, self.dt, self.frame), PATH))
-            self.diag_pub.put(encode(diagnostics_msg(key, result.diagnostics, self.frame), DIAGNOSTICS))
+            self.diag_pub.put(encode(diagnostics_msg(key, result.diagnostics, self.frame, cpu_ms), DIAGNOSTICS))
             if getattr(result, "subgoal", None) is not None:
                 self.subgoal_pub.put(encode(subgoal_msg(key, result.subgoal, self.frame), POINT_STAMPED))
                 path = getattr(result, "local_path", None)
@@ -640,6 +643,13 @@ class AgentNode:
         except Exception as exc:  # noqa: BLE001 - the command is out; telemetry must not kill the loop
             self.warn("telemetry", "could not publish plan/diagnostics/barrier: %r", exc)
         self.learn()
+
+    def _cycle_cpu_ms(self) -> float:
+        """Process CPU time (all threads) since the previous control step started, ms; 0 at first.
+        It covers that step, its learning and telemetry, and the Zenoh threads' work meanwhile."""
+        now = time.process_time()
+        last, self.cycle_cpu_start = self.cycle_cpu_start, now
+        return 0.0 if last is None else 1000.0 * (now - last)
 
     def learn(self) -> None:
         """Train on the scan just answered, now that its command is out (off the latency path)."""

@@ -299,6 +299,12 @@ class ControllerSettings:
     the door with the detour full, reaches in 21.2 s, and every standard family but swap32 61/61
     against 60/61; but swap32/000 deadlocks (31/32, one robot still for 20 s at 81.8 s; 32/32
     without). Off until that is understood."""
+    learn_period: int = 1
+    """Learn on a scan only when the barrier in use would otherwise be older than learn_period Ts
+    at the next step: 1 learns on every scan (age Ts, the default), 2 on every other one (age Ts
+    or 2 Ts, the bar; half the sampling and training). While the barrier is not yet trusted
+    (start-up) every scan is learned. A scan the agent skips (it fell behind) ages the barrier as
+    before, and a barrier older than 2 Ts is never used (the robot brakes)."""
     train_before_solve: bool = False
     """The paper's order: sample and train on the new scan, then solve (barrier age 0, latency =
     update + solve). Default false: solve with the barrier of the previous scan (age Ts) and train
@@ -307,6 +313,10 @@ class ControllerSettings:
     def __post_init__(self) -> None:
         if not (self.goal_align_weight >= 0 and self.goal_align_radius >= 0):
             raise SettingsError("goal_align_weight and goal_align_radius must be >= 0")
+        if self.learn_period not in (1, 2):
+            raise SettingsError(
+                f"learn_period must be 1 or 2 (the barrier is never used older than 2 Ts), got {self.learn_period}"
+            )
         if self.barrier_source not in ("learned", "scan", "none"):
             raise SettingsError(f"barrier_source must be 'learned', 'scan' or 'none', got {self.barrier_source!r}")
         if self.barrier_source == "none" and self.nmpc.barrier_condition:

@@ -228,6 +228,7 @@ def test_node_answers_each_stamp_once_off_the_callback_thread_and_takes_new_goal
         assert {plan.header.frame_id, plan.poses[0].header.frame_id} == {"tb3_9/odom"}, "REP 105, robot prefix"
         diag = inbox.get(keys.diagnostics, "nmpc_lbf_msgs/msg/NmpcDiagnostics")
         assert diag.min_predicted_h == 0.0 and diag.step == 1
+        assert diag.cpu_ms == 0.0  # no cycle before the first step
         barrier = inbox.get(keys.barrier, "nmpc_lbf_msgs/msg/BarrierWeights")
         assert list(barrier.layer_sizes) == [2, 1] and barrier.activation == "tanh"
         assert diag.header.frame_id == barrier.header.frame_id == "tb3_9/odom"
@@ -245,6 +246,8 @@ def test_node_answers_each_stamp_once_off_the_callback_thread_and_takes_new_goal
         time.sleep(0.3)
         publish_observation(world, keys, 0.10)
         assert inbox.get(keys.cmd_vel, TWIST).twist.linear.x == pytest.approx(0.2)
+        cycle = inbox.get(keys.diagnostics, "nmpc_lbf_msgs/msg/NmpcDiagnostics").cpu_ms
+        assert 0.0 < cycle < 1000.0 * time.process_time()  # the process's CPU time of the first cycle
         assert controller.goal == pytest.approx((0.2, 1.0, 1.0))
 
         goal.pose.position.x = 99.0  # the stand-in now returns a NaN command

@@ -177,3 +177,32 @@ def test_detour_ignores_a_blockage_the_grid_holds_as_static_but_not_a_new_one():
     plain = Controller(ControllerSettings(), goal=(2.0, 0.0))  # off by default
     plain.step(ring_scan(1.0), Pose(0.0, 0.0, 0.0, 0.0))
     assert not plain._blocked_by_static(np.array([0.9, 0.0]))
+
+
+def test_learn_period_two_learns_every_other_scan_and_never_uses_a_barrier_older_than_2_ts():
+    """Once trusted, learn_period 2 trains on every other scan: half the updates, and the barrier
+    in use is Ts or 2 Ts old, never older (the bar); start-up still learns on every scan."""
+    updates, ages, navigating = {}, {}, {}
+    for period in (1, 2):
+        controller = Controller(settings_from_overrides({"learn_period": period}), goal=(2.0, 0.0))
+        dt = controller.settings.nmpc.dt
+        updates[period] = navigating[period] = 0
+        for k in range(80):
+            ran = controller.updates
+            result = controller.step(ring_scan(1.5, stamp=dt * k), Pose(0.0, 0.0, 0.0, dt * k))
+            controller.learn()
+            if result.diagnostics.phase == "navigating":
+                navigating[period] += 1
+                updates[period] += controller.updates - ran  # the update on this step's scan
+                ages.setdefault(period, []).append(result.diagnostics.barrier_age_s)
+        assert result.diagnostics.phase == "navigating" and navigating[period] > 40
+        controller.close()
+    assert updates[1] == navigating[1]  # every scan
+    assert abs(updates[2] - navigating[2] / 2) <= 1
+    assert set(np.round(ages[1], 6)) == {0.05}
+    assert set(np.round(ages[2], 6)) == {0.05, 0.1}
+
+
+def test_learn_period_beyond_two_is_refused():
+    with pytest.raises(SettingsError, match="learn_period"):
+        settings_from_overrides({"learn_period": 3})

@@ -30,3 +30,7 @@ uint32 fallbacks_total
 uint32 solver_failures_total
 # distance of the axle centre (what the world judges) to the goal, metres
 float64 goal_distance_m
+# CPU time of the whole agent process (every thread: control, learning, messaging) from the
+# start of the previous control step to the start of this one: the cost of one control cycle,
+# milliseconds (0 on the first step)
+float64 cpu_ms

@@ -1,0 +1,28 @@
+"""`nmpc-lbf bench fleet` end to end, tiny: one agent process in realtime over Zenoh, run twice side
+by side (--compare); the JSON holds each run's missed deadlines and the agent's own CPU time per
+control cycle (p50 / p95 from its diagnostics). Speed itself is never asserted (shared machines)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from nmpc_lbf_deploy import bench_fleet
+
+pytestmark = pytest.mark.integration
+
+
+def test_bench_fleet_reports_the_agents_cpu_per_step_side_by_side(tmp_path, capsys):
+    """In this process: the launcher it uses stops every process it started, by PID, in finally."""
+    out = tmp_path / "fleet.json"
+    argv = ["--counts", "1", "--duration", "5", "--json", str(out), "--compare", "learn_period=2"]
+    assert bench_fleet.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "cpu_ms_per_step p50/p95" in printed and "[learn_period=2] / [default]" in printed
+    results = json.loads(out.read_text())["results"]
+    assert [r["config"] for r in results] == ["default", "learn_period=2"]
+    for r in results:
+        assert r["agents"] == 1 and r["steps"] > 20 and r["robots_moving"] == 1
+        p50, p95 = r["cpu_ms_per_step_p50"], r["cpu_ms_per_step_p95"]
+        assert math.isfinite(p50) and 0 < p50 <= p95, r
