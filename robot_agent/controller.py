@@ -76,7 +76,7 @@ from robot_agent.observation import Pose, Scan, checked_goal
 from robot_agent.sampling import sample_scan
 from robot_agent.scan_barrier import ScanBarrier
 from robot_agent.settings import ControllerSettings
-from robot_agent.tracker import Track, Tracker, scan_points
+from robot_agent.tracker import Track, Tracker, cluster_indices, scan_points
 
 PHASE_IDLE, PHASE_LEARNING, PHASE_NAVIGATING, PHASE_REACHED = "idle", "learning", "navigating", "reached"
 
@@ -460,14 +460,23 @@ class Controller:
 
     def _blocked_by_static(self, probe: np.ndarray) -> bool:
         """Whether the scan's returns that make the barrier low at `probe` (within delta +
-        detour_h_on of it) are settled obstacles in the planner's grid (detour_ignores_static)."""
+        detour_h_on of it) are a wall the planner's grid holds as settled (detour_ignores_static):
+        all of them in clusters reaching farther than detour_wall_radius from their centroid, and
+        their cells' mean evidence at least track_static_evidence. A robot standing still is
+        settled too but compact, so it keeps the right-hand rule."""
         s, returns = self.settings, self._returns
         if not s.detour_ignores_static or self.planner is None or returns is None or self.planner.grid.stamp is None:
             return False
-        near = returns[np.hypot(*(returns - probe).T) <= s.sampling.delta + s.detour_h_on]
-        if not len(near):
+        near = np.hypot(*(returns - probe).T) <= s.sampling.delta + s.detour_h_on
+        if not np.any(near):
             return False
-        return float(np.mean(self.planner.grid.evidence_at(near))) >= s.tracker.track_static_evidence
+        wall = np.zeros(len(returns), dtype=bool)
+        for index in cluster_indices(returns, s.tracker):
+            cluster = returns[index]
+            wall[index] = np.max(np.hypot(*(cluster - cluster.mean(axis=0)).T)) > s.detour_wall_radius
+        if not np.all(wall[near]):
+            return False
+        return float(np.mean(self.planner.grid.evidence_at(returns[near]))) >= s.tracker.track_static_evidence
 
     def _position_scale(self, goal_distance: float) -> float:
         s = self.settings

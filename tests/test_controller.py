@@ -161,19 +161,23 @@ def test_goal_alignment_faces_the_goal_or_backs_in_only_near_it():
     assert forward_only._reference(np.array([0.3, 0.3, 0.2]))[0][2] == pytest.approx(math.pi)
 
 
-def test_detour_ignores_a_blockage_the_grid_holds_as_static_but_not_a_new_one():
-    """detour_ignores_static: returns in settled cells of the planner's grid (a wall seen for
-    seconds) do not count as blocking the straight line; returns that just appeared (a robot) do."""
+def test_detour_ignores_a_settled_wall_but_not_a_settled_pillar_or_a_new_object():
+    """detour_ignores_static: returns of a wall in settled cells of the planner's grid (seen for
+    seconds) do not count as blocking the straight line; a compact cluster does even when settled
+    (a pillar, a robot standing still), and so do returns that just appeared."""
     controller = Controller(settings_from_overrides({"detour_ignores_static": True}), goal=(2.0, 0.0))
-    for k in range(60):  # a ring of returns 1 m round the robot, seen for 3 s: settled
-        controller.step(ring_scan(1.0, stamp=0.05 * k), Pose(0.0, 0.0, 0.0, 0.05 * k))
+    ranges = np.full(360, 1.5)  # a ring 1.5 m round the robot: a wall
+    ranges[-8:], ranges[:9] = 0.6, 0.6  # a pillar 0.6 m ahead
+    for k in range(60):  # seen for 3 s: settled
+        controller.step(scan_with(ranges, stamp=0.05 * k), Pose(0.0, 0.0, 0.0, 0.05 * k))
         controller.learn()
-    assert controller._blocked_by_static(np.array([0.9, 0.0]))
-    assert not controller._blocked_by_static(np.array([0.3, 0.0]))  # nothing within delta + h_on
-    ranges = np.full(360, 1.0)
-    ranges[-8:], ranges[:9] = 0.5, 0.5  # something new 0.5 m ahead
+    assert controller._blocked_by_static(np.array([0.0, 1.4]))  # the wall
+    assert not controller._blocked_by_static(np.array([0.5, 0.0]))  # the pillar
+    assert not controller._blocked_by_static(np.array([0.0, 0.3]))  # nothing within delta + h_on
+    ranges[172:189] = 0.5  # something new 0.5 m behind
     controller.step(scan_with(ranges, stamp=3.0), Pose(0.0, 0.0, 0.0, 3.0))
-    assert not controller._blocked_by_static(np.array([0.45, 0.0]))
+    assert not controller._blocked_by_static(np.array([-0.45, 0.0]))
+    assert controller._blocked_by_static(np.array([0.0, 1.4]))
     plain = Controller(ControllerSettings(), goal=(2.0, 0.0))  # off by default
     plain.step(ring_scan(1.0), Pose(0.0, 0.0, 0.0, 0.0))
     assert not plain._blocked_by_static(np.array([0.9, 0.0]))
