@@ -31,7 +31,7 @@ Decisions:
   waiting for, and anything older than the last answer, are skipped. If the clock jumps back by
   more than `restart_jump_s` (a new world), the agent forgets its last answer and starts over.
 - A payload over its key's size limit (nmpc_lbf.wire.limits, `--size-limit`) is dropped before
-  it is copied or decoded. Garbage (undecodable bytes, NaN ranges or poses, inconsistent scan
+  it is copied or decoded. Garbage (undecodable bytes, a scan of mostly NaN ranges, NaN poses, inconsistent scan
   geometry) and stale observations (older than `stale_after_s` of simulation time behind
   `clock`) are logged, rate limited, and skipped. A controller exception answers that
   observation with (0, 0) (brake).
@@ -99,6 +99,7 @@ POINT_STAMPED = "geometry_msgs/msg/PointStamped"
 MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
 MARKER = "visualization_msgs/msg/Marker"
 
+MAX_NAN_FRACTION = 0.5  # a scan with more NaN rays than this is unusable (scan_from_msg)
 PLAN_FRAME = "odom"  # the plan and the barrier are in the odometry frame, where the agent lives
 
 
@@ -166,15 +167,18 @@ def yaw_from_quaternion(q) -> float:
 def scan_from_msg(msg) -> Scan:
     """A validated Scan from a LaserScan; BadInput if its geometry or ranges are unusable.
 
-    REP-117: +inf (no return) and -inf (too close) are valid; NaN (a failed measurement) makes the
-    whole scan unusable, because treating it as either would be a guess about free space.
+    REP-117: +inf (no return) and -inf (too close) are valid; NaN (a failed measurement) is kept
+    and every consumer skips that ray (sampling, planner, tracker), as the README says, since some
+    drivers report a few NaN rays in every scan. A scan with more than MAX_NAN_FRACTION of NaN
+    rays is a failed sensor: unusable, because the skipped rays would read as unseen, not free.
     """
     _check_stamp(msg.header.stamp)
     ranges = np.asarray(msg.ranges, dtype=np.float64)
     if ranges.ndim != 1 or ranges.size == 0:
         raise BadInput("scan has no ranges")
-    if np.isnan(ranges).any():
-        raise BadInput(f"scan has {int(np.isnan(ranges).sum())} NaN ranges")
+    nan = int(np.isnan(ranges).sum())
+    if nan > MAX_NAN_FRACTION * ranges.size:
+        raise BadInput(f"scan has {nan} NaN ranges of {ranges.size} (over {MAX_NAN_FRACTION:.0%}): a failed sensor")
     if not _finite(msg.angle_min, msg.angle_max, msg.angle_increment, msg.range_min, msg.range_max):
         raise BadInput("scan geometry is not finite")
     if msg.angle_increment == 0 or not 0 <= msg.range_min < msg.range_max:

@@ -53,15 +53,17 @@ def test_yaw_from_a_zero_or_nan_quaternion_is_rejected():
             yaw_from_quaternion(q)
 
 
-def test_scan_keeps_rep117_infinities_and_rejects_nan_and_bad_geometry():
+def test_scan_keeps_rep117_infinities_and_a_few_nan_rays_and_rejects_a_failed_sensor_and_bad_geometry():
     ranges = np.full(360, np.inf)
     ranges[10] = 1.0
     ranges[20] = -np.inf
     scan = scan_from_msg(synthetic.laser_scan(1.25, ranges))
     assert scan.stamp == pytest.approx(1.25) and scan.ranges[10] == 1.0 and np.isneginf(scan.ranges[20])
     nan = ranges.copy()
-    nan[5] = np.nan
-    with pytest.raises(BadInput, match="NaN"):
+    nan[5] = np.nan  # one failed ray: kept as NaN, every consumer skips it
+    assert np.isnan(scan_from_msg(synthetic.laser_scan(1.0, nan)).ranges[5])
+    nan[:181] = np.nan  # more than half of them: a failed sensor
+    with pytest.raises(BadInput, match="181 NaN ranges of 360"):
         scan_from_msg(synthetic.laser_scan(1.0, nan))
     short = synthetic.laser_scan(1.0, ranges)
     short.ranges = short.ranges[:100]
@@ -320,7 +322,7 @@ def test_agent_process_survives_garbage_and_nan_and_never_publishes_nan(processe
         ranges = np.full(360, np.inf)
         ranges[170:190] = 1.2  # a wall behind
         nan_ranges = ranges.copy()
-        nan_ranges[3] = np.nan
+        nan_ranges[:200] = np.nan  # a failed sensor (a few NaN rays are skipped, not the scan)
         bad_pose = synthetic.odometry(0.05, math.nan, 0.0, 0.0)
         bad_quat = synthetic.odometry(0.10, 0.0, 0.0, 0.0)
         bad_quat.pose.pose.orientation = quaternion(0.0, 0.0)

@@ -77,6 +77,22 @@ def test_garbage_scans_give_finite_commands(ranges):
         assert np.all(np.isfinite(result.plan))
 
 
+def test_a_few_nan_rays_are_skipped_and_the_robot_still_learns_and_drives():
+    """Some drivers report a few NaN rays in every scan (the node keeps them, see scan_from_msg):
+    every 7th ray NaN, the barrier is still learned and the robot drives toward its free goal."""
+    ranges = np.full(360, 1.0)
+    ranges[::7] = np.nan
+    controller = Controller(ControllerSettings(), goal=(0.4, 0.0))
+    for k in range(60):
+        result = controller.step(scan_with(ranges, 0.05 * k), Pose(0.0, 0.0, 0.0, 0.05 * k))
+        controller.learn()
+        if result.diagnostics.phase == "navigating":
+            break
+    assert result.diagnostics.phase == "navigating" and result.command[0] > 0.0
+    assert np.all(np.isfinite(result.plan))
+    controller.close()
+
+
 def test_nan_pose_and_bad_goal_are_rejected_clearly():
     controller = Controller(ControllerSettings())
     with pytest.raises(ValueError, match="pose must be finite"):
