@@ -16,6 +16,7 @@ import json
 import os
 import platform
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
@@ -313,6 +314,7 @@ def run_suite(args: argparse.Namespace) -> int:
         results.append(row)
         progress.update(row)
 
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # kill PID: stop as Ctrl-C does
     try:
         execute(todo, options, args.workers, args.dask, on_row)
     except KeyboardInterrupt:
@@ -320,6 +322,8 @@ def run_suite(args: argparse.Namespace) -> int:
         results.close()
         print(f"\ninterrupted: {progress.done} rows kept in {results.path}; continue with --resume", file=sys.stderr)
         return EXIT_INTERRUPTED
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     progress.close()
     results.close()
     sweep_s = time.monotonic() - started
@@ -337,6 +341,10 @@ def run_suite(args: argparse.Namespace) -> int:
         total = summary["results"]
         print("success (total): " + ", ".join(f"{m} {100 * total[m]['total']['success_rate']:.0f} %" for m in total))
     return EXIT_ERRORS if errors else EXIT_OK
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 def main(argv: list[str]) -> int:

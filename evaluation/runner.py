@@ -278,7 +278,20 @@ class ResultsFile:
 
 def _initialize_worker() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _die_with_parent()
     _one_thread()
+
+
+def _die_with_parent() -> None:
+    """Linux: the kernel sends this worker SIGTERM when the sweep's process dies, however it dies
+    (a worker outliving a killed sweep went on burning a core for minutes)."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the sweep's own clean-up still stops them
+        pass
 
 
 def execute(
@@ -305,8 +318,12 @@ def _execute_pool(tasks: list[Task], options: RunOptions, workers: int, on_row) 
         submitted = {pool.submit(run_task, task, options): task for task in tasks}
         for future in futures.as_completed(submitted):
             on_row(_result_or_error(future, submitted[future], options))
-    finally:
+    except BaseException:  # interrupted: stop the running episodes now, not after they finish
+        for process in list(getattr(pool, "_processes", {}).values()):
+            process.terminate()
         pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
 
 
 def _execute_dask(tasks: list[Task], options: RunOptions, address: str, on_row) -> None:

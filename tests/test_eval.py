@@ -278,3 +278,57 @@ def test_zenoh_transport_gives_the_in_process_outcome(tiny_suite, tmp_path):
     assert rows["zenoh"]["min_clearance_obstacle_m"] == pytest.approx(
         rows["inprocess"]["min_clearance_obstacle_m"], abs=0.02
     )
+
+
+LONG_SUITE = """
+[suite]
+name = "long"
+seed = 3
+methods = ["nmpc_lbf"]
+
+[[family]]
+kind = "swap"
+name = "long_swap"
+episodes = 2
+robots = 4
+radius = 1.8
+duration = 300.0
+"""
+
+
+@pytest.mark.integration
+def test_a_killed_sweep_stops_its_workers_at_once_and_keeps_its_rows(tmp_path):
+    """`kill PID` of a sweep with 2 workers mid-episode: it stops the running episodes (not after
+    they finish), exits 130 and no worker process is left."""
+    import signal
+    import time
+
+    import psutil
+
+    suite = tmp_path / "long.toml"
+    suite.write_text(LONG_SUITE)
+    out = tmp_path / "eval"
+    argv = [sys.executable, "-m", "nmpc_lbf.cli", "eval", str(suite), "--out", str(out), "--workers", "2"]
+    sweep = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    workers: list[psutil.Process] = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and len(workers) < 2:  # both workers started their episodes
+            time.sleep(1.0)
+            children = psutil.Process(sweep.pid).children(recursive=True)
+            workers = [c for c in children if "spawn_main" in " ".join(c.cmdline())]
+        assert len(workers) == 2, "the sweep never started its 2 workers"
+        time.sleep(5.0)
+        sweep.send_signal(signal.SIGTERM)
+        _, stderr = sweep.communicate(timeout=60)
+        assert sweep.returncode == 130, stderr
+        assert "interrupted" in stderr and "--resume" in stderr
+        gone, alive = psutil.wait_procs(workers, timeout=10)
+        assert not alive, f"workers left running: {[p.pid for p in alive]}"
+    finally:
+        for process in [psutil.Process(sweep.pid), *workers] if sweep.poll() is None else workers:
+            try:
+                process.kill()
+            except psutil.NoSuchProcess:
+                pass
+        sweep.wait(10)
