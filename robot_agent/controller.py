@@ -461,9 +461,10 @@ class Controller:
     def _blocked_by_static(self, probe: np.ndarray) -> bool:
         """Whether the scan's returns that make the barrier low at `probe` (within delta +
         detour_h_on of it) are a wall the planner's grid holds as settled (detour_ignores_static):
-        all of them in clusters reaching farther than detour_wall_radius from their centroid, and
-        their cells' mean evidence at least track_static_evidence. A robot standing still is
-        settled too but compact, so it keeps the right-hand rule."""
+        all of them in clusters that the tracker calls walls (reaching farther than
+        track_max_radius from their centroid), and their cells' mean evidence at least
+        track_static_evidence. A robot standing still, or a pillar, is settled too but compact, so
+        it keeps the right-hand rule."""
         s, returns = self.settings, self._returns
         if not s.detour_ignores_static or self.planner is None or returns is None or self.planner.grid.stamp is None:
             return False
@@ -473,7 +474,7 @@ class Controller:
         wall = np.zeros(len(returns), dtype=bool)
         for index in cluster_indices(returns, s.tracker):
             cluster = returns[index]
-            wall[index] = np.max(np.hypot(*(cluster - cluster.mean(axis=0)).T)) > s.detour_wall_radius
+            wall[index] = np.max(np.hypot(*(cluster - cluster.mean(axis=0)).T)) > s.tracker.track_max_radius
         if not np.all(wall[near]):
             return False
         return float(np.mean(self.planner.grid.evidence_at(returns[near]))) >= s.tracker.track_static_evidence

@@ -299,12 +299,6 @@ class ControllerSettings:
     the door with the detour full, reaches in 21.2 s, and every standard family but swap32 61/61
     against 60/61; but swap32/000 deadlocks (31/32, one robot still for 20 s at 81.8 s; 32/32
     without). Off until that is understood."""
-    detour_wall_radius: float = 1.0
-    """With detour_ignores_static: only returns of clusters (consecutive returns closer than
-    track_cluster_gap) reaching farther than this from their centroid, m, are a wall the detour
-    ignores; compact settled clusters (a pillar, a robot standing still) keep the right-hand rule.
-    In swap32/000 robots that stood still became settled and stopped rotating their neighbours'
-    references (the deadlock above)."""
     learn_period: int = 1
     """Learn on a scan only when the barrier in use would otherwise be older than learn_period Ts
     at the next step: 1 learns on every scan (age Ts, the default), 2 on every other one (age Ts
