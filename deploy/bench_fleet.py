@@ -14,8 +14,9 @@ time and no robot meets another), runs it with the launcher's machinery in realt
 - the agents' own step time (diagnostics step_ms) p95, and each agent process's RSS and PSS.
 - agent CPU per step: the agent processes' CPU time (user + system) per wall second and agent,
   divided by the steps it answered per wall second: the mean cost of a control step, everything
-  included; and cpu_ms_per_step p50 / p95, which each agent reports itself (diagnostics cpu_ms:
-  its process CPU time, every thread, from one control step's start to the next).
+  included; and cpu_ms_per_step p50 / p95 over the navigating steps, which each agent reports
+  itself (diagnostics cpu_ms: its process CPU time, every thread, from one control step's start
+  to the next).
   `--compare KEY=VALUE ...` runs every fleet size again with those settings, in turn, and prints the ratios.
 
 The first `warmup_s` of simulation time (start-up, barrier learning with the robot held still)
@@ -134,8 +135,8 @@ def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
         elif kind == "nmpc/diagnostics" and stamp >= warmup_ns:
             diagnostics = decode(m.data, m.typename)
             step_ms.append(diagnostics.step_ms)
-            if diagnostics.cpu_ms > 0:  # 0: the agent's first step, no cycle before it
-                cpu_ms.append(diagnostics.cpu_ms)
+            if diagnostics.cpu_ms > 0 and diagnostics.phase == "navigating":  # 0: the agent's first step
+                cpu_ms.append(diagnostics.cpu_ms)  # the cycle before this navigating step
         elif kind == "ground_truth":
             p = decode(m.data, m.typename).pose.pose.position
             start.setdefault(robot, (p.x, p.y))
