@@ -8,7 +8,8 @@ DIR/logs/<name>.log. With --view, `nmpc-lbf view` (Foxglove WebSocket on 127.0.0
 starts after the recorder and is stopped with it. --cmd-vel-type twist makes the agents publish,
 and the world and the recorder take, geometry_msgs/msg/Twist on cmd_vel (a TurtleBot3 on Humble).
 --key-prefix NS puts every key of the run under NS/ (NS/tb3_1/scan, NS/clock: a zenoh-bridge-ros2dds
-namespace), for every process, the access rules and the recording's topics.
+namespace), for every process, the access rules and the recording's topics. --size-limit KEY=BYTES
+(repeatable) is passed to every process that takes messages: agents, world, recorder and viewer.
 
 While it runs, one progress line (simulation time, robots at goal, collisions, steps/s) from the
 launcher's own subscription to `clock` and `world/events`. The run ends when the world reports
@@ -55,6 +56,7 @@ from nmpc_lbf.arguments import port, positive
 from nmpc_lbf.processes import endpoint, free_port, kill_group, nmpc_lbf_command, spawn, stop_all
 from nmpc_lbf.secure import RunSecrets, identities, write_run_secrets
 from nmpc_lbf.wire.keys import add_key_prefix_argument
+from nmpc_lbf.wire.limits import SizeLimitError, add_size_limit_argument, parse_size_limits
 from nmpc_lbf.wire.session import open_session
 
 log = logging.getLogger("launch")
@@ -90,6 +92,7 @@ class LaunchSettings:
     view_port: int = 8765  # its port on 127.0.0.1
     cmd_vel_type: str = "twist_stamped"  # or "twist": what the agents publish and the world takes on cmd_vel
     key_prefix: str = ""  # every key under key_prefix/ (a checked nmpc_lbf.wire.keys.key_prefix)
+    size_limits: tuple[str, ...] = ()  # --size-limit KEY=BYTES items, for every process on the wire
 
 
 @dataclass(frozen=True)
@@ -245,6 +248,8 @@ class Launch:
         wire_flags = ["--cmd-vel-type", s.cmd_vel_type]
         if s.key_prefix:  # every process on the wire, the same prefix
             wire_flags += ["--key-prefix", s.key_prefix]
+        for item in s.size_limits:  # and the same size limits
+            wire_flags += ["--size-limit", item]
         recorder = self.spawn(
             "recorder", "recorder", "record", "--out", str(self.mcap), "--connect", self.endpoint, *wire_flags
         )
@@ -471,7 +476,12 @@ def parse_args(argv: list[str]) -> LaunchSettings:
         "TurtleBot3 on ROS 2 Humble takes (default %(default)s)",
     )
     add_key_prefix_argument(parser)
+    add_size_limit_argument(parser)
     args = parser.parse_args(argv)
+    try:
+        parse_size_limits(args.size_limit)
+    except SizeLimitError as exc:
+        parser.error(str(exc))
     if args.timeout_wall is not None and args.timeout_wall <= 0:
         parser.error("--timeout-wall must be > 0")
     if args.step_timeout <= 0:
@@ -489,6 +499,7 @@ def parse_args(argv: list[str]) -> LaunchSettings:
         view_port=args.view_port,
         cmd_vel_type=args.cmd_vel_type,
         key_prefix=args.key_prefix,
+        size_limits=tuple(args.size_limit),
     )
 
 

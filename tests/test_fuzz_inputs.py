@@ -277,6 +277,7 @@ OPTIONS = [
     ("run", "--timeout-wall", NOT_POSITIVE, ["SCENARIO", "--out", "OUT"]),
     ("run", "--step-timeout", NOT_POSITIVE, ["SCENARIO", "--out", "OUT"]),
     ("run", "--view-port", ["-1", "65536", "abc", "1.5"], ["SCENARIO", "--out", "OUT"]),
+    ("run", "--size-limit", ["scan", "scan=0", "lidar=5"], ["SCENARIO", "--out", "OUT"]),
     ("view", "--port", ["-1", "65536", "abc", "1.5"], []),
     ("eval", "--stall-s", NOT_NONNEGATIVE, ["SUITE", "--out", "OUT"]),
     ("eval", "--workers", NOT_COUNT + ["0"], ["SUITE", "--out", "OUT"]),

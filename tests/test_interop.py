@@ -133,6 +133,7 @@ def test_a_run_under_a_key_prefix_passes_access_control_and_records_prefixed_top
     scenario.write_text(ONE_ROBOT)
     out = tmp_path / "out"
     args = ["--out", str(out), "--quiet", "--key-prefix", "fleet", "--view", "--view-port", str(free_port())]
+    args += ["--size-limit", "nmpc/barrier=1024"]  # every process gets it: the recorder drops the barrier
     done = subprocess.run(nmpc_lbf_command("run", str(scenario), *args), capture_output=True, text=True, timeout=400)
     assert done.returncode == 0, done.stdout + done.stderr  # with access control: the rules name prefixed keys
     assert "SUCCESS" in done.stdout, "the report read the prefixed recording"
@@ -150,7 +151,9 @@ def test_a_run_under_a_key_prefix_passes_access_control_and_records_prefixed_top
         ids = {msg.header.frame_id} | {p.header.frame_id for p in getattr(msg, "poses", [])}
         frames.setdefault(m.key[len(robot) :], set()).update(ids)
     agent_keys = [k for k in frames if k.startswith("nmpc/")]
-    assert {"nmpc/plan", "nmpc/diagnostics", "nmpc/barrier"} <= set(agent_keys)
+    assert {"nmpc/plan", "nmpc/diagnostics"} <= set(agent_keys) and "nmpc/barrier" not in agent_keys
+    recorder_log = (out / "logs" / "recorder.log").read_text()
+    assert "nmpc/barrier: dropped" in recorder_log and "1024-byte size limit" in recorder_log, recorder_log[-2000:]
     for key in agent_keys:
         assert frames[key] == {"tb3_1/odom"}, f"{key}: {frames[key]} (REP 105 with the robot's prefix)"
     assert frames["odom"] == {"tb3_1/odom"} and frames["scan"] == {"tb3_1/base_scan"}
