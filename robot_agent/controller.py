@@ -462,9 +462,10 @@ class Controller:
         """Whether the scan's returns that make the barrier low at `probe` (within delta +
         detour_h_on of it) are a wall the planner's grid holds as settled (detour_ignores_static):
         all of them in clusters that the tracker calls walls (reaching farther than
-        track_max_radius from their centroid), and their cells' mean evidence at least
-        track_static_evidence. A robot standing still, or a pillar, is settled too but compact, so
-        it keeps the right-hand rule."""
+        track_max_radius from their centroid), in cells never seen free, and their cells' mean
+        evidence at least track_static_evidence. A pillar is settled too but compact; robots
+        standing still in a row may be wall-sized, but their cells were free before they came:
+        both keep the right-hand rule."""
         s, returns = self.settings, self._returns
         if not s.detour_ignores_static or self.planner is None or returns is None or self.planner.grid.stamp is None:
             return False
@@ -475,7 +476,7 @@ class Controller:
         for index in cluster_indices(returns, s.tracker):
             cluster = returns[index]
             wall[index] = np.max(np.hypot(*(cluster - cluster.mean(axis=0)).T)) > s.tracker.track_max_radius
-        if not np.all(wall[near]):
+        if not np.all(wall[near]) or np.mean(self.planner.grid.was_free_at(returns[near])) > 0.5:
             return False
         return float(np.mean(self.planner.grid.evidence_at(returns[near]))) >= s.tracker.track_static_evidence
 

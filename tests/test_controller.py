@@ -177,10 +177,11 @@ def test_goal_alignment_faces_the_goal_or_backs_in_only_near_it():
     assert forward_only._reference(np.array([0.3, 0.3, 0.2]))[0][2] == pytest.approx(math.pi)
 
 
-def test_detour_ignores_a_settled_wall_but_not_a_settled_pillar_or_a_new_object():
+def test_detour_ignores_a_settled_wall_but_not_a_pillar_a_new_object_or_a_row_that_came():
     """detour_ignores_static: returns of a wall in settled cells of the planner's grid (seen for
     seconds) do not count as blocking the straight line; a compact cluster does even when settled
-    (a pillar, a robot standing still), and so do returns that just appeared."""
+    (a pillar), and so do returns that just appeared, and a wall-sized row that stopped in cells
+    seen free before (robots standing in a jam)."""
     controller = Controller(settings_from_overrides({"detour_ignores_static": True}), goal=(2.0, 0.0))
     ranges = np.full(360, 1.5)  # a ring 1.5 m round the robot: a wall
     ranges[-8:], ranges[:9] = 0.6, 0.6  # a pillar 0.6 m ahead
@@ -194,6 +195,15 @@ def test_detour_ignores_a_settled_wall_but_not_a_settled_pillar_or_a_new_object(
     controller.step(scan_with(ranges, stamp=3.0), Pose(0.0, 0.0, 0.0, 3.0))
     assert not controller._blocked_by_static(np.array([-0.45, 0.0]))
     assert controller._blocked_by_static(np.array([0.0, 1.4]))
+    ranges[172:189] = 1.5
+    ranges[80:171] = 0.9  # a row of robots, wall-sized, stops in space seen free, and stays 3 s
+    for k in range(61, 121):
+        controller.step(scan_with(ranges, stamp=0.05 * k), Pose(0.0, 0.0, 0.0, 0.05 * k))
+        controller.learn()
+    row = 0.8 * np.array([math.cos(math.radians(125)), math.sin(math.radians(125))])
+    assert np.mean(controller.planner.grid.evidence_at(row[None, :] / 0.8 * 0.9)) >= 4  # settled
+    assert not controller._blocked_by_static(row)  # but it was free before: it keeps the rule
+    assert controller._blocked_by_static(np.array([0.0, -1.4]))  # the wall still does not
     plain = Controller(ControllerSettings(), goal=(2.0, 0.0))  # off by default
     plain.step(ring_scan(1.0), Pose(0.0, 0.0, 0.0, 0.0))
     assert not plain._blocked_by_static(np.array([0.9, 0.0]))
