@@ -291,14 +291,14 @@ class ControllerSettings:
     detour_release: float = 0.02
     """Per step decay of the detour once the path clears, so it does not chatter (0.02: 2.5 s)."""
     detour_ignores_static: bool = False
-    """With the local planner: the straight path counts as blocked only by returns that the
-    planner's grid does not hold as settled (mean evidence below track_static_evidence, the
-    tracker's test). A door post or a wall the line passes within delta then never rotates the
-    reference into it (the planner routes round static obstacles); robots still do. Measured
-    (docs/decisions.md, "Goal approach"): doorway_narrow/001, where a robot stood 15 s and more in
-    the door with the detour full, reaches in 21.2 s, and every standard family but swap32 61/61
-    against 60/61; but swap32/000 deadlocks (31/32, one robot still for 20 s at 81.8 s; 32/32
-    without). Off until that is understood."""
+    """With the local planner: the straight path does not count as blocked by a settled wall:
+    returns of clusters the tracker calls walls (reaching farther than track_max_radius), in
+    cells the planner's grid holds as settled (mean evidence at least track_static_evidence) and
+    mostly never saw free. The planner routes round walls; pillars, robots and robots standing in
+    a row (their cells were free before) keep the right-hand rule. Measured (docs/decisions.md,
+    "Goal approach"): doorway_narrow/001, where a robot stood in the door with the detour full
+    into its post, reaches in 21.9 s; but doorway/002 then stalls at the door's edge (3/4) and
+    swap32/000's least robot clearance falls from 0.093 to 0.046 m (32/32, no collision). Off."""
     learn_period: int = 1
     """Learn on a scan only when the barrier in use would otherwise be older than learn_period Ts
     at the next step: 1 learns on every scan (age Ts, the default), 2 on every other one (age Ts
