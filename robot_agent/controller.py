@@ -166,6 +166,9 @@ class Controller:
         self.plan_ms = 0.0  # wall time of the last local planner call, ms
         self.track_ms = 0.0  # wall time of the last tracker update, ms
         self._last_update: tuple[object, float, float] = (None, 0.0, 0.0)
+        self._axle_history: list[tuple[float, float, float]] = []  # (t, x, y) while navigating
+        self._backup: tuple[float, np.ndarray] | None = None  # (until t, reference) while backing up
+        self.backups = 0
         self.updates = 0  # barrier updates run (trained or skipped by the fit check)
         if goal is not None:
             self.set_goal(goal)
@@ -184,6 +187,8 @@ class Controller:
             self.goal = goal
             self._reached = False
             self.nmpc.reset_warm_start()
+            self._axle_history.clear()
+            self._backup = None
             if self.planner is not None:
                 self.planner.reset()
 
@@ -287,6 +292,9 @@ class Controller:
         elif phase == PHASE_NAVIGATING:
             reference, heading_weight = self._reference(axle, self._heading_point())
             reference = self._detour(reference, state, params, goal_distance)
+            backup = self._stall_backup(scan.stamp, axle, state, params)
+            if backup is not None:
+                reference, heading_weight = backup, 0.0
             solve = self.nmpc.solve(
                 state,
                 reference,
@@ -479,6 +487,40 @@ class Controller:
         if not np.all(wall[near]) or np.mean(self.planner.grid.was_free_at(returns[near])) > 0.5:
             return False
         return float(np.mean(self.planner.grid.evidence_at(returns[near]))) >= s.tracker.track_static_evidence
+
+    def _stall_backup(self, t: float, axle: np.ndarray, state: np.ndarray, params) -> np.ndarray | None:
+        """The reference behind the robot while it backs out of a static local minimum, else None
+        (ControllerSettings.stall_backup_s)."""
+        s = self.settings
+        if s.stall_backup_s <= 0 or params is None:
+            return None
+        if self._backup is not None:
+            until, reference = self._backup
+            if t < until and math.dist(axle[:2], reference[:2]) > 0.05:
+                return reference
+            self._backup = None
+            self._axle_history.clear()
+            self.detour = 0.0
+            if self.planner is not None:
+                self.planner.reset()
+            return None
+        self._axle_history.append((t, float(axle[0]), float(axle[1])))
+        while self._axle_history and self._axle_history[0][0] < t - s.stall_backup_s - 1e-9:
+            self._axle_history.pop(0)
+        first = self._axle_history[0]
+        if t - first[0] < s.stall_backup_s - 1e-9 or self.tracks:
+            return None
+        if max(math.dist(first[1:], p[1:]) for p in self._axle_history) > 0.03:
+            return None
+        if float(self.barrier_model.evaluate(params, state[None, :2])[0]) > 0.05:
+            return None
+        theta = float(axle[2])
+        back = axle[:2] - s.stall_backup_distance * np.array([math.cos(theta), math.sin(theta)])
+        a = s.nmpc.lookahead
+        reference = np.array([back[0] + a * math.cos(theta), back[1] + a * math.sin(theta), theta])
+        self._backup = (t + 2.0, reference)
+        self.backups += 1
+        return reference
 
     def _position_scale(self, goal_distance: float) -> float:
         s = self.settings

@@ -53,6 +53,7 @@ _BASE: dict[str, dict[str, Any]] = {
         "track_slots": 0,
         "slack_tolerance": 1e9,
         "goal_align_weight": 0.0,
+        "stall_backup_s": 0.0,
     },
     "scan_cbf": {"barrier_source": "scan"},
     "dwa": {},

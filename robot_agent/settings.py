@@ -299,6 +299,13 @@ class ControllerSettings:
     "Goal approach"): doorway_narrow/001, where a robot stood in the door with the detour full
     into its post, reaches in 21.9 s; but doorway/002 then stalls at the door's edge (3/4) and
     swap32/000's least robot clearance falls from 0.093 to 0.046 m (32/32, no collision). Off."""
+    stall_backup_s: float = 0.0
+    """Recovery from a static local minimum (Nav2's BackUp behaviour): a navigating robot whose
+    axle moved less than 3 cm in this long, s, with the barrier at it below 0.05 and no moving
+    track, backs up stall_backup_distance along its axis, then plans afresh (detour released,
+    the planner's path dropped). 0 disables."""
+    stall_backup_distance: float = 0.3
+    """How far the stall recovery backs up, m (it ends after 2 s in any case)."""
     learn_period: int = 1
     """Learn on a scan only when the barrier in use would otherwise be older than learn_period Ts
     at the next step: 1 learns on every scan (age Ts, the default), 2 on every other one (age Ts

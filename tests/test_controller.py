@@ -236,3 +236,34 @@ def test_learn_period_two_learns_every_other_scan_and_never_uses_a_barrier_older
 def test_learn_period_beyond_two_is_refused():
     with pytest.raises(SettingsError, match="learn_period"):
         settings_from_overrides({"learn_period": 3})
+
+
+def wall_ahead_scan(wall_x: float, stamp: float) -> Scan:
+    """360 rays from the origin, heading +x, against a long wall x = wall_x (nothing else in 3.5 m)."""
+    angles = 2 * math.pi * np.arange(360) / 360
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = wall_x / np.cos(angles)
+    return scan_with(np.where((np.cos(angles) > 1e-9) & (t <= 3.5), t, np.inf), stamp)
+
+
+def test_a_robot_standing_against_a_wall_backs_up_after_stall_backup_s_and_not_before():
+    """Held at the origin 0.27 m from a wall, the goal behind it: h at p is near 0 and the robot does
+    not move. stall_backup_s 3 s after it started navigating, it backs up (v < 0) once; with 0 (the
+    paper's) it never does."""
+    for backup in (3.0, 0.0):
+        controller = Controller(settings_from_overrides({"stall_backup_s": backup}), goal=(2.0, 0.0))
+        dt, started, triggered = controller.settings.nmpc.dt, None, None
+        for k in range(int(8.0 / dt)):
+            result = controller.step(wall_ahead_scan(0.27, dt * k), Pose(0.0, 0.0, 0.0, dt * k))
+            controller.learn()
+            if result.diagnostics.phase == "navigating" and started is None:
+                started = dt * k
+            if controller.backups and triggered is None:
+                triggered = dt * k
+                assert result.command[0] < 0.0  # backing away from the wall
+        assert started is not None, "the barrier was never trusted"
+        if backup:
+            assert controller.backups == 1 and triggered == pytest.approx(started + backup, abs=2 * dt)
+        else:
+            assert controller.backups == 0
+        controller.close()
