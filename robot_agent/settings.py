@@ -299,11 +299,14 @@ class ControllerSettings:
     "Goal approach"): doorway_narrow/001, where a robot stood in the door with the detour full
     into its post, reaches in 21.9 s; but doorway/002 then stalls at the door's edge (3/4) and
     swap32/000's least robot clearance falls from 0.093 to 0.046 m (32/32, no collision). Off."""
-    stall_backup_s: float = 0.0
+    stall_backup_s: float = 3.0
     """Recovery from a static local minimum (Nav2's BackUp behaviour): a navigating robot whose
     axle moved less than 3 cm in this long, s, with the barrier at it below 0.05 and no moving
     track, backs up stall_backup_distance along its axis, then plans afresh (detour released,
-    the planner's path dropped). 0 disables."""
+    the planner's path dropped). Measured on the standard suite (docs/decisions.md, "Goal
+    approach"): 62/62 against 61/62, no collision, 58 of 62 episodes unchanged to the millimetre;
+    doorway_narrow/001, whose robot stood in the door with the detour rotating it into the post,
+    reaches in 31.15 s. 0 disables (the paper)."""
     stall_backup_distance: float = 0.3
     """How far the stall recovery backs up, m (it ends after 2 s in any case)."""
     learn_period: int = 1
