@@ -154,8 +154,9 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
                 iterations.append(d.solver_iterations)
                 step_cpu.append(1000 * (p2 - p0))
                 stats = getattr(controller.learner, "last_stats", None)
-                skipped += controller.updates > updates and bool(getattr(stats, "skipped", False))
-                learned += controller.updates > updates
+                ran = controller.updates > updates  # an update on this step's scan (learn_period)
+                skipped += ran and bool(getattr(stats, "skipped", False))
+                learned += ran
                 untrusted += not d.barrier_trusted
                 false_safe.append(d.false_safe_rate)
             update.append(update_ms)

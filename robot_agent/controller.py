@@ -30,15 +30,16 @@ Decisions the paper leaves open:
   direction is rotated clockwise (ControllerSettings.detour_angle), and the NMPC cost prefers
   w < 0 where the barrier is nearly active (NmpcSettings.side_bias). Every robot thus passes on
   the right and head-on pairs or crossings circulate. detour_angle = side_bias = 0 is the paper.
-  Optionally (detour_ignores_static, off: it deadlocked a 32-robot swap), returns the planner's
-  grid holds as settled (walls, door posts) do not count as blocking: rotating the reference into
-  a door post stalled a robot in a narrow door.
+  Optionally (detour_ignores_static, off: it traded one door stall for another), settled walls
+  in the planner's grid do not count as blocking.
 - Local minima (a wall with a door, a cup, an obstacle across the straight line): with planner
   "grid" (the default) robot_agent.local_planner builds an occupancy grid from this robot's own
   scans and gives a subgoal on a path to the goal; the NMPC's reference is that subgoal instead of
   the goal (the goal itself whenever the straight line to it is free). While it heads for a
   subgoal off the straight line, the right-hand detour is off (the subgoal is already the way
   around; rotating it aimed the robot at the obstacle's corner). planner "none" is the paper.
+- Stalls: a robot standing still for stall_backup_s against its barrier, no moving track near,
+  backs up stall_backup_distance and plans afresh (Nav2's BackUp recovery; 0 is the paper).
 - Moving obstacles (other robots among them): robot_agent.tracker finds small clusters of the
   scan whose returns land where the planner's grid holds no settled obstacle, tracks them with a
   constant-velocity filter, and the NMPC keeps clear of the nearest track_slots of them along
@@ -64,6 +65,7 @@ from __future__ import annotations
 import gc
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -162,11 +164,11 @@ class Controller:
         self._snapshot = self.learner.snapshot() if self.learner is not None else None
         self._params = barrier_export.barrier_parameters(self._snapshot) if self._snapshot is not None else None
         self.detour = 0.0  # 0..1, share of detour_angle applied now
-        self._returns: np.ndarray | None = None  # this scan's returns in the odometry frame (detour_ignores_static)
+        self._observation: tuple[Scan, Pose] | None = None  # this step's, for detour_ignores_static
         self.plan_ms = 0.0  # wall time of the last local planner call, ms
         self.track_ms = 0.0  # wall time of the last tracker update, ms
         self._last_update: tuple[object, float, float] = (None, 0.0, 0.0)
-        self._axle_history: list[tuple[float, float, float]] = []  # (t, x, y) while navigating
+        self._axle_history: deque[tuple[float, float, float]] = deque()  # (t, x, y) while navigating
         self._backup: tuple[float, np.ndarray] | None = None  # (until t, reference) while backing up
         self.backups = 0
         self.updates = 0  # barrier updates run (trained or skipped by the fit check)
@@ -275,8 +277,7 @@ class Controller:
 
         phase = self._phase(goal_distance, ready)
         self._track(scan, pose)
-        if self.settings.detour_ignores_static and self.planner is not None:
-            self._returns = scan_points(scan, pose)[0]
+        self._observation = (scan, pose)
         if self.planner is not None and self.goal is not None:
             t_plan = time.perf_counter()
             planned = self.planner.step(scan, pose, self.goal)
@@ -474,9 +475,10 @@ class Controller:
         evidence at least track_static_evidence. A pillar is settled too but compact; robots
         standing still in a row may be wall-sized, but their cells were free before they came:
         both keep the right-hand rule."""
-        s, returns = self.settings, self._returns
-        if not s.detour_ignores_static or self.planner is None or returns is None or self.planner.grid.stamp is None:
+        s = self.settings
+        if not s.detour_ignores_static or self.planner is None or self.planner.grid.stamp is None:
             return False
+        returns = scan_points(*self._observation)[0]  # only here: the line is blocked
         near = np.hypot(*(returns - probe).T) <= s.sampling.delta + s.detour_h_on
         if not np.any(near):
             return False
@@ -506,7 +508,7 @@ class Controller:
             return None
         self._axle_history.append((t, float(axle[0]), float(axle[1])))
         while self._axle_history and self._axle_history[0][0] < t - s.stall_backup_s - 1e-9:
-            self._axle_history.pop(0)
+            self._axle_history.popleft()
         first = self._axle_history[0]
         if t - first[0] < s.stall_backup_s - 1e-9 or self.tracks:
             return None
@@ -516,8 +518,7 @@ class Controller:
             return None
         theta = float(axle[2])
         back = axle[:2] - s.stall_backup_distance * np.array([math.cos(theta), math.sin(theta)])
-        a = s.nmpc.lookahead
-        reference = np.array([back[0] + a * math.cos(theta), back[1] + a * math.sin(theta), theta])
+        reference, _ = self._reference(axle, (float(back[0]), float(back[1])))  # heading kept
         self._backup = (t + 2.0, reference)
         self.backups += 1
         return reference

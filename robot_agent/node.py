@@ -31,8 +31,8 @@ Decisions:
   waiting for, and anything older than the last answer, are skipped. If the clock jumps back by
   more than `restart_jump_s` (a new world), the agent forgets its last answer and starts over.
 - A payload over its key's size limit (nmpc_lbf.wire.limits, `--size-limit`) is dropped before
-  it is copied or decoded. Garbage (undecodable bytes, a scan of mostly NaN ranges, NaN poses, inconsistent scan
-  geometry) and stale observations (older than `stale_after_s` of simulation time behind
+  it is copied or decoded. Garbage (undecodable bytes, a scan of mostly NaN ranges, NaN poses,
+  inconsistent scan geometry) and stale observations (older than `stale_after_s` of simulation time behind
   `clock`) are logged, rate limited, and skipped. A controller exception answers that
   observation with (0, 0) (brake).
   A command is always finite: anything else is replaced by (0, 0) before it is published.
