@@ -295,10 +295,10 @@ class ControllerSettings:
     returns of clusters the tracker calls walls (reaching farther than track_max_radius), in
     cells the planner's grid holds as settled (mean evidence at least track_static_evidence) and
     mostly never saw free. The planner routes round walls; pillars, robots and robots standing in
-    a row (their cells were free before) keep the right-hand rule. Measured (docs/decisions.md,
-    "Goal approach"): doorway_narrow/001, where a robot stood in the door with the detour full
-    into its post, reaches in 21.9 s; but doorway/002 then stalls at the door's edge (3/4) and
-    swap32/000's least robot clearance falls from 0.093 to 0.046 m (32/32, no collision). Off."""
+    a row (their cells were free before) keep the right-hand rule. Off: its suite run was made on
+    a tree with another track-slot layout (docs/decisions.md, "Goal approach"); on this code,
+    without the back-up recovery, it frees doorway_narrow/001 (22.3 s) and leaves doorway/002 as
+    it was (39.15 s), the rest not re-run. The back-up recovery fixed doorway_narrow/001 instead."""
     stall_backup_s: float = 3.0
     """Recovery from a static local minimum (Nav2's BackUp behaviour): a navigating robot whose
     axle moved less than 3 cm in this long, s, with the barrier at it below 0.05 and no moving
