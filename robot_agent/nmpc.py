@@ -195,6 +195,61 @@ class NetworkBarrier:
         return barrier_export.evaluate_parameters(self.layer_sizes, params, points)
 
 
+#: Solver "sqp": its iteration cap, and the QP's (qrqp) within an iteration. Warm-started it needs 2-3
+#: iterations of a few active-set changes each; a solve that needs more is left to IPOPT.
+SQP_MAX_ITERATIONS = 10
+QRQP_MAX_ITERATIONS = 200
+
+
+def _solver_options(s: NmpcSettings, solver: str, equality: list[bool]) -> dict:
+    """CasADi nlpsol options of `solver` ("ipopt", "sqp" or "fatrop") for the NMPC's NLP."""
+    if solver == "fatrop":
+        return {
+            "structure_detection": "auto",
+            "equality": equality,
+            "print_time": False,
+            "fatrop": {"print_level": 0, "max_iter": s.max_iterations, "tol": s.tolerance, "mu_init": 1e-1},
+        }
+    if solver == "sqp":
+        return {
+            "print_time": False,
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+            "max_iter": min(s.max_iterations, SQP_MAX_ITERATIONS),
+            "tol_pr": 1e-6,  # feasible to 1e-6, as IPOPT's acceptable iterate
+            "tol_du": s.tolerance,
+            "error_on_fail": False,
+            "qpsol": "qrqp",
+            "qpsol_options": {
+                "print_iter": False,
+                "print_header": False,
+                "error_on_fail": False,
+                "max_iter": QRQP_MAX_ITERATIONS,
+            },
+        }
+    return {
+        "print_time": False,
+        "ipopt": {
+            "print_level": 0,
+            "sb": "yes",
+            "max_iter": s.max_iterations,
+            "tol": s.tolerance,
+            "acceptable_tol": 10 * s.tolerance,
+            "warm_start_init_point": "yes",
+            "warm_start_bound_push": 1e-6,
+            "warm_start_mult_bound_push": 1e-6,
+            "mu_init": 1e-3,
+            # Warm-started, the adaptive barrier parameter needs 2 iterations where the
+            # monotone one needed 4 (p95 5 vs 10), and one acceptable iterate ends the
+            # solve, but only one that is feasible to 1e-6 (dynamics and barrier condition).
+            "mu_strategy": "adaptive",
+            "acceptable_iter": 1,
+            "acceptable_constr_viol_tol": 1e-6,
+        },
+    }
+
+
 @dataclass(frozen=True)
 class _Problem:
     """One built NLP: its solver, constraint bounds and how many tracked-obstacle slots it has."""
@@ -203,6 +258,7 @@ class _Problem:
     lbg: np.ndarray
     ubg: np.ndarray
     n_tracks: int
+    rescue: casadi.Function | None = None  # with solver "sqp": IPOPT on the same NLP, for its failures
 
     @property
     def ng(self) -> int:
@@ -229,6 +285,7 @@ class Nmpc:
         self.n_barrier_params = int(barrier.n_params)
         self.fallbacks = 0
         self.solver_failures = 0
+        self.rescues = 0  # solver "sqp": solves IPOPT took over
         #: tracked moving obstacles the problem can take (track_slots; 0 without the barrier condition)
         self.n_tracks = settings.track_slots if settings.barrier_condition else 0
         # One problem without tracks and one with every slot: in open scenes (no track) the solve
@@ -301,7 +358,7 @@ class Nmpc:
             s_mat = casadi.horzcat(*ss)
         else:
             h_now = s_mat = casadi.DM.zeros(1, n)
-        track_now, track_next = self._track_distances(xs, x_mat, x_next_mat, tp, n_tracks)
+        track_conditions = self._track_conditions(xs, x_mat, x_next_mat, tp, s_mat, n_tracks)
         cost = casadi.sum2(
             stage_cost.map(n)(
                 casadi.horzcat(*xs[1:]), u_mat, s_mat, casadi.reshape(h_now, 1, n), x_ref, q_theta, q_scale
@@ -334,8 +391,7 @@ class Nmpc:
             if with_cbc:
                 add_constraint(h_next[k] - (1.0 - s.gamma) * h_now[k] + ss[k], 0.0, inf, False)
             if n_tracks:
-                conditions = [g1[k] - (1.0 - s.track_gamma) * g0[k] + ss[k] for g0, g1 in zip(track_now, track_next)]
-                add_constraint(casadi.vertcat(*conditions), 0.0, inf, False)
+                add_constraint(track_conditions[:, k], 0.0, inf, False)
         variables.append(xs[n])
         lbx += bx_lo
         ubx += bx_hi
@@ -343,60 +399,49 @@ class Nmpc:
         nlp = {"x": casadi.vertcat(*variables), "p": params, "f": cost, "g": casadi.vertcat(*constraints)}
         self._lbx, self._ubx = np.array(lbx), np.array(ubx)
         self._stage = NX + NU + self.ns
-        if s.solver == "fatrop":
-            options = {
-                "structure_detection": "auto",
-                "equality": equality,
-                "print_time": False,
-                "fatrop": {"print_level": 0, "max_iter": s.max_iterations, "tol": s.tolerance, "mu_init": 1e-1},
-            }
-        else:
-            options = {
-                "print_time": False,
-                "ipopt": {
-                    "print_level": 0,
-                    "sb": "yes",
-                    "max_iter": s.max_iterations,
-                    "tol": s.tolerance,
-                    "acceptable_tol": 10 * s.tolerance,
-                    "warm_start_init_point": "yes",
-                    "warm_start_bound_push": 1e-6,
-                    "warm_start_mult_bound_push": 1e-6,
-                    "mu_init": 1e-3,
-                    # Warm-started, the adaptive barrier parameter needs 2 iterations where the
-                    # monotone one needed 4 (p95 5 vs 10), and one acceptable iterate ends the
-                    # solve, but only one that is feasible to 1e-6 (dynamics and barrier condition).
-                    "mu_strategy": "adaptive",
-                    "acceptable_iter": 1,
-                    "acceptable_constr_viol_tol": 1e-6,
-                },
-            }
         self._nw = nlp["x"].shape[0]
         name = f"nmpc_lbf_{n_tracks}_tracks" if n_tracks else "nmpc_lbf"
-        return _Problem(casadi.nlpsol(name, s.solver, nlp, options), np.array(lbg), np.array(ubg), n_tracks)
+        if s.solver == "sqp" and not n_tracks:  # IPOPT, built beside it, takes over where SQP gives up
+            sqp = casadi.nlpsol(name, "sqpmethod", nlp, _solver_options(s, "sqp", equality))
+            rescue = casadi.nlpsol(f"{name}_rescue", "ipopt", nlp, _solver_options(s, "ipopt", equality))
+            return _Problem(sqp, np.array(lbg), np.array(ubg), n_tracks, rescue)
+        plugin = "ipopt" if s.solver == "sqp" else s.solver  # tracks: see NmpcSettings.solver
+        solver = casadi.nlpsol(name, plugin, nlp, _solver_options(s, plugin, equality))
+        return _Problem(solver, np.array(lbg), np.array(ubg), n_tracks)
 
-    def _track_distances(self, xs, x_mat, x_next_mat, tp, n_tracks: int) -> tuple[list, list]:
-        """Per track slot, g at the stage's point now (time k Ts) and next ((k + 1) Ts): 1 x Np rows.
-        As the learned barrier, stage-local for fatrop (next from stage k's own dynamics)."""
+    def _track_conditions(self, xs, x_mat, x_next_mat, tp, s_mat, n_tracks: int) -> casadi.MX:
+        """(n_tracks, Np): column k holds g_j(k+1) - (1 - track_gamma) g_j(k) + s(k) for every slot j,
+        g_j the distance of the stage's point at time k Ts to track j's predicted disc."""
         s, n = self.settings, self.settings.horizon
         if not n_tracks:
-            return [], []
-        p, t, trk = casadi.SX.sym("p", 2), casadi.SX.sym("t"), casadi.SX.sym("trk", TRACK_FIELDS)
-        centre = trk[0:2] + t * trk[2:4]
-        g = casadi.sqrt(casadi.sumsqr(p - centre) + 1e-12) - trk[4]
-        distance = casadi.Function("track_distance", [p, t, trk], [g])
+            return casadi.MX(0, n)
+        keep = 1.0 - s.track_gamma
+        if s.solver == "fatrop":  # stage-local: the next point from stage k's own dynamics
+            p, t, trk = casadi.SX.sym("p", 2), casadi.SX.sym("t"), casadi.SX.sym("trk", TRACK_FIELDS)
+            g = casadi.sqrt(casadi.sumsqr(p - trk[0:2] - t * trk[2:4]) + 1e-12) - trk[4]
+            distance = casadi.Function("track_distance", [p, t, trk], [g])
+            times = casadi.DM(np.arange(n + 1, dtype=float)[None, :] * s.dt)
+            rows = []
+            for j in range(n_tracks):
+                row = casadi.repmat(tp[TRACK_FIELDS * j : TRACK_FIELDS * (j + 1)], 1, n)
+                now = distance.map(n)(x_mat[:2, :], times[:, :n], row)
+                rows.append(distance.map(n)(x_next_mat[:2, :], times[:, 1:], row) - keep * now + s_mat)
+            return casadi.vertcat(*rows)
+        # IPOPT and SQP: every slot and stage in one SX function, a single call node in the NLP (a
+        # mapped call per slot and scalar MX arithmetic per stage cost 3.5 ms of a 7.5 ms solve)
+        points = casadi.SX.sym("points", 2, n + 1)
+        rows_sx = casadi.SX.sym("tracks", TRACK_FIELDS * n_tracks)
+        slack = casadi.SX.sym("slack", 1, n)
         times = casadi.DM(np.arange(n + 1, dtype=float)[None, :] * s.dt)
-        now, nxt = [], []
+        conditions = []
         for j in range(n_tracks):
-            row = tp[TRACK_FIELDS * j : TRACK_FIELDS * (j + 1)]
-            if s.solver == "fatrop":
-                now.append(distance.map(n)(x_mat[:2, :], times[:, :n], casadi.repmat(row, 1, n)))
-                nxt.append(distance.map(n)(x_next_mat[:2, :], times[:, 1:], casadi.repmat(row, 1, n)))
-            else:
-                g_all = distance.map(n + 1)(casadi.horzcat(x_mat, xs[n])[:2, :], times, casadi.repmat(row, 1, n + 1))
-                now.append(g_all[:n])
-                nxt.append(g_all[1:])
-        return now, nxt
+            trk = rows_sx[TRACK_FIELDS * j : TRACK_FIELDS * (j + 1)]
+            dx = points[0, :] - (trk[0] + times * trk[2])
+            dy = points[1, :] - (trk[1] + times * trk[3])
+            g = casadi.sqrt(dx * dx + dy * dy + 1e-12) - trk[4]
+            conditions.append(g[:, 1:] - keep * g[:, :n] + slack)
+        function = casadi.Function("track_conditions", [points, rows_sx, slack], [casadi.vertcat(*conditions)])
+        return function(casadi.horzcat(x_mat, xs[n])[:2, :], tp, s_mat)
 
     # ---- packing -----------------------------------------------------------------------------
 
@@ -505,20 +550,15 @@ class Nmpc:
         p = np.concatenate([state, reference, [heading_weight, position_weight_scale], barrier_params, tracks.ravel()])
         problem = self._problem
         args = dict(x0=w0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=problem.lbg, ubg=problem.ubg)
-        if s.solver == "ipopt" and self._prev_inputs is not None:
+        if s.solver in ("ipopt", "sqp") and self._prev_inputs is not None:
             args.update(lam_x0=self._lam_x, lam_g0=self._lam_g)
 
         t0 = time.perf_counter()
-        try:
-            out = problem.solver(**args)
-            stats = problem.solver.stats()
-            converged = bool(stats.get("success", False))
-            status = str(stats.get("return_status", stats.get("unified_return_status", "")))
-            iterations = int(stats.get("iter_count", -1))
-            w = np.asarray(out["x"]).ravel()
-        except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN in a function, ...)
-            converged, status, iterations, w = False, f"error: {exc}"[:120], -1, np.full(self._nw, np.nan)
-            out = None
+        out, converged, status, iterations, w = self._run(problem.solver, args)
+        if not converged and problem.rescue is not None:
+            self.rescues += 1
+            out, converged, rescue_status, more, w = self._run(problem.rescue, args)
+            status, iterations = f"{status}; ipopt: {rescue_status}", max(iterations, 0) + more
         solve_ms = 1000.0 * (time.perf_counter() - t0)
 
         states, inputs, slack = self._unpack(w)
@@ -544,6 +584,17 @@ class Nmpc:
                 fallback=FALLBACK_NONE,
             )
         return self._fall_back(state, barrier_params, status, iterations, solve_ms, tracks)
+
+    def _run(self, solver: casadi.Function, args: dict) -> tuple[dict | None, bool, str, int, np.ndarray]:
+        """One call of solver: its output, whether it converged, status, iterations and iterate."""
+        try:
+            out = solver(**args)
+            stats = solver.stats()
+            converged = bool(stats.get("success", False))
+            status = str(stats.get("return_status", stats.get("unified_return_status", "")))
+            return out, converged, status, int(stats.get("iter_count", -1)), np.asarray(out["x"]).ravel()
+        except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN in a function, ...)
+            return None, False, f"error: {exc}"[:120], -1, np.full(self._nw, np.nan)
 
     def _select_problem(self, n_given: int) -> None:
         """The problem with tracks if any is given, else the one without; switching keeps the primal

@@ -100,7 +100,12 @@ class NmpcSettings:
     solver: str = "ipopt"
     """"ipopt" (default: warm-started primal and dual, 2 iterations a step) or "fatrop" (stage-wise
     structure, but it does not warm start its duals: 8-9 iterations). Measured on the bench
-    sequence, same load: ipopt solve p50/p95 8.4/10.1 ms, fatrop 14.8/20.6 ms."""
+    sequence, same load: ipopt solve p50/p95 8.4/10.1 ms, fatrop 14.8/20.6 ms. "sqp": CasADi's
+    sqpmethod (exact Hessian, warm-started primal and dual) with the active-set QP qrqp for the
+    problem without tracked obstacles (solve 2.9 against 5.8 ms on u_trap/000), IPOPT where it
+    fails and for the problem with tracks (there qrqp's QP is degenerate, the slack shared by
+    every condition of a stage: it failed on 17 % of the solves of random_field_dense/000, up to
+    0.8 s each); docs/decisions.md, fifth session."""
     max_iterations: int = 50
     """Iteration cap per solve; an unfinished solve is a failure and falls back."""
     tolerance: float = 1e-4
@@ -120,7 +125,7 @@ class NmpcSettings:
             (self.slack_tolerance >= 0, "slack_tolerance must be >= 0"),
             (self.side_bias >= 0 and self.side_bias_h_width > 0, "side_bias >= 0, side_bias_h_width > 0"),
             (self.track_slots >= 0 and 0 < self.track_gamma <= 1, "track_slots >= 0, 0 < track_gamma <= 1"),
-            (self.solver in ("fatrop", "ipopt"), "solver must be 'fatrop' or 'ipopt'"),
+            (self.solver in ("fatrop", "ipopt", "sqp"), "solver must be 'fatrop', 'ipopt' or 'sqp'"),
             (self.max_iterations >= 1 and self.tolerance > 0, "max_iterations >= 1, tolerance > 0"),
             (self.state_bounds is None or len(self.state_bounds) == 4, "state_bounds: 4 values or None"),
         ]
