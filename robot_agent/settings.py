@@ -105,7 +105,9 @@ class NmpcSettings:
     problem without tracked obstacles (solve 2.9 against 5.8 ms on u_trap/000), IPOPT where it
     fails and for the problem with tracks (there qrqp's QP is degenerate, the slack shared by
     every condition of a stage: it failed on 17 % of the solves of random_field_dense/000, up to
-    0.8 s each); docs/decisions.md, fifth session."""
+    0.8 s each). Not the default: on the standard suite 60/62 against IPOPT's 62/62 (doorway/002
+    and /003 time out, no collision), controller compute p50 0.86x; docs/decisions.md, fifth
+    session."""
     max_iterations: int = 50
     """Iteration cap per solve; an unfinished solve is a failure and falls back."""
     tolerance: float = 1e-4
