@@ -143,6 +143,10 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
                 update_ms, sample_ms, train_ms = d.sample_ms + d.train_ms, d.sample_ms, d.train_ms
             else:
                 update_ms, (_, sample_ms, train_ms) = 1000 * (t2 - t1), controller._last_update
+            # with plan_after_command the planner runs in learn(): it is not the barrier's update
+            after = settings.plan_after_command and not settings.train_before_solve
+            plan_wall, plan_cpu = (controller.plan_ms, controller.plan_cpu_ms) if after else (0.0, 0.0)
+            update_ms -= plan_wall
             if d.phase == "navigating":
                 navigating += 1
                 control.append(1000 * (t1 - t0))
@@ -160,7 +164,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
                 untrusted += not d.barrier_trusted
                 false_safe.append(d.false_safe_rate)
             update.append(update_ms)
-            update_cpu.append(1000 * ((c1 - c0) if settings.train_before_solve else (c2 - c1)))
+            update_cpu.append(1000 * (c1 - c0) if settings.train_before_solve else 1000 * (c2 - c1) - plan_cpu)
             sample.append(sample_ms)
             train.append(train_ms)
             fallbacks, failures = d.fallbacks_total, d.solver_failures_total

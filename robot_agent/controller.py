@@ -161,11 +161,13 @@ class Controller:
         self.max_barrier_age_s = 2 * self.settings.nmpc.dt + 1e-9
         self.stale_brakes = 0
         self._pending: tuple[Scan, Pose] | None = None
+        self._plan_pending: tuple[Scan, Pose] | None = None  # plan_after_command: the scan to plan on
         self._snapshot = self.learner.snapshot() if self.learner is not None else None
         self._params = barrier_export.barrier_parameters(self._snapshot) if self._snapshot is not None else None
         self.detour = 0.0  # 0..1, share of detour_angle applied now
         self._observation: tuple[Scan, Pose] | None = None  # this step's, for detour_ignores_static
         self.plan_ms = 0.0  # wall time of the last local planner call, ms
+        self.plan_cpu_ms = 0.0  # and its thread CPU time
         self.track_ms = 0.0  # wall time of the last tracker update, ms
         self._last_update: tuple[object, float, float] = (None, 0.0, 0.0)
         self._axle_history: deque[tuple[float, float, float]] = deque()  # (t, x, y) while navigating
@@ -193,6 +195,7 @@ class Controller:
             self._backup = None
             if self.planner is not None:
                 self.planner.reset()
+                self.subgoal = self.local_path = None  # the old goal's: steer at the goal until planned
 
     def barrier_snapshot(self) -> barrier_export.BarrierSnapshot | None:
         """The barrier network the next step will use (layer sizes, weights, input transform, and
@@ -200,8 +203,12 @@ class Controller:
         return self._snapshot
 
     def learn(self) -> None:
-        """Sample and train on the scan of the last `step` (no-op if already done). Call it after
-        publishing that step's command."""
+        """Plan on and sample and train on the scan of the last `step` (no-op if already done). Call
+        it after publishing that step's command."""
+        if self._plan_pending is not None:
+            scan, pose = self._plan_pending
+            self._plan_pending = None
+            self._plan(scan, pose)
         if self._pending is None:
             return
         scan, pose = self._pending
@@ -221,6 +228,15 @@ class Controller:
         if self._snapshot is None or snapshot.weights is not self._snapshot.weights:
             self._params = barrier_export.barrier_parameters(snapshot)  # a skip keeps the weights
         self._snapshot = snapshot
+
+    def _plan(self, scan: Scan, pose: Pose) -> None:
+        """The local planner's step on this scan: the subgoal and path the next solve steers by."""
+        t_plan, c_plan = time.perf_counter(), time.thread_time()
+        planned = self.planner.step(scan, pose, self.goal)
+        self.plan_ms = 1000 * (time.perf_counter() - t_plan)
+        self.plan_cpu_ms = 1000 * (time.thread_time() - c_plan)
+        self.subgoal = None if planned.subgoal is None else (float(planned.subgoal[0]), float(planned.subgoal[1]))
+        self.local_path = planned.path
 
     def _learns_on(self, scan: Scan, ready: bool) -> bool:
         """Whether `learn` trains on this scan: always during start-up; else when, without it, the
@@ -279,11 +295,10 @@ class Controller:
         self._track(scan, pose)
         self._observation = (scan, pose)
         if self.planner is not None and self.goal is not None:
-            t_plan = time.perf_counter()
-            planned = self.planner.step(scan, pose, self.goal)
-            self.plan_ms = 1000 * (time.perf_counter() - t_plan)
-            self.subgoal = None if planned.subgoal is None else (float(planned.subgoal[0]), float(planned.subgoal[1]))
-            self.local_path = planned.path
+            if self.settings.plan_after_command:
+                self._plan_pending = (scan, pose)  # planned in learn(): this step steers by the last plan
+            else:
+                self._plan(scan, pose)
         stale = age > self.max_barrier_age_s
         solve = None
         if phase == PHASE_NAVIGATING and stale:

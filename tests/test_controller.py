@@ -233,6 +233,25 @@ def test_learn_period_two_learns_every_other_scan_and_never_uses_a_barrier_older
     assert set(np.round(ages[2], 6)) == {0.05, 0.1}
 
 
+def test_plan_after_command_plans_in_learn_on_the_scan_just_answered():
+    """Default: step() does not run the local planner (the latency holds no planning) and learn()
+    plans on the scan that step answered, for the next step to steer by; a new goal drops the old
+    goal's subgoal. plan_after_command false: step() plans on its own scan before the solve."""
+    for after in (True, False):
+        controller = Controller(settings_from_overrides({"plan_after_command": after}), goal=(2.0, 0.0))
+        planned, plan = [], controller.planner.step
+        controller.planner.step = lambda scan, pose, goal, seen=planned, real=plan: (
+            seen.append(scan.stamp) or real(scan, pose, goal)
+        )
+        controller.step(ring_scan(3.0, stamp=0.05), Pose(0.0, 0.0, 0.0, 0.05))
+        assert planned == ([] if after else [0.05])
+        controller.learn()
+        assert planned == [0.05] and controller.subgoal == (2.0, 0.0)  # the line to the goal is free
+        controller.set_goal((-2.0, 0.0))
+        assert controller.subgoal is None  # steers at the new goal until planned for it
+        controller.close()
+
+
 def test_learn_period_beyond_two_is_refused():
     with pytest.raises(SettingsError, match="learn_period"):
         settings_from_overrides({"learn_period": 3})
