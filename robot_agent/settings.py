@@ -326,11 +326,12 @@ class ControllerSettings:
     """The paper's order: sample and train on the new scan, then solve (barrier age 0, latency =
     update + solve). Default false: solve with the barrier of the previous scan (age Ts) and train
     after the command is out (Controller.learn), so the latency is the solve alone."""
-    plan_after_command: bool = True
-    """The local planner integrates a scan and plans (every planner_period steps, 3-4 ms) after
-    the command is out, in Controller.learn, like the barrier update: a step steers by the
-    subgoal planned from the previous scan, and its latency holds no planning. False: planned
-    from this scan, before the solve (the earlier order)."""
+    plan_after_command: bool = False
+    """True: the local planner integrates a scan and plans (every planner_period steps, 3-4 ms)
+    after the command is out, in Controller.learn, like the barrier update; a step steers by the
+    subgoal planned from the previous scan and its latency holds no planning (bench controller
+    control latency p95 7.4 against 9.6 ms). Off: on the standard suite doorway/002 timed out
+    with it (one robot of four), where planning from this scan before the solve reaches."""
 
     def __post_init__(self) -> None:
         if not (self.goal_align_weight >= 0 and self.goal_align_radius >= 0):

@@ -234,9 +234,9 @@ def test_learn_period_two_learns_every_other_scan_and_never_uses_a_barrier_older
 
 
 def test_plan_after_command_plans_in_learn_on_the_scan_just_answered():
-    """Default: step() does not run the local planner (the latency holds no planning) and learn()
-    plans on the scan that step answered, for the next step to steer by; a new goal drops the old
-    goal's subgoal. plan_after_command false: step() plans on its own scan before the solve."""
+    """plan_after_command: step() does not run the local planner (the latency holds no planning)
+    and learn() plans on the scan that step answered, for the next step to steer by; a new goal
+    drops the old goal's subgoal. Off (the default): step() plans on its own scan before the solve."""
     for after in (True, False):
         controller = Controller(settings_from_overrides({"plan_after_command": after}), goal=(2.0, 0.0))
         planned, plan = [], controller.planner.step
