@@ -249,7 +249,7 @@ def _solver_options(s: NmpcSettings, solver: str, equality: list[bool]) -> dict:
             "acceptable_iter": 1,
             "acceptable_constr_viol_tol": 1e-6,
             # MUMPS without its scaling and permuting scaling of the KKT matrix: the same iterates
-            # (commands within 1e-13 over 650 replayed crossing/000 solves), 0.91x the solve time
+            # (commands within 2e-14 over 668 replayed crossing/000 solves), 0.91x the solve time
             "mumps_scaling": 0,
             "mumps_permuting_scaling": 0,
         },
@@ -422,11 +422,11 @@ class Nmpc:
         if not n_tracks:
             return casadi.MX(0, n)
         keep = 1.0 - s.track_gamma
+        times = casadi.DM(np.arange(n + 1, dtype=float)[None, :] * s.dt)
         if s.solver == "fatrop":  # stage-local: the next point from stage k's own dynamics
             p, t, trk = casadi.SX.sym("p", 2), casadi.SX.sym("t"), casadi.SX.sym("trk", TRACK_FIELDS)
             g = casadi.sqrt(casadi.sumsqr(p - trk[0:2] - t * trk[2:4]) + 1e-12) - trk[4]
             distance = casadi.Function("track_distance", [p, t, trk], [g])
-            times = casadi.DM(np.arange(n + 1, dtype=float)[None, :] * s.dt)
             rows = []
             for j in range(n_tracks):
                 row = casadi.repmat(tp[TRACK_FIELDS * j : TRACK_FIELDS * (j + 1)], 1, n)
@@ -438,7 +438,6 @@ class Nmpc:
         points = casadi.SX.sym("points", 2, n + 1)
         rows_sx = casadi.SX.sym("tracks", TRACK_FIELDS * n_tracks)
         slack = casadi.SX.sym("slack", 1, n)
-        times = casadi.DM(np.arange(n + 1, dtype=float)[None, :] * s.dt)
         conditions = []
         for j in range(n_tracks):
             trk = rows_sx[TRACK_FIELDS * j : TRACK_FIELDS * (j + 1)]

@@ -103,11 +103,10 @@ class NmpcSettings:
     sequence, same load: ipopt solve p50/p95 8.4/10.1 ms, fatrop 14.8/20.6 ms. "sqp": CasADi's
     sqpmethod (exact Hessian, warm-started primal and dual) with the active-set QP qrqp for the
     problem without tracked obstacles (solve 2.9 against 5.8 ms on u_trap/000), IPOPT where it
-    fails and for the problem with tracks (there qrqp's QP is degenerate, the slack shared by
-    every condition of a stage: it failed on 17 % of the solves of random_field_dense/000, up to
-    0.8 s each). Not the default: on the standard suite 60/62 against IPOPT's 62/62 (doorway/002
-    and /003 time out, no collision), controller compute p50 0.86x; docs/decisions.md, fifth
-    session."""
+    fails and for the problem with tracks (there qrqp fails on 3-17 % of the solves, up to 0.8 s
+    each; not because of the slack the stage's conditions share: without it, more failed). Not
+    the default: on the standard suite 60/62 against IPOPT's 62/62 (doorway/002 and /003 time
+    out, no collision), controller compute p50 0.86x; docs/decisions.md, fifth session."""
     max_iterations: int = 50
     """Iteration cap per solve; an unfinished solve is a failure and falls back."""
     tolerance: float = 1e-4
