@@ -55,9 +55,11 @@ from nmpc_lbf_deploy.progress import RunMonitor, progress_line
 from nmpc_lbf.arguments import port, positive
 from nmpc_lbf.processes import endpoint, free_port, kill_group, nmpc_lbf_command, spawn, stop_all
 from nmpc_lbf.secure import RunSecrets, identities, write_run_secrets
+from nmpc_lbf.shipped import SCENARIOS, argument_type
 from nmpc_lbf.wire.keys import add_key_prefix_argument
 from nmpc_lbf.wire.limits import SizeLimitError, add_size_limit_argument, parse_size_limits
 from nmpc_lbf.wire.session import open_session
+from world_server.server import ServerSettings
 
 log = logging.getLogger("launch")
 
@@ -81,7 +83,7 @@ class LaunchSettings:
     mode: str | None = None  # None: the scenario's world.mode
     timeout_wall: float | None = None  # s; None: 20 x world.duration + 60
     quiet: bool = False
-    step_timeout: float = 1.0  # lockstep: s the world waits for live agents' commands per step
+    step_timeout: float = ServerSettings.step_timeout  # lockstep: s the world waits for a live agent's command
     ready_timeout: float = 180.0  # s a process may take to print its ready line
     stop_grace: float = 3.0  # s between SIGTERM and SIGKILL when the run ended normally
     interrupt_grace: float = 0.8  # s between SIGTERM and SIGKILL after Ctrl-C (all must stop within 2 s)
@@ -428,7 +430,9 @@ def parse_args(argv: list[str]) -> LaunchSettings:
         prog="nmpc-lbf run", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument(
-        "scenario", type=Path, help="scenario file (TOML), e.g. deploy/scenarios/scenario2_four_robots.toml"
+        "scenario",
+        type=argument_type(SCENARIOS),
+        help="scenario file (TOML) or the name of a shipped one, e.g. scenario2_four_robots",
     )
     parser.add_argument("--out", type=Path, required=True, help="output folder: run.mcap, summary.json, plots/, logs/")
     parser.add_argument(

@@ -34,6 +34,7 @@ from evaluation.runner import (
     tasks_of,
 )
 from nmpc_lbf.arguments import nonnegative, number
+from nmpc_lbf.shipped import SUITES, argument_type
 
 EXIT_OK, EXIT_ERRORS, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -42,7 +43,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="nmpc-lbf eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("suite", type=Path, nargs="?", help="suite file (TOML), e.g. deploy/suites/quick.toml")
+    parser.add_argument(
+        "suite", type=argument_type(SUITES), nargs="?", help="suite file (TOML) or a shipped suite's name, e.g. quick"
+    )
     parser.add_argument("--out", type=Path, help="output folder (required unless --export or --report)")
     parser.add_argument(
         "--methods",

@@ -32,12 +32,12 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import zenoh
 
 from nmpc_lbf.arguments import nonnegative, number, positive
 from nmpc_lbf.processes import stop_event_on_signals
+from nmpc_lbf.shipped import SCENARIOS, argument_type
 from nmpc_lbf.wire.codec import decode, encode, header, stamp_key
 from nmpc_lbf.wire.keys import GlobalKeys, add_key_prefix_argument
 from nmpc_lbf.wire.limits import SizeLimit, SizeLimitError, add_size_limit_argument, parse_size_limits
@@ -57,7 +57,7 @@ class ServerSettings:
     mode: str = "lockstep"  # "lockstep" or "realtime"
     cmd_vel_type: str = "twist_stamped"  # what <robot>/cmd_vel carries: a key of CMD_VEL_TYPES
     key_prefix: str = ""  # every key under key_prefix/ (a zenoh-bridge-ros2dds namespace); "" for none
-    step_timeout: float = 1.0  # s of wall time a lockstep step waits for the live agents' commands
+    step_timeout: float = 30.0  # s of wall time a lockstep step waits for a live agent's command (a hung agent)
     wait_agents: float = 0.0  # s of wall time step 0 waits for every robot's agent token (0: do not wait)
     republish_period: float = 0.25  # s, re-publish the waiting step's scan and odom this often
     cmd_timeout: float = 0.5  # s, realtime watchdog: an older command stops the robot
@@ -357,7 +357,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="nmpc-lbf world", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("scenario", type=Path, help="scenario file (TOML, see deploy/scenarios)")
+    parser.add_argument(
+        "scenario",
+        type=argument_type(SCENARIOS),
+        help="scenario file (TOML) or the name of a shipped one, e.g. doorway",
+    )
     parser.add_argument(
         "--connect", default=None, help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})"
     )
