@@ -21,6 +21,7 @@ import pytest
 import zenoh
 from conftest import REPO
 from nmpc_log.mcap_io import iter_messages
+from polling import wait_until
 
 from nmpc_lbf.wire.codec import decode, encode, msg_class
 from nmpc_lbf.wire.limits import DEFAULT_LIMITS, SizeLimit, SizeLimitError, limit_name, parse_size_limits
@@ -172,6 +173,10 @@ class Answers:
             return self.count, self.x
 
 
+def drop_lines(processes, name: str, key: str) -> list[str]:
+    return [line for line in processes.log(name).splitlines() if f"{key}: dropped" in line]
+
+
 @pytest.mark.integration
 def test_ten_megabyte_payloads_are_dropped_and_the_agent_keeps_driving(processes, router, tmp_path):
     mcap = tmp_path / "run.mcap"
@@ -195,8 +200,10 @@ def test_ten_megabyte_payloads_are_dropped_and_the_agent_keeps_driving(processes
         rss = psutil.Process(agent.pid)
         before = rss.memory_info().rss
         count0, x0 = answers.snapshot()
-        scan_pub = session.declare_publisher("tb3_1/scan")
-        cmd_pub = session.declare_publisher("tb3_1/cmd_vel")
+        # BLOCK: the default (drop when the queue is full) may drop every 10 MB put on a loaded
+        # machine, and then no process has anything to drop
+        scan_pub = session.declare_publisher("tb3_1/scan", congestion_control=zenoh.CongestionControl.BLOCK)
+        cmd_pub = session.declare_publisher("tb3_1/cmd_vel", congestion_control=zenoh.CongestionControl.BLOCK)
         payload = huge_scan(stamp_sec=1)
         peak, sent = before, 0
         start = time.monotonic()
@@ -226,7 +233,8 @@ def test_ten_megabyte_payloads_are_dropped_and_the_agent_keeps_driving(processes
     assert x1 - x0 > 0.02, "the agent stopped driving"
     assert growth_mb < 60, f"agent RSS grew {growth_mb:.0f} MB"
     for name, key in (("tb3_1", "tb3_1/scan"), ("recorder", "tb3_1/scan"), ("world", "tb3_1/cmd_vel")):
-        lines = [line for line in processes.log(name).splitlines() if f"{key}: dropped" in line]
+        wait_until(lambda n=name, k=key: drop_lines(processes, n, k), timeout=30, what=f"{name}'s drop of {key}")
+        lines = drop_lines(processes, name, key)
         assert len(lines) == 1, f"{name}: {lines or processes.log(name)[-3000:]}"
         assert f"over its {DEFAULT_LIMITS[key.partition('/')[2]]}-byte size limit" in lines[0]
     assert max(len(m.data) for m in iter_messages(mcap)) < DEFAULT_LIMITS["*"], "an oversized payload was recorded"
