@@ -423,11 +423,29 @@ class Launch:
         print(f"result: {text} (exit {code})", flush=True)
 
 
+#: `nmpc-lbf run --help`'s description (the module docstring has the order, the logs and the security).
+HELP_DESCRIPTION = """\
+One run of a scenario, every component its own process: router, recorder, one
+agent per robot (the scenario's [agent] table as flags), world (and --view).
+Writes DIR/run.mcap, DIR/summary.json, DIR/plots/, DIR/rosbag2/, DIR/logs/
+and, unless --insecure, DIR/secrets/ (an identity per process); prints a result
+table.
+
+exit codes (the first that applies):
+  0    every robot reached its goal, no collision
+  130  interrupted (Ctrl-C / SIGTERM)
+  5    a process crashed (exited unasked, or never became ready)
+  3    a collision
+  4    timeout: world.duration or --timeout-wall passed before every goal
+  1    any other failure (e.g. a robot not at its goal when the world stopped)
+  2    bad arguments or an invalid scenario (nothing was started)"""
+
+
 def parse_args(argv: list[str]) -> LaunchSettings:
     from robot_agent.methods import DEFAULT_METHOD, METHODS
 
     parser = argparse.ArgumentParser(
-        prog="nmpc-lbf run", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="nmpc-lbf run", description=HELP_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument(
         "scenario",
@@ -450,17 +468,16 @@ def parse_args(argv: list[str]) -> LaunchSettings:
         type=positive,
         default=LaunchSettings.step_timeout,
         metavar="S",
-        help="lockstep: s the world waits for each live agent's command (default %(default)s)",
+        help="lockstep: s the world waits for each live agent's command (default: %(default)s)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress line, only the result")
     parser.add_argument(
-        "--method", choices=METHODS, default=DEFAULT_METHOD, help="every agent's controller (default %(default)s)"
+        "--method", choices=METHODS, default=DEFAULT_METHOD, help="every agent's controller (default: %(default)s)"
     )
     parser.add_argument(
         "--insecure",
         action="store_true",
-        help="no authentication and no access control: any process reaching the router may "
-        "publish and subscribe anything (default: an identity per process in DIR/secrets/)",
+        help="no authentication or access control for anyone reaching the router (default: an identity per process)",
     )
     parser.add_argument(
         "--view", action="store_true", help="also start `nmpc-lbf view`: the live run in Foxglove (ws://127.0.0.1:PORT)"
@@ -470,14 +487,13 @@ def parse_args(argv: list[str]) -> LaunchSettings:
         type=port,
         default=LaunchSettings.view_port,
         metavar="PORT",
-        help="the viewer's WebSocket port (default %(default)s)",
+        help="the viewer's WebSocket port (default: %(default)s)",
     )
     parser.add_argument(
         "--cmd-vel-type",
         choices=("twist_stamped", "twist"),
         default=LaunchSettings.cmd_vel_type,
-        help="what cmd_vel carries, for agents, world and recorder: TwistStamped, or Twist as a "
-        "TurtleBot3 on ROS 2 Humble takes (default %(default)s)",
+        help="cmd_vel message of every process: TwistStamped, or Twist (Humble TurtleBot3) (default: %(default)s)",
     )
     add_key_prefix_argument(parser)
     add_size_limit_argument(parser)

@@ -39,9 +39,20 @@ from nmpc_lbf.shipped import SUITES, argument_type
 EXIT_OK, EXIT_ERRORS, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
+#: `nmpc-lbf eval --help`'s description.
+HELP_DESCRIPTION = """\
+Run every episode of a suite (seeded scenario families) with every method
+(nmpc_lbf, paper, scan_cbf, dwa, no_barrier, or variants NAME:key=value), side
+by side. Writes DIR/results.jsonl (a row per episode and method, as each
+finishes), results.csv, summary.json, table.md, plots/, logs/ and failures/
+(failed episodes re-run with `nmpc-lbf run`); --report DIR redraws them.
+Exit codes: 0 every task ran (whatever the outcomes), 1 some task is an error
+row, 2 bad suite or arguments (nothing ran), 130 interrupted (--resume)."""
+
+
 def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
-        prog="nmpc-lbf eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="nmpc-lbf eval", description=HELP_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument(
         "suite", type=argument_type(SUITES), nargs="?", help="suite file (TOML) or a shipped suite's name, e.g. quick"
@@ -49,11 +60,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, help="output folder (required unless --export or --report)")
     parser.add_argument(
         "--methods",
-        help="comma-separated methods (default: the suite's): nmpc_lbf, paper, "
-        "scan_cbf, dwa, no_barrier; a variant NAME:key=value[:key=value] runs the method with those "
-        "settings beside the others, e.g. nmpc_lbf,nmpc_lbf:epochs=10",
+        help="comma-separated methods or variants NAME:key=value[:...] (default: the suite's)",
     )
-    parser.add_argument("--families", help="comma-separated family names: run only these")
+    parser.add_argument("--families", help="comma-separated family names: run only these (default: all)")
     parser.add_argument(
         "--workers",
         type=number(minimum=1, integer=True),
@@ -65,8 +74,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         "--transport",
         choices=TRANSPORTS,
         default="inprocess",
-        help="inprocess (default: world step function + controllers, no transport) or zenoh "
-        "(every episode through `nmpc-lbf run`)",
+        help="inprocess (no transport) or zenoh (each episode through `nmpc-lbf run`) (default: %(default)s)",
     )
     parser.add_argument("--resume", action="store_true", help="keep DIR/results.jsonl and run only what is missing")
     parser.add_argument("--export", type=Path, metavar="DIR", help="write the generated scenarios to DIR, run nothing")
@@ -81,16 +89,16 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         type=number(minimum=-1, integer=True),
         default=5,
         metavar="N",
-        help="re-run up to N failed episodes of the default method through the real runtime into "
-        "failures/ (fewest robots first; -1 all, 0 none; default %(default)s)",
+        help="re-run up to N failed default-method episodes with `nmpc-lbf run` into failures/; -1 all "
+        "(default: %(default)s)",
     )
     parser.add_argument(
         "--stall-s",
         type=nonnegative,
         default=EpisodeSettings.stall_s,
         metavar="S",
-        help="end an episode early when every unfinished robot stood still S s in a static "
-        "scene (a deadlock; 0 never; default %(default)s)",
+        help="stop an episode once every unfinished robot stood still S s (static scenes; 0: never) "
+        "(default: %(default)s)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress, only the table at the end")
     args = parser.parse_args(argv)

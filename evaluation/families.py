@@ -1,6 +1,6 @@
-"""Scenario generators for the kinds of DESIGN section 9, one small function each, and the loop that vets them.
+"""Scenario generators for the kinds of docs/suite.md, one small function each, and the loop that vets them.
 
-A generator draws a Layout (arena, obstacles as section-5 tables, starts and goals) from a seeded numpy Generator;
+A generator draws a Layout (arena, obstacles as docs/scenario.md tables, starts, goals) from a seeded numpy Generator;
 generate() turns it into a scenario dict, checks it with parse_scenario and evaluation.pathcheck, and draws again
 from the same Generator when a check fails, so an episode depends on its seed alone. Each kind's keys are a typed,
 documented dataclass with the defaults; the suite reader validates a suite file's keys against these fields.
@@ -120,7 +120,7 @@ class MovingParams:
 
 @dataclass(frozen=True)
 class Layout:
-    """What a generator draws: arena bounds, obstacles (section-5 tables), starts (x, y, theta) and goals (x, y)."""
+    """What a generator draws: arena bounds, obstacles (docs/scenario.md tables), starts (x, y, theta), goals (x, y)."""
 
     bounds: tuple[float, float, float, float]
     obstacles: list[dict]
@@ -129,7 +129,7 @@ class Layout:
     slack: float = BASE_SLACK  # times the shortest way at top speed, for the default timeout
 
     def scenario(self) -> dict:
-        """The layout as a section-5 dict (world holds only the bounds), numbers rounded to 0.1 mm."""
+        """The layout as a scenario dict (docs/scenario.md; world holds only the bounds), numbers rounded to 0.1 mm."""
         robots = [
             {"name": f"tb3_{i + 1}", "start": _rounded(s), "goal": _rounded(g)}
             for i, (s, g) in enumerate(zip(self.starts, self.goals, strict=True))

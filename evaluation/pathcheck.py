@@ -1,6 +1,6 @@
 """Is a generated episode fair: starts and goals clear, robots apart, and a way from every start to its goal.
 
-A robot counts as its disc grown by the barrier margin delta (0.2 m, DESIGN section 9): the controller keeps that
+A robot counts as its disc grown by the barrier margin delta (0.2 m, docs/suite.md): the controller keeps that
 margin, so an episode that needs a narrower passage would measure the generator, not the method. Only static
 obstacles and walls can block the way; a moving obstacle must keep off every start and goal for its whole sweep,
 since a robot waits at its start while it learns its barrier and must be able to park at its goal.

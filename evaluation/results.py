@@ -95,7 +95,7 @@ def ordered(values: list[str], preferred: list[str] | tuple[str, ...] = ()) -> l
 def summarize(
     rows: list[dict], suite: str | None = None, methods: tuple[str, ...] = (), families: tuple[str, ...] = ()
 ) -> dict:
-    """summary.json of DESIGN section 9 from the rows."""
+    """summary.json (docs/outputs.md) from the rows."""
     method_names = ordered([r["method"] for r in rows], methods)
     family_names = ordered([r["family"] for r in rows], families)
     results = {}

@@ -1,4 +1,4 @@
-"""Suite files (TOML, DESIGN section 9): families of episodes, each episode a section-5 scenario dict.
+"""Suite files (TOML, docs/suite.md): families of episodes, each episode a scenario dict (docs/scenario.md).
 
 load_suite() validates the whole file up front, so a typo fails before any run: every error is a SuiteError naming
 the file, the key (`family[2].gap`) and what was expected. A family's keys are its kind's dataclass fields in
@@ -47,7 +47,7 @@ class Episode:
     kind: str
     index: int  # within the family, 0..
     seed: int
-    scenario: dict  # section-5 scenario, TOML-ready; world.seed = seed (a file's own seed is kept)
+    scenario: dict  # a scenario (docs/scenario.md), TOML-ready; world.seed = seed (a file's own seed is kept)
     methods: tuple[str, ...] | None  # the family's restriction of the suite's methods, None = all of them
 
     @property
@@ -77,7 +77,7 @@ class FamilySpec:
     files: tuple[tuple[Path, dict], ...] = ()  # kind file: each scenario's path and parsed TOML
 
     def scenario(self, suite: str, index: int, seed: int) -> dict:
-        """The section-5 dict of episode `index`: generated from `seed`, or the file's with the overrides."""
+        """The scenario dict (docs/scenario.md) of episode `index`: generated from `seed`, or the file's, overridden."""
         if self.kind == FILE_KIND:
             path, raw = self.files[index]
             data = copy.deepcopy(raw)

@@ -19,19 +19,28 @@ from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, config_file, session_config
 log = logging.getLogger("router")
 
 
+#: `nmpc-lbf router --help`'s description.
+HELP_DESCRIPTION = """\
+A Zenoh router, the one listener of a deployment. With --config it runs that
+config's authentication, TLS and access control (e.g. DIR/secrets/router.json5
+of `nmpc-lbf run`, router.json5 of `nmpc-lbf secure init`). Prints "router
+ready on ENDPOINT" once listening; writes no files.
+Exit codes: 0 stopped by SIGINT/SIGTERM, 2 bad arguments."""
+
+
 def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
-        prog="nmpc-lbf router", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="nmpc-lbf router", description=HELP_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument(
         "--listen", default=None, help=f"endpoint to listen on (default: the --config file's, else {DEFAULT_ENDPOINT})"
     )
-    parser.add_argument("--connect", default=None, help="another router to connect to (multi-host)")
+    parser.add_argument("--connect", default=None, help="another router to connect to, multi-host (default: none)")
     parser.add_argument(
         "--config",
         default=None,
         metavar="FILE",
-        help=f"Zenoh config file (default {config_file('router.json5')}); --listen overrides its listen endpoints",
+        help=f"Zenoh router config; --listen replaces its listen endpoints (default: {config_file('router.json5')})",
     )
     return parser.parse_args(argv)
 

@@ -3,7 +3,7 @@
 Every process connects to the router with its own identity: a user name and password
 (`nmpc-lbf run`, one machine) or a client certificate whose common name is the process name
 (`nmpc-lbf secure init`, across hosts, mTLS). The router's access control (default deny) lets
-each identity do only what its role needs (DESIGN section 10); `rules_for(name)` is that list,
+each identity do only what its role needs (docs/wire.md, "Access rules"); `rules_for(name)` is that list,
 written once and used for both kinds of identity. Identities: `world`, `recorder`, `view`
 (read-only, like the recorder), `launcher` and one per robot (its name; these four are reserved).
 
@@ -418,18 +418,33 @@ def secure_init(
     return Deployment(out, ca_path, router, clients)
 
 
+#: `nmpc-lbf secure --help`'s description (the module docstring has the rules and why).
+HELP_DESCRIPTION = """\
+Identities for a deployment across hosts: `nmpc-lbf secure init --robots A,B
+--out DIR` writes a CA, certificates, the mTLS router config (access control by
+certificate CN) and one Zenoh client config per process; private keys are mode
+0600. Exit codes: 0 written, 2 bad arguments."""
+
+
 def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
-        prog="nmpc-lbf secure", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="nmpc-lbf secure", description=HELP_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     sub = parser.add_subparsers(dest="action", required=True)
-    init = sub.add_parser("init", help="CA, certificates and Zenoh configs (mTLS + access control) for a deployment")
+    init = sub.add_parser(
+        "init",
+        help="CA, certificates and Zenoh configs (mTLS + access control) for a deployment",
+        description="Write the CA (DIR/ca.pem, ca-key.pem), router.json5, router.pem and router-key.pem, and "
+        "NAME.json5, NAME.pem and NAME-key.pem for every process (world, recorder, view, launcher and each "
+        "robot). "
+        "Exit codes: 0 written, 2 bad arguments.",
+    )
     init.add_argument("--robots", required=True, help="robot names, comma-separated (e.g. tb3_1,tb3_2)")
     init.add_argument("--out", type=Path, required=True, help="folder to write (created, mode 0700)")
     init.add_argument(
         "--endpoint",
         default="tls/localhost:7447",
-        help="where clients reach the router, and where it listens (default %(default)s)",
+        help="where clients reach the router, and where it listens (default: %(default)s)",
     )
     init.add_argument(
         "--router-host",

@@ -319,27 +319,37 @@ def view(settings: ViewSettings, stop: threading.Event) -> None:
     log.info("viewer stopped after forwarding %d messages", viewer.forwarded)
 
 
+#: `nmpc-lbf view --help`'s description (the module docstring has the channels and decisions).
+HELP_DESCRIPTION = """\
+Serve the live system to Foxglove: every key of the wire contract becomes a
+channel with its CDR bytes and ROS 2 schema, plus each robot's learned barrier
+as an OccupancyGrid and an Image. Open ws://HOST:PORT in Foxglove and import
+deploy/foxglove/nmpc_lbf.json as the layout. Never blocks the wire; writes no
+files. Exit codes: 0 stopped by SIGINT/SIGTERM, 2 bad arguments or no
+foxglove-sdk (pip install 'nmpc-lbf[view]')."""
+
+
 def parse_args(argv: list[str]) -> ViewSettings:
     d = ViewSettings()
     parser = argparse.ArgumentParser(
-        prog="nmpc-lbf view", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="nmpc-lbf view", description=HELP_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--connect", default=d.connect, help="router endpoint (default %(default)s)")
+    parser.add_argument("--connect", default=d.connect, help="router endpoint (default: %(default)s)")
     parser.add_argument(
         "--config",
         default=None,
         metavar="FILE",
-        help="Zenoh client config to connect with (an identity that may subscribe to **, TLS)",
+        help="Zenoh client config to connect with: an identity that may subscribe to **, TLS (default: none)",
     )
-    parser.add_argument("--host", default=d.host, help="address the WebSocket server binds (default %(default)s)")
+    parser.add_argument("--host", default=d.host, help="address the WebSocket server binds (default: %(default)s)")
     parser.add_argument(
-        "--port", type=port, default=d.port, help="WebSocket port (default %(default)s; 0 picks a free one)"
+        "--port", type=port, default=d.port, help="WebSocket port, 0 picks a free one (default: %(default)s)"
     )
     parser.add_argument(
         "--cmd-vel-type",
         choices=sorted(CMD_VEL_TYPES),
         default=d.cmd_vel_type,
-        help="what <robot>/cmd_vel carries, as the agents' --cmd-vel-type (default %(default)s)",
+        help="message on ROBOT/cmd_vel, as the agents' --cmd-vel-type (default: %(default)s)",
     )
     add_size_limit_argument(parser)
     add_key_prefix_argument(parser)

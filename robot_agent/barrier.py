@@ -96,78 +96,75 @@ class BarrierSettings:
     """The network and how it learns. Network, optimizer and epochs default to the paper's."""
 
     layer_sizes: tuple[int, ...] = PAPER_LAYER_SIZES
-    """Input 2, hidden 32-32-16-16-8, output 1 (the paper's)."""
+    """Network layer sizes from the input (2) to the output (1), neurons."""
     activation: Literal["tanh"] = "tanh"
-    """Hidden activation; the output is linear. Only tanh (the paper's) is exported to CasADi."""
+    """Hidden activation; the output is linear.
+    Only tanh is exported to CasADi."""
     learning_rate: float = 0.01
-    """Adam's learning rate (the paper's)."""
+    """Adam's learning rate."""
     epochs: int = 20
-    """Adam steps per update once `ready` (the paper's 20 epochs). "full": each step is the whole
-    newest scan; "minibatch": each step is batch_size samples from the replay buffer."""
+    """Adam steps per update once the barrier is ready.
+    "full": each step is the whole newest scan; "minibatch": batch_size samples from the replay buffer."""
     batching: Batching = "minibatch"
-    """"minibatch" (replay of recent scans) or "full" (the paper: full batch of the newest scan)."""
+    """Training: "minibatch" (a replay of recent scans) or "full" (the paper's).
+    "full" trains on the whole newest scan."""
     batch_size: int = 512
     """Samples per Adam step in "minibatch" mode."""
     replay_scans: int = 4
-    """"minibatch": the newest scans whose samples are drawn from (1 = the newest only)."""
+    """Newest scans the "minibatch" samples are drawn from (1: the newest only)."""
     unsafe_weight: float = 1.0
-    """Weight of the squared error on unsafe samples (label < 0) relative to safe ones (3 and 5
-    measured no better than 1)."""
+    """Weight of the squared error on unsafe samples (label < 0) relative to safe ones."""
     near_weight: float = 1.0
-    """Weight of the squared error on samples within near_radius of their scan's origin, multiplying
-    unsafe_weight (4 measured no better than 1)."""
+    """Weight of the squared error on samples within near_radius of their scan's origin.
+    It multiplies unsafe_weight on the near unsafe samples."""
     input_scale: float = 1.0 / 1.5
-    """The network's input is (p - offset) * input_scale: 1 / d_max maps the samples to the unit disc."""
+    """Scale of the network's input (p - offset) * input_scale, 1/m.
+    1 / d_max maps the samples to the unit disc."""
     center_inputs: bool = True
-    """offset = robot position at the newest scan (re-centred exactly: the first bias absorbs the shift)."""
+    """Centre the inputs on the robot's position at the newest scan (the offset).
+    The re-centring is exact: the first layer's bias absorbs the shift."""
     startup_epochs_per_call: int = 20
-    """Adam steps per update before `ready` (start-up): bounds each call's time while the robot waits."""
+    """Adam steps per update before the barrier is ready (start-up).
+    It bounds each call's time while the robot waits."""
     trust_margin: float = 0.05
-    """Metres. Trust counts a false safe only on samples deeper than this in the unsafe band
-    (label < -trust_margin): shallower ones still leave the body (radius 0.105 < delta = 0.2)
-    at least delta - 0.105 - trust_margin = 4.5 cm clear, and they are where every smooth fit
-    errs (measured: the near false safes of a well-fitted network lie within 1-4 cm of h = 0)."""
+    """Depth in the unsafe band beyond which a false safe counts against trust, m.
+    Shallower false safes (label >= -trust_margin) still leave the body clear, and every smooth fit
+    errs there."""
     max_false_safe_rate: float = 0.05
-    """Trusted only if at most this share of the deep unsafe samples has h_hat >= 0 ..."""
+    """Largest share of the deep unsafe samples with h_hat >= 0 at which an update is trusted."""
     max_false_safe_rate_near: float = 0.02
-    """... and at most this share of the deep unsafe samples within near_radius of the robot."""
+    """The same, of the deep unsafe samples within near_radius of the robot."""
     ready_after: int = 3
-    """Start-up ends (`ready`) after this many consecutive trusted updates, not one lucky pass."""
+    """Consecutive trusted updates after which start-up ends (the barrier is ready).
+    Several, so that one lucky pass does not end it."""
     near_radius: float = 0.5
-    """Metres: the region the plan can reach in one horizon (0.22 m/s x 20 x 0.05 s) with margin."""
+    """Radius around the robot of the near false-safe rate and of near_weight, m.
+    It covers the region the plan can reach in one horizon, with margin."""
     eval_samples: int = 2048
-    """Each update is judged on about this many of the newest scan's samples (every unsafe one,
-    then every k-th safe one from a seeded random start), to bound its cost."""
+    """About how many of the newest scan's samples each update is judged on, to bound its cost.
+    Every unsafe one, then every k-th safe one from a seeded random start."""
     fit_check: bool = True
-    """Learn only what the scan changes: once `ready` and trusted ("minibatch" only), the network is
-    first checked on a few hundred of the new scan's samples, and the update is skipped when it
-    already fits them (the deep false-safe rates, overall and near, at most fit_tolerance times the
-    trust thresholds). A skip counts as fresh: the snapshot's stamp becomes the new scan's. False:
-    train on every scan (the behaviour before)."""
+    """Skip an update when the network already fits the new scan (once ready and trusted).
+    "minibatch" only; the check uses a few hundred samples, and a skip counts as fresh (the
+    snapshot takes the scan's stamp). False trains on every scan."""
     fit_check_samples: int = 256
-    """The check draws this many unsafe samples (all if fewer), as many again of the unsafe samples
-    within near_radius, and as many at random from the whole scan (for loss and accuracy)."""
+    """Samples per part of the fit check: unsafe, unsafe near the robot, and random ones."""
     fit_tolerance: float = 0.5
-    """The check passes at most at this share of max_false_safe_rate and max_false_safe_rate_near:
-    below 1, so that a subset's noise still leaves the whole scan within the trust thresholds."""
+    """Fraction of the trust thresholds the fit check's rates may reach, in (0, 1].
+    Below 1, so that a subset's noise still leaves the whole scan within the trust thresholds."""
     lazy_replay_labels: bool = False
-    """With replay_skipped_scans: a skipped scan enters the replay buffer unlabelled (its check
-    labels only what it needs) and a later update labels only the samples it draws from it, the
-    same labels as the full computation's (float32 rounding). A skip then costs 0.9 ms less, but
-    the next training update about 3 ms more (up to 3 scans' drawn rows labelled there): p50
-    better, p95 worse, the mean the same (docs/decisions.md), so off: a skipped scan is labelled
-    in full."""
+    """Replay skipped scans unlabelled, labelling only the samples drawn from them.
+    With replay_skipped_scans; the labels are the same, but off, since it moves the cost into the
+    next training update and the tail gets worse."""
     replay_skipped_scans: bool = True
-    """True: every scan is labelled in full and enters the replay buffer, skipped or not. False:
-    the check labels only what it needs (the unsafe samples' labels, from the returns that can
-    make a sample unsafe, and its random share) and a skipped scan is not replayed, so the buffer
-    holds the newest trained scans, spread over up to 4 x (max_skipped_updates + 1) scans: a skip
-    costs 0.9 ms less, but 2 of 8 random-field episodes stalled with it (docs/decisions.md)."""
+    """Label every scan in full and add it to the replay buffer, skipped or not.
+    False labels only what the check needs and replays only trained scans: cheaper, but episodes
+    stalled with it."""
     max_skipped_updates: int = 3
-    """At most this many skipped updates in a row; the next scan is trained on whatever the check
-    says, so the weights never lag the scans by more than this many."""
+    """Most skipped updates in a row; then the scan is trained on whatever the check says.
+    So the weights never lag the scans by more than this many."""
     seed: int = 0
-    """Seeds the initial weights and the mini-batch draws: a run is reproducible."""
+    """Seed of the initial weights and the mini-batch draws (a run is reproducible)."""
 
     def __post_init__(self) -> None:
         if self.activation != "tanh":

@@ -54,37 +54,36 @@ class LocalPlannerSettings:
     """The local planner of robot_agent.local_planner (subgoals for the NMPC from the robot's own scans)."""
 
     planner: PlannerKind = "grid"
-    """"grid": subgoals from a rolling occupancy grid of the robot's own scans (Dijkstra, line of
-    sight); "none": the NMPC heads straight for the goal (the paper)."""
+    """Subgoals from "grid" (occupancy grid of own scans, Dijkstra) or "none" (the paper's)."""
     planner_period: int = 4
-    """Control steps between two planner updates (grid integration + search): 4 = 5 Hz at 0.05 s."""
+    """Control steps between two planner updates (grid integration and search)."""
     planner_window: float = 8.0
-    """Side of the square rolling window, m, centred near the robot."""
+    """Side of the square rolling window centred near the robot, m."""
     planner_resolution: float = 0.1
-    """Cell size, m."""
+    """Grid cell size, m."""
     planner_memory_s: float = 30.0
-    """Time constant, s, with which a cell's evidence decays toward unknown when it is not seen."""
+    """Time constant with which an unseen cell's evidence decays toward unknown, s."""
     planner_miss: float = 0.7
     """Evidence removed from a cell a ray passes through (a hit adds 1)."""
     planner_occupied: float = 2.5
-    """Evidence above which a cell is an obstacle for the planner (a few consecutive hits)."""
+    """Evidence above which a cell is an obstacle for the planner.
+    It takes a few consecutive hits, so a robot passing by does not become a wall."""
     planner_lethal: float = 0.2
-    """Cells nearer an occupied cell than this, m (robot radius 0.105 + margin), are not traversable."""
+    """Distance to an occupied cell below which a cell is not traversable, m (robot radius + margin)."""
     planner_soft: float = 0.6
-    """Beyond planner_lethal the cost decays to 0 at this distance, m, keeping paths centred."""
+    """Distance at which the soft cost beyond planner_lethal reaches 0, m (keeps paths centred)."""
     planner_soft_weight: float = 3.0
     """Extra cost per metre at the lethal distance (decaying linearly to 0 at planner_soft)."""
     planner_sight: float = 0.35
-    """The straight line to a subgoal (or to the goal) must keep this far from occupied cell
-    centres, m: delta (0.2) plus the barrier's approach margin and a cell's half diagonal. With
-    0.27 a robot aimed past a door's edge stalled at that edge (measured)."""
+    """Clearance from occupied cell centres that the line of sight to a subgoal must keep, m.
+    delta plus the barrier's approach margin and half a cell's diagonal; with less, a robot aimed
+    past a door's edge stalled at that edge."""
     planner_lookahead: float = 2.0
-    """Farthest distance along the path, m, at which the subgoal is taken."""
+    """Farthest distance along the path at which the subgoal is taken, m."""
     planner_right_bias: float = 0.25
-    """Extra cost per metre, at its full value 0.5 m or more to the left of the line from the robot
-    to the goal: of two about equal ways around an obstacle (another robot standing in the way, a
-    pillar on the line) the search takes the right one, as the controller's right-hand rule does,
-    so two robots meeting head-on both plan to pass on their right. 0 disables."""
+    """Extra cost per metre of path left of the robot-goal line (full 0.5 m left of it; 0: off).
+    Of two about equal ways round an obstacle the search takes the right one, as the controller's
+    right-hand rule does, so two robots meeting head-on both plan to pass on their right."""
     planner_hysteresis: float = 0.15
     """Relative cost margin by which a new path must beat the kept one (plus 0.3 m)."""
 

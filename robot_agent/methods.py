@@ -1,4 +1,4 @@
-"""The evaluation's methods (DESIGN section 9) by name, each a controller with the Controller interface.
+"""The evaluation's methods (docs/suite.md) by name, each a controller with the Controller interface.
 
 Every method is decentralized (its own scan and odometry only) and answers
 `step(scan, pose) -> StepResult`, `learn()`, `set_goal(goal)`, `close()`, `barrier_snapshot()`
@@ -16,7 +16,7 @@ the agent's --flags) go on top of it.
   fixed Q near the goal (goal_align_weight 0: no pull of the heading onto the goal).
   The paper's Np, Ts, Q, R, gamma,
   delta, S, network, learning rate and epochs are already the defaults. Kept from the project,
-  because the paper leaves them open or DESIGN requires them: the start-up hold until the barrier
+  because the paper leaves them open or docs/architecture.md requires them: the start-up hold until the barrier
   is trusted, the fallback when a solve fails, the slack on the barrier condition, the modified
   unicycle's a = 0.05 m, and goal_gain_radius (the paper's loop stops within e_ref of the
   controlled point and does not say what its fixed Q does there; without the gain the axle

@@ -68,26 +68,24 @@ _LABEL_GROUP_COLUMNS = 10
 
 @dataclass(frozen=True)
 class SamplingSettings:
-    """How the scan is turned into labelled training samples. Defaults: the paper / DESIGN section 6."""
+    """How the scan is turned into labelled training samples. Defaults: the paper / docs/settings.md."""
 
     samples_per_ray: int = 50
     """S, samples per ray, at d = d_max * s / S for s = 1..S."""
     d_max: float = 1.5
-    """Sampling range in metres, independent of the LiDAR's range_max (DESIGN section 6)."""
+    """Sampling range in metres, independent of the LiDAR's range_max (docs/settings.md)."""
     delta: float = 0.2
     """Half width of the unsafe band around a return, metres (> the robot's radius, 0.105)."""
     labeling: Labeling = "nearest_return"
-    """"nearest_return" (position-consistent, the default) or "paper" (per-ray |d - d_lidar| - delta)."""
+    """Labels: "nearest_return" (distance to the returns - delta) or "paper" (per ray)."""
     label_clip: float = 0.75
-    """Labels are clipped above at this value (d_max / 2): far-from-everything is just "safe"."""
+    """Upper clip of the labels, m: far from everything is just "safe"."""
     occluded_unsafe: bool = False
-    """nearest_return only: label samples beyond their own ray's return at most -delta (shadows unsafe)."""
+    """nearest_return only: label the shadow behind each return unsafe (at most -delta)."""
     label_bound_stride: int = 1
-    """nearest_return only, for open spaces: k > 1 first computes the distance to the nearest
-    return on every k-th sample of each ray; a sample whose label that bound proves clipped (the
-    distance field is 1-Lipschitz) gets label_clip without its own distance. The labels are the
-    full computation's; only the cost changes: it pays where most labels are clipped (a 6 x 6 m
-    empty room: 2.1 -> 0.9 ms with k = 5), not among obstacles (1 ms more). 1: every distance."""
+    """nearest_return only: k > 1 bounds labels from every k-th sample's distance (1: off).
+    A sample whose label the bound proves clipped (the distance field is 1-Lipschitz) gets
+    label_clip without its own distance: the same labels, cheaper only where most are clipped."""
 
     def __post_init__(self) -> None:
         if self.samples_per_ray < 1:

@@ -6,7 +6,8 @@ evaluation's other methods (robot_agent.methods): `ScanBarrierSettings` (scan_cb
 `DwaSettings` (dwa). The command line and the scenario's [agent] table are both derived from
 these dataclasses:
 
-- `add_settings_arguments(parser)` adds one `--name` option per leaf field (defaults shown);
+- `add_settings_arguments(parser)` adds one `--name` option per leaf field (one line of help each:
+  the first sentence of the field's docstring and its default; docs/settings.md has the reasons);
 - `settings_from_args(args)` builds `ControllerSettings` back from the parsed namespace;
 - `settings_from_overrides({"horizon": 20, ...})` applies a flat table of overrides and raises
   `SettingsError` naming any unknown key or bad value.
@@ -24,6 +25,7 @@ import difflib
 import functools
 import inspect
 import math
+import re
 import textwrap
 import typing
 from dataclasses import dataclass, field
@@ -44,69 +46,59 @@ class NmpcSettings:
     """The NMPC-LBF optimal-control problem (paper, Eq. NMPC-LBF) and how it is solved."""
 
     horizon: int = 20
-    """Prediction horizon Np, steps (paper: 10-20; Np = 10 stalled just outside e_ref here)."""
+    """Prediction horizon Np, steps."""
     dt: float = 0.05
-    """Sampling time Ts, s (paper: 0.01-0.05); must equal the world's control period."""
+    """Sampling time Ts, s (must equal the world's control period)."""
     q_weights: tuple[float, float, float] = (5.0, 5.0, 0.05)
-    """Q = diag(qx, qy, qtheta) on the look-ahead point; qtheta is used only if the goal has a heading."""
+    """State cost weights Q = diag(qx, qy, qtheta) on the look-ahead point, 3 values.
+    qtheta counts only when the goal has a heading."""
     r_weights: tuple[float, float] = (2.0, 0.5)
-    """R = diag(rv, rw) on the inputs (v, w)."""
+    """Input cost weights R = diag(rv, rw) on (v, w), 2 values."""
     gamma: float = 0.1
-    """Decay rate of the discrete barrier condition h(k+1) - h(k) + gamma h(k) >= 0, 0 < gamma <= 1."""
+    """Decay rate of the barrier condition h(k+1) - h(k) + gamma h(k) >= 0, in (0, 1]."""
     e_ref: float = 0.1
-    """Goal tolerance, m, judged (as the world does) on the axle centre."""
+    """Goal tolerance on the axle centre, m (as the world judges success)."""
     lookahead: float = 0.05
-    """a > 0: distance of the controlled point ahead of the axle, m. delta (0.2) must exceed the
-    robot radius (0.105) + a for the barrier at that point to protect the whole body."""
+    """Distance a of the controlled point ahead of the axle, m (> 0).
+    delta must exceed the robot radius + a for the barrier at that point to protect the whole body."""
     v_max: float = 0.22
-    """|v| bound, m/s (TurtleBot3 Burger)."""
+    """Bound on |v|, m/s (the TurtleBot3 Burger's)."""
     w_max: float = 2.84
-    """|w| bound, rad/s (TurtleBot3 Burger)."""
+    """Bound on |w|, rad/s (the TurtleBot3 Burger's)."""
     allow_reverse: bool = True
-    """If true (the paper's symmetric bounds), -v_max <= v <= v_max; else v >= 0. Forward-only
-    robots that overshoot the goal must turn around, which a 1 s horizon does not see (measured:
-    stalls 0.15 m past the goal turning slowly in place)."""
+    """Allow reversing: true -v_max <= v <= v_max (the paper's bounds), false v >= 0.
+    A forward-only robot that overshoots its goal must turn round, which the horizon does not see."""
     state_bounds: tuple[float, float, float, float] | None = None
-    """Optional box (xmin, ymin, xmax, ymax) on the look-ahead point, m; None = unbounded."""
+    """Optional box xmin,ymin,xmax,ymax on the look-ahead point, m (none: unbounded)."""
     barrier_condition: bool = True
-    """The learned barrier condition in the constraints; false only to prove it is what keeps
-    the robot safe (the paper's plain NMPC)."""
+    """Keep the barrier condition in the constraints (false: the plain NMPC)."""
     slack_weight: float = 1e4
-    """L1 weight on the barrier condition's slack (>= 0). A hard condition is locally infeasible on
-    about 2% of steps when h_hat is slightly negative at the robot; 1e4 keeps the slack ~1e-3."""
+    """L1 weight on the barrier condition's slack (> 0).
+    The slack keeps a solve feasible where a hard condition is not (h_hat slightly negative at the robot)."""
     slack_tolerance: float = 1e-3
-    """A solve that needed more slack than this (its barrier condition was infeasible: the robot is
-    inside the band and cannot climb out, typically boxed in by others) is not applied: the robot
-    brakes (fallback "slack_brake"), the warm start is kept. Driving on with the slack pushed the
-    neighbours deeper in dense swaps (docs/decisions.md, "Dense swaps"). A large value (1e9, the
-    paper method's) keeps the paper's soft condition."""
+    """Most slack a solve may need and still be applied; above it the robot brakes.
+    Driving on with the slack pushed the neighbours deeper into the band in dense swaps; 1e9
+    keeps the paper's soft condition."""
     side_bias: float = 0.3
-    """Deadlock breaking without communication: a cost side_bias * w * sigma((h_on - h)/h_width)
-    that, where the barrier is close to active, prefers turning right (w < 0: the look-ahead point
-    moves to the right), so robots meeting head-on pass each other consistently right-hand side.
-    0 gives the paper's cost."""
+    """Weight of a cost on w that prefers turning right where the barrier is nearly active (0: off).
+    The cost side_bias * w * sigma((side_bias_h_on - h) / side_bias_h_width) makes robots meeting
+    head-on pass each other on the right, without communication."""
     side_bias_h_on: float = 0.35
-    """Barrier value below which the side bias is (smoothly) switched on."""
+    """Barrier value below which the side bias is switched on (smoothly), barrier units."""
     side_bias_h_width: float = 0.05
-    """Width of the smooth switch of the side bias, in barrier units."""
+    """Width of the side bias's smooth switch, barrier units."""
     track_slots: int = 4
-    """Moving obstacles (robot_agent.tracker, other robots included) the NMPC keeps clear of, each by
-    a discrete barrier condition on its predicted (constant-velocity) position along the horizon,
-    beside the learned static barrier. Needs the barrier condition and the local planner's grid
-    (the tracker tells moving from static by it). 0 gives the paper's problem."""
+    """Tracked moving obstacles the NMPC keeps clear of, each by its own condition (0: none).
+    Each is a barrier condition on the obstacle's predicted position; it needs the barrier
+    condition and the local planner's grid (by which the tracker tells moving from static)."""
     track_gamma: float = 0.2
-    """Decay rate of the tracked obstacles' condition g(k+1) - g(k) + track_gamma g(k) >= 0, with g
-    the look-ahead point's distance to the obstacle's predicted disc inflated by delta."""
+    """Decay rate of the tracked obstacles' barrier condition, in (0, 1].
+    The condition is g(k+1) - g(k) + track_gamma g(k) >= 0, g the look-ahead point's distance to the
+    obstacle's predicted disc inflated by delta."""
     solver: str = "ipopt"
-    """"ipopt" (default: warm-started primal and dual, 2 iterations a step) or "fatrop" (stage-wise
-    structure, but it does not warm start its duals: 8-9 iterations). Measured on the bench
-    sequence, same load: ipopt solve p50/p95 8.4/10.1 ms, fatrop 14.8/20.6 ms. "sqp": CasADi's
-    sqpmethod (exact Hessian, warm-started primal and dual) with the active-set QP qrqp for the
-    problem without tracked obstacles (solve 2.9 against 5.8 ms on u_trap/000), IPOPT where it
-    fails and for the problem with tracks (there qrqp fails on 3-17 % of the solves, up to 0.8 s
-    each; not because of the slack the stage's conditions share: without it, more failed). Not
-    the default: on the standard suite 60/62 against IPOPT's 62/62 (doorway/002 and /003 time
-    out, no collision), controller compute p50 0.86x; docs/decisions.md, fifth session."""
+    """NLP solver: "ipopt", "fatrop" or "sqp" (qrqp without tracked obstacles, else IPOPT).
+    IPOPT warm-starts primal and dual; fatrop does not warm-start its duals, and qrqp fails on the
+    problem with tracks."""
     max_iterations: int = 50
     """Iteration cap per solve; an unfinished solve is a failure and falls back."""
     tolerance: float = 1e-4
@@ -141,21 +133,19 @@ class ScanBarrierSettings:
     h(p) = -1/k log(exp(-k scan_cap) + sum_i exp(-k |p - r_i|)) - delta, delta the sampling's."""
 
     scan_sharpness: float = 50.0
-    """k, 1/m. The smooth minimum is never above the nearest distance and at most log(n) / k below
-    it for n returns about equally near (2.2 cm for 3 at k = 50), so h errs on the safe side. On
-    deploy/scenarios/scenario1_static.toml k = 25 and 40 stalled at the narrow gap between two
-    boxes (the right-hand-rule detour into a barrier read 2-4 cm too low); 50 and 60 passed."""
+    """Sharpness k of the smooth minimum over the returns, 1/m.
+    The smooth minimum is never above the nearest distance and at most log(n) / k below it for n
+    returns about equally near, so h errs on the safe side."""
     scan_max_returns: int = 64
-    """Returns kept (the nearest, after thinning), a fixed count so the NLP is built once; unused
-    slots are padded with far points that contribute exactly 0."""
+    """Returns kept, the nearest after thinning (a fixed count, so the NLP is built once).
+    Unused slots are padded with far points that contribute exactly 0."""
     scan_spacing: float = 0.05
-    """Thinning, m: at most one return (the nearest) per square cell of this size, so a wall seen by
-    many rays does not weigh as many points (that would make the smooth minimum more conservative)."""
+    """Thinning cell size, m: at most one return (the nearest) per square cell.
+    A wall seen by many rays then does not weigh as many points in the smooth minimum."""
     scan_range: float = 1.5
     """Only returns within this distance of the robot are used, m (the learned method's d_max)."""
     scan_cap: float = 0.95
-    """Distance cap c, m: h <= c - delta (0.75 with delta 0.2, the learned labels' clip), so free
-    space reads as "safe" with the same value as the learned barrier."""
+    """Distance cap c, m: h <= c - delta, so free space reads as safe as in the learned barrier."""
 
     def __post_init__(self) -> None:
         if not (self.scan_sharpness > 0 and self.scan_spacing >= 0 and self.scan_range > 0 and self.scan_cap > 0):
@@ -184,30 +174,29 @@ class DwaSettings:
     dwa_max_vel_x: float = 0.22
     """Highest v, m/s (DWB max_vel_x, the Burger's top speed)."""
     dwa_max_vel_theta: float = 1.0
-    """Highest |w|, rad/s (DWB max_vel_theta; the Burger itself can turn at 2.84)."""
+    """Highest |w|, rad/s (DWB max_vel_theta; below the Burger's own w_max)."""
     dwa_linear_granularity: float = 0.05
-    """Largest distance between two checked poses of a rollout at top speed, m (DWB linear_granularity)."""
+    """Largest step between checked poses of a rollout at top speed, m (DWB linear_granularity)."""
     dwa_robot_radius: float = 0.105
     """Robot radius, m (the costmap's robot_radius)."""
     dwa_safety_margin: float = 0.02
-    """A rollout is admissible only if every pose keeps this much more than the radius from every
-    return, m (plus the distance a disc between two checked poses can lose, computed)."""
+    """Clearance beyond the robot radius each rollout pose must keep from every return, m.
+    Each checked pose also keeps the distance a disc between two checked poses can lose, computed."""
     dwa_obstacle_scale: float = 0.02
-    """BaseObstacle.scale: weight of the largest inflation cost (0..252) along the rollout."""
+    """Weight of the largest inflation cost (0..252) along the rollout (DWB BaseObstacle.scale)."""
     dwa_inflation_radius: float = 0.55
-    """Inflation: the cost is 0 farther than this from every return, m (costmap default)."""
+    """Distance beyond which the inflation cost is 0, m (costmap inflation_radius)."""
     dwa_cost_scaling_factor: float = 3.0
-    """Inflation: cost 252 exp(-factor (d - radius)), 1/m (burger.yaml's local costmap)."""
+    """Decay of the inflation cost 252 exp(-factor (d - radius)), 1/m (cost_scaling_factor)."""
     dwa_goal_dist_scale: float = 24.0
-    """GoalDist.scale: weight of the rollout end's distance to the goal, in dwa_resolution cells."""
+    """Weight of the rollout end's distance to the goal, in cells (DWB GoalDist.scale)."""
     dwa_goal_align_scale: float = 24.0
-    """GoalAlign.scale: weight of the goal distance of a point forward_point_distance ahead of the end."""
+    """Weight of the goal distance of a point ahead of the rollout's end (DWB GoalAlign.scale)."""
     dwa_forward_point_distance: float = 0.1
-    """GoalAlign.forward_point_distance, m."""
+    """How far ahead of the rollout's end GoalAlign's point is, m (DWB forward_point_distance)."""
     dwa_speed_scale: float = 30.0
-    """Weight of the speed term (max_vel_x - v) / max_vel_x (Fox et al. 1997's velocity objective;
-    not a DWB critic). With 10 the robot stalled facing the box of scenario1_static (turning away
-    costs GoalAlign more than standing still costs); 30, 60 and 100 reached it in 16.7, 16.3 and 15.9 s."""
+    """Weight of the speed term (max_vel_x - v) / max_vel_x (Fox et al. 1997; not a DWB critic).
+    Without enough of it the robot stood still facing an obstacle in front of its goal."""
     dwa_resolution: float = 0.05
     """Cell size, m, that turns distances into DWB's units (its critics count costmap cells)."""
 
@@ -260,77 +249,56 @@ class ControllerSettings:
     tracker: TrackerSettings = field(default_factory=TrackerSettings)
     """Moving obstacles from the robot's own scans (robot_agent.tracker), for the NMPC's track_slots."""
     barrier_source: BarrierSource = "learned"
-    """Where the NMPC's barrier comes from: "learned" (NMPC-LBF: the network trained online on the
-    scans), "scan" (the scan_cbf method: h computed from this scan's returns, no learning, see
-    scan_barrier's settings) or "none" (no barrier at all: needs barrier_condition false, and the
-    robot starts at once)."""
+    """The NMPC's barrier: "learned" (NMPC-LBF), "scan" (this scan's returns) or "none".
+    "scan" is the scan_cbf method's; "none" needs barrier_condition false; with either nothing is
+    learned and the robot starts at once."""
     reached_radius: float = 0.05
-    """Axle distance to the goal, m, below which the robot stops and holds ("reached"); below
-    e_ref so the world's e_ref test passes with margin."""
+    """Axle distance to the goal below which the robot stops and holds ("reached"), m.
+    It is below e_ref, so the world's e_ref test passes with margin."""
     goal_gain_radius: float = 0.4
-    """Within this axle distance to the goal, m, Q's position weights are scaled by
-    (goal_gain_radius / distance)^2 (at most goal_gain_max). The paper's quadratic cost pulls with
-    a force proportional to the error, which near the goal is weaker than the cost of turning: a
-    robot arriving sideways stalled 0.1-0.2 m from its goal (measured). 0 disables."""
+    """Goal distance within which Q's position weights grow as (radius / distance)^2, m (0: off).
+    The distance is the axle's; near the goal the quadratic cost pulls more weakly than turning
+    costs, and a robot arriving sideways stalled short of its goal."""
     goal_gain_max: float = 16.0
-    """Upper bound of that scale."""
+    """Upper bound of the goal gain's scale of Q's position weights."""
     goal_align_weight: float = 1.0
-    """Within goal_align_radius of the goal (and beyond e_ref), the NMPC's heading is pulled with
-    this weight toward the bearing of the goal (or its opposite, nearer, when reversing is
-    allowed), as Nav2 DWB's GoalAlign critic does. The look-ahead point's quadratic cost alone
-    barely rewards turning when the goal is beside or behind the robot: a robot 0.25 m past its
-    goal, the goal at 90 deg to its side, crept at 0.01 m/s for 20 s (corridor4/000, measured).
-    0 disables (the paper)."""
+    """Weight pulling the heading onto the goal's bearing within goal_align_radius (0: off).
+    As Nav2 DWB's GoalAlign (the bearing's opposite when that is nearer and reversing is allowed):
+    the look-ahead point's cost alone barely pays for turning onto a goal beside or behind the robot."""
     goal_align_radius: float = 0.6
-    """Axle distance to the goal, m, within which goal_align_weight applies."""
+    """Axle distance to the goal within which goal_align_weight applies, m."""
     detour_angle: float = 0.9
-    """Deadlock breaking without communication, the right-hand rule (as in Zhou et al., buffered
-    Voronoi cells, RA-L 2017): when the straight line to the goal is blocked in the learned
-    barrier (h_hat below detour_h_on within detour_probe m ahead), the goal direction is rotated
-    clockwise by up to this angle, rad, so every robot passes every obstacle and every other
-    robot on its right; robots meeting head-on or at a crossing then circulate instead of
-    stopping nose to nose. 0 gives the paper's behaviour."""
+    """Largest clockwise turn of the goal direction when the way is blocked, rad (0: off).
+    The right-hand rule without communication (as in Zhou et al., RA-L 2017): every robot passes
+    obstacles and other robots on its right, so head-on pairs and crossings circulate."""
     detour_h_on: float = 0.15
     """Barrier value on the straight path below which the detour starts (full at h <= 0)."""
     detour_probe: float = 0.8
     """How far ahead along the straight path to the goal the barrier is probed, m."""
     detour_release: float = 0.02
-    """Per step decay of the detour once the path clears, so it does not chatter (0.02: 2.5 s)."""
+    """Per-step decay of the detour once the path clears, so that it does not chatter."""
     detour_ignores_static: bool = False
-    """With the local planner: the straight path does not count as blocked by a settled wall:
-    returns of clusters the tracker calls walls (reaching farther than track_max_radius), in
-    cells the planner's grid holds as settled (mean evidence at least track_static_evidence) and
-    mostly never saw free. The planner routes round walls; pillars, robots and robots standing in
-    a row (their cells were free before) keep the right-hand rule. Off: its suite run was made on
-    a tree with another track-slot layout (docs/decisions.md, "Goal approach"); on this code,
-    without the back-up recovery, it frees doorway_narrow/001 (22.3 s) and leaves doorway/002 as
-    it was (39.15 s), the rest not re-run. The back-up recovery fixed doorway_narrow/001 instead."""
+    """With the local planner, settled walls in its grid do not count as blocking for the detour.
+    Pillars, robots and rows of standing robots keep the right-hand rule; off, since it traded one
+    door stall for another."""
     stall_backup_s: float = 3.0
-    """Recovery from a static local minimum (Nav2's BackUp behaviour): a navigating robot whose
-    axle moved less than 3 cm in this long, s, with the barrier at it below 0.05 and no moving
-    track, backs up stall_backup_distance along its axis, then plans afresh (detour released,
-    the planner's path dropped). Measured on the standard suite (docs/decisions.md, "Goal
-    approach"): 62/62 against 61/62, no collision, 58 of 62 episodes unchanged to the millimetre;
-    doorway_narrow/001, whose robot stood in the door with the detour rotating it into the post,
-    reaches in 31.15 s. 0 disables (the paper)."""
+    """Time a navigating robot may stand still against its barrier before it backs up, s (0: off).
+    Nav2's BackUp recovery: with the axle moved less than 3 cm, h at it below 0.05 and no moving
+    track, it backs up stall_backup_distance and plans afresh."""
     stall_backup_distance: float = 0.3
     """How far the stall recovery backs up, m (it ends after 2 s in any case)."""
     learn_period: int = 1
-    """Learn on a scan only when the barrier in use would otherwise be older than learn_period Ts
-    at the next step: 1 learns on every scan (age Ts, the default), 2 on every other one (age Ts
-    or 2 Ts, the bar; half the sampling and training). While the barrier is not yet trusted
-    (start-up) every scan is learned. A scan the agent skips (it fell behind) ages the barrier as
-    before, and a barrier older than 2 Ts is never used (the robot brakes)."""
+    """Learn when the barrier would otherwise be older than learn_period Ts at the next step (1 or 2).
+    Every scan is learned while the barrier is not yet trusted, and a barrier older than 2 Ts is
+    never used (the robot brakes)."""
     train_before_solve: bool = False
-    """The paper's order: sample and train on the new scan, then solve (barrier age 0, latency =
-    update + solve). Default false: solve with the barrier of the previous scan (age Ts) and train
-    after the command is out (Controller.learn), so the latency is the solve alone."""
+    """The paper's order: sample and train on the new scan, then solve (latency = update + solve).
+    False solves with the previous scan's barrier (age Ts) and trains after the command is out
+    (Controller.learn), so the latency is the solve alone."""
     plan_after_command: bool = False
-    """True: the local planner integrates a scan and plans (every planner_period steps, 3-4 ms)
-    after the command is out, in Controller.learn, like the barrier update; a step steers by the
-    subgoal planned from the previous scan and its latency holds no planning (bench controller
-    control latency p95 7.4 against 9.6 ms). Off: on the standard suite doorway/002 timed out
-    with it (one robot of four), where planning from this scan before the solve reaches."""
+    """Plan after the command is out, steering by the previous scan's subgoal.
+    The planning then runs in Controller.learn, off the latency path; off, since the one-step-older
+    subgoal lost a suite episode."""
 
     def __post_init__(self) -> None:
         if not (self.goal_align_weight >= 0 and self.goal_align_radius >= 0):
@@ -367,9 +335,27 @@ def _leaf_fields() -> dict[str, tuple[str | None, dataclasses.Field, Any]]:
     return leaves
 
 
+#: Words that end in a full stop without ending the sentence ("e.g. 0.05", "Fox et al. 1997").
+_ABBREVIATIONS = frozenset({"e.g", "i.e", "cf", "vs", "al", "approx", "eq", "eqs", "fig", "resp", "viz"})
+#: A full stop (or ! or ?), closing quotes or brackets after it, then white space or the end.
+_SENTENCE_END = re.compile(r"(?<!\.)[.!?](?!\.)[\"')\]]*(?=\s|$)")
+
+
+def first_sentence(text: str) -> str:
+    """The first sentence of `text`, white space collapsed: up to the first full stop that is
+    followed by white space (so decimals such as 0.05 never end it) and does not close an
+    abbreviation such as "e.g." or "i.e."; an ellipsis does not end it either."""
+    text = " ".join(text.split())
+    for match in _SENTENCE_END.finditer(text):
+        word = text[: match.start()].rsplit(" ", 1)[-1].lstrip("(\"'[").lower()
+        if word not in _ABBREVIATIONS:
+            return text[: match.end()]
+    return text
+
+
 @functools.lru_cache(maxsize=None)
 def field_docs(cls: type) -> dict[str, str]:
-    """The docstring written under each field of a dataclass (for --help), first sentence."""
+    """The first sentence of the docstring written under each field of a dataclass (for --help)."""
     try:
         tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
     except (OSError, TypeError, SyntaxError):
@@ -384,7 +370,7 @@ def field_docs(cls: type) -> dict[str, str]:
             and isinstance(after.value, ast.Constant)
             and isinstance(after.value.value, str)
         ):
-            docs[node.target.id] = " ".join(after.value.value.split())
+            docs[node.target.id] = first_sentence(after.value.value)
     return docs
 
 
@@ -502,19 +488,36 @@ def settings_from_overrides(overrides: Mapping[str, Any], base: ControllerSettin
         raise SettingsError(f"controller settings {names}: {exc}") from None
 
 
+def default_text(value: Any) -> str:
+    """A setting's default as it would be written on the command line (true, 5.0,5.0,0.05, none)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if value is None:
+        return "none"
+    if isinstance(value, tuple):
+        return ",".join(default_text(v) for v in value)
+    return value if isinstance(value, str) else repr(value)
+
+
 def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
-    """One `--field-name` option per leaf setting; unset options keep the dataclass default."""
-    group = parser.add_argument_group("controller settings (defaults are the paper's)")
+    """One `--field-name` option per leaf setting; unset options keep the dataclass default.
+
+    Each option's help is one line: the first sentence of the field's docstring (what it is, its
+    unit) and its default. The reasons for the defaults are in docs/settings.md.
+    """
+    group = parser.add_argument_group(
+        "controller settings (the reasons for the defaults: docs/settings.md)",
+        "each is also a key of a scenario's [agent] table",
+    )
     top = typing.get_type_hints(ControllerSettings)
     for name, (owner, f, _kind) in _leaf_fields().items():
-        default = _default(f)
-        doc = field_docs(top[owner] if owner else ControllerSettings).get(name, "").replace("%", "%%")
+        doc = field_docs(top[owner] if owner else ControllerSettings).get(name, "").removesuffix(".")
         group.add_argument(
             "--" + name.replace("_", "-"),
             dest="setting_" + name,
             default=None,
             metavar="VALUE",
-            help=f"{doc} (default: {default!r})".strip(),
+            help=f"{doc} (default: {default_text(_default(f))})".strip().replace("%", "%%"),
         )
 
 

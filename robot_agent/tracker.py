@@ -38,12 +38,12 @@ class TrackerSettings:
     track_max_radius: float = 0.5
     """Clusters reaching farther than this from their centroid, m, are walls, not objects."""
     track_static_evidence: float = 4.0
-    """A cluster whose returns land in cells of mean evidence at least this (the grid saturates at
-    6, a hit adds 1 per update) is static; below it, it may be moving."""
+    """Mean grid evidence of a cluster's cells at or above which it is static (below: it may move).
+    The grid saturates at 6, and a hit adds 1 per update."""
     track_gate: float = 0.5
     """A cluster farther than this from a track's prediction, m, does not update it."""
     track_lifetime_s: float = 1.0
-    """A track not updated for this long is dropped."""
+    """A track not updated for this long is dropped, s."""
     track_confirm: int = 3
     """Updates before a track is reported."""
     track_accel_std: float = 0.5
@@ -53,8 +53,8 @@ class TrackerSettings:
     track_min_speed: float = 0.05
     """Tracks slower than this, m/s, are left to the learned (static) barrier."""
     track_dynamic_ratio: float = 0.5
-    """A track counts as moving only if at least this share of its updates came from clusters seen
-    moving: a pillar's edge lands in a grazed free cell now and then, a moving disc's every scan."""
+    """Share of a track's updates from clusters seen moving at or above which it counts as moving.
+    A pillar's edge lands in a grazed free cell now and then, a moving disc's every scan."""
     track_range: float = 3.0
     """Tracks farther than this from the robot, m, are not given to the NMPC."""
 

@@ -42,7 +42,7 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 
 def assert_design_shape(summary: dict) -> None:
-    """Exactly the keys of DESIGN section 7 (and gaps), JSON-serializable (no NaN or inf)."""
+    """Exactly the keys of docs/outputs.md (and gaps), JSON-serializable (no NaN or inf)."""
     assert list(summary) == TOP_KEYS
     assert list(summary["gaps"]) == ["count", "longest_s", "longest_at_s", "total_s", "list"]
     for robot in summary["robots"].values():

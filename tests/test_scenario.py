@@ -1,4 +1,4 @@
-"""Scenario loading: the format of DESIGN section 5, and errors that name the file, the key and what was expected."""
+"""Scenario loading: the format of docs/scenario.md, and errors that name the file, the key and what was expected."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Scenario files (TOML, DESIGN section 5): loading and validation into frozen dataclasses.
+"""Scenario files (TOML, docs/scenario.md): loading and validation into frozen dataclasses.
 
 Every error is a ScenarioError that names the file, the key (`robots[2].start`) and what was
 expected, so a bad scenario fails at load time and never as a crash in the middle of a run.

@@ -352,10 +352,21 @@ class WorldServer:
         )
 
 
+#: `nmpc-lbf world --help`'s description (the module docstring has the details).
+HELP_DESCRIPTION = """\
+Simulate a scenario over Zenoh: kinematics, LiDAR, collisions and the clock.
+Publishes ROBOT/scan, ROBOT/odom, ROBOT/ground_truth per robot and clock, tf,
+world/markers, world/events; takes ROBOT/cmd_vel. lockstep: each step waits for
+every live agent's command (or --step-timeout); realtime: a step every dt of
+wall time. Ends with a run_finished event; writes no files.
+Exit codes: 0 the run ended (whatever its outcome) or was stopped, 2 bad
+arguments or scenario."""
+
+
 def parse_args(argv: list[str]) -> argparse.Namespace:
     d = ServerSettings()
     parser = argparse.ArgumentParser(
-        prog="nmpc-lbf world", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="nmpc-lbf world", description=HELP_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument(
         "scenario",
@@ -376,24 +387,28 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         "--step-timeout",
         type=positive,
         default=d.step_timeout,
-        help="lockstep: s of wall time to wait for the live agents' commands (default %(default)s)",
+        help="lockstep: s of wall time to wait for the live agents' commands (default: %(default)s)",
     )
     parser.add_argument(
         "--wait-agents",
         type=nonnegative,
         default=d.wait_agents,
-        help="lockstep: hold step 0 up to S s until every robot's agent token is up (default %(default)s)",
+        help="lockstep: hold step 0 up to this many s until every robot's agent token is up (default: %(default)s)",
     )
-    parser.add_argument("--duration", type=positive, default=None, help="override world.duration, s of simulation time")
     parser.add_argument(
-        "--seed", type=number(minimum=0, integer=True), default=None, help="override world.seed (LiDAR noise)"
+        "--duration", type=positive, default=None, help="s of simulation time (default: the scenario's world.duration)"
+    )
+    parser.add_argument(
+        "--seed",
+        type=number(minimum=0, integer=True),
+        default=None,
+        help="seed of the LiDAR noise (default: the scenario's world.seed)",
     )
     parser.add_argument(
         "--cmd-vel-type",
         choices=sorted(CMD_VEL_TYPES),
         default=d.cmd_vel_type,
-        help="what <robot>/cmd_vel carries: geometry_msgs/msg/TwistStamped, or Twist as a "
-        "TurtleBot3 on ROS 2 Humble takes (default %(default)s)",
+        help="message on ROBOT/cmd_vel: TwistStamped, or Twist (a TurtleBot3 on ROS 2 Humble) (default: %(default)s)",
     )
     add_key_prefix_argument(parser)
     add_size_limit_argument(parser)

@@ -1,4 +1,4 @@
-"""summary.json of DESIGN section 7, computed from a decoded recording alone.
+"""summary.json (docs/outputs.md), computed from a decoded recording alone.
 
 Decisions (each is what the summary means):
 - Robots: every name with ground truth, diagnostics, commands, a goal marker or an event.
@@ -20,7 +20,7 @@ Decisions (each is what the summary means):
 - sim_time_s: the newest simulation stamp (clock, ground truth, events) minus the run start;
   wall_time_s: last minus first receive time; makespan_s: the largest time to goal when every
   robot reached, else null; success: at least one robot, all reached, zero collisions.
-- gaps (after the keys of DESIGN section 7): stretches of simulation time longer than `gap_s`
+- gaps (after the keys of docs/outputs.md): stretches of simulation time longer than `gap_s`
   (0.5 s, the realtime watchdog) between two consecutive recorded `clock` messages (ground-truth
   stamps without a clock): the recorder heard nothing meanwhile (a router down, a link cut, a
   recorder restarted). `count`, `longest_s`, `longest_at_s` (run time where it starts),
@@ -234,7 +234,7 @@ def robot_summary(
 
 
 def summarize(run: RunData, settings: MetricSettings = MetricSettings()) -> dict:
-    """The summary dict of DESIGN section 7 (keys in that order)."""
+    """The summary dict of docs/outputs.md (keys in that order)."""
     info = run.world_started()
     t0 = run_start(run)
     e_ref = goal_tolerance(run, settings)

@@ -209,10 +209,11 @@ def record(settings: RecorderSettings, stop: threading.Event) -> dict[str, int]:
 def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="nmpc-lbf record",
-        description="Record every Zenoh key to MCAP (ROS 2 profile, CDR bytes unchanged), "
-        "or rebuild a valid file from a truncated one with --recover.",
+        description="Record every Zenoh key to the MCAP file --out (ROS 2 profile, CDR bytes unchanged) "
+        "until SIGINT/SIGTERM, or rebuild a valid file from a truncated one with --recover IN OUT. "
+        "Exit codes: 0 done, 1 --recover found no complete message, 2 bad arguments.",
     )
-    parser.add_argument("--out", type=Path, help="MCAP file to write (e.g. run.mcap)")
+    parser.add_argument("--out", type=Path, help="MCAP file to write, e.g. run.mcap (required unless --recover)")
     parser.add_argument(
         "--connect", default=None, help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})"
     )
@@ -225,17 +226,19 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         "--flush-period",
         type=positive,
         default=RecorderSettings.flush_period_s,
-        help="close and write a chunk at least every this many seconds (default %(default)s)",
+        help="close and write a chunk at least every this many s (default: %(default)s)",
     )
     parser.add_argument(
-        "--compression", choices=["zstd", "lz4", "none"], default="zstd", help="chunk compression (default %(default)s)"
+        "--compression",
+        choices=["zstd", "lz4", "none"],
+        default="zstd",
+        help="chunk compression (default: %(default)s)",
     )
     parser.add_argument(
         "--cmd-vel-type",
         choices=["twist_stamped", "twist"],
         default="twist_stamped",
-        help="type of <robot>/cmd_vel on the wire (the agents' --cmd-vel-type); a Twist is "
-        "recorded with the newest clock as its publish time (default %(default)s)",
+        help="message on ROBOT/cmd_vel (a Twist is recorded at the newest clock) (default: %(default)s)",
     )
     parser.add_argument(
         "--recover",

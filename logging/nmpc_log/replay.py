@@ -140,20 +140,22 @@ def replay(settings: ReplaySettings, stop: threading.Event) -> int:
 def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="nmpc-lbf replay",
-        description="Republish a recording's bytes on their original Zenoh keys with the recorded timing.",
+        description="Republish a recording's bytes on their original Zenoh keys with the recorded timing, "
+        "then exit (or loop with --loop until SIGINT/SIGTERM); writes no files. "
+        "Exit codes: 0 done or stopped, 2 bad arguments or no such file.",
     )
     parser.add_argument("mcap", type=Path, help="recording (a truncated one is read up to its last complete chunk)")
     parser.add_argument(
         "--connect", default=None, help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})"
     )
     add_config_argument(parser)
-    parser.add_argument("--speed", type=positive, default=1.0, help="playback speed factor (default %(default)s)")
+    parser.add_argument("--speed", type=positive, default=1.0, help="playback speed factor (default: %(default)s)")
     parser.add_argument(
         "--keys",
         action="append",
         default=None,
         metavar="EXPR",
-        help="replay only keys this Zenoh key expression includes, e.g. '*/scan'; repeat for several (default **)",
+        help="replay only keys this Zenoh key expression includes, e.g. '*/scan'; repeatable (default: **)",
     )
     parser.add_argument("--loop", action="store_true", help="start again at the end until stopped")
     args = parser.parse_args(argv)

@@ -1,4 +1,4 @@
-"""`nmpc-lbf report RUN.mcap [--out DIR]`: summary.json (DESIGN section 7) and plots from the MCAP alone.
+"""`nmpc-lbf report RUN.mcap [--out DIR]`: summary.json (docs/outputs.md) and plots from the MCAP alone.
 
 `write_report(mcap_path, out_dir)` is what the launcher calls; it returns the summary dict. The
 meaning of every number is in nmpc_log.metrics, the marker encoding read in nmpc_log.scene,
@@ -80,8 +80,9 @@ def gaps_line(gaps: dict | None) -> str:
 def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="nmpc-lbf report",
-        description="Compute summary.json and the plots (trajectories, distance to goal, control inputs, "
-        "timing histograms, learned barrier heat maps) from an MCAP recording alone.",
+        description="Compute summary.json and plots/ (trajectories, distance to goal, control inputs, "
+        "timing histograms, learned barrier heat maps) from an MCAP recording alone, and print the "
+        "result table. Exit codes: 0 written, 2 bad arguments or no such recording.",
     )
     parser.add_argument("mcap", type=Path, help="the recording (run.mcap), or a run folder holding one")
     parser.add_argument(

@@ -1,4 +1,4 @@
-"""Zenoh key expressions of DESIGN section 3 and the message type carried on each.
+"""Zenoh key expressions of docs/wire.md and the message type carried on each.
 
 Keys follow the zenoh-bridge-ros2dds mapping of ROS 2 topic names: `/tb3_1/scan` is `tb3_1/scan`.
 
@@ -73,8 +73,7 @@ def add_key_prefix_argument(parser) -> None:
         type=_prefix_argument,
         default="",
         metavar="NS",
-        help="put every key under NS/ (NS/tb3_1/scan, NS/clock), as a zenoh-bridge-ros2dds with "
-        "namespace NS maps ROS 2 topics (default: none)",
+        help="put every key under NS/ (NS/tb3_1/scan), as a zenoh-bridge-ros2dds namespace does (default: none)",
     )
 
 

@@ -153,7 +153,6 @@ def add_size_limit_argument(parser) -> None:
         action="append",
         default=[],
         metavar="KEY=BYTES",
-        help="drop payloads over BYTES on KEY before decoding them (KEY: a robot key's suffix such as "
-        "scan or nmpc/plan, a global key such as clock, or * for any other); repeatable. Defaults: "
-        + ", ".join(f"{k}={v}" for k, v in DEFAULT_LIMITS.items()),
+        help="drop payloads over BYTES on KEY (scan, clock, ...; * any other); repeatable "
+        f"(default: scan={DEFAULT_LIMITS['scan']}, ..., *={DEFAULT_LIMITS['*']})",
     )

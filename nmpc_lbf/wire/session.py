@@ -53,8 +53,7 @@ def add_config_argument(parser) -> None:
         "--config",
         default=None,
         metavar="FILE",
-        help="Zenoh client config, e.g. an identity DIR/secrets/NAME.json5 of `nmpc-lbf run` or a client "
-        "config of `nmpc-lbf secure init` (credentials, TLS); --connect, if given, replaces its endpoint",
+        help="Zenoh client config (credentials, TLS); --connect replaces its endpoint (default: none)",
     )
 
 
