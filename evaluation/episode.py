@@ -10,6 +10,9 @@ Per step: observe -> every live robot's controller.step -> learn (after the comm
 does) -> world.step. The episode ends when the world does (every robot reached or collided, or the
 scenario's duration), or early when every unfinished robot has stood still for `stall_s` in a
 static scene (a deadlock; reported as a timeout with those robots deadlocked).
+
+This is the one in-process loop: the suite, the tests, the tuning script and the collision
+diagnostics all run it, adding what they need through EpisodeHooks rather than a copy of the loop.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from evaluation.outcomes import COLLIDED, SUCCESS, TIMEOUT
+from nmpc_lbf.processes import freeze_heap
 from nmpc_lbf.wire.codec import decode, encode
 from robot_agent.node import pose_from_odom, safe_command, scan_from_msg
 from world_server import messages
@@ -42,6 +46,20 @@ class EpisodeSettings:
     stall_distance_m over the last this many seconds."""
 
 
+class EpisodeHooks:
+    """What a caller adds to the episode loop; the defaults do nothing.
+
+    `robot_step` sees each controlled robot's step after its controller answered and before it
+    learns (so the barrier it solved with is still in place); `world_step` sees every step's
+    commands and events once the world has moved, and ends the episode by returning True."""
+
+    def robot_step(self, world: World, name: str, scan, pose, controller, result) -> None:
+        pass
+
+    def world_step(self, world: World, commands: dict, events: list) -> bool:
+        return False
+
+
 @dataclass
 class RobotTrack:
     """What one robot did during an episode."""
@@ -55,8 +73,23 @@ class RobotTrack:
     min_clearance_robot: float = math.inf
     step_ms: list = field(default_factory=list)
     compute_ms: list = field(default_factory=list)
+    solve_ms: list = field(default_factory=list)  # the navigating steps' solves
     fallbacks: int = 0
     solver_failures: int = 0
+    max_slack: float = 0.0
+    started_moving_s: float | None = None  # the first step commanding |v| > 1 mm/s
+
+    @property
+    def reached(self) -> bool:
+        return self.reached_t is not None
+
+    @property
+    def collided(self) -> bool:
+        return self.collisions > 0
+
+    def final_error(self) -> float:
+        """Distance of the last axle position from the goal, m."""
+        return math.dist(self.poses[-1][:2], self.goal)
 
     def path_length(self) -> float:
         p = np.asarray(self.poses)[:, :2]
@@ -75,8 +108,27 @@ class EpisodeRun:
     metrics: dict
     tracks: dict[str, RobotTrack]
 
+    @property
+    def success(self) -> bool:
+        return self.metrics["outcome"] == SUCCESS
+
     def trajectories(self) -> dict[str, np.ndarray]:
         return {name: np.asarray(track.poses) for name, track in self.tracks.items()}
+
+    def table(self) -> str:
+        """A line for the episode and one per robot, for a person reading a test failure or a tuning run."""
+        m = self.metrics
+        lines = [f"{m['outcome']} ({m['ended']}) sim={m['sim_time_s']:.2f}s wall={m['wall_s']:.1f}s"]
+        for name, r in self.tracks.items():
+            solve = np.percentile(r.solve_ms, [50, 95]) if r.solve_ms else (0.0, 0.0)
+            robot = f"{r.min_clearance_robot:.3f}" if math.isfinite(r.min_clearance_robot) else "-"
+            lines.append(
+                f"{name}: reached={r.reached} collided={r.collided} t_goal={r.reached_t} err={r.final_error():.3f} "
+                f"clr_obs={r.min_clearance_obstacle:.3f} clr_rob={robot} fallbacks={r.fallbacks} "
+                f"failures={r.solver_failures} max_slack={r.max_slack:.2e} start={r.started_moving_s} "
+                f"solve p50/p95={solve[0]:.1f}/{solve[1]:.1f} ms"
+            )
+        return "\n".join(lines)
 
 
 def wire_observation(robot: str, observation, scenario: Scenario):
@@ -108,15 +160,25 @@ def parse_method(spec: str) -> tuple[str, dict[str, str]]:
     return name.strip(), overrides
 
 
-def run_episode(scenario: Scenario, method: str, settings: EpisodeSettings = EpisodeSettings()) -> EpisodeRun:
-    """Run `scenario` with every robot driven by `method` (a spec, see parse_method) until the world
-    finishes (or stalls)."""
+def run_episode(
+    scenario: Scenario,
+    method: str,
+    settings: EpisodeSettings = EpisodeSettings(),
+    hooks: EpisodeHooks | None = None,
+    overrides: dict | None = None,
+    until: float | None = None,
+) -> EpisodeRun:
+    """Run `scenario` with every robot driven by `method` (a spec, see parse_method; `overrides`
+    go on top of its settings) until the world finishes, stalls, reaches `until` s of simulation
+    time, or a hook ends it."""
     from robot_agent.methods import build_controller
 
     world = World(scenario)
+    hooks = hooks or EpisodeHooks()
     method, variant = parse_method(method)
-    overrides = {**controller_overrides(scenario), **variant}
+    overrides = {**controller_overrides(scenario), **variant, **(overrides or {})}
     controllers = {spec.name: build_controller(method, overrides, spec.goal) for spec in scenario.robots}
+    freeze_heap()
     tracks = {
         spec.name: RobotTrack(np.array(spec.start, float), np.array(spec.goal[:2], float), [tuple(spec.start)])
         for spec in scenario.robots
@@ -125,10 +187,12 @@ def run_episode(scenario: Scenario, method: str, settings: EpisodeSettings = Epi
     stalled = False
     wall0 = time.perf_counter()
     try:
-        while not world.finished:
-            commands = _control_step(world, scenario, controllers, tracks)
+        while not world.finished and (until is None or world.t < until - 1e-9):
+            commands = _control_step(world, scenario, controllers, tracks, hooks)
             events = world.step(commands)
             _record_step(world, events, tracks)
+            if hooks.world_step(world, commands, events):
+                break
             if stall_steps and not world.scene.has_moving and _stalled(world, tracks, stall_steps, settings):
                 stalled = True
                 break
@@ -139,7 +203,7 @@ def run_episode(scenario: Scenario, method: str, settings: EpisodeSettings = Epi
     return EpisodeRun(metrics, tracks)
 
 
-def _control_step(world: World, scenario: Scenario, controllers: dict, tracks: dict) -> dict:
+def _control_step(world: World, scenario: Scenario, controllers: dict, tracks: dict, hooks: EpisodeHooks) -> dict:
     observations = world.observe()
     commands = {}
     for name, controller in controllers.items():
@@ -149,14 +213,24 @@ def _control_step(world: World, scenario: Scenario, controllers: dict, tracks: d
         t0 = time.perf_counter()
         result = controller.step(scan, pose)
         commands[name] = safe_command(result.command)
+        hooks.robot_step(world, name, scan, pose, controller, result)
         controller.learn()
         track = tracks[name]
         track.compute_ms.append(1000 * (time.perf_counter() - t0))
-        d = result.diagnostics
-        track.step_ms.append(d.step_ms)
-        track.fallbacks = d.fallbacks_total
-        track.solver_failures = d.solver_failures_total
+        _record_diagnostics(track, result, world.t)
     return commands
+
+
+def _record_diagnostics(track: RobotTrack, result, t: float) -> None:
+    d = result.diagnostics
+    track.step_ms.append(d.step_ms)
+    if d.phase == "navigating":
+        track.solve_ms.append(d.solve_ms)
+    track.fallbacks = d.fallbacks_total
+    track.solver_failures = d.solver_failures_total
+    track.max_slack = max(track.max_slack, d.max_slack)
+    if track.started_moving_s is None and abs(result.command[0]) > 1e-3:
+        track.started_moving_s = t
 
 
 def _record_step(world: World, events: list, tracks: dict) -> None:
@@ -187,7 +261,7 @@ def _finite_or_none(value: float, digits: int = 4) -> float | None:
 
 
 def episode_metrics(world: World, tracks: dict, settings: EpisodeSettings, wall_s: float, stalled: bool) -> dict:
-    """The result row's metrics (DESIGN section 9) from the robots' tracks."""
+    """The result row's metrics (docs/outputs.md) from the robots' tracks."""
     names = list(tracks)
     reached = [n for n in names if tracks[n].reached_t is not None and not world.has_collided(n)]
     collisions = sum(t.collisions for t in tracks.values())

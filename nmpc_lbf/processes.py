@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import socket
@@ -10,6 +11,16 @@ import sys
 import threading
 import time
 from pathlib import Path
+
+
+def freeze_heap() -> None:
+    """Collect once, then exempt everything alive from the cyclic collector's later passes.
+
+    Called by a process once its solver and network are built: torch and CasADi leave a large heap
+    of long-lived objects that the collector's older generations rescanned every few control
+    steps (pauses of up to 9 ms in the loop, gen 2 up to 290 ms; docs/decisions.md)."""
+    gc.collect()
+    gc.freeze()
 
 
 def free_port(host: str = "127.0.0.1") -> int:

@@ -62,7 +62,7 @@ from typing import Callable  # noqa: E402
 import numpy as np  # noqa: E402
 
 from nmpc_lbf.arguments import positive  # noqa: E402
-from nmpc_lbf.processes import stop_event_on_signals  # noqa: E402
+from nmpc_lbf.processes import freeze_heap, stop_event_on_signals  # noqa: E402
 from nmpc_lbf.wire.codec import (  # noqa: E402
     decode,
     default_msg,
@@ -703,19 +703,31 @@ def parse_goal(values: list[str]) -> tuple[float, ...]:
     return goal
 
 
+#: `nmpc-lbf agent --help`'s description (the module docstring has the decisions).
+HELP_DESCRIPTION = """\
+One robot's decentralized controller (--method) over Zenoh. Subscribes
+ROBOT/scan, ROBOT/odom, ROBOT/goal_pose and clock; publishes ROBOT/cmd_vel and
+ROBOT/nmpc/* (plan, diagnostics, barrier, subgoal, local_path); prints "agent
+ready" once its solver is built. Writes no files.
+Exit codes: 0 stopped by SIGINT/SIGTERM (after braking), 2 bad arguments."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     from robot_agent.methods import DEFAULT_METHOD, METHODS
     from robot_agent.settings import add_settings_arguments
 
     parser = argparse.ArgumentParser(
-        prog="nmpc-lbf agent", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="nmpc-lbf agent",
+        usage="%(prog)s --robot ROBOT [--goal X Y [THETA]] [--OPTION ...]",
+        description=HELP_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--robot", required=True, help="robot name: the agent uses only the keys under NAME/")
+    parser.add_argument("--robot", required=True, help="robot name: the agent uses only the keys under ROBOT/")
     parser.add_argument(
         "--goal",
         nargs="+",
         metavar="X Y [THETA]",
-        help="goal of the axle centre in the odometry frame (also settable on NAME/goal_pose)",
+        help="goal of the axle centre in the odometry frame, m and rad (also settable on ROBOT/goal_pose)",
     )
     parser.add_argument(
         "--connect", default=None, help=f"router endpoint (default: the --config file's, else {DEFAULT_ENDPOINT})"
@@ -725,28 +737,27 @@ def build_parser() -> argparse.ArgumentParser:
         "--method",
         choices=METHODS,
         default=DEFAULT_METHOD,
-        help="the controller (robot_agent.methods); the settings below go on top of its own (default %(default)s)",
+        help="the controller (robot_agent.methods); the settings below go on top of its own (default: %(default)s)",
     )
     d = NodeSettings(robot="x")
     parser.add_argument(
         "--stale-after",
         type=positive,
         default=d.stale_after_s,
-        help="skip observations older than this behind `clock`, s (default %(default)s)",
+        help="skip observations older than this behind `clock`, s (default: %(default)s)",
     )
     parser.add_argument(
         "--cmd-vel-type",
         choices=sorted(CMD_VEL_TYPES),
         default=d.cmd_vel_type,
-        help="what NAME/cmd_vel carries: geometry_msgs/msg/TwistStamped, or Twist as a TurtleBot3 "
-        "on ROS 2 Humble takes (default %(default)s)",
+        help="message on ROBOT/cmd_vel: TwistStamped, or Twist (a TurtleBot3 on ROS 2 Humble) (default: %(default)s)",
     )
     parser.add_argument(
         "--pair-tolerance",
         type=float,
         default=d.pair_tolerance_s,
         metavar="S",
-        help="skip a scan whose nearest odometry is more than S s away in stamp (default %(default)s)",
+        help="skip a scan whose nearest odometry is more than S s away in stamp (default: %(default)s)",
     )
     add_key_prefix_argument(parser)
     add_size_limit_argument(parser)
@@ -796,6 +807,7 @@ def main(argv: list[str]) -> int:
         pass
     t0 = time.perf_counter()
     controller = build_controller(args.method, overrides, goal=goal)
+    freeze_heap()
     log.info("%s: %s controller built in %.2f s (goal %s)", args.robot, args.method, time.perf_counter() - t0, goal)
     if stop.is_set():
         controller.close()

@@ -1,11 +1,13 @@
-"""Closed loop in one process (World + Controller in lockstep, no Zenoh): the learned barrier
-condition is what keeps the robot safe."""
+"""Closed loop in one process (the evaluation's episode runner: World + Controller in lockstep, no
+Zenoh): the learned barrier condition is what keeps the robot safe."""
 
 from __future__ import annotations
 
 import pytest
 import torch
-from closed_loop import run_closed_loop
+
+from evaluation.episode import run_episode
+from world_server.scenario import load_scenario
 
 torch.set_num_threads(1)
 
@@ -49,16 +51,16 @@ def two_circles(tmp_path):
 
 
 def test_robot_passes_two_circles_and_reaches_goal_with_positive_clearance(two_circles):
-    outcome = run_closed_loop(two_circles, NO_DETOUR)
-    robot = outcome.robots["tb3_1"]
+    outcome = run_episode(load_scenario(two_circles), "nmpc_lbf", overrides=NO_DETOUR)
+    robot = outcome.tracks["tb3_1"]
     assert robot.reached and not robot.collided, outcome.table()
-    assert robot.min_clearance_obstacle_m > 0.0, outcome.table()
-    assert robot.final_error_m <= 0.1
+    assert robot.min_clearance_obstacle > 0.0, outcome.table()
+    assert robot.final_error() <= 0.1
     assert robot.started_moving_s is not None and robot.started_moving_s > 0.0  # held still while learning
 
 
 def test_same_run_without_the_barrier_condition_collides(two_circles):
-    outcome = run_closed_loop(two_circles, {**NO_DETOUR, "barrier_condition": False})
-    robot = outcome.robots["tb3_1"]
+    outcome = run_episode(load_scenario(two_circles), "nmpc_lbf", overrides={**NO_DETOUR, "barrier_condition": False})
+    robot = outcome.tracks["tb3_1"]
     assert robot.collided, outcome.table()
-    assert robot.min_clearance_obstacle_m < 0.0
+    assert robot.min_clearance_obstacle < 0.0

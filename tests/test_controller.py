@@ -163,98 +163,19 @@ def test_goal_beside_the_robot_is_reached_by_turning_onto_it():
 
 
 def test_goal_alignment_faces_the_goal_or_backs_in_only_near_it():
-    controller = Controller(ControllerSettings(), goal=(0.0, 0.3))
+    goal = (0.0, 0.3)
+    shaper = Controller(ControllerSettings(), goal=goal).shaper
     axle = np.array([0.0, 0.0, 0.0])
-    reference, weight = controller._reference(axle)
+    reference, weight = shaper.reference(axle, goal)
     assert weight == ControllerSettings().goal_align_weight and reference[2] == pytest.approx(math.pi / 2)
-    assert reference[:2] == pytest.approx([0.0, 0.3 + controller.settings.nmpc.lookahead])
-    behind = controller._reference(np.array([0.3, 0.3, 0.2]))  # goal at pi: reverse onto it
+    assert reference[:2] == pytest.approx([0.0, 0.3 + ControllerSettings().nmpc.lookahead])
+    behind = shaper.reference(np.array([0.3, 0.3, 0.2]), goal)  # goal at pi: reverse onto it
     assert behind[1] > 0 and behind[0][2] == pytest.approx(0.0)
-    assert controller._reference(np.array([0.0, -1.0, 0.0]))[1] == 0.0  # beyond goal_align_radius
-    assert controller._reference(np.array([0.0, 0.25, 0.0]))[1] == 0.0  # within e_ref
-    assert controller._reference(axle, (1.0, 1.0))[1] == 0.0  # a subgoal: no heading
-    forward_only = Controller(settings_from_overrides({"allow_reverse": False}), goal=(0.0, 0.3))
-    assert forward_only._reference(np.array([0.3, 0.3, 0.2]))[0][2] == pytest.approx(math.pi)
-
-
-def test_detour_ignores_a_settled_wall_but_not_a_pillar_a_new_object_or_a_row_that_came():
-    """detour_ignores_static: returns of a wall in settled cells of the planner's grid (seen for
-    seconds) do not count as blocking the straight line; a compact cluster does even when settled
-    (a pillar), and so do returns that just appeared, and a wall-sized row that stopped in cells
-    seen free before (robots standing in a jam)."""
-    controller = Controller(settings_from_overrides({"detour_ignores_static": True}), goal=(2.0, 0.0))
-    ranges = np.full(360, 1.5)  # a ring 1.5 m round the robot: a wall
-    ranges[-8:], ranges[:9] = 0.6, 0.6  # a pillar 0.6 m ahead
-    for k in range(60):  # seen for 3 s: settled
-        controller.step(scan_with(ranges, stamp=0.05 * k), Pose(0.0, 0.0, 0.0, 0.05 * k))
-        controller.learn()
-    assert controller._blocked_by_static(np.array([0.0, 1.4]))  # the wall
-    assert not controller._blocked_by_static(np.array([0.5, 0.0]))  # the pillar
-    assert not controller._blocked_by_static(np.array([0.0, 0.3]))  # nothing within delta + h_on
-    ranges[172:189] = 0.5  # something new 0.5 m behind
-    controller.step(scan_with(ranges, stamp=3.0), Pose(0.0, 0.0, 0.0, 3.0))
-    assert not controller._blocked_by_static(np.array([-0.45, 0.0]))
-    assert controller._blocked_by_static(np.array([0.0, 1.4]))
-    ranges[172:189] = 1.5
-    ranges[80:171] = 0.9  # a row of robots, wall-sized, stops in space seen free, and stays 3 s
-    for k in range(61, 121):
-        controller.step(scan_with(ranges, stamp=0.05 * k), Pose(0.0, 0.0, 0.0, 0.05 * k))
-        controller.learn()
-    row = 0.8 * np.array([math.cos(math.radians(125)), math.sin(math.radians(125))])
-    assert np.mean(controller.planner.grid.evidence_at(row[None, :] / 0.8 * 0.9)) >= 4  # settled
-    assert not controller._blocked_by_static(row)  # but it was free before: it keeps the rule
-    assert controller._blocked_by_static(np.array([0.0, -1.4]))  # the wall still does not
-    plain = Controller(ControllerSettings(), goal=(2.0, 0.0))  # off by default
-    plain.step(ring_scan(1.0), Pose(0.0, 0.0, 0.0, 0.0))
-    assert not plain._blocked_by_static(np.array([0.9, 0.0]))
-
-
-def test_learn_period_two_learns_every_other_scan_and_never_uses_a_barrier_older_than_2_ts():
-    """Once trusted, learn_period 2 trains on every other scan: half the updates, and the barrier
-    in use is Ts or 2 Ts old, never older (the bar); start-up still learns on every scan."""
-    updates, ages, navigating = {}, {}, {}
-    for period in (1, 2):
-        controller = Controller(settings_from_overrides({"learn_period": period}), goal=(2.0, 0.0))
-        dt = controller.settings.nmpc.dt
-        updates[period] = navigating[period] = 0
-        for k in range(80):
-            ran = controller.updates
-            result = controller.step(ring_scan(1.5, stamp=dt * k), Pose(0.0, 0.0, 0.0, dt * k))
-            controller.learn()
-            if result.diagnostics.phase == "navigating":
-                navigating[period] += 1
-                updates[period] += controller.updates - ran  # the update on this step's scan
-                ages.setdefault(period, []).append(result.diagnostics.barrier_age_s)
-        assert result.diagnostics.phase == "navigating" and navigating[period] > 40
-        controller.close()
-    assert updates[1] == navigating[1]  # every scan
-    assert abs(updates[2] - navigating[2] / 2) <= 1
-    assert set(np.round(ages[1], 6)) == {0.05}
-    assert set(np.round(ages[2], 6)) == {0.05, 0.1}
-
-
-def test_plan_after_command_plans_in_learn_on_the_scan_just_answered():
-    """plan_after_command: step() does not run the local planner (the latency holds no planning)
-    and learn() plans on the scan that step answered, for the next step to steer by; a new goal
-    drops the old goal's subgoal. Off (the default): step() plans on its own scan before the solve."""
-    for after in (True, False):
-        controller = Controller(settings_from_overrides({"plan_after_command": after}), goal=(2.0, 0.0))
-        planned, plan = [], controller.planner.step
-        controller.planner.step = lambda scan, pose, goal, seen=planned, real=plan: (
-            seen.append(scan.stamp) or real(scan, pose, goal)
-        )
-        controller.step(ring_scan(3.0, stamp=0.05), Pose(0.0, 0.0, 0.0, 0.05))
-        assert planned == ([] if after else [0.05])
-        controller.learn()
-        assert planned == [0.05] and controller.subgoal == (2.0, 0.0)  # the line to the goal is free
-        controller.set_goal((-2.0, 0.0))
-        assert controller.subgoal is None  # steers at the new goal until planned for it
-        controller.close()
-
-
-def test_learn_period_beyond_two_is_refused():
-    with pytest.raises(SettingsError, match="learn_period"):
-        settings_from_overrides({"learn_period": 3})
+    assert shaper.reference(np.array([0.0, -1.0, 0.0]), goal)[1] == 0.0  # beyond goal_align_radius
+    assert shaper.reference(np.array([0.0, 0.25, 0.0]), goal)[1] == 0.0  # within e_ref
+    assert shaper.reference(axle, goal, (1.0, 1.0))[1] == 0.0  # a subgoal: no heading
+    forward_only = Controller(settings_from_overrides({"allow_reverse": False}), goal=goal).shaper
+    assert forward_only.reference(np.array([0.3, 0.3, 0.2]), goal)[0][2] == pytest.approx(math.pi)
 
 
 def wall_ahead_scan(wall_x: float, stamp: float) -> Scan:

@@ -13,12 +13,12 @@ import casadi
 import numpy as np
 import pytest
 import torch
-from closed_loop import run_closed_loop
 from conftest import REPO, SCENARIOS
 from hypothesis import given
 from hypothesis import settings as hypothesis_settings
 from hypothesis import strategies as st
 
+from evaluation.episode import run_episode
 from nmpc_lbf.processes import nmpc_lbf_command
 from robot_agent import node
 from robot_agent.dwa import DwaController, choose, unicycle_arcs
@@ -27,6 +27,7 @@ from robot_agent.nmpc import Nmpc, barrier_condition_values, lookahead_state, ro
 from robot_agent.observation import Pose, Scan
 from robot_agent.scan_barrier import PAD, ScanBarrier, scan_returns
 from robot_agent.settings import ControllerSettings, DwaSettings, NmpcSettings, ScanBarrierSettings, SettingsError
+from world_server.scenario import load_scenario
 
 torch.set_num_threads(1)
 
@@ -324,18 +325,18 @@ goal = [1.0, 0.8]
 def test_dwa_reaches_a_goal_in_free_space(tmp_path):
     path = tmp_path / "free.toml"
     path.write_text(FREE)
-    outcome = run_closed_loop(path, method="dwa", max_time_s=20.0)
-    robot = outcome.robots["tb3_1"]
-    assert robot.reached and not robot.collided and robot.final_error_m <= 0.1, outcome.table()
+    outcome = run_episode(load_scenario(path), "dwa", until=20.0)
+    robot = outcome.tracks["tb3_1"]
+    assert robot.reached and not robot.collided and robot.final_error() <= 0.1, outcome.table()
     assert robot.started_moving_s == 0.0
 
 
 @pytest.mark.parametrize("method", ["scan_cbf", "dwa"])
 def test_short_closed_loop_in_the_papers_scenario_has_no_collision(method):
-    outcome = run_closed_loop(SCENARIOS / "scenario1_static.toml", method=method, max_time_s=12.0)
-    robot = outcome.robots["tb3_1"]
-    assert not robot.collided and robot.min_clearance_obstacle_m > 0.0, outcome.table()
-    assert robot.final_error_m < 2.83 - 1.0, outcome.table()  # it made progress (started 2.83 m away)
+    outcome = run_episode(load_scenario(SCENARIOS / "scenario1_static.toml"), method, until=12.0)
+    robot = outcome.tracks["tb3_1"]
+    assert not robot.collided and robot.min_clearance_obstacle > 0.0, outcome.table()
+    assert robot.final_error() < 2.83 - 1.0, outcome.table()  # it made progress (started 2.83 m away)
     assert robot.fallbacks == 0 and robot.started_moving_s == 0.0
 
 
