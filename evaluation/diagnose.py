@@ -1,35 +1,24 @@
-"""Why robots collide: run one episode in-process, record every robot's controller at every step, and
-explain each collision from that record.
+"""Why robots collide: run one episode in-process, record every robot's controller at every step,
+and explain each collision from that record.
 
-    python -m evaluation.diagnose_collisions SCENARIO.toml [--method nmpc_lbf] [--window 1.0]
-    python -m evaluation.diagnose_collisions SUITE.toml --episode swap16/000 [--until 30]
-    python -m evaluation.diagnose_collisions --load TRACE.pkl      # re-analyse a saved record
+    nmpc-lbf diagnose SCENARIO.toml [--method nmpc_lbf] [--window 1.0]
+    nmpc-lbf diagnose SUITE.toml --episode swap16/000 [--until 30]
+    nmpc-lbf diagnose --load TRACE.pkl      # re-analyse a saved record
 
-The episode runs as evaluation.episode runs it (the world's step function, the wire's bytes, the
-controller's step then learn), but the loop also keeps, per step and robot: the true pose, the
-command, the diagnostics (phase, fallback, max_slack, min_predicted_h, barrier_age_s), the right-hand
-detour share, the plan, and the barrier the controller used evaluated at its own look-ahead point
-now and at the plan's next point. Everything is measured against ground truth:
+It prints, per colliding pair, the last `window` seconds before contact (clearance, speeds, the part
+of the closing speed each robot drove, phase, fallback, slack, the barrier's h) with the verdict on
+issue 13's candidate causes, then a summary of the run and of how the exact h fell before contacts.
 
-- h_true(p): distance from the look-ahead point p to the nearest true surface (other robots'
-  bodies, obstacles, walls) minus delta: the h an exact, current barrier would read.
-- h_snap(p): the same distance to the world as it was at the stamp of the scan the barrier was
-  built from (barrier_age_s earlier): what a perfect barrier of that scan would read. So
-  h_believed - h_snap is the barrier's fit error and h_snap - h_true is the world's motion since
-  that scan (the barrier is a picture of a static world).
-
-Per collision pair it prints the last `window` seconds: clearance, each robot's speed, the part of
-the closing speed each one drove, phase, fallback, slack, min_predicted_h, and the verdict on the
-candidate causes of issue 13 (a) static neighbour while both close, (b) the barrier's age, (c) a
-brake fallback, (d) right-hand detours converging, (e) slack, (f) occlusion, each with its number.
-`run_traced(..., controller_factory=...)` lets a script try a modified controller on the same scene;
-three prototypes of issue 13's fixes come with it (`prototype_factory`: --robust-margin, --brake-on-slack,
---hold-depth). What they measured is in docs/decisions.md, "Dense swaps: why they collide".
+The barrier is judged against ground truth: h_true(p) is the distance from the look-ahead point p to
+the nearest true surface minus delta (what an exact, current barrier reads), h_snap(p) the same
+against the world at the stamp of the scan the barrier was built from; so h_believed - h_snap is the
+barrier's fit error and h_snap - h_true the world's motion since that scan.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import pickle
 import signal
@@ -38,12 +27,10 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
-from evaluation.episode import controller_overrides, parse_method, wire_observation
-from robot_agent.node import safe_command
+from evaluation.episode import EpisodeHooks, EpisodeSettings, controller_overrides, parse_method, run_episode
 from world_server.scenario import ROBOT_RADIUS, Scenario, load_scenario, parse_scenario
 from world_server.sim import COLLISION, GOAL_REACHED, World
 
@@ -59,6 +46,8 @@ CAUSES = {
 }
 SLACK_ON = 1e-3  # max_slack above this counts as the condition let go
 FIT_ON = 0.02  # m: believed h above the scan's own geometry by more than this is a fit error
+#: the per-step, per-robot numbers a Trace keeps as float arrays
+_NUMBERS = ("max_slack", "min_pred_h", "age", "detour", "iterations", "h_now", "h_next")
 
 
 @dataclass
@@ -95,22 +84,7 @@ class Trace:
 
     def arrays(self) -> None:
         """Turn the lists into arrays (once, after the run)."""
-        for name in (
-            "t",
-            "poses",
-            "commands",
-            "max_slack",
-            "min_pred_h",
-            "age",
-            "detour",
-            "iterations",
-            "h_now",
-            "h_next",
-            "p_next",
-            "obstacle_now",
-            "obstacle_next",
-            "visible_gap",
-        ):
+        for name in ("t", "poses", "commands", *_NUMBERS, "p_next", "obstacle_now", "obstacle_next", "visible_gap"):
             setattr(self, name, np.asarray(getattr(self, name), dtype=float))
         self.phase = np.asarray(self.phase, dtype=object)
         self.fallback = np.asarray(self.fallback, dtype=object)
@@ -164,130 +138,152 @@ def _visible_gap(world: World, observation, i: int) -> float:
     return float(np.min(sector) - expected)
 
 
-def _interrupted(trace: Trace) -> bool:
-    """True once Ctrl-C (SIGINT) was pressed: the run stops after the current step and the
-    record so far is analysed (and saved), rather than lost."""
-    return bool(getattr(trace, "_stop", False))
+@dataclass
+class _Step:
+    """One step's row while it is recorded: the world before it moved and every robot's numbers."""
+
+    t: float
+    poses: np.ndarray  # (N, 3), before the step
+    p_next: np.ndarray  # (N, 2): the plan's p(k+1), p(k) for a robot without a plan
+    plans: np.ndarray  # (N, Np+1, 3): the plan, the pose repeated for a robot without one
+    numbers: dict  # _NUMBERS -> (N,)
+    gap: np.ndarray  # (N,) visible gap
+    phase: list
+    fallback: list
+
+
+class _Recorder(EpisodeHooks):
+    """Fills a Trace from run_episode's hooks. A step's row opens at its first robot_step (the world
+    has not moved yet: its poses, time and observations are the step's) and closes in world_step."""
+
+    def __init__(self, trace: Trace, scenario: Scenario, horizon: int, stop_after: int | None, progress: bool):
+        self.trace, self.horizon, self.stop_after, self.progress = trace, horizon, stop_after, progress
+        self.stop = False  # set by SIGINT: end after the current step
+        self.pairs: set[frozenset] = set()
+        self.row: _Step | None = None
+        self.final = (0.0, np.array([r.start for r in scenario.robots], float))  # the last poses seen
+        self.wall0 = time.perf_counter()
+
+    def robot_step(self, world: World, name: str, scan, pose, controller, result) -> None:
+        if self.row is None:
+            self.row = self._open(world)
+        row, i, a = self.row, world.index[name], self.trace.lookahead
+        model, params = _barrier_used(controller, scan, pose)  # before learn(): the barrier solved with
+        d = result.diagnostics
+        row.phase[i], row.fallback[i] = d.phase, d.fallback
+        values = (d.max_slack, d.min_predicted_h, d.barrier_age_s, float(getattr(controller, "detour", 0.0)))
+        for key, value in zip(("max_slack", "min_pred_h", "age", "detour"), values):
+            row.numbers[key][i] = value
+        row.numbers["iterations"][i] = d.solver_iterations
+        plan = np.asarray(result.plan, dtype=float)
+        if plan.shape == (self.horizon + 1, 3):
+            row.plans[i] = plan
+            row.p_next[i] = _lookahead(plan[1], a)
+        h = (np.nan, np.nan)
+        if model is not None and params is not None:
+            h = model.evaluate(params, np.vstack([_lookahead(row.poses[i], a), row.p_next[i]]))
+        row.numbers["h_now"][i], row.numbers["h_next"][i] = float(h[0]), float(h[1])
+
+    def _open(self, world: World) -> _Step:
+        n, poses = len(world.names), world.poses.copy()
+        row = _Step(
+            t=world.t,
+            poses=poses,
+            p_next=_lookahead(poses, self.trace.lookahead).copy(),
+            plans=np.repeat(poses[:, None, :], self.horizon + 1, axis=1),
+            numbers={key: np.zeros(n) for key in _NUMBERS},
+            gap=np.zeros(n),
+            phase=[""] * n,
+            fallback=[""] * n,
+        )
+        observations = world.observe()  # cached per step: the observations the controllers got
+        for i, robot in enumerate(world.names):
+            row.gap[i] = _visible_gap(world, observations[robot], i)
+            if world.has_collided(robot):  # run_episode does not control it: no robot_step
+                row.phase[i] = "collided"
+                row.numbers["h_now"][i] = row.numbers["h_next"][i] = np.nan
+        return row
+
+    def world_step(self, world: World, commands: dict, events: list) -> bool:
+        row, self.row = self.row, None
+        if row is None:  # cannot happen: an unfinished world has a robot neither collided nor reached
+            raise RuntimeError(f"step {world.step_index}: no robot was controlled, nothing to record")
+        self._close(world, row, commands)
+        for event in events:
+            if event.kind == GOAL_REACHED:
+                self.trace.reached[event.robot] = round(event.t, 6)
+            if event.kind == COLLISION:
+                self.trace.events.append((round(event.t, 6), event.robot, event.other))
+                self.pairs.add(frozenset((event.robot, event.other)))
+        self.final = (world.t, world.poses.copy())
+        if self.progress and world.step_index % 100 == 0:
+            wall = time.perf_counter() - self.wall0
+            print(f"  t={world.t:6.1f} s  collisions={len(self.trace.events)}  wall={wall:6.0f} s", file=sys.stderr)
+        return self.stop or (self.stop_after is not None and len(self.pairs) >= self.stop_after)
+
+    def _close(self, world: World, row: _Step, commands: dict) -> None:
+        trace = self.trace
+        trace.t.append(row.t)
+        trace.poses.append(row.poses)
+        trace.commands.append([commands.get(r, (0.0, 0.0)) for r in world.names])
+        trace.phase.append(row.phase)
+        trace.fallback.append(row.fallback)
+        for key in _NUMBERS:
+            getattr(trace, key).append(row.numbers[key])
+        trace.visible_gap.append(row.gap)
+        trace.p_next.append(row.p_next)
+        p_now = _lookahead(row.poses, trace.lookahead)
+        trace.obstacle_now.append(world.scene.signed_distances(p_now, row.t).min(axis=1, initial=np.inf))
+        trace.obstacle_next.append(
+            world.scene.signed_distances(row.p_next, row.t + world.dt).min(axis=1, initial=np.inf)
+        )
+        trace.plans.append(row.plans.astype(np.float32))
+
+
+@contextlib.contextmanager
+def _stop_on_sigint(recorder: _Recorder):
+    """Ctrl-C (SIGINT) ends the run after the current step, so the record so far is analysed (and
+    saved) rather than lost. Only the main thread can take the signal; elsewhere this does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, lambda *_: setattr(recorder, "stop", True))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def run_traced(
     scenario: Scenario,
     method: str = "nmpc_lbf",
     until: float | None = None,
-    controller_factory: Callable | None = None,
     stop_after: int | None = None,
     progress: bool = False,
 ) -> Trace:
-    """Run `scenario` in-process with every robot on `method` (a spec "NAME[:key=value...]") and
-    record everything (see Trace). controller_factory(name, overrides, goal) replaces
-    robot_agent.methods.build_controller (for prototypes). Stops at the world's end, at `until`
-    s, or once `stop_after` collision pairs have happened (plus the window is already recorded)."""
-    from robot_agent.methods import build_controller
+    """Run `scenario` through evaluation.episode.run_episode with every robot on `method` (a spec
+    "NAME[:key=value...]") and record everything (see Trace). Stops at the world's end, at `until`
+    s, once `stop_after` collision pairs have happened, or on Ctrl-C; never on a stall."""
+    from robot_agent.methods import method_settings
 
-    world = World(scenario)
     name, variant = parse_method(method)
-    overrides = {**controller_overrides(scenario), **variant}
-    factory = controller_factory or build_controller
-    controllers = {spec.name: factory(name, overrides, spec.goal) for spec in scenario.robots}
-    first = next(iter(controllers.values()))
-    settings = first.settings
+    settings = method_settings(name, {**controller_overrides(scenario), **variant})  # what every robot is built with
     trace = Trace(
-        names=list(world.names),
-        dt=world.dt,
+        names=[r.name for r in scenario.robots],
+        dt=scenario.world.dt,
         delta=float(settings.sampling.delta),
         lookahead=float(settings.nmpc.lookahead),
         method=method,
         scenario=scenario.world.name,
         gamma=float(settings.nmpc.gamma),
     )
-    a = trace.lookahead
-    horizon = settings.nmpc.horizon
-    n = len(world.names)
-    pairs: set[frozenset] = set()
-    previous = signal.getsignal(signal.SIGINT)
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGINT, lambda *_: setattr(trace, "_stop", True))
-    wall0 = time.perf_counter()
-    try:
-        while not world.finished and (until is None or world.t < until - 1e-9) and not _interrupted(trace):
-            observations = world.observe()
-            commands: dict[str, tuple[float, float]] = {}
-            row = {
-                key: np.zeros(n)
-                for key in ("max_slack", "min_pred_h", "age", "detour", "iterations", "h_now", "h_next", "gap")
-            }
-            phase, fallback = [""] * n, [""] * n
-            p_next = _lookahead(world.poses, a).copy()
-            plans = np.repeat(world.poses[:, None, :], horizon + 1, axis=1)
-            for i, robot in enumerate(world.names):
-                row["gap"][i] = _visible_gap(world, observations[robot], i)
-                if world.has_collided(robot):
-                    phase[i] = "collided"
-                    row["h_now"][i] = row["h_next"][i] = np.nan
-                    continue
-                controller = controllers[robot]
-                scan, pose = wire_observation(robot, observations[robot], scenario)
-                result = controller.step(scan, pose)
-                commands[robot] = safe_command(result.command)
-                model, params = _barrier_used(controller, scan, pose)
-                d = result.diagnostics
-                phase[i], fallback[i] = d.phase, d.fallback
-                row["max_slack"][i], row["min_pred_h"][i], row["age"][i] = (
-                    d.max_slack,
-                    d.min_predicted_h,
-                    d.barrier_age_s,
-                )
-                row["iterations"][i] = d.solver_iterations
-                row["detour"][i] = float(getattr(controller, "detour", 0.0))
-                plan = np.asarray(result.plan, dtype=float)
-                if plan.shape == (horizon + 1, 3):
-                    plans[i] = plan
-                    p_next[i] = _lookahead(plan[1], a)
-                p_now = _lookahead(world.poses[i], a)
-                if model is not None and params is not None:
-                    h = model.evaluate(params, np.vstack([p_now, p_next[i]]))
-                    row["h_now"][i], row["h_next"][i] = float(h[0]), float(h[1])
-                else:
-                    row["h_now"][i] = row["h_next"][i] = np.nan
-                controller.learn()
-            p_now_all = _lookahead(world.poses, a)
-            trace.t.append(world.t)
-            trace.poses.append(world.poses.copy())
-            trace.commands.append([commands.get(r, (0.0, 0.0)) for r in world.names])
-            trace.phase.append(phase)
-            trace.fallback.append(fallback)
-            for key in ("max_slack", "min_pred_h", "age", "detour", "iterations", "h_now", "h_next"):
-                getattr(trace, key).append(row[key])
-            trace.visible_gap.append(row["gap"])
-            trace.p_next.append(p_next)
-            trace.obstacle_now.append(world.scene.signed_distances(p_now_all, world.t).min(axis=1, initial=np.inf))
-            trace.obstacle_next.append(
-                world.scene.signed_distances(p_next, world.t + world.dt).min(axis=1, initial=np.inf)
-            )
-            trace.plans.append(plans.astype(np.float32))
-            for event in world.step(commands):
-                if event.kind == GOAL_REACHED:
-                    trace.reached[event.robot] = round(event.t, 6)
-                if event.kind == COLLISION:
-                    trace.events.append((round(event.t, 6), event.robot, event.other))
-                    pairs.add(frozenset((event.robot, event.other)))
-            if progress and world.step_index % 100 == 0:
-                print(
-                    f"  t={world.t:6.1f} s  collisions={len(trace.events)}  wall={time.perf_counter() - wall0:6.0f} s",
-                    file=sys.stderr,
-                    flush=True,
-                )
-            if stop_after is not None and len(pairs) >= stop_after:
-                break
-        # the final poses, so the contact step's clearance is in the record
-        trace.t.append(world.t)
-        trace.poses.append(world.poses.copy())
-    finally:
-        if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGINT, previous)
-        for controller in controllers.values():
-            controller.close()
-    trace.wall_s = time.perf_counter() - wall0
+    recorder = _Recorder(trace, scenario, settings.nmpc.horizon, stop_after, progress)
+    with _stop_on_sigint(recorder):
+        run_episode(scenario, method, EpisodeSettings(stall_s=0), hooks=recorder, until=until)
+    # the final poses, so the contact step's clearance is in the record
+    trace.t.append(recorder.final[0])
+    trace.poses.append(recorder.final[1])
+    trace.wall_s = time.perf_counter() - recorder.wall0
     trace.arrays()
     return trace
 
@@ -341,27 +337,21 @@ def _window_indices(trace: Trace, step: int, window: float) -> range:
 
 def analyse(trace: Trace, window: float = 1.0) -> list[PairReport]:
     """One report per colliding pair (first contact), in time order."""
-    index = {name: i for i, name in enumerate(trace.names)}
     seen: set[frozenset] = set()
     reports = []
-    poses = trace.poses
-    a, delta, dt = trace.lookahead, trace.delta, trace.dt
     for t, robot, other in sorted(trace.events):
-        if other not in index:  # obstacle or wall
-            pair_key = frozenset((robot, other))
-        else:
-            pair_key = frozenset((robot, other))
+        pair_key = frozenset((robot, other))
         if pair_key in seen:
             continue
         seen.add(pair_key)
-        if other not in index:
-            reports.append(_obstacle_report(trace, robot, other, t, window))
-            continue
-        reports.append(_pair_report(trace, index, robot, other, t, window, a, delta, dt, poses))
+        if other in trace.names:
+            reports.append(_pair_report(trace, robot, other, t, window))
+        else:  # obstacle or wall
+            reports.append(_obstacle_report(trace, robot, other, t))
     return reports
 
 
-def _obstacle_report(trace: Trace, robot: str, other: str, t: float, window: float) -> PairReport:
+def _obstacle_report(trace: Trace, robot: str, other: str, t: float) -> PairReport:
     i = trace.names.index(robot)
     step = int(round(t / trace.dt))
     k = step - 1
@@ -398,87 +388,17 @@ def _obstacle_report(trace: Trace, robot: str, other: str, t: float, window: flo
     )
 
 
-def _pair_report(trace, index, robot, other, t, window, a, delta, dt, poses) -> PairReport:
-    i, j = index[robot], index[other]
-    step = int(round(t / dt))
+def _pair_report(trace: Trace, robot: str, other: str, t: float, window: float) -> PairReport:
+    i, j = trace.names.index(robot), trace.names.index(other)
+    step = int(round(t / trace.dt))
     k = step - 1  # the last control step before contact
-    centres = poses[:, :, :2]
+    centres = trace.poses[:, :, :2]
     gap = np.hypot(*(centres[:, i] - centres[:, j]).T) - 2 * ROBOT_RADIUS
-    steps = _window_indices(trace, step, window)
-    late = _window_indices(trace, step, min(window, 0.5))
-
-    def heading(r, s):
-        th = poses[s, r, 2]
-        return np.array([math.cos(th), math.sin(th)])
-
-    def toward(r, q, s):  # unit vector r -> q at step s
-        d = centres[s, q] - centres[s, r]
-        return d / max(float(np.hypot(*d)), 1e-9)
-
-    out = {
-        key: {}
-        for key in (
-            "drive",
-            "speed",
-            "phase",
-            "fallbacks",
-            "slack",
-            "slack_last",
-            "min_pred_h",
-            "h_believed",
-            "h_snap",
-            "h_true",
-            "h_next_believed",
-            "h_next_snap",
-            "h_next_true",
-            "other_moved_lag",
-            "other_moved_step",
-            "age",
-            "detour",
-            "visible_gap",
-        )
-    }
+    per_robot: dict[str, dict] = {}
     for r, q in ((i, j), (j, i)):
-        name = trace.names[r]
-        v = float(trace.commands[k, r, 0])
-        # displacement of r over the last step, toward q
-        out["drive"][name] = float(np.dot(centres[step, r] - centres[k, r], toward(r, q, k)) / dt)
-        out["speed"][name] = abs(v)
-        out["phase"][name] = str(trace.phase[k, r])
-        kinds: dict[str, int] = {}
-        for s in steps:
-            if trace.fallback[s, r]:
-                kinds[trace.fallback[s, r]] = kinds.get(trace.fallback[s, r], 0) + 1
-        out["fallbacks"][name] = kinds
-        out["slack"][name] = float(np.max(trace.max_slack[list(steps), r], initial=0.0))
-        out["slack_last"][name] = float(np.max(trace.max_slack[list(late), r], initial=0.0))
-        out["min_pred_h"][name] = float(trace.min_pred_h[k, r])
-        out["age"][name] = float(trace.age[k, r])
-        out["detour"][name] = float(trace.detour[k, r])
-        out["visible_gap"][name] = float(np.max(trace.visible_gap[list(late), r], initial=0.0))
-        lag = int(round(trace.age[k, r] / dt))
-        ks = max(0, k - lag)  # the step of the scan the barrier was built from
-        p_now = _lookahead(poses[k, r], a)
-        p_next_plan = trace.p_next[k, r]
-        p_next_real = _lookahead(poses[step, r], a)
-        out["h_believed"][name] = float(trace.h_now[k, r])
-        out["h_next_believed"][name] = float(trace.h_next[k, r])
-        # exact h against robots at the scan's step (obstacles are static here: the recorded distance)
-        robots_snap = _surface_distance(np.vstack([p_now, p_next_plan]), centres[ks], r)
-        out["h_snap"][name] = float(min(robots_snap[0], trace.obstacle_now[k, r]) - delta)
-        out["h_next_snap"][name] = float(min(robots_snap[1], trace.obstacle_next[k, r]) - delta)
-        out["h_true"][name] = float(
-            min(_surface_distance(p_now[None], centres[k], r)[0], trace.obstacle_now[k, r]) - delta
-        )
-        obstacle_real = trace.obstacle_next[k, r] if np.allclose(p_next_real, p_next_plan, atol=1e-6) else np.nan
-        h_real = _surface_distance(p_next_real[None], centres[step], r)[0]
-        out["h_next_true"][name] = float(
-            min(h_real, obstacle_real) - delta if np.isfinite(obstacle_real) else h_real - delta
-        )
-        # how far q came toward r during the barrier's age, and during the last step
-        u = toward(q, r, ks)
-        out["other_moved_lag"][trace.names[r]] = float(np.dot(centres[k, q] - centres[ks, q], u))
-        out["other_moved_step"][trace.names[r]] = float(np.dot(centres[step, q] - centres[k, q], toward(q, r, k)))
+        numbers = {**_robot_motion(trace, r, q, step, window), **_robot_h(trace, r, step)}
+        for key, value in numbers.items():
+            per_robot.setdefault(key, {})[trace.names[r]] = value
     contact = 0.5 * (centres[step, i] + centres[step, j])
     others = np.hypot(*(centres[step] - contact).T)
     others[[i, j]] = np.inf
@@ -488,24 +408,87 @@ def _pair_report(trace, index, robot, other, t, window, a, delta, dt, poses) -> 
         step=step,
         clearance_before=float(gap[k]),
         clearance_at=float(gap[step]),
-        closing_speed=float((gap[k] - gap[step]) / dt),
+        closing_speed=float((gap[k] - gap[step]) / trace.dt),
         crowd=int(np.sum(others < 1.0)),
         centre_distance=float(np.hypot(*contact)),
-        series={
-            "t": trace.t[list(steps)],
-            "gap": gap[list(steps)],
-            "v": trace.commands[list(steps)][:, [i, j], 0],
-            "fallback": trace.fallback[list(steps)][:, [i, j]],
-            "slack": trace.max_slack[list(steps)][:, [i, j]],
-            "min_pred_h": trace.min_pred_h[list(steps)][:, [i, j]],
-            "h_now": trace.h_now[list(steps)][:, [i, j]],
-            "phase": trace.phase[list(steps)][:, [i, j]],
-        },
+        series=_pair_series(trace, list(_window_indices(trace, step, window)), gap, i, j),
         causes=[],
-        **out,
+        **per_robot,
     )
     report.causes = verdict(report)
     return report
+
+
+def _toward(centres: np.ndarray, r: int, q: int, s: int) -> np.ndarray:
+    """Unit vector from robot r to robot q at step s."""
+    d = centres[s, q] - centres[s, r]
+    return d / max(float(np.hypot(*d)), 1e-9)
+
+
+def _robot_motion(trace: Trace, r: int, q: int, step: int, window: float) -> dict:
+    """Robot r's driving and sensing over the window before its contact with q at `step`."""
+    k, dt = step - 1, trace.dt
+    centres = trace.poses[:, :, :2]
+    steps = list(_window_indices(trace, step, window))
+    late = list(_window_indices(trace, step, min(window, 0.5)))
+    kinds: dict[str, int] = {}
+    for s in steps:
+        if trace.fallback[s, r]:
+            kinds[trace.fallback[s, r]] = kinds.get(trace.fallback[s, r], 0) + 1
+    ks = max(0, k - int(round(trace.age[k, r] / dt)))  # the step of the scan the barrier was built from
+    return {
+        # displacement of r over the last step, toward q
+        "drive": float(np.dot(centres[step, r] - centres[k, r], _toward(centres, r, q, k)) / dt),
+        "speed": abs(float(trace.commands[k, r, 0])),
+        "phase": str(trace.phase[k, r]),
+        "fallbacks": kinds,
+        "slack": float(np.max(trace.max_slack[steps, r], initial=0.0)),
+        "slack_last": float(np.max(trace.max_slack[late, r], initial=0.0)),
+        "min_pred_h": float(trace.min_pred_h[k, r]),
+        "age": float(trace.age[k, r]),
+        "detour": float(trace.detour[k, r]),
+        "visible_gap": float(np.max(trace.visible_gap[late, r], initial=0.0)),
+        # how far q came toward r during the barrier's age, and during the last step
+        "other_moved_lag": float(np.dot(centres[k, q] - centres[ks, q], _toward(centres, q, r, ks))),
+        "other_moved_step": float(np.dot(centres[step, q] - centres[k, q], _toward(centres, q, r, k))),
+    }
+
+
+def _robot_h(trace: Trace, r: int, step: int) -> dict:
+    """Robot r's h at its last step before contact: believed (the barrier it used), against its
+    barrier's scan (snap) and against the true world (true), at p(k) and at p(k+1)."""
+    k, delta = step - 1, trace.delta
+    centres = trace.poses[:, :, :2]
+    ks = max(0, k - int(round(trace.age[k, r] / trace.dt)))  # the step of the scan the barrier was built from
+    p_now = _lookahead(trace.poses[k, r], trace.lookahead)
+    p_next_plan = trace.p_next[k, r]
+    p_next_real = _lookahead(trace.poses[step, r], trace.lookahead)
+    # exact h against robots at the scan's step (obstacles are static here: the recorded distance)
+    robots_snap = _surface_distance(np.vstack([p_now, p_next_plan]), centres[ks], r)
+    obstacle_real = trace.obstacle_next[k, r] if np.allclose(p_next_real, p_next_plan, atol=1e-6) else np.nan
+    h_real = _surface_distance(p_next_real[None], centres[step], r)[0]
+    return {
+        "h_believed": float(trace.h_now[k, r]),
+        "h_next_believed": float(trace.h_next[k, r]),
+        "h_snap": float(min(robots_snap[0], trace.obstacle_now[k, r]) - delta),
+        "h_next_snap": float(min(robots_snap[1], trace.obstacle_next[k, r]) - delta),
+        "h_true": float(min(_surface_distance(p_now[None], centres[k], r)[0], trace.obstacle_now[k, r]) - delta),
+        "h_next_true": float(min(h_real, obstacle_real) - delta if np.isfinite(obstacle_real) else h_real - delta),
+    }
+
+
+def _pair_series(trace: Trace, steps: list, gap: np.ndarray, i: int, j: int) -> dict:
+    """The window before a contact, step by step, for the table format_report prints."""
+    return {
+        "t": trace.t[steps],
+        "gap": gap[steps],
+        "v": trace.commands[steps][:, [i, j], 0],
+        "fallback": trace.fallback[steps][:, [i, j]],
+        "slack": trace.max_slack[steps][:, [i, j]],
+        "min_pred_h": trace.min_pred_h[steps][:, [i, j]],
+        "h_now": trace.h_now[steps][:, [i, j]],
+        "phase": trace.phase[steps][:, [i, j]],
+    }
 
 
 def verdict(r: PairReport) -> list[str]:
@@ -708,116 +691,6 @@ def disturbance_summary(trace: Trace, window: float = 1.0) -> str:
     return "\n".join(lines)
 
 
-def prototype_factory(
-    robust_margin: float = 0.0, brake_on_slack: float | None = None, hold_depth: bool = False
-) -> Callable:
-    """A controller factory (for run_traced) with two prototypes of issue 13's fixes, neither of them
-    a controller setting (they edit the built controller):
-
-    - robust_margin E: the NMPC asks h(k+1) - (1 - gamma) h(k) >= E instead of >= 0, the discrete
-      condition made robust to an unmodelled fall of h by E per step (a neighbour closing at v_n
-      adds v_n Ts); it edits the built solver's constraint bounds.
-    - brake_on_slack S: a solve that needed more than S of slack (the condition was infeasible) is
-      not applied: the robot brakes (fallback "slack_brake"), so a robot inside the band never
-      drives on through it, and the others see a static obstacle, which their condition handles.
-    - hold_depth: inside the band (h(p0) < 0 at the robot) the barrier is shifted by -h(p0) for this
-      solve, so the condition reads "never deeper than now" (h(k) >= h(p0) along the plan) instead of
-      "climb out by gamma |h| per step", which no robot can do faster than v_max (infeasible, so the
-      slack takes over and the condition protects nothing). Standing still satisfies it in a static
-      world: always feasible. Outside the band (h(p0) >= 0) it is the paper's condition unchanged.
-    With the defaults it is the controller as built."""
-    from robot_agent.methods import build_controller
-
-    def factory(method: str, overrides: dict, goal):
-        controller = build_controller(method, overrides, goal)
-        nmpc = getattr(controller, "nmpc", None)
-        if nmpc is None or not getattr(nmpc, "ns", 0):
-            return controller
-        if hold_depth:
-            controller.nmpc = _HoldDepthNmpc(nmpc.settings, controller.barrier_model)
-        solver = getattr(controller.nmpc, "inner", controller.nmpc)
-        if robust_margin:
-            for lbg, ubg in constraint_bounds(solver):
-                lbg[np.isinf(ubg) & (lbg == 0.0)] = float(robust_margin)  # the conditions' rows: [0, inf)
-        if brake_on_slack is not None:
-            _brake_on_slack(controller.nmpc, float(brake_on_slack))
-        return controller
-
-    return factory
-
-
-def constraint_bounds(nmpc) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The (lbg, ubg) arrays of every problem a built Nmpc solves (edited in place by the prototype):
-    one problem (_lbg, _ubg), or one per tracked-obstacle slot count (_problems)."""
-    if hasattr(nmpc, "_lbg"):
-        return [(nmpc._lbg, nmpc._ubg)]
-    problems = getattr(nmpc, "_problems", {})
-    if not problems:
-        raise RuntimeError("robust_margin: this Nmpc's constraint bounds are not where the prototype looks")
-    return [(problem.lbg, problem.ubg) for problem in problems.values()]
-
-
-class _ShiftedBarrier:
-    """A BarrierModel h(p) - c with the shift c as one more parameter (the last)."""
-
-    def __init__(self, model):
-        self.model = model
-
-    @property
-    def n_params(self) -> int:
-        return int(self.model.n_params) + 1
-
-    def casadi_batch(self, points, params):
-        return self.model.casadi_batch(points, params[:-1]) - params[-1]
-
-    def evaluate(self, params, points):
-        params = np.asarray(params, dtype=float).ravel()
-        return self.model.evaluate(params[:-1], points) - params[-1]
-
-
-class _HoldDepthNmpc:
-    """The controller's Nmpc, solved with the barrier shifted by min(h(p0), 0) (see prototype_factory)."""
-
-    def __init__(self, settings, model):
-        from robot_agent.nmpc import Nmpc
-
-        self.model = model
-        self.inner = Nmpc(settings, _ShiftedBarrier(model))
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def solve(self, state, reference, barrier_params, *args, **kwargs):
-        if barrier_params is None:
-            return self.inner.solve(state, reference, None, *args, **kwargs)
-        params = np.asarray(barrier_params, dtype=float).ravel()
-        h0 = float(self.model.evaluate(params, np.asarray(state, dtype=float)[None, :2])[0])
-        return self.inner.solve(state, reference, np.append(params, min(h0, 0.0)), *args, **kwargs)
-
-
-def robust_condition_factory(margin: float) -> Callable:
-    """prototype_factory with the robust margin alone."""
-    return prototype_factory(robust_margin=margin)
-
-
-def _brake_on_slack(nmpc, threshold: float) -> None:
-    import dataclasses
-
-    from robot_agent.nmpc import rollout
-
-    solve = nmpc.solve
-
-    def braking_solve(state, reference, barrier_params, *args, **kwargs):
-        result = solve(state, reference, barrier_params, *args, **kwargs)
-        if result.fallback or result.max_slack <= threshold:
-            return result
-        inputs = np.zeros_like(result.inputs)
-        states = rollout(np.asarray(state, float), inputs, nmpc.settings.dt, nmpc.settings.lookahead)
-        return dataclasses.replace(result, command=(0.0, 0.0), states=states, inputs=inputs, fallback="slack_brake")
-
-    nmpc.solve = braking_solve
-
-
 # ---- command line ----------------------------------------------------------------------------------------------
 
 
@@ -836,61 +709,53 @@ def load_target(path: Path, episode: str | None) -> Scenario:
     raise SystemExit(f"{path}: no family {family!r}; families: {', '.join(f.name for f in suite.families)}")
 
 
-def main(argv: list[str] | None = None) -> int:
+#: `nmpc-lbf diagnose --help`'s description (the module docstring says how the barrier is judged).
+HELP_DESCRIPTION = """\
+Why robots collide: run one episode in-process (a scenario, or a suite's
+--episode), record every robot's controller at every step, and print for each
+colliding pair the last --window s before contact with the verdict on the
+candidate causes, then a summary. --save keeps the record, --load re-analyses it.
+Exit codes: 0 analysed, 2 bad arguments."""
+
+
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m evaluation.diagnose_collisions",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        prog="nmpc-lbf diagnose", description=HELP_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("target", type=Path, nargs="?", help="scenario TOML, or a suite TOML with --episode")
+    parser.add_argument(
+        "target", nargs="?", help="scenario TOML (or a shipped one's name), or a suite TOML with --episode"
+    )
     parser.add_argument("--episode", help="with a suite file: FAMILY/INDEX, e.g. swap16/000")
-    parser.add_argument("--method", default="nmpc_lbf", help="method spec NAME[:key=value...] (default nmpc_lbf)")
-    parser.add_argument("--window", type=float, default=1.0, help="s before each contact to report (default 1)")
-    parser.add_argument("--until", type=float, help="stop at this simulation time, s")
-    parser.add_argument("--stop-after", type=int, help="stop after this many colliding pairs")
+    parser.add_argument("--method", default="nmpc_lbf", help="method spec NAME[:key=value...] (default: %(default)s)")
+    parser.add_argument(
+        "--window", type=float, default=1.0, help="s before each contact to report (default: %(default)s)"
+    )
+    parser.add_argument("--until", type=float, help="stop at this simulation time, s (default: the episode's end)")
+    parser.add_argument("--stop-after", type=int, help="stop after this many colliding pairs (default: never)")
     parser.add_argument("--save", type=Path, help="write the record (pickle) for --load")
     parser.add_argument("--load", type=Path, help="analyse a saved record instead of running")
     parser.add_argument("--brief", action="store_true", help="no step-by-step table per contact")
-    parser.add_argument(
-        "--robust-margin",
-        type=float,
-        default=0.0,
-        metavar="E",
-        help="prototype: the barrier condition's lower bound E instead of 0 (m of h per step; 0.011 = a "
-        "neighbour closing at 0.22 m/s)",
-    )
-    parser.add_argument(
-        "--brake-on-slack",
-        type=float,
-        metavar="S",
-        help="prototype: brake instead of applying a solve that needed more than S of slack",
-    )
-    parser.add_argument(
-        "--hold-depth",
-        action="store_true",
-        help="prototype: inside the band the condition reads 'never deeper than now' (always feasible)",
-    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
     args = parser.parse_args(argv)
     if args.load:
         trace = Trace.load(args.load)
     else:
         if args.target is None:
             parser.error("a scenario or suite file is required (or --load)")
+        from nmpc_lbf.shipped import SCENARIOS, SUITES, resolve
+
+        try:
+            path = resolve(args.target, SUITES if args.episode else SCENARIOS)
+        except FileNotFoundError as exc:
+            parser.error(str(exc))
         import torch
 
         torch.set_num_threads(1)
-        scenario = load_target(args.target, args.episode)
-        prototype = bool(args.robust_margin) or args.brake_on_slack is not None or args.hold_depth
-        factory = prototype_factory(args.robust_margin, args.brake_on_slack, args.hold_depth) if prototype else None
-        trace = run_traced(
-            scenario, args.method, args.until, controller_factory=factory, stop_after=args.stop_after, progress=True
-        )
-        if args.robust_margin:
-            trace.method += f" +robust_margin={args.robust_margin:g}"
-        if args.brake_on_slack is not None:
-            trace.method += f" +brake_on_slack={args.brake_on_slack:g}"
-        if args.hold_depth:
-            trace.method += " +hold_depth"
+        trace = run_traced(load_target(path, args.episode), args.method, args.until, args.stop_after, progress=True)
         if args.save:
             trace.save(args.save)
     reports = analyse(trace, args.window)
