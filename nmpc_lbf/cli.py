@@ -8,6 +8,8 @@ import sys
 import sysconfig
 from pathlib import Path
 
+from nmpc_lbf.processes import single_threaded
+
 SUBCOMMANDS = {
     "router": ("nmpc_lbf.router", "a Zenoh router (the one listener; ACL and TLS apply here)"),
     "world": ("world_server.server", "simulate a scenario: kinematics, LiDAR, collisions, clock"),
@@ -18,7 +20,8 @@ SUBCOMMANDS = {
     "report": ("nmpc_log.report", "summary.json and plots from an MCAP recording"),
     "run": ("nmpc_lbf_deploy.launch", "launch router, world, recorder and one agent per robot"),
     "eval": ("evaluation.cli", "evaluation suite: seeded scenario families x methods, results table"),
-    "bench": ("nmpc_lbf.bench", "benchmarks: world, controller, fleet"),
+    "diagnose": ("evaluation.diagnose", "why robots collide: one episode in-process, every controller recorded"),
+    "bench": ("benchmarks.cli", "benchmarks: world, controller, fleet"),
     "secure": ("nmpc_lbf.secure", "secure init: CA, certificates and mTLS + access-control configs for a deployment"),
 }
 
@@ -48,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"nmpc-lbf: unknown subcommand {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(name)s: %(message)s")
+    single_threaded()  # before the subcommand loads numpy, torch or CasADi
     module = importlib.import_module(SUBCOMMANDS[name][0])
     try:
         return int(module.main(rest) or 0)

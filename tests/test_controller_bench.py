@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 import math
 
-from robot_agent import bench
+from benchmarks import controller as bench
 
 
 def test_bench_controller_compares_two_configurations_with_planner_and_tracker_rows(tmp_path, capsys):

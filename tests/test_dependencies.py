@@ -17,8 +17,8 @@ import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-SHIPPED = ["nmpc_lbf", "robot_agent", "world_server", "logging/nmpc_log", "deploy", "evaluation"]
-OWN_MODULES = {"nmpc_lbf", "robot_agent", "world_server", "nmpc_log", "nmpc_lbf_deploy", "evaluation"}
+SHIPPED = ["nmpc_lbf", "robot_agent", "world_server", "logging/nmpc_log", "deploy", "evaluation", "benchmarks"]
+OWN_MODULES = {"nmpc_lbf", "robot_agent", "world_server", "nmpc_log", "nmpc_lbf_deploy", "evaluation", "benchmarks"}
 
 
 def normalized(name: str) -> str:

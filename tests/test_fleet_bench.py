@@ -8,7 +8,8 @@ import json
 import math
 
 import pytest
-from nmpc_lbf_deploy import bench_fleet
+
+from benchmarks import fleet
 
 pytestmark = pytest.mark.integration
 
@@ -16,12 +17,12 @@ pytestmark = pytest.mark.integration
 def test_bench_fleet_reports_the_agents_cpu_per_step_side_by_side(tmp_path, capsys):
     """In this process: the launcher it uses stops every process it started, by PID, in finally."""
     out = tmp_path / "fleet.json"
-    argv = ["--counts", "1", "--duration", "5", "--json", str(out), "--compare", "learn_period=2"]
-    assert bench_fleet.main(argv) == 0
+    argv = ["--counts", "1", "--duration", "5", "--json", str(out), "--compare", "epochs=10"]
+    assert fleet.main(argv) == 0
     printed = capsys.readouterr().out
-    assert "cpu_ms_per_step p50/p95" in printed and "[learn_period=2] / [default]" in printed
+    assert "cpu_ms_per_step p50/p95" in printed and "[epochs=10] / [default]" in printed
     results = json.loads(out.read_text())["results"]
-    assert [r["config"] for r in results] == ["default", "learn_period=2"]
+    assert [r["config"] for r in results] == ["default", "epochs=10"]
     for r in results:
         assert r["agents"] == 1 and r["steps"] > 20 and r["robots_moving"] == 1
         p50, p95 = r["cpu_ms_per_step_p50"], r["cpu_ms_per_step_p95"]

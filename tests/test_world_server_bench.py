@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from world_server import bench
+from benchmarks import world as bench
 from world_server.scenario import load_scenario
 from world_server.sim import World
 

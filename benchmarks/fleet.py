@@ -319,36 +319,45 @@ def table(results: list[FleetResult]) -> str:
     return "\n".join(lines)
 
 
+#: `nmpc-lbf bench fleet --help`'s description (the module docstring defines each figure).
+HELP_DESCRIPTION = """\
+How many agents this machine runs in realtime with no missed deadline: for each
+fleet size, robots in parallel lanes through the launcher's machinery, measured
+from the recording (missed deadlines, scan-to-command latency, the agents' CPU
+per step, RSS and PSS). Prints a table; --json writes it, --keep keeps the runs.
+Exit codes: 0 measured, 1 no fleet size ran, 2 bad arguments or a launch error."""
+
+
 def parse_args(argv: list[str]) -> argparse.Namespace:
     d = FleetBenchSettings()
     parser = argparse.ArgumentParser(
-        prog="nmpc-lbf bench fleet", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="nmpc-lbf bench fleet", description=HELP_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
-    parser.add_argument("--max-agents", type=int, default=max(d.counts), help="largest fleet (default %(default)s)")
+    parser.add_argument("--max-agents", type=int, default=max(d.counts), help="largest fleet (default: %(default)s)")
     parser.add_argument(
         "--counts",
         default=None,
-        help="fleet sizes, comma separated (default 1,2,4,8 up to --max-agents, then doubling)",
+        help="fleet sizes, comma separated (default: 1, 2, 4, ... up to and including --max-agents)",
     )
-    parser.add_argument("--duration", type=float, default=d.duration_s, help="s per fleet size (default %(default)s)")
+    parser.add_argument("--duration", type=float, default=d.duration_s, help="s per fleet size (default: %(default)s)")
     parser.add_argument(
         "--set",
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="controller setting for every agent, as in a scenario's [agent] table "
-        "(TOML value, e.g. --set background_training=true); repeatable",
+        help="controller setting of every agent, a TOML value as in [agent], e.g. fit_check=false; repeatable",
     )
     parser.add_argument(
         "--compare",
         nargs="+",
         default=None,
         metavar="KEY=VALUE",
-        help="also run every fleet size with these controller settings on top of --set "
-        "(TOML values), side by side, e.g. --compare fit_check=false",
+        help="also run every fleet size with these settings on top of --set, side by side, e.g. fit_check=false",
     )
-    parser.add_argument("--keep", type=Path, default=None, help="keep the runs (MCAP, logs) in this folder")
+    parser.add_argument(
+        "--keep", type=Path, default=None, help="keep the runs (MCAP, logs) in this folder (default: a temporary one)"
+    )
     args = parser.parse_args(argv)
     if args.max_agents < 1 or args.duration <= d.warmup_s + 1:
         parser.error(f"--max-agents must be >= 1 and --duration > {d.warmup_s + 1}")

@@ -105,13 +105,23 @@ def machine(pinning: str) -> dict:
     }
 
 
+#: `nmpc-lbf bench world --help`'s description.
+HELP_DESCRIPTION = f"""\
+ms per World.observe() + World.step() for 1, 8 and 64 robots x 360 rays among
+swap8's obstacles, numpy on one pinned CPU. Prints a table and whether the bar
+(64 robots <= {BAR_MS:.0f} ms median) is met; --json also writes the figures.
+Exit codes: 0 measured (bar met or not), 2 bad arguments."""
+
+
 def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
-        prog="nmpc-lbf bench world", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="nmpc-lbf bench world", description=HELP_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
-    parser.add_argument("--steps", type=int, default=200, help="measured steps per fleet size (default %(default)s)")
-    parser.add_argument("--scenario", type=Path, default=None, help="obstacles from this scenario (default swap8)")
+    parser.add_argument("--steps", type=int, default=200, help="measured steps per fleet size (default: %(default)s)")
+    parser.add_argument(
+        "--scenario", type=Path, default=None, help="scenario file whose obstacles to use (default: swap8)"
+    )
     return parser.parse_args(argv)
 
 

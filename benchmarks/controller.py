@@ -1,7 +1,7 @@
 """`nmpc-lbf bench controller`: latency and memory of one agent's controller, one thread.
 
-A fixed, seeded sequence of scans and poses is generated here (no world server: the robot_agent
-package never imports it): a robot driving along a gently weaving path through a field of
+A fixed, seeded sequence of scans and poses is generated here (no world server: like the agent,
+this benchmark never imports it): a robot driving along a gently weaving path through a field of
 seeded circular obstacles between four walls, its 360-ray LiDAR ray-cast analytically. The same
 sequence is fed to every configuration, so their ratios compare like with like. Per step the
 benchmark calls `Controller.step` (observation in -> command out: the control latency) and then
@@ -121,9 +121,11 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
     """Feed the sequence through a fresh Controller; timings in ms over the navigating steps."""
     import psutil
 
+    from nmpc_lbf.processes import freeze_heap
     from robot_agent.controller import Controller
 
     controller = Controller(settings, sequence.goal)
+    freeze_heap()
     control, update, sample, solve, iterations, planner, tracker = [], [], [], [], [], [], []
     train = []  # the update's training share (training, checking and judging), wall ms
     control_cpu, update_cpu, step_cpu, false_safe, skipped, untrusted = [], [], [], [], 0, 0
@@ -142,11 +144,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
             if settings.train_before_solve:
                 update_ms, sample_ms, train_ms = d.sample_ms + d.train_ms, d.sample_ms, d.train_ms
             else:
-                update_ms, (_, sample_ms, train_ms) = 1000 * (t2 - t1), controller._last_update
-            # with plan_after_command the planner runs in learn(): it is not the barrier's update
-            after = settings.plan_after_command and not settings.train_before_solve
-            plan_wall, plan_cpu = (controller.plan_ms, controller.plan_cpu_ms) if after else (0.0, 0.0)
-            update_ms -= plan_wall
+                update_ms, (_, sample_ms, train_ms) = 1000 * (t2 - t1), controller.barrier.last_update
             if d.phase == "navigating":
                 navigating += 1
                 control.append(1000 * (t1 - t0))
@@ -158,13 +156,13 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
                 iterations.append(d.solver_iterations)
                 step_cpu.append(1000 * (p2 - p0))
                 stats = getattr(controller.learner, "last_stats", None)
-                ran = controller.updates > updates  # an update on this step's scan (learn_period)
+                ran = controller.updates > updates  # an update on this step's scan
                 skipped += ran and bool(getattr(stats, "skipped", False))
                 learned += ran
                 untrusted += not d.barrier_trusted
                 false_safe.append(d.false_safe_rate)
             update.append(update_ms)
-            update_cpu.append(1000 * (c1 - c0) if settings.train_before_solve else 1000 * (c2 - c1) - plan_cpu)
+            update_cpu.append(1000 * (c1 - c0) if settings.train_before_solve else 1000 * (c2 - c1))
             sample.append(sample_ms)
             train.append(train_ms)
             fallbacks, failures = d.fallbacks_total, d.solver_failures_total
@@ -278,11 +276,27 @@ def _table(results: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+#: `nmpc-lbf bench controller --help`'s description (the module docstring has the details).
+HELP_DESCRIPTION = """\
+Latency and memory of one agent's controller, one thread, on a fixed seeded
+sequence of scans and poses (no world, no Zenoh): Controller.step, then
+Controller.learn, as the agent node runs them. Prints a table (and ratios with
+--compare); --json writes the results. The settings below configure the run.
+Exit codes: 0 measured, 2 bad arguments."""
+
+
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="nmpc-lbf bench controller", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="nmpc-lbf bench controller",
+        usage="%(prog)s [--compare KEY=VALUE ...] [--OPTION ...]",
+        description=HELP_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
-    parser.add_argument("--steps", type=int, default=300, help="control steps to feed (default 300 = 15 s)")
-    parser.add_argument("--scene-seed", type=int, default=0, help="seed of the generated obstacle field")
+    parser.add_argument("--steps", type=int, default=300, help="control steps to feed (default: %(default)s, 15 s)")
+    parser.add_argument(
+        "--scene-seed", type=int, default=0, help="seed of the generated obstacle field (default: %(default)s)"
+    )
     parser.add_argument(
         "--compare-paper",
         action="store_true",
@@ -294,16 +308,14 @@ def main(argv: list[str]) -> int:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="also run the same sequence with these flat setting overrides on top of the "
-        "configuration above, and print ratios to it (repeat --compare for more "
-        "configurations, e.g. --compare fit_check=false label_bound_stride=1)",
+        help="also run with these setting overrides and print ratios; repeatable, e.g. --compare fit_check=false",
     )
     parser.add_argument(
         "--rounds",
         type=int,
         default=1,
-        help="run every configuration this many times, interleaved, and keep each one's "
-        "run with the lowest cpu_ms_per_step p50 (the least disturbed by other jobs)",
+        help="interleaved runs of each configuration; the one with the lowest cpu_ms_per_step p50 counts "
+        "(default: %(default)s)",
     )
     add_settings_arguments(parser)
     args = parser.parse_args(argv)
@@ -319,8 +331,7 @@ def main(argv: list[str]) -> int:
     settings = settings_from_args(args)
     sequence = generate_sequence(args.steps, args.scene_seed)
     print(
-        f"bench controller: {args.steps} steps, {RAYS} rays, Np={settings.nmpc.horizon}, "
-        f"solver={settings.nmpc.solver}, one thread",
+        f"bench controller: {args.steps} steps, {RAYS} rays, Np={settings.nmpc.horizon}, solver=ipopt, one thread",
         flush=True,
     )
     configs = {"default": settings}
@@ -339,7 +350,7 @@ def main(argv: list[str]) -> int:
     print(f"machine: {info['cpu']}, {info['cores']} cores, load {info['load_avg']}")
     bars = results["default"]
     print(
-        f"bars (DESIGN section 8): control p95 {bars['control_latency_ms']['p95']:.1f} ms (<= 5), "
+        f"bars (docs/architecture.md): control p95 {bars['control_latency_ms']['p95']:.1f} ms (<= 5), "
         f"update p95 {bars['update_ms']['p95']:.1f} ms (<= 10), cpu_ms_per_step p50/p95 "
         f"{bars['cpu_ms_per_step']['p50']:.1f}/{bars['cpu_ms_per_step']['p95']:.1f} ms (<= 8/15 for the whole "
         f"agent process; this is the controller alone), rss {bars['rss_mb']:.0f} MB (<= 450)"

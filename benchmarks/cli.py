@@ -1,13 +1,13 @@
-"""`nmpc-lbf bench {world,controller,fleet}`: each benchmark lives beside the code it measures."""
+"""`nmpc-lbf bench {world,controller,fleet}`: each benchmark is a module of this package."""
 
 from __future__ import annotations
 
 import importlib
 
 BENCHMARKS = {
-    "world": ("world_server.bench", "world step time for 1, 8 and 64 robots x 360 rays"),
-    "controller": ("robot_agent.bench", "sampling, barrier update, solve and control latency"),
-    "fleet": ("nmpc_lbf_deploy.bench_fleet", "agents in realtime with no missed deadline"),
+    "world": ("benchmarks.world", "world step time for 1, 8 and 64 robots x 360 rays"),
+    "controller": ("benchmarks.controller", "sampling, barrier update, solve and control latency"),
+    "fleet": ("benchmarks.fleet", "agents in realtime with no missed deadline"),
 }
 
 
