@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import pytest
 import zenoh
 from conftest import REPO
+from polling import wait_until
 
 from nmpc_lbf.wire.keys import CLOCK, RobotKeys, type_of_key
 from nmpc_lbf.wire.session import open_session
@@ -129,10 +130,12 @@ def start_agent(processes, router: str, session: zenoh.Session, robot: str, goal
 
 
 def wait_for_key(watch: Watch, key: str, count: int, timeout: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout
-    while watch.seen().get(key, 0) < count:
-        assert time.monotonic() < deadline, f"{key} seen {watch.seen().get(key, 0)} times, wanted {count}"
-        time.sleep(0.1)
+    wait_until(
+        lambda: watch.seen().get(key, 0) >= count,
+        timeout,
+        lambda: f"{key} seen {watch.seen().get(key, 0)} times, wanted {count}",
+        period=0.1,
+    )
 
 
 def test_violations_flags_a_session_that_reads_ground_truth_or_a_neighbour(router):

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from polling import wait_until
 
 from evaluation.episode import EpisodeSettings, run_episode
 from evaluation.runner import metrics_from_run, read_rows
@@ -311,12 +312,14 @@ def test_a_killed_sweep_stops_its_workers_at_once_and_keeps_its_rows(tmp_path):
     argv = [sys.executable, "-m", "nmpc_lbf.cli", "eval", str(suite), "--out", str(out), "--workers", "2"]
     sweep = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     workers: list[psutil.Process] = []
+
+    def both_workers_started() -> bool:  # both workers started their episodes
+        children = psutil.Process(sweep.pid).children(recursive=True)
+        workers[:] = [c for c in children if "spawn_main" in " ".join(c.cmdline())]
+        return len(workers) >= 2
+
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and len(workers) < 2:  # both workers started their episodes
-            time.sleep(1.0)
-            children = psutil.Process(sweep.pid).children(recursive=True)
-            workers = [c for c in children if "spawn_main" in " ".join(c.cmdline())]
+        wait_until(both_workers_started, timeout=120, what="the sweep to start its 2 workers", period=1.0)
         assert len(workers) == 2, "the sweep never started its 2 workers"
         time.sleep(5.0)
         sweep.send_signal(signal.SIGTERM)

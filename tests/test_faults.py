@@ -1,4 +1,4 @@
-"""Faults the runtime survives (DESIGN section 10), each with real processes and a real router.
+"""Faults the runtime survives (docs/architecture.md), each with real processes and a real router.
 
 1. The router killed with SIGKILL and restarted on the same endpoint, in realtime mode, under
    access control: every client reconnects with its identity; during the outage the world's
@@ -28,6 +28,7 @@ import time
 
 import pytest
 from conftest import REPO
+from polling import wait_until
 from test_mission import EVENT, ODOMETRY, goals, read_mcap
 
 from nmpc_lbf.processes import endpoint, free_port
@@ -69,10 +70,11 @@ class Watch:
             return self.t, dict(self.pose)
 
     def wait_moved(self, robot: str, start_x: float, distance: float, timeout: float = 180.0) -> None:
-        deadline = time.monotonic() + timeout
-        while self.snapshot()[1].get(robot, (start_x, 0.0))[0] < start_x + distance:
-            assert time.monotonic() < deadline, f"{robot} did not move {distance} m"
-            time.sleep(0.05)
+        wait_until(
+            lambda: self.snapshot()[1].get(robot, (start_x, 0.0))[0] >= start_x + distance,
+            timeout,
+            f"{robot} to move {distance} m",
+        )
 
 
 def agent_args(robot: str, *connection: str) -> tuple[str, ...]:
@@ -268,10 +270,7 @@ def test_a_flood_on_one_scan_key_keeps_latencies_bounded(processes, router, tmp_
         thread.start()
         try:
             time.sleep(1.0)
-            wait_answers = time.monotonic() + 60
-            while len(latency.samples) < 40:
-                assert time.monotonic() < wait_answers, "the agents never answered"
-                time.sleep(0.1)
+            wait_until(lambda: len(latency.samples) >= 40, timeout=60, what="the agents to answer", period=0.1)
             t0 = time.monotonic()
             time.sleep(3.0)
             t1 = time.monotonic()

@@ -27,6 +27,7 @@ from conftest import REPO
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from msg_factory import random_message
+from polling import wait_until
 
 from nmpc_lbf.wire.codec import decode, encode, seconds_from_stamp
 from nmpc_lbf.wire.session import open_session
@@ -173,10 +174,7 @@ def test_garbage_and_absurd_messages_on_every_key_crash_nothing_and_publish_no_n
             "600",
             ready="world ready",
         )
-        deadline = time.monotonic() + 60
-        while len(wire.snapshot()[1]) < 2:
-            assert time.monotonic() < deadline, "the agents never answered"
-            time.sleep(0.1)
+        wait_until(lambda: len(wire.snapshot()[1]) >= 2, timeout=60, what="the agents to answer", period=0.1)
         publishers = {key: fuzzer.declare_publisher(key) for key in TYPES}
         sent = {key: 0 for key in TYPES}
 

@@ -6,9 +6,11 @@ from __future__ import annotations
 import signal
 import subprocess
 import time
+import tomllib
 
 import psutil
 import pytest
+import tomli_w
 from conftest import REPO
 from mcap.reader import make_reader
 from nmpc_lbf_deploy.launch import (
@@ -22,6 +24,7 @@ from nmpc_lbf_deploy.launch import (
     agent_flags,
     plan_run,
 )
+from polling import wait_until
 
 from nmpc_lbf.processes import nmpc_lbf_command
 
@@ -127,11 +130,14 @@ class Launcher:
 
     def wait_for_world(self, timeout: float = 180) -> None:
         log = self.out / "logs" / "world.log"
-        deadline = time.monotonic() + timeout
-        while not (log.exists() and "world ready" in log.read_text()):
-            assert self.proc.poll() is None, self.proc.stdout.read()
-            assert time.monotonic() < deadline, "the world never became ready"
-            time.sleep(0.1)
+
+        def world_ready() -> bool:
+            if log.exists() and "world ready" in log.read_text():
+                return True
+            assert self.proc.poll() is None, self.proc.stdout.read()  # the launcher still runs
+            return False
+
+        wait_until(world_ready, timeout, "the world to become ready", period=0.1)
         time.sleep(1.0)  # a few steps
         assert len(self.children()) == 5  # router, recorder, 2 agents, world
 
@@ -181,30 +187,22 @@ def test_ctrl_c_stops_every_process_and_leaves_a_valid_mcap(launcher):
     assert "interrupted" in out
 
 
-ONE_ROBOT = """
-[world]
-name = "{name}"
-bounds = [-1.5, -1.0, 1.5, 1.0]
-dt = 0.05
-duration = {duration}
-mode = "lockstep"
-{agent}
-[[obstacles]]
-shape = "circle"
-center = [0.0, 0.0]
-radius = 0.2
+ONE_ROBOT = REPO / "tests" / "data" / "one_robot.toml"
 
-[[robots]]
-name = "tb3_1"
-start = [-0.8, 0.0, 0.0]
-goal = [0.8, 0.0]
-"""
+
+def one_robot(path, name: str, duration: float, agent: dict | None = None):
+    """tests/data/one_robot.toml as `path`, with this world name and duration and an [agent] table."""
+    scenario = tomllib.loads(ONE_ROBOT.read_text())
+    scenario["world"].update(name=name, duration=duration)
+    if agent:
+        scenario["agent"] = agent
+    path.write_text(tomli_w.dumps(scenario))
+    return path
 
 
 @pytest.mark.integration
 def test_timeout_exits_4(tmp_path):
-    path = tmp_path / "short.toml"
-    path.write_text(ONE_ROBOT.format(name="too_short", duration=1.0, agent=""))
+    path = one_robot(tmp_path / "short.toml", "too_short", 1.0)
     done = run(str(path), "--out", str(tmp_path / "out"), "--quiet", timeout=180)
     assert done.returncode == EXIT_TIMEOUT, done.stdout + done.stderr
     assert "timeout" in done.stdout
@@ -215,9 +213,8 @@ def test_collision_exits_3_and_the_agent_overrides_reach_the_agent(tmp_path):
     # without the barrier condition, the detour, the side bias and the local planner the NMPC is
     # the paper's plain NMPC: it drives straight into the obstacle it does not know; only the
     # [agent] table says so
-    path = tmp_path / "blind.toml"
-    blind = '[agent]\nbarrier_condition = false\ndetour_angle = 0.0\nside_bias = 0.0\nplanner = "none"\n'
-    path.write_text(ONE_ROBOT.format(name="blind", duration=30.0, agent=blind))
+    blind = {"barrier_condition": False, "detour_angle": 0.0, "side_bias": 0.0, "planner": "none"}
+    path = one_robot(tmp_path / "blind.toml", "blind", 30.0, blind)
     done = run(str(path), "--out", str(tmp_path / "out"), "--quiet", timeout=300)
     assert done.returncode == EXIT_COLLISION, done.stdout + done.stderr
     assert "collision" in done.stdout

@@ -20,6 +20,7 @@ import pytest
 import tomli_w
 from conftest import REPO
 from mcap.reader import make_reader
+from polling import wait_until
 
 from nmpc_lbf.processes import nmpc_lbf_command
 from nmpc_lbf.wire.codec import decode, seconds_from_stamp
@@ -113,10 +114,9 @@ class GroundTruth:
         self.x[str(sample.key_expr).split("/")[0]] = pose(decode(sample.payload.to_bytes(), ODOMETRY))
 
     def wait_moved(self, robot, start_x, distance, timeout=180.0):
-        deadline = time.monotonic() + timeout
-        while self.x.get(robot, (start_x, 0))[0] < start_x + distance:
-            assert time.monotonic() < deadline, f"{robot} did not move {distance} m"
-            time.sleep(0.05)
+        wait_until(
+            lambda: self.x.get(robot, (start_x, 0))[0] >= start_x + distance, timeout, f"{robot} to move {distance} m"
+        )
 
     def wait_event(self, kind, robot="", timeout=240.0):
         deadline = time.monotonic() + timeout

@@ -11,6 +11,7 @@ import zenoh
 from nmpc_log.mcap_io import RunWriter
 from nmpc_log.replay import key_filter
 from nmpc_log.synthetic import laser_scan, odometry
+from polling import wait_until
 
 from nmpc_lbf.processes import wait_for_line
 from nmpc_lbf.wire import encode, open_session
@@ -119,10 +120,8 @@ def test_loop_replays_until_sigint_and_exits_cleanly(router, processes, tmp_path
         session.declare_subscriber(ROBOT.scan, arrivals)
         time.sleep(0.3)
         proc = processes.start("replay", "replay", str(path), "--connect", router, "--loop", ready="replay ready")
-        deadline = time.monotonic() + 20
         scans = sum(1 for _, k, _ in recorded if k == ROBOT.scan)
-        while len(arrivals.samples) < 2 * scans + 1 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: len(arrivals.samples) > 2 * scans, timeout=20, what="the replay to go round more than twice")
         proc.send_signal(signal.SIGINT)
         assert proc.wait(10) == 0, processes.log("replay")
     assert len(arrivals.samples) > 2 * scans, "it went round more than twice"

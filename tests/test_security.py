@@ -23,6 +23,7 @@ from pathlib import Path
 import pytest
 import zenoh
 from conftest import REPO
+from polling import wait_until
 
 from nmpc_lbf.processes import endpoint, free_port, nmpc_lbf_command
 from nmpc_lbf.secure import rules_for, secure_init, write_run_secrets
@@ -68,13 +69,6 @@ class Inbox:
     def payloads(self) -> list[bytes]:
         with self.lock:
             return [p for values in self.samples.values() for p in values]
-
-
-def wait_until(condition, timeout: float = 10.0, what: str = "") -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.05)
 
 
 @pytest.fixture
@@ -304,32 +298,13 @@ def test_mtls_admits_our_certificates_only_and_applies_the_rules_by_common_name(
         robot.close()
 
 
-ONE_ROBOT = """
-[world]
-name = "mtls"
-bounds = [-1.5, -1.0, 1.5, 1.0]
-dt = 0.05
-duration = 30.0
-mode = "lockstep"
-
-[[obstacles]]
-shape = "circle"
-center = [0.0, 0.0]
-radius = 0.2
-
-[[robots]]
-name = "tb3_1"
-start = [-0.8, 0.0, 0.0]
-goal = [0.8, 0.0]
-"""
+ONE_ROBOT = REPO / "tests" / "data" / "one_robot.toml"
 
 
 @pytest.mark.integration
 def test_a_scenario_runs_with_every_process_on_mtls(processes, tls_router, tmp_path):
     """What deploy/zenoh/MULTI_HOST.md walks through, on one host: each process with its --config."""
     ep, ours, _ = tls_router
-    scenario = tmp_path / "one.toml"
-    scenario.write_text(ONE_ROBOT)
     events = Inbox()
     launcher = connect(ours.clients["launcher"])
     try:
@@ -356,7 +331,7 @@ def test_a_scenario_runs_with_every_process_on_mtls(processes, tls_router, tmp_p
             ready="agent ready",
             timeout=180,
         )
-        processes.start("world", "world", str(scenario), "--config", str(ours.clients["world"]), ready="world ready")
+        processes.start("world", "world", str(ONE_ROBOT), "--config", str(ours.clients["world"]), ready="world ready")
 
         def reached() -> bool:
             from nmpc_lbf.wire.codec import decode

@@ -193,10 +193,7 @@ def test_ten_megabyte_payloads_are_dropped_and_the_agent_keeps_driving(processes
             "world", "world", str(SCENARIO), "--connect", router, "--step-timeout", "0.3", "--duration", "600",
             ready="world ready",
         )  # fmt: skip
-        deadline = time.monotonic() + 60
-        while answers.snapshot()[0] < 20:
-            assert time.monotonic() < deadline, "the agent never answered"
-            time.sleep(0.1)
+        wait_until(lambda: answers.snapshot()[0] >= 20, timeout=60, what="the agent to answer", period=0.1)
         rss = psutil.Process(agent.pid)
         before = rss.memory_info().rss
         count0, x0 = answers.snapshot()
@@ -296,9 +293,8 @@ def test_zenoh_drops_a_message_over_16_mib_on_receipt_in_every_project_config(tm
             publisher.put(b"b" * size)
         time.sleep(1.5)
         publisher.put(b"c" * 100)
-        deadline = time.monotonic() + 10
-        while got[-1:] != [100] or len(got) < 3:
-            assert time.monotonic() < deadline, got
-            time.sleep(0.05)
+        wait_until(
+            lambda: got[-1:] == [100] and len(got) >= 3, timeout=10, what=lambda: f"the last 100-byte put; got {got}"
+        )
         sub.undeclare()
     assert got == [100, MAX_MESSAGE_SIZE - 1024, 100]

@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+from polling import wait_until
 
 from nmpc_lbf.processes import stop
 from nmpc_lbf.wire.codec import decode, encode, msg_class, stamp_key
@@ -225,12 +226,15 @@ def test_garbage_commands_are_ignored_and_the_world_survives(processes, router, 
     client.wait(lambda: len(client.odoms) > count + 10, what="odometry after the garbage")
     assert pose_of(client.odoms[-1]) == pytest.approx((0.0, 0.0, 0.0))
     assert sum(e.kind == "bad_command" for e in client.events) == 1
+
     # still alive and still obeying good commands (realtime: the latest command, held)
-    deadline = time.monotonic() + 20
-    while pose_of(client.odoms[-1])[0] < 0.01:
-        assert time.monotonic() < deadline, "a good command after the garbage did not move the robot"
+    def moved_by_a_good_command() -> bool:
+        if pose_of(client.odoms[-1])[0] >= 0.01:
+            return True
         client.send(0.2, 0.0)
-        time.sleep(0.05)
+        return False
+
+    wait_until(moved_by_a_good_command, timeout=20, what="a good command after the garbage to move the robot")
     assert "Traceback" not in processes.log("world")
 
 
@@ -253,11 +257,14 @@ def test_realtime_watchdog_stops_a_robot_whose_commands_stop(processes, router, 
     client = client_of()
     start_world(processes, router, scenario_file, "--mode", "realtime")
     client.latest_odom()
-    deadline = time.monotonic() + 20
-    while client.latest_odom().twist.twist.linear.x != pytest.approx(0.1):
-        assert time.monotonic() < deadline, "the command never took effect"
+
+    def command_took_effect() -> bool:
+        if client.latest_odom().twist.twist.linear.x == pytest.approx(0.1):
+            return True
         client.send(0.1, 0.0)
-        time.sleep(0.05)
+        return False
+
+    wait_until(command_took_effect, timeout=20, what="the command to take effect")
     # no more commands: within cmd_timeout (0.5 s) plus a step the robot must stand still
     client.wait(lambda: client.odoms[-1].twist.twist.linear.x == 0.0, timeout=10, what="the watchdog stop")
     stopped = pose_of(client.odoms[-1])
