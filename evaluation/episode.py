@@ -1,10 +1,11 @@
 """One evaluation episode in-process: the world's step function and one controller per robot, lockstep.
 
 No transport, but the same data path as `nmpc-lbf run`: each observation is built as the world
-server's LaserScan and Odometry, serialized to CDR and decoded by the agent node's own functions,
-so a controller sees exactly the bytes an agent process would (float32 angles and ranges,
-quaternion yaw). The command goes back through the node's `safe_command`. That is what makes an
-in-process episode and the same scenario through the real launcher agree (tests check 1e-6 m).
+server's LaserScan and Odometry, serialized to CDR and decoded by the agent's own conversions
+(robot_agent.ros_messages), so a controller sees exactly the bytes an agent process would (float32
+angles and ranges, quaternion yaw), and the command goes back through the agent's `safe_command`.
+With one BLAS thread (nmpc_lbf.processes.single_threaded, as every agent runs) an in-process
+episode and the same scenario through the real launcher agree (tests check 1e-6 m).
 
 Per step: observe -> every live robot's controller.step -> learn (after the command, as the node
 does) -> world.step. The episode ends when the world does (every robot reached or collided, or the
@@ -26,7 +27,7 @@ import numpy as np
 from evaluation.outcomes import COLLIDED, SUCCESS, TIMEOUT
 from nmpc_lbf.processes import freeze_heap
 from nmpc_lbf.wire.codec import decode, encode
-from robot_agent.node import pose_from_odom, safe_command, scan_from_msg
+from robot_agent.ros_messages import pose_from_odom, safe_command, scan_from_msg
 from world_server import messages
 from world_server.scenario import Scenario
 from world_server.sim import COLLISION, GOAL_REACHED, World

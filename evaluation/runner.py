@@ -14,7 +14,6 @@ import concurrent.futures as futures
 import gc
 import json
 import multiprocessing
-import os
 import subprocess
 import sys
 import time
@@ -28,6 +27,7 @@ import tomli_w
 
 from evaluation.episode import EpisodeSettings, parse_method
 from evaluation.outcomes import COLLIDED, ERROR, SUCCESS, TIMEOUT
+from nmpc_lbf.processes import single_threaded
 
 if TYPE_CHECKING:
     from evaluation.suite import Episode
@@ -277,7 +277,7 @@ class ResultsFile:
 
 
 def _initialize_worker() -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    single_threaded()  # a Dask worker's: the local pool's inherit the command's
     _die_with_parent()
     _one_thread()
 

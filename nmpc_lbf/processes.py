@@ -12,6 +12,19 @@ import threading
 import time
 from pathlib import Path
 
+#: The thread-pool sizes of OpenMP, MKL and OpenBLAS (numpy, scipy, torch, CasADi's linear algebra).
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def single_threaded() -> None:
+    """One BLAS/OpenMP thread in this process and the processes it starts.
+
+    Called at each entry point before numpy, torch or CasADi load their pools. Every agent runs so
+    (N agents share the machine's cores), and so must the in-process episode runner, whose
+    episodes equal `nmpc-lbf run` only with the same threads (a second thread changes rounding)."""
+    for variable in THREAD_VARIABLES:
+        os.environ[variable] = "1"
+
 
 def freeze_heap() -> None:
     """Collect once, then exempt everything alive from the cyclic collector's later passes.

@@ -1,77 +1,40 @@
 """`nmpc-lbf agent --robot NAME --goal X Y [THETA] [--method NAME]`: one robot's control loop over Zenoh.
 
-A thin shell around a controller of robot_agent.methods (`--method`, default nmpc_lbf: the
-NMPC-LBF `robot_agent.controller.Controller`). It sees only its own robot:
+A thin shell around a controller of robot_agent.methods (`--method`, default nmpc_lbf). It sees
+only its own robot (every key under `--key-prefix NS/` if given):
 
-    subscribes  <robot>/scan, <robot>/odom, <robot>/goal_pose, clock (every key under
-                `--key-prefix NS/` if given, as a zenoh-bridge-ros2dds namespace maps topics)
-    publishes   <robot>/cmd_vel (TwistStamped, header.stamp = the scan stamp it answers; or with
-                --cmd-vel-type twist a plain Twist, as a TurtleBot3 base on ROS 2 Humble takes),
-                <robot>/nmpc/plan (Path), <robot>/nmpc/diagnostics, <robot>/nmpc/barrier (~1 Hz,
-                only for methods with a learned barrier: nmpc_lbf and paper), <robot>/nmpc/subgoal
-                (PointStamped) and <robot>/nmpc/local_path (Path), only for controllers with a
-                local planner (StepResult.subgoal not None)
-    declares    the liveliness token <robot>/agent, once the solver is built ("agent ready")
+    subscribes  <robot>/scan, <robot>/odom, <robot>/goal_pose, clock
+    publishes   <robot>/cmd_vel (TwistStamped stamped with the scan it answers, or a plain Twist
+                with --cmd-vel-type twist), <robot>/nmpc/plan, diagnostics, subgoal, local_path,
+                tracks, and barrier (~1 Hz, only for a learned barrier)
+    declares    the liveliness token <robot>/agent once the solver is built ("agent ready")
 
-Every header it publishes is in the robot's odometry frame `<robot>/odom` (REP 105 with the
-robot's prefix; cmd_vel in `<robot>/base_footprint`).
-
-Decisions:
-- Zenoh callbacks only decode, validate and file the message; the control step runs on one
-  worker thread, always on the NEWEST complete observation; older pending observations are
-  dropped. An observation is a scan and the odometry nearest to it in stamp (ObservationPairer):
-  in simulation both carry the step's stamp and a scan waits for exactly that odometry; a real
-  robot stamps them apart (scan about 5 Hz, odometry about 30 Hz), so a scan takes the nearest of
-  the recent odometries once one stamped after it is in. A scan whose nearest odometry is more
-  than `--pair-tolerance` (0.1 s) away is skipped with a rate-limited warning, not used: at
-  2.84 rad/s a 0.1 s older heading already turns a return 3 m away by 0.85 m.
-  After the command (and the plan and diagnostics) is out, the same thread runs
-  `controller.learn()`: the barrier update is off the latency path.
-- Each observation stamp is answered at most once: the world's re-publications of a step it is
-  waiting for, and anything older than the last answer, are skipped. If the clock jumps back by
-  more than `restart_jump_s` (a new world), the agent forgets its last answer and starts over.
-- A payload over its key's size limit (nmpc_lbf.wire.limits, `--size-limit`) is dropped before
-  it is copied or decoded. Garbage (undecodable bytes, a scan of mostly NaN ranges, NaN poses,
-  inconsistent scan geometry) and stale observations (older than `stale_after_s` of simulation time behind
-  `clock`) are logged, rate limited, and skipped. A controller exception answers that
-  observation with (0, 0) (brake).
-  A command is always finite: anything else is replaced by (0, 0) before it is published.
-- SIGINT/SIGTERM: stop the worker, publish (0, 0) answering the newest observation seen,
-  undeclare the token, close the session, exit 0.
+Callbacks only decode, validate (robot_agent.ros_messages) and file; one worker thread runs the
+control step on the newest complete observation (robot_agent.pairing), then `controller.learn()`.
+Each stamp is answered at most once; oversized, garbage and stale inputs are skipped with
+rate-limited warnings; a failed step brakes; SIGINT/SIGTERM brakes, then exits 0.
+docs/architecture.md ("The agent, one control step") has the details.
 """
 
 from __future__ import annotations
 
-import os
+from nmpc_lbf.processes import single_threaded
 
-# One thread per agent, before numpy or torch load their thread pools (N agents share 2 cores).
-for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-    os.environ[_var] = "1"
+single_threaded()  # before numpy or torch load their thread pools (N agents share the cores)
 
 import argparse  # noqa: E402
-import bisect  # noqa: E402
-import dataclasses  # noqa: E402
 import logging  # noqa: E402
 import math  # noqa: E402
+import os  # noqa: E402
 import sys  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from typing import Callable  # noqa: E402
 
-import numpy as np  # noqa: E402
-
 from nmpc_lbf.arguments import positive  # noqa: E402
 from nmpc_lbf.processes import freeze_heap, stop_event_on_signals  # noqa: E402
-from nmpc_lbf.wire.codec import (  # noqa: E402
-    decode,
-    default_msg,
-    encode,
-    header,
-    msg_class,
-    seconds_from_stamp,
-    stamp_key,
-)
+from nmpc_lbf.wire.codec import decode, encode, seconds_from_stamp, stamp_key  # noqa: E402
 from nmpc_lbf.wire.keys import GlobalKeys, RobotKeys, add_key_prefix_argument, key_prefix  # noqa: E402
 from nmpc_lbf.wire.limits import SizeLimit, SizeLimitError, add_size_limit_argument, parse_size_limits  # noqa: E402
 from nmpc_lbf.wire.session import (  # noqa: E402
@@ -82,30 +45,36 @@ from nmpc_lbf.wire.session import (  # noqa: E402
     open_session,
 )
 from robot_agent.observation import Pose, Scan  # noqa: E402
+from robot_agent.pairing import ObservationPairer, Throttled  # noqa: E402
+from robot_agent.ros_messages import (  # noqa: E402
+    BARRIER,
+    CLOCK_TYPE,
+    CMD_VEL_TYPES,
+    DIAGNOSTICS,
+    LASER_SCAN,
+    MARKER_ARRAY,
+    ODOMETRY,
+    PATH,
+    POINT_STAMPED,
+    POSE_STAMPED,
+    TWIST,
+    TWIST_STAMPED,
+    barrier_msg,
+    check_stamp,
+    cmd_vel_msg,
+    diagnostics_msg,
+    goal_from_pose_stamped,
+    local_path_msg,
+    odom_frame,
+    plan_msg,
+    pose_from_odom,
+    safe_command,
+    scan_from_msg,
+    subgoal_msg,
+    tracks_msg,
+)
 
 log = logging.getLogger("agent")
-
-LASER_SCAN = "sensor_msgs/msg/LaserScan"
-ODOMETRY = "nav_msgs/msg/Odometry"
-POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
-TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
-TWIST = "geometry_msgs/msg/Twist"
-CMD_VEL_TYPES = {"twist_stamped": TWIST_STAMPED, "twist": TWIST}
-CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
-PATH = "nav_msgs/msg/Path"
-DIAGNOSTICS = "nmpc_lbf_msgs/msg/NmpcDiagnostics"
-BARRIER = "nmpc_lbf_msgs/msg/BarrierWeights"
-POINT_STAMPED = "geometry_msgs/msg/PointStamped"
-MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
-MARKER = "visualization_msgs/msg/Marker"
-
-MAX_NAN_FRACTION = 0.5  # a scan with more NaN rays than this is unusable (scan_from_msg)
-PLAN_FRAME = "odom"  # the plan and the barrier are in the odometry frame, where the agent lives
-
-
-def odom_frame(robot: str) -> str:
-    """The robot's odometry frame as REP 105 names it with the robot's prefix: `tb3_1/odom`."""
-    return f"{robot}/{PLAN_FRAME}"
 
 
 @dataclass(frozen=True)
@@ -137,332 +106,6 @@ class NodeSettings:
     """What `<robot>/cmd_vel` carries: "twist_stamped" or "twist" (a key of CMD_VEL_TYPES)."""
     size_limits: tuple[tuple[str, int], ...] = ()
     """Overrides of nmpc_lbf.wire.limits.DEFAULT_LIMITS: larger payloads are dropped undecoded."""
-
-
-# ---- decoding and validation (transport-free) --------------------------------------------------
-
-
-class BadInput(ValueError):
-    """An input message that is not usable; the message says why."""
-
-
-def _finite(*values: float) -> bool:
-    return all(math.isfinite(float(v)) for v in values)
-
-
-def _check_stamp(stamp) -> None:
-    if stamp.sec < 0 or not 0 <= stamp.nanosec < 1_000_000_000:
-        raise BadInput(f"invalid stamp {stamp.sec}.{stamp.nanosec}")
-
-
-def yaw_from_quaternion(q) -> float:
-    """Heading of a (possibly unnormalized) quaternion, about z: atan2 of the rotated x axis."""
-    norm = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
-    if not math.isfinite(norm) or norm < 1e-9:
-        raise BadInput(f"orientation is not a rotation (|q| = {norm})")
-    x, y, z, w = q.x / norm, q.y / norm, q.z / norm, q.w / norm
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def scan_from_msg(msg) -> Scan:
-    """A validated Scan from a LaserScan; BadInput if its geometry or ranges are unusable.
-
-    REP-117: +inf (no return) and -inf (too close) are valid; NaN (a failed measurement) is kept
-    and every consumer skips that ray (sampling, planner, tracker), as the README says, since some
-    drivers report a few NaN rays in every scan. A scan with more than MAX_NAN_FRACTION of NaN
-    rays is a failed sensor: unusable, because the skipped rays would read as unseen, not free.
-    """
-    _check_stamp(msg.header.stamp)
-    ranges = np.asarray(msg.ranges, dtype=np.float64)
-    if ranges.ndim != 1 or ranges.size == 0:
-        raise BadInput("scan has no ranges")
-    nan = int(np.isnan(ranges).sum())
-    if nan > MAX_NAN_FRACTION * ranges.size:
-        raise BadInput(f"scan has {nan} NaN ranges of {ranges.size} (over {MAX_NAN_FRACTION:.0%}): a failed sensor")
-    if not _finite(msg.angle_min, msg.angle_max, msg.angle_increment, msg.range_min, msg.range_max):
-        raise BadInput("scan geometry is not finite")
-    if msg.angle_increment == 0 or not 0 <= msg.range_min < msg.range_max:
-        raise BadInput(
-            f"scan geometry is inconsistent (increment {msg.angle_increment}, range {msg.range_min}..{msg.range_max})"
-        )
-    rays = (msg.angle_max - msg.angle_min) / msg.angle_increment + 1
-    if abs(rays - ranges.size) > 1.01:
-        raise BadInput(f"scan has {ranges.size} ranges but its angles span {rays:.1f} rays")
-    if (ranges[np.isfinite(ranges)] < 0).any():
-        raise BadInput("scan has negative ranges")
-    return Scan(
-        ranges=ranges,
-        angle_min=float(msg.angle_min),
-        angle_increment=float(msg.angle_increment),
-        range_min=float(msg.range_min),
-        range_max=float(msg.range_max),
-        stamp=seconds_from_stamp(msg.header.stamp),
-    )
-
-
-def pose_from_odom(msg) -> Pose:
-    """The axle pose (x, y, yaw) of an Odometry; BadInput if it is not finite."""
-    _check_stamp(msg.header.stamp)
-    position = msg.pose.pose.position
-    if not _finite(position.x, position.y):
-        raise BadInput(f"odometry position is not finite ({position.x}, {position.y})")
-    theta = yaw_from_quaternion(msg.pose.pose.orientation)
-    return Pose(float(position.x), float(position.y), theta, seconds_from_stamp(msg.header.stamp))
-
-
-def goal_from_pose_stamped(msg) -> tuple[float, float, float]:
-    """(x, y, theta) of a PoseStamped goal (Nav2 style: the heading is part of the goal)."""
-    position = msg.pose.position
-    if not _finite(position.x, position.y):
-        raise BadInput(f"goal position is not finite ({position.x}, {position.y})")
-    return float(position.x), float(position.y), yaw_from_quaternion(msg.pose.orientation)
-
-
-# ---- message building ------------------------------------------------------------------------
-
-
-def _time(key: int):
-    return msg_class("builtin_interfaces/msg/Time")(sec=key // 1_000_000_000, nanosec=key % 1_000_000_000)
-
-
-def _header(key: int, frame_id: str):
-    return msg_class("std_msgs/msg/Header")(stamp=_time(key), frame_id=frame_id)
-
-
-def safe_command(command) -> tuple[float, float]:
-    """The command itself if both values are finite, else (0, 0)."""
-    try:
-        v, w = (float(c) for c in command)
-    except (TypeError, ValueError):
-        return 0.0, 0.0
-    return (v, w) if _finite(v, w) else (0.0, 0.0)
-
-
-def cmd_vel_msg(robot: str, key: int, command: tuple[float, float]):
-    v, w = safe_command(command)
-    vec = msg_class("geometry_msgs/msg/Vector3")
-    twist = msg_class("geometry_msgs/msg/Twist")(linear=vec(x=v, y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=w))
-    return msg_class(TWIST_STAMPED)(header=_header(key, f"{robot}/base_footprint"), twist=twist)
-
-
-def _pose_stamped(t: float, x: float, y: float, theta: float, frame: str = PLAN_FRAME):
-    point = msg_class("geometry_msgs/msg/Point")(x=float(x), y=float(y), z=0.0)
-    quat = msg_class("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=math.sin(theta / 2), w=math.cos(theta / 2))
-    return msg_class(POSE_STAMPED)(
-        header=header(t, frame), pose=msg_class("geometry_msgs/msg/Pose")(position=point, orientation=quat)
-    )
-
-
-def plan_msg(key: int, plan: np.ndarray, dt: float, frame: str = PLAN_FRAME):
-    """The predicted poses as a Path in `frame`, pose i stamped i * dt after the observation."""
-    t0 = key * 1e-9
-    rows = np.asarray(plan, dtype=np.float64).reshape(-1, 3)
-    rows = rows[np.isfinite(rows).all(axis=1)]
-    poses = [_pose_stamped(t0 + i * dt, *row, frame) for i, row in enumerate(rows)]
-    return msg_class(PATH)(header=_header(key, frame), poses=poses)
-
-
-def subgoal_msg(key: int, subgoal, frame: str = PLAN_FRAME) -> object:
-    """The local planner's subgoal (x, y) as a PointStamped in the odometry frame."""
-    x, y = (float(v) for v in subgoal)
-    point = msg_class("geometry_msgs/msg/Point")(x=x, y=y, z=0.0)
-    return msg_class(POINT_STAMPED)(header=_header(key, frame), point=point)
-
-
-def local_path_msg(key: int, path, frame: str = PLAN_FRAME) -> object:
-    """The local planner's path (N, 2) as a Path, every pose stamped with the observation, headings
-    along the path."""
-    rows = np.asarray(path, dtype=np.float64).reshape(-1, 2)
-    rows = rows[np.isfinite(rows).all(axis=1)]
-    headings = np.arctan2(*np.diff(rows, axis=0).T[::-1]) if len(rows) > 1 else np.zeros(0)
-    headings = np.append(headings, headings[-1] if len(headings) else 0.0)
-    t0 = key * 1e-9
-    poses = [_pose_stamped(t0, x, y, th, frame) for (x, y), th in zip(rows, headings)]
-    return msg_class(PATH)(header=_header(key, frame), poses=poses)
-
-
-def tracks_msg(key: int, tracks, frame: str = PLAN_FRAME, lifetime_s: float = 0.5) -> object:
-    """The tracked moving obstacles as a MarkerArray: a DELETEALL first (tracks that ended vanish),
-    then per track a cylinder (ns "tracks", id = track id, its radius) and an arrow from its centre
-    to where it will be in 1 s (ns "velocities"). Each marker expires after lifetime_s."""
-    stamp = _header(key, frame)
-    lifetime = msg_class("builtin_interfaces/msg/Duration")(sec=0, nanosec=int(lifetime_s * 1e9))
-    point = msg_class("geometry_msgs/msg/Point")
-    vector = msg_class("geometry_msgs/msg/Vector3")
-    color = msg_class("std_msgs/msg/ColorRGBA")(r=1.0, g=0.5, b=0.0, a=0.7)
-    markers = [default_msg(MARKER, header=stamp, action=3)]
-    for track in tracks:
-        (x, y), (vx, vy), r = track.position, track.velocity, float(track.radius)
-        if not all(math.isfinite(float(v)) for v in (x, y, vx, vy, r)):
-            continue
-        common = dict(header=stamp, id=int(track.ident), action=0, color=color, lifetime=lifetime)
-        pose = _pose_stamped(0.0, x, y, 0.0).pose
-        markers.append(
-            default_msg(MARKER, ns="tracks", type=3, pose=pose, scale=vector(x=2 * r, y=2 * r, z=0.3), **common)
-        )
-        ends = [point(x=float(x), y=float(y), z=0.3), point(x=float(x + vx), y=float(y + vy), z=0.3)]
-        arrow = vector(x=0.03, y=0.06, z=0.0)
-        markers.append(default_msg(MARKER, ns="velocities", type=0, points=ends, scale=arrow, **common))
-    return msg_class(MARKER_ARRAY)(markers=markers)
-
-
-def diagnostics_msg(key: int, diagnostics, frame: str = PLAN_FRAME, cpu_ms: float = 0.0) -> object:
-    """The controller's diagnostics (non-finite values as 0) and the node's cpu_ms of the last cycle."""
-    fields = dict(dataclasses.asdict(diagnostics), cpu_ms=cpu_ms)
-    for name, value in fields.items():
-        if isinstance(value, float) and not math.isfinite(value):
-            fields[name] = 0.0
-    return default_msg(DIAGNOSTICS, header=_header(key, frame), **fields)
-
-
-def barrier_msg(snapshot, frame: str = PLAN_FRAME) -> object:
-    return msg_class(BARRIER)(
-        header=header(max(0.0, float(snapshot.stamp)), frame),
-        layer_sizes=np.asarray(snapshot.layer_sizes, dtype=np.uint32),
-        weights=np.asarray(snapshot.weights, dtype=np.float32).ravel(),
-        input_offset=np.asarray(snapshot.input_offset, dtype=np.float64).ravel(),
-        input_scale=float(snapshot.input_scale),
-        activation="tanh",
-    )
-
-
-# ---- pairing and freshness (transport-free) --------------------------------------------------
-
-
-class Throttled:
-    """Log a warning at most once per `period` s for each kind of problem, counting the rest."""
-
-    def __init__(self, period: float, logger: logging.Logger = log):
-        self.period = period
-        self.logger = logger
-        self.last: dict[str, float] = {}
-        self.suppressed: dict[str, int] = {}
-        self.lock = threading.Lock()
-
-    def __call__(self, kind: str, message: str, *args) -> None:
-        now = time.monotonic()
-        with self.lock:
-            if now - self.last.get(kind, -math.inf) < self.period:
-                self.suppressed[kind] = self.suppressed.get(kind, 0) + 1
-                return
-            self.last[kind] = now
-            skipped = self.suppressed.pop(kind, 0)
-        suffix = f" ({skipped} more like it suppressed)" if skipped else ""
-        self.logger.warning(message + suffix, *args)
-
-
-class ObservationPairer:
-    """Pairs each scan with the odometry nearest in stamp; hands out only the newest unanswered pair.
-
-    Simulation stamps a step's scan and odometry equally, and a scan waits for the odometry of its
-    own stamp (lockstep behaves exactly as with pairing by equal stamps). A real robot stamps them
-    apart: a scan is paired with the nearest of the last `odom_slots` odometries as soon as one
-    stamped at or after it is in (odometry comes in stamp order: nothing nearer can follow). If
-    that nearest is more than `tolerance_s` away, the scan is skipped and `on_far(scan_key,
-    odom_key)` told. The pair's pose keeps its own stamp; the pair's key is the scan's.
-
-    Thread-safe: Zenoh callbacks call add_scan/add_odom, the worker calls wait_newest.
-    """
-
-    def __init__(
-        self,
-        slots: int = 8,
-        odom_slots: int = 32,
-        tolerance_s: float = 0.1,
-        on_far: Callable[[int, int], None] | None = None,
-    ):
-        self.slots = slots
-        self.odom_slots = odom_slots
-        self.tolerance = round(tolerance_s * 1e9)  # ns, as the stamp keys
-        self.on_far = on_far
-        self.cond = threading.Condition()
-        self.scans: dict[int, Scan] = {}  # waiting for their odometry
-        self.odoms: list[tuple[int, Pose]] = []  # the recent odometries, ascending stamps
-        self.ready: tuple[int, Scan, Pose] | None = None
-        self.answered = -1  # stamp key of the newest observation handed out
-        self.newest_seen = -1  # stamp key of the newest scan or odom received
-        self.far = 0  # scans skipped: no odometry within the tolerance
-        self.closed = False
-
-    def add_scan(self, key: int, scan: Scan) -> bool:
-        """False if the scan is a duplicate or older than the last answered one."""
-        with self.cond:
-            self.newest_seen = max(self.newest_seen, key)
-            if self._done(key) or key in self.scans:
-                return False
-            self.scans[key] = scan
-            while len(self.scans) > self.slots:
-                del self.scans[min(self.scans)]
-            self._pair()
-            return True
-
-    def add_odom(self, key: int, pose: Pose) -> bool:
-        """False if the odometry is a duplicate (or, with nothing kept, older than the last answer)."""
-        with self.cond:
-            self.newest_seen = max(self.newest_seen, key)
-            i = bisect.bisect_left(self.odoms, key, key=lambda item: item[0])
-            if (i < len(self.odoms) and self.odoms[i][0] == key) or (not self.odoms and self._done(key)):
-                return False
-            self.odoms.insert(i, (key, pose))
-            del self.odoms[: -self.odom_slots]
-            self._pair()
-            return True
-
-    def _done(self, key: int) -> bool:
-        return key <= self.answered or (self.ready is not None and key <= self.ready[0])
-
-    def _nearest_odom(self, key: int) -> tuple[int, Pose] | None:
-        """The odometry nearest to a scan stamped `key`, once none nearer can come; else None."""
-        i = bisect.bisect_left(self.odoms, key, key=lambda item: item[0])
-        if i == len(self.odoms):
-            return None  # every odometry is older: a nearer one may still come
-        after = self.odoms[i]
-        if after[0] == key or i == 0:
-            return after
-        before = self.odoms[i - 1]
-        return after if after[0] - key < key - before[0] else before
-
-    def _pair(self) -> None:
-        """Make the newest scan that can be paired ready, and drop every scan older than it."""
-        for key in sorted(self.scans, reverse=True):
-            odom = self._nearest_odom(key)
-            if odom is None:
-                continue
-            scan = self.scans[key]
-            for old in [k for k in self.scans if k <= key]:
-                del self.scans[old]
-            if abs(odom[0] - key) > self.tolerance:
-                self.far += 1
-                if self.on_far is not None:
-                    self.on_far(key, odom[0])
-                return
-            self.ready = (key, scan, odom[1])
-            self.cond.notify_all()
-            return
-
-    def wait_newest(self, timeout: float) -> tuple[int, Scan, Pose] | None:
-        """The newest complete pair not yet handed out, waiting up to `timeout` s; None if none."""
-        with self.cond:
-            if self.ready is None and not self.closed:
-                self.cond.wait(timeout)
-            ready, self.ready = self.ready, None
-            if ready is not None:
-                self.answered = ready[0]
-            return ready
-
-    def forget(self) -> None:
-        """A new world (its clock went back): answer its observations from scratch."""
-        with self.cond:
-            self.scans.clear()
-            self.odoms.clear()
-            self.ready = None
-            self.answered = -1
-            self.newest_seen = -1
-
-    def close(self) -> None:
-        with self.cond:
-            self.closed = True
-            self.cond.notify_all()
 
 
 # ---- the node --------------------------------------------------------------------------------
@@ -556,7 +199,7 @@ class AgentNode:
 
     def on_clock(self, payload: bytes) -> None:
         stamp = decode(payload, CLOCK_TYPE).clock
-        _check_stamp(stamp)
+        check_stamp(stamp)
         t = seconds_from_stamp(stamp)
         if t < self.clock - self.settings.restart_jump_s:
             log.info("clock went back from %.2f to %.2f s: a new world, starting over", self.clock, t)
@@ -698,12 +341,12 @@ def parse_goal(values: list[str]) -> tuple[float, ...]:
         goal = tuple(float(v) for v in values)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--goal takes numbers X Y [THETA], got {' '.join(values)}") from None
-    if len(goal) not in (2, 3) or not _finite(*goal):
+    if len(goal) not in (2, 3) or not all(math.isfinite(v) for v in goal):
         raise argparse.ArgumentTypeError(f"--goal takes 2 or 3 finite numbers X Y [THETA], got {' '.join(values)}")
     return goal
 
 
-#: `nmpc-lbf agent --help`'s description (the module docstring has the decisions).
+#: `nmpc-lbf agent --help`'s description (docs/architecture.md has the details).
 HELP_DESCRIPTION = """\
 One robot's decentralized controller (--method) over Zenoh. Subscribes
 ROBOT/scan, ROBOT/odom, ROBOT/goal_pose and clock; publishes ROBOT/cmd_vel and
@@ -765,9 +408,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str]) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def node_settings_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[NodeSettings, dict]:
+    """The node's settings and the controller's overrides from parsed arguments; a bad value is a
+    usage error (parser.error: exit 2)."""
     try:
         goal = parse_goal(args.goal) if args.goal else None
         RobotKeys(args.robot)
@@ -776,7 +419,7 @@ def main(argv: list[str]) -> int:
         parser.error(str(exc))
     if not args.pair_tolerance >= 0:
         parser.error("--pair-tolerance must be >= 0")
-    from robot_agent.methods import build_controller, method_settings
+    from robot_agent.methods import method_settings
     from robot_agent.settings import SettingsError, overrides_from_args
 
     overrides = overrides_from_args(args)
@@ -795,6 +438,15 @@ def main(argv: list[str]) -> int:
         key_prefix=args.key_prefix,
         size_limits=size_limits,
     )
+    return settings, overrides
+
+
+def main(argv: list[str]) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    settings, overrides = node_settings_from_args(parser, args)
+    goal = settings.goal
+    from robot_agent.methods import build_controller
 
     stop = stop_event_on_signals()
 

@@ -9,10 +9,14 @@ import argparse
 import json
 import sys
 
-import torch
+from nmpc_lbf.processes import single_threaded
 
-from evaluation.episode import EpisodeHooks, run_episode
-from world_server.scenario import load_scenario
+single_threaded()
+
+import torch  # noqa: E402
+
+from evaluation.episode import EpisodeHooks, run_episode  # noqa: E402
+from world_server.scenario import load_scenario  # noqa: E402
 
 
 class PrintProgress(EpisodeHooks):

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pytest
+from nmpc_lbf.processes import endpoint, free_port, nmpc_lbf_command, single_threaded, spawn, stop_all, wait_for_line
 
-from nmpc_lbf.processes import endpoint, free_port, nmpc_lbf_command, spawn, stop_all, wait_for_line
+single_threaded()  # before any test loads numpy or torch: in-process episodes run as the agents do
+
+import pytest  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIOS = REPO / "deploy" / "scenarios"

@@ -4,29 +4,26 @@ controller in-process, then the real `nmpc-lbf agent` process fed garbage, NaN a
 from __future__ import annotations
 
 import math
+import os
 import queue
+import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from conftest import REPO
 from nmpc_log import synthetic
 
 from nmpc_lbf.wire.codec import decode, encode, header, msg_class, stamp_key
 from nmpc_lbf.wire.keys import CLOCK, RobotKeys
 from nmpc_lbf.wire.session import open_session
-from robot_agent.node import (
-    AgentNode,
-    BadInput,
-    NodeSettings,
-    ObservationPairer,
-    cmd_vel_msg,
-    pose_from_odom,
-    scan_from_msg,
-    yaw_from_quaternion,
-)
+from robot_agent.node import AgentNode, NodeSettings
 from robot_agent.observation import Pose, Scan
+from robot_agent.pairing import ObservationPairer
+from robot_agent.ros_messages import BadInput, cmd_vel_msg, pose_from_odom, scan_from_msg, yaw_from_quaternion
 
 SCAN, ODOM, TWIST = "sensor_msgs/msg/LaserScan", "nav_msgs/msg/Odometry", "geometry_msgs/msg/TwistStamped"
 
@@ -89,6 +86,22 @@ def test_command_message_answers_the_exact_stamp_and_is_never_nan():
     assert (msg.twist.linear.x, msg.twist.angular.z) == (0.0, 0.0)
     msg = decode(encode(cmd_vel_msg("tb3_1", key, (0.1, -0.2)), TWIST), TWIST)
     assert (msg.twist.linear.x, msg.twist.angular.z) == (0.1, -0.2)
+
+
+def test_the_in_process_episode_loads_neither_zenoh_nor_the_agent_thread_settings():
+    # evaluation.episode decodes with robot_agent.ros_messages; the node (zenoh, BLAS threads = 1)
+    # must stay out of the process that runs in-process episodes
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    code = (
+        "import os, sys\n"
+        "import evaluation.episode\n"
+        "assert 'zenoh' not in sys.modules, 'zenoh was imported'\n"
+        "assert 'robot_agent.node' not in sys.modules, 'robot_agent.node was imported'\n"
+        "for var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS'):\n"
+        "    assert var not in os.environ, var + ' was set'\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
 
 
 def _scan(t):

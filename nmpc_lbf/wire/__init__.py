@@ -23,7 +23,18 @@ from nmpc_lbf.wire.keys import (
     robot_of_key,
     type_of_key,
 )
-from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, open_session, session_config
+
+_SESSION = ("DEFAULT_ENDPOINT", "open_session", "session_config")
+
+
+def __getattr__(name: str):
+    """The session helpers import zenoh, so only on first use: the codec and keys load without it."""
+    if name in _SESSION:
+        from nmpc_lbf.wire import session
+
+        return getattr(session, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "TYPESTORE",
