@@ -2,76 +2,21 @@
 
 Sign convention: h >= 0 safe, h < 0 unsafe (labels from robot_agent.sampling).
 
-Decisions (numbers measured on this 2-core machine, torch.set_num_threads(1), 360 rays x 50
-samples, while other engineers' jobs kept the load at 3-4; CPU = thread time, less inflated by
-that contention than wall time):
-- The paper's network (2-32-32-16-16-8-1, tanh, linear output), float32, Adam lr 0.01 (fused),
-  warm-started across calls: one learner per agent, `update` once per scan.
-- Batching "minibatch" (default): an update is `epochs` = 20 Adam steps, each on 512 samples drawn
-  from the newest `replay_scans` = 4 scans (~72k samples). Fewer, larger steps measured worse
-  (10 x 1024 and 8 x 2048: 4-8x more deep false safes), 256-sample steps saved ~3 ms but raised
-  the worst near-robot false-safe rate 5-10x. "full" is the paper's (20 full-batch steps on the
-  newest scan, ~300 ms per update).
-- Inputs centred on the robot: offset = robot position at the newest scan, scale 1/d_max, so the
-  samples fill the unit disc wherever the robot is. Re-centring is exact (the first layer's bias
-  absorbs the shift), so h_hat does not jump between updates; the offset and scale are exported
-  with the weights (robot_agent.barrier_export).
-- Trust is judged on the newest scan after each update by false-safe rates, not sign accuracy
-  (an untrained network calls every point safe at 87-91% accuracy). Two versions are reported:
-  the plain rate (label < 0 but h_hat >= 0) and the "deep" one (label < -trust_margin = 5 cm),
-  which trust uses. Measured on a robot driving past three circles between walls (250 scans,
-  3 seeds), a converged network: plain rate median 0.04, p95 0.13-0.16; near the robot (0.5 m)
-  max 0.3-1.0, because there are few near unsafe samples and every near false safe lay within
-  1-4 cm of h = 0 -- a plain threshold would flicker on harmless boundary error. Deep rate:
-  median 0.000, p95 0.02-0.04, max 0.07-0.12; deep near: p95 0.000, max 0.006-0.017. Thresholds
-  5 % overall and 2 % near keep a converged network trusted on 97-99 % of scans while an
-  untrained one (rate 1.0; still 0.16 after 160 epochs) is far from them. With the paper's
-  labeling the network cannot fit its own labels (deep rate median 0.12, trusted on 20 % of
-  scans): they are not a function of position.
-- Start-up: `ready` becomes true after `ready_after` = 3 consecutive trusted updates; the robot
-  must not move before. Each start-up call runs `startup_epochs_per_call` = 20 steps, so it costs
-  what a normal update costs and the agent stays responsive. Epochs to ready from a cold start,
-  8 random scenes (4 circles, walls): 180-560, median ~310, i.e. 9-28 scans (0.45-1.4 s at Ts 0.05).
-  `trusted` afterwards says whether the newest update met the thresholds (the controller decides
-  what to do when it does not).
-- Cost per update at 360 rays, before the hand-written training below (CPU median/p95, loaded
-  machine): sample_scan 3.0/3.8 ms, update (train + judge) 19.6/27.9 ms. Now, unloaded: 20 steps
-  x ~0.4 ms (gradient 0.39, Adam 0.04) + gather 0.2 + judge 1.5 ms + sampling 3.7 ms. The judge looks at ~2048
-  samples (every unsafe one, exact false-safe rates; a strided share of the safe ones, weighted).
-- Training by hand, measured on the bench sequence (`nmpc-lbf bench controller`, unloaded, CPU):
-  the gradient of the weighted squared error is computed directly (no autograd graph; every
-  product writes into a view of one flat gradient vector; each layer's views are seated once),
-  tanh in place (torch 2.13's CPU tanh is as fast as its sigmoid; the form 2 sigmoid(2z) - 1,
-  once 5x faster here, now costs twice as much per gradient: 0.36 vs 0.19 ms), the weights'
-  multiply left out when they are all 1 (the default), and one fused Adam step updates the flat
-  parameter vector that every layer's weight and bias is a view of. Same numbers as
-  autograd and per-layer Adam (weights agree to 1e-4 after 120 updates, identical trust
-  figures), train + judge 22.3/32.5 -> 12.8/15.6 ms (p50/p95) per update; bench barrier update
-  (sample + train + judge), two runs each, interleaved: p50 24.0-24.1 -> 16.0-16.3 ms, p95
-  29.0-36.8 -> 21.8-24.0 ms (the p95 moves with whatever else runs on the machine).
-  Batch size 384 or 256 instead of 512 (3-6 ms less) raised the worst deep near-robot false-safe
-  rate on the bench sequence to 0.024 (above the 2 % threshold) and 0.007 (vs 0.003), and 256
-  needed 500 instead of 340 epochs to `ready`: 512 stays.
-- Learning only what the scan changes (`fit_check`, on by default once ready, "minibatch" only;
-  the paper's method sets it off): before training, the network is checked on a few hundred of
-  the new scan's samples (unsafe ones overall and near the robot, where trust looks, plus a
-  random share) and the update is skipped when the deep false-safe rates are within
-  fit_tolerance (0.5) of the trust thresholds; at most max_skipped_updates in a row, then it
-  trains whatever the check says. Most scans of a robot driving at 0.22 m/s add little: the
-  network fitted them before its update as well as after (see docs/decisions.md, "Cost per
-  control step"). A skip is a fresh barrier: the snapshot's stamp becomes the checked scan's, so
-  the controller's age (scan stamp - snapshot stamp) stays Ts; `trained_stamp` is the newest
-  trained scan, at most max_skipped_updates scans older. A skip costs about what its check
-  needs when `replay_skipped_scans` is off: the labels of the unsafe samples
-  (`Samples.negative_labels`, from the returns that can make a sample unsafe) and of its random
-  share, and the scan does not enter the replay buffer. On (the default) every scan is labelled
-  and replayed: with a replay of trained scans only (spread over up to 16 scans instead of 4),
-  2 of 8 random-field episodes stalled that replaying every scan completes (docs/decisions.md).
-- No background training thread: with a stand-in IPOPT solve using h_hat, a training thread
-  beside the solver doubled the solve time here (GIL and 2 shared cores). Recommended order, in
-  one thread: solve with the snapshot of the previous scan, publish the command, then sample and
-  update on the new scan. Training is off the latency path, the barrier in use is 1 Ts old
-  (<= 2 Ts), and lockstep runs stay deterministic (seeded weights and mini-batch draws).
+Decisions (the measurements behind them: docs/decisions.md, "Barrier learner"):
+- The paper's network (2-32-32-16-16-8-1, tanh, linear output), float32, Adam lr 0.01, warm-started
+  across calls: one learner per agent, `update` once per scan.
+- "minibatch" (default): an update is `epochs` Adam steps of batch_size samples drawn from the
+  newest `replay_scans` scans; "full" is the paper's (full-batch steps on the newest scan).
+- Inputs centred on the robot and scaled by 1/d_max; re-centring is exact (the first layer's bias
+  absorbs the shift), and the offset and scale are exported with the weights.
+- Trust is judged on the newest scan by deep false-safe rates (label < -trust_margin but h_hat >=
+  0), overall and near the robot, not by sign accuracy (an untrained network is 87-91 % accurate).
+  `ready` (start-up over: the robot may move) after `ready_after` trusted updates in a row.
+- `fit_check`: an update is skipped when the network already fits the new scan; the scan still
+  enters the replay, and the snapshot's stamp advances to it (a checked barrier is a fresh one).
+- The gradient of the squared error is written by hand (no autograd graph) into one flat vector
+  that a fused Adam step updates: the same numbers as autograd, about 1.7x faster.
+- No background training thread: beside the solver it doubled the solve time (GIL, 2 cores).
 """
 
 from __future__ import annotations
@@ -97,9 +42,6 @@ class BarrierSettings:
 
     layer_sizes: tuple[int, ...] = PAPER_LAYER_SIZES
     """Network layer sizes from the input (2) to the output (1), neurons."""
-    activation: Literal["tanh"] = "tanh"
-    """Hidden activation; the output is linear.
-    Only tanh is exported to CasADi."""
     learning_rate: float = 0.01
     """Adam's learning rate."""
     epochs: int = 20
@@ -112,11 +54,6 @@ class BarrierSettings:
     """Samples per Adam step in "minibatch" mode."""
     replay_scans: int = 4
     """Newest scans the "minibatch" samples are drawn from (1: the newest only)."""
-    unsafe_weight: float = 1.0
-    """Weight of the squared error on unsafe samples (label < 0) relative to safe ones."""
-    near_weight: float = 1.0
-    """Weight of the squared error on samples within near_radius of their scan's origin.
-    It multiplies unsafe_weight on the near unsafe samples."""
     input_scale: float = 1.0 / 1.5
     """Scale of the network's input (p - offset) * input_scale, 1/m.
     1 / d_max maps the samples to the unit disc."""
@@ -138,7 +75,7 @@ class BarrierSettings:
     """Consecutive trusted updates after which start-up ends (the barrier is ready).
     Several, so that one lucky pass does not end it."""
     near_radius: float = 0.5
-    """Radius around the robot of the near false-safe rate and of near_weight, m.
+    """Radius around the robot of the near false-safe rate, m.
     It covers the region the plan can reach in one horizon, with margin."""
     eval_samples: int = 2048
     """About how many of the newest scan's samples each update is judged on, to bound its cost.
@@ -152,14 +89,6 @@ class BarrierSettings:
     fit_tolerance: float = 0.5
     """Fraction of the trust thresholds the fit check's rates may reach, in (0, 1].
     Below 1, so that a subset's noise still leaves the whole scan within the trust thresholds."""
-    lazy_replay_labels: bool = False
-    """Replay skipped scans unlabelled, labelling only the samples drawn from them.
-    With replay_skipped_scans; the labels are the same, but off, since it moves the cost into the
-    next training update and the tail gets worse."""
-    replay_skipped_scans: bool = True
-    """Label every scan in full and add it to the replay buffer, skipped or not.
-    False labels only what the check needs and replays only trained scans: cheaper, but episodes
-    stalled with it."""
     max_skipped_updates: int = 3
     """Most skipped updates in a row; then the scan is trained on whatever the check says.
     So the weights never lag the scans by more than this many."""
@@ -167,8 +96,6 @@ class BarrierSettings:
     """Seed of the initial weights and the mini-batch draws (a run is reproducible)."""
 
     def __post_init__(self) -> None:
-        if self.activation != "tanh":
-            raise ValueError(f"activation must be 'tanh', got {self.activation!r}")
         if self.batching not in ("minibatch", "full"):
             raise ValueError(f"batching must be 'minibatch' or 'full', got {self.batching!r}")
         counts = (
@@ -292,18 +219,12 @@ class BarrierLearner:
         s = self.settings
         self._stamp = float(samples.stamp if stamp is None else stamp)
         may_skip = self._may_skip()
-        lazy = s.replay_skipped_scans and s.lazy_replay_labels
-        if not may_skip or (s.replay_skipped_scans and not lazy):
-            self._remember(samples)
+        self._remember(samples)  # every scan is labelled and replayed, skipped or not
         stats = self._check_fit(samples) if may_skip else None
         if stats is not None:
             self._skipped_streak += 1
             self.skipped_total += 1
-            if lazy:  # replayed unlabelled: an update labels only the samples it draws from it
-                self._replay = (self._replay + [samples])[-s.replay_scans :]
         else:
-            if may_skip and (lazy or not s.replay_skipped_scans):
-                self._remember(samples)
             if s.center_inputs:  # only before training: a skip keeps the weights as exported
                 self._recenter(samples.origin)
             self._skipped_streak = 0
@@ -406,33 +327,15 @@ class BarrierLearner:
         s = self.settings
         self._replay = (self._replay + [self._table(samples)])[-(s.replay_scans if s.batching == "minibatch" else 1) :]
 
-    def _table(self, samples: Samples, rows: np.ndarray | None = None) -> torch.Tensor:
-        """(n, 4) float32 rows of the training table: global x, y, label, weight (all, or those rows)."""
-        s = self.settings
-        points = samples.points if rows is None else samples.points[rows]
-        distances = samples.distances if rows is None else samples.distances[rows]
-        labels = torch.as_tensor(samples.labels if rows is None else samples.labels_at(rows), dtype=torch.float32)
-        weights = torch.where(labels < 0, s.unsafe_weight, 1.0) * torch.where(
-            torch.as_tensor(distances <= s.near_radius), s.near_weight, 1.0
-        )
-        return torch.cat([torch.as_tensor(points, dtype=torch.float32), labels[:, None], weights[:, None]], 1)
+    def _table(self, samples: Samples) -> torch.Tensor:
+        """(n, 3) float32 rows of the training table: global x, y, label."""
+        labels = torch.as_tensor(samples.labels, dtype=torch.float32)
+        return torch.cat([torch.as_tensor(samples.points, dtype=torch.float32), labels[:, None]], 1)
 
     def _batches(self, draws: torch.Tensor) -> torch.Tensor:
-        """The replay rows drawn (indices into the scans one after the other), (*draws.shape, 4);
-        an unlabelled scan (a skipped one) is labelled only at the rows drawn from it."""
-        if all(isinstance(entry, torch.Tensor) for entry in self._replay):
-            table = torch.cat(self._replay) if len(self._replay) > 1 else self._replay[0]
-            return table[draws]  # one gather per update, then only the drawn points are transformed
-        flat = draws.reshape(-1)
-        out = torch.empty((len(flat), 4))
-        start = 0
-        for entry in self._replay:
-            n = len(entry)
-            where = torch.nonzero((flat >= start) & (flat < start + n)).squeeze(1)
-            rows = flat[where] - start
-            out[where] = entry[rows] if isinstance(entry, torch.Tensor) else self._table(entry, rows.numpy())
-            start += n
-        return out.reshape(*draws.shape, 4)
+        """The replay rows drawn (indices into the scans one after the other), (*draws.shape, 3)."""
+        table = torch.cat(self._replay) if len(self._replay) > 1 else self._replay[0]
+        return table[draws]  # one gather per update, then only the drawn points are transformed
 
     def _inputs(self, points: torch.Tensor) -> torch.Tensor:
         offset = torch.as_tensor(self._offset, dtype=torch.float32)
@@ -462,11 +365,9 @@ class BarrierLearner:
             table = self._replay[0]
             batches = table[None].expand(epochs, *table.shape)
             inputs = self._inputs(table[:, :2])[None].expand(epochs, len(table), 2)
-        unit = s.unsafe_weight == 1.0 and s.near_weight == 1.0  # then every weight is 1: not multiplied
         with torch.no_grad():
             for epoch in range(epochs):
-                batch = batches[epoch]
-                _weighted_mse_gradient(self._layers, inputs[epoch], batch[:, 2], None if unit else batch[:, 3])
+                _mse_gradient(self._layers, inputs[epoch], batches[epoch][:, 2])
                 self._optimizer.step()
 
     def _judge(self, samples: Samples, epochs: int) -> TrainStats:
@@ -544,11 +445,8 @@ class _Layer:
     grad_bias: torch.Tensor
 
 
-def _weighted_mse_gradient(
-    layers: list[_Layer], x: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None
-) -> None:
-    """Gradient of mean(weights * (net(x) - labels)^2) into the layers' gradient views, by hand
-    (weights None: all 1).
+def _mse_gradient(layers: list[_Layer], x: torch.Tensor, labels: torch.Tensor) -> None:
+    """Gradient of mean((net(x) - labels)^2) into the layers' gradient views, by hand.
 
     The same numbers as autograd (tests compare them) at about half the per-step cost on this tiny
     network: no graph is recorded, and every product writes straight into its gradient view.
@@ -559,8 +457,6 @@ def _weighted_mse_gradient(
         activations.append(x)
     last = layers[-1]
     delta = torch.addmm(last.bias, x, last.weight_t).sub_(labels[:, None])  # (B, 1)
-    if weights is not None:
-        delta.mul_(weights[:, None])
     delta.mul_(2.0 / len(labels))  # d loss / d out
     for i in range(len(layers) - 1, -1, -1):
         layer, a_in = layers[i], activations[i]

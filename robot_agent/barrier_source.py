@@ -18,7 +18,7 @@ import numpy as np
 
 from robot_agent import barrier_export
 from robot_agent.barrier import BarrierLearner
-from robot_agent.nmpc import BarrierModel, NetworkBarrier
+from robot_agent.nmpc_model import BarrierModel, NetworkBarrier
 from robot_agent.observation import Pose, Scan
 from robot_agent.sampling import sample_scan
 from robot_agent.scan_barrier import ScanBarrier

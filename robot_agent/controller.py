@@ -30,7 +30,8 @@ import numpy as np
 from robot_agent import barrier_export
 from robot_agent.barrier_source import BarrierReading, barrier_source
 from robot_agent.local_planner import LocalPlanner
-from robot_agent.nmpc import Nmpc, NmpcResult, lookahead_state
+from robot_agent.nmpc import Nmpc, NmpcResult
+from robot_agent.nmpc_model import lookahead_state
 from robot_agent.observation import Pose, Scan, checked_goal
 from robot_agent.reference import ReferenceShaper, heading_point, position_scale
 from robot_agent.settings import ControllerSettings

@@ -20,7 +20,7 @@ from collections import deque
 import numpy as np
 
 from robot_agent.local_planner import LocalPlanner
-from robot_agent.nmpc import BarrierModel
+from robot_agent.nmpc_model import BarrierModel
 from robot_agent.settings import ControllerSettings
 
 BACKUP_MAX_S = 2.0  # a back-up ends after this long, or once the robot is within 5 cm of its reference

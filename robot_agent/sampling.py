@@ -7,40 +7,24 @@ global frame; h >= 0 means safe, h < 0 unsafe. Two labelings (`SamplingSettings.
   function of position: a point on a ray that just misses an obstacle is labelled safe 1 cm
   beside it, and near the robot the rays contradict each other. Kept for comparison.
 - "nearest_return" (default): h = (distance from the sample to the nearest LiDAR return) - delta,
-  a function of position (the distance field of the returns), so the rays agree. The issue's
-  probe found it safe where "paper" collided; so did the closed loop here (tests/closed_loop.py on
-  deploy/scenarios/scenario1_static.toml, default controller): nearest_return reached the goal
-  in 24.6 s, least clearance 0.087 m, no fallback; paper collided after 4.7 s. The network also
-  cannot fit the paper's labels (see robot_agent.barrier).
+  a function of position (the distance field of the returns), so the rays agree. In closed loop
+  on scenario1_static it reached the goal where "paper" collided (docs/decisions.md).
 
 Decisions on readings (REP-117):
-- +inf, or finite above range_max: no return, the ray is free up to d_max. Its samples are
-  labelled by the other rays' returns (nearest_return) or get label_clip (paper). Labels are
-  clipped above at label_clip (both labelings), so a free ray neither teaches "infinitely safe"
-  nor draws a phantom ring at d_max (the probe tried both and both failed).
+- +inf, or finite above range_max: no return, the ray is free up to d_max. Labels are clipped
+  above at label_clip, so a free ray neither teaches "infinitely safe" nor draws a phantom ring.
 - -inf, or 0 < range < range_min: something is closer than the sensor can measure: a return at
   range_min.
 - NaN, 0 and negative: invalid, the ray is skipped (no samples, no return).
-- Returns farther than d_max + delta + label_clip cannot change a clipped label of any sample,
-  so they are dropped: the result is exactly the full computation.
-- Behind an obstacle ("shadow") both labelings call the unseen space safe once it is farther
-  than delta from a return; with `occluded_unsafe` nearest_return labels samples beyond their
-  own ray's return at most -delta instead (off by default: the wedge edges contradict the
-  neighbouring free rays, and the unsafe band in front of every return is what keeps the robot
-  out; the interior of an obstacle farther than delta from its seen face is never reachable
-  without crossing that band).
+- Returns farther than d_max + delta + label_clip cannot change a clipped label, so they are
+  dropped: the result is exactly the full computation.
+- Behind an obstacle both labelings call the unseen space safe once it is farther than delta from
+  a return: the unsafe band in front of every return is what keeps the robot out.
 
-Speed (one thread, 360 rays x 50 samples = 18,000 samples): nearest_return labels by a blocked
-float32 |a|^2 + |b|^2 - 2ab distance (error < 2e-4 m), one BLAS product of the returns by the
-augmented points (x, y, 1) per block, reduced along its fast axis; per group of sample distances
-only the returns whose range can give a label below label_clip take part (a return at range r is
-at least |d - r| from a sample at distance d), which gives the same labels. It beat naive numpy
-broadcasting, scipy's cKDTree (and scipy is not a dependency), torch.cdist and torch addmm + amin
-(figures in docs/decisions.md). Labels are computed when asked for (`Samples`): a learner that
-only checks its network on the scan asks for min(h, 0), which the returns within delta of a
-sample's distance decide, at about half the cost. Paper labels are far cheaper.
-`label_bound_stride` skips the distances of labels a bound proves clipped: worth it in open
-space only.
+Speed: nearest_return labels by a blocked float32 |a|^2 + |b|^2 - 2ab distance (error < 2e-4 m)
+per group of sample distances, with only the returns that can give a label below label_clip.
+Labels are computed when asked for (`Samples`): a learner that only checks its network on the scan
+asks for min(h, 0), which the returns within delta of a sample's distance decide.
 """
 
 from __future__ import annotations
@@ -80,18 +64,10 @@ class SamplingSettings:
     """Labels: "nearest_return" (distance to the returns - delta) or "paper" (per ray)."""
     label_clip: float = 0.75
     """Upper clip of the labels, m: far from everything is just "safe"."""
-    occluded_unsafe: bool = False
-    """nearest_return only: label the shadow behind each return unsafe (at most -delta)."""
-    label_bound_stride: int = 1
-    """nearest_return only: k > 1 bounds labels from every k-th sample's distance (1: off).
-    A sample whose label the bound proves clipped (the distance field is 1-Lipschitz) gets
-    label_clip without its own distance: the same labels, cheaper only where most are clipped."""
 
     def __post_init__(self) -> None:
         if self.samples_per_ray < 1:
             raise ValueError(f"samples_per_ray must be >= 1, got {self.samples_per_ray}")
-        if self.label_bound_stride < 1:
-            raise ValueError(f"label_bound_stride must be >= 1, got {self.label_bound_stride}")
         if not (self.d_max > 0 and self.delta > 0 and self.label_clip > 0):
             raise ValueError("d_max, delta and label_clip must be positive")
         if self.labeling not in ("nearest_return", "paper"):
@@ -204,35 +180,6 @@ def nearest_return_labels(
     return np.minimum(h, settings.label_clip)
 
 
-def bounded_nearest_return_labels(
-    local_points: np.ndarray, local_returns: np.ndarray, samples_per_ray: int, settings: SamplingSettings
-) -> np.ndarray:
-    """nearest_return_labels of samples laid out ray by ray (rows r * S + s, at d = d_max (s + 1) / S),
-    computing the distance only where the label is not provably clipped.
-
-    The distance is first computed at every k-th sample of each ray (k = label_bound_stride). A
-    sample at |s - c| d_max / S along its ray from such a sample c is at least dist(c) minus that
-    far from every return; where that lower bound reaches delta + label_clip (+ _BOUND_MARGIN)
-    its label is label_clip, as the full computation would find. The others are computed as in
-    nearest_return_labels, so every label is the same.
-    """
-    k, n_per_ray = settings.label_bound_stride, samples_per_ray
-    if k <= 1 or n_per_ray <= k or len(local_returns) == 0 or len(local_points) == 0:
-        return nearest_return_labels(local_points, local_returns, settings)
-    grid = local_points.reshape(-1, n_per_ray, 2)
-    centres = np.arange(k // 2, n_per_ray, k)
-    centre_d = nearest_distances(grid[:, centres].reshape(-1, 2), local_returns).reshape(len(grid), len(centres))
-    index = np.arange(n_per_ray)
-    owner = np.clip(np.rint((index - k // 2) / k).astype(int), 0, len(centres) - 1)
-    gap = np.abs(index - centres[owner]) * (settings.d_max / n_per_ray)
-    bound = centre_d[:, owner] - gap[None, :]  # (R, S) lower bound of each sample's distance
-    todo = (bound < settings.delta + settings.label_clip + _BOUND_MARGIN).ravel()
-    labels = np.full(len(local_points), float(settings.label_clip))
-    if todo.any():
-        labels[todo] = nearest_return_labels(local_points[todo], local_returns, settings)
-    return labels
-
-
 def windowed_nearest_distances(
     local_points: np.ndarray,
     sample_d: np.ndarray,
@@ -309,14 +256,10 @@ class _Labeler:
             start, s = time.perf_counter(), self._settings
             if s.labeling == "paper":
                 labels = paper_labels(self._sample_d, self._hit_ranges, s)
-            elif s.label_bound_stride > 1:
-                labels = bounded_nearest_return_labels(self._local, self._returns, len(self._sample_d), s)
             else:
                 labels = windowed_nearest_return_labels(
                     self._local, self._sample_d, self._returns, self._return_ranges, s
                 )
-            if s.labeling != "paper":
-                labels = self._shadowed(labels, slice(None))
             self._labels = labels
             self.label_ms += 1e3 * (time.perf_counter() - start)
         return self._labels
@@ -325,7 +268,7 @@ class _Labeler:
         if self._labels is not None or self._settings.labeling == "paper":
             return self.labels()[idx]
         start = time.perf_counter()
-        labels = self._shadowed(nearest_return_labels(self._local[idx], self._returns, self._settings), idx)
+        labels = nearest_return_labels(self._local[idx], self._returns, self._settings)
         self.label_ms += 1e3 * (time.perf_counter() - start)
         return labels
 
@@ -338,20 +281,9 @@ class _Labeler:
                 negative = nearest_return_negative_labels(
                     self._local, self._sample_d, self._returns, self._return_ranges, self._settings
                 )
-                self._negative = self._shadowed(negative, slice(None))
+                self._negative = negative
                 self.label_ms += 1e3 * (time.perf_counter() - start)
         return self._negative
-
-    def _shadowed(self, labels: np.ndarray, idx) -> np.ndarray:
-        """occluded_unsafe: samples beyond their own ray's return at most -delta."""
-        s = self._settings
-        if not s.occluded_unsafe:
-            return labels
-        n_per_ray = len(self._sample_d)
-        flat = np.arange(len(self._local))[idx]
-        shadow = self._sample_d[flat % n_per_ray] > self._hit_ranges[flat // n_per_ray]
-        labels[shadow] = np.minimum(labels[shadow], -s.delta)
-        return labels
 
 
 def sample_scan(scan: Scan, pose: Pose, settings: SamplingSettings = SamplingSettings()) -> Samples:

@@ -95,10 +95,6 @@ class NmpcSettings:
     """Decay rate of the tracked obstacles' barrier condition, in (0, 1].
     The condition is g(k+1) - g(k) + track_gamma g(k) >= 0, g the look-ahead point's distance to the
     obstacle's predicted disc inflated by delta."""
-    solver: str = "ipopt"
-    """NLP solver: "ipopt", "fatrop" or "sqp" (qrqp without tracked obstacles, else IPOPT).
-    IPOPT warm-starts primal and dual; fatrop does not warm-start its duals, and qrqp fails on the
-    problem with tracks."""
     max_iterations: int = 50
     """Iteration cap per solve; an unfinished solve is a failure and falls back."""
     tolerance: float = 1e-4
@@ -118,7 +114,6 @@ class NmpcSettings:
             (self.slack_tolerance >= 0, "slack_tolerance must be >= 0"),
             (self.side_bias >= 0 and self.side_bias_h_width > 0, "side_bias >= 0, side_bias_h_width > 0"),
             (self.track_slots >= 0 and 0 < self.track_gamma <= 1, "track_slots >= 0, 0 < track_gamma <= 1"),
-            (self.solver in ("fatrop", "ipopt", "sqp"), "solver must be 'fatrop', 'ipopt' or 'sqp'"),
             (self.max_iterations >= 1 and self.tolerance > 0, "max_iterations >= 1, tolerance > 0"),
             (self.state_bounds is None or len(self.state_bounds) == 4, "state_bounds: 4 values or None"),
         ]
@@ -277,36 +272,20 @@ class ControllerSettings:
     """How far ahead along the straight path to the goal the barrier is probed, m."""
     detour_release: float = 0.02
     """Per-step decay of the detour once the path clears, so that it does not chatter."""
-    detour_ignores_static: bool = False
-    """With the local planner, settled walls in its grid do not count as blocking for the detour.
-    Pillars, robots and rows of standing robots keep the right-hand rule; off, since it traded one
-    door stall for another."""
     stall_backup_s: float = 3.0
     """Time a navigating robot may stand still against its barrier before it backs up, s (0: off).
     Nav2's BackUp recovery: with the axle moved less than 3 cm, h at it below 0.05 and no moving
     track, it backs up stall_backup_distance and plans afresh."""
     stall_backup_distance: float = 0.3
     """How far the stall recovery backs up, m (it ends after 2 s in any case)."""
-    learn_period: int = 1
-    """Learn when the barrier would otherwise be older than learn_period Ts at the next step (1 or 2).
-    Every scan is learned while the barrier is not yet trusted, and a barrier older than 2 Ts is
-    never used (the robot brakes)."""
     train_before_solve: bool = False
     """The paper's order: sample and train on the new scan, then solve (latency = update + solve).
     False solves with the previous scan's barrier (age Ts) and trains after the command is out
     (Controller.learn), so the latency is the solve alone."""
-    plan_after_command: bool = False
-    """Plan after the command is out, steering by the previous scan's subgoal.
-    The planning then runs in Controller.learn, off the latency path; off, since the one-step-older
-    subgoal lost a suite episode."""
 
     def __post_init__(self) -> None:
         if not (self.goal_align_weight >= 0 and self.goal_align_radius >= 0):
             raise SettingsError("goal_align_weight and goal_align_radius must be >= 0")
-        if self.learn_period not in (1, 2):
-            raise SettingsError(
-                f"learn_period must be 1 or 2 (the barrier is never used older than 2 Ts), got {self.learn_period}"
-            )
         if self.barrier_source not in ("learned", "scan", "none"):
             raise SettingsError(f"barrier_source must be 'learned', 'scan' or 'none', got {self.barrier_source!r}")
         if self.barrier_source == "none" and self.nmpc.barrier_condition:
@@ -398,7 +377,6 @@ MAXIMA = {
     "scan_max_returns": 16_384,
     "dwa_vx_samples": 1000,
     "dwa_vtheta_samples": 1000,
-    "label_bound_stride": 100_000,
     "layer_sizes": 4096,  # neurons a layer
 }
 MAX_INTEGER = 10**9  # any other integer setting

@@ -196,7 +196,7 @@ def test_fit_check_off_trains_every_scan_and_the_paper_never_skips():
 
 
 def test_skipped_updates_keep_the_controller_barrier_within_two_periods():
-    from robot_agent.bench import generate_sequence
+    from benchmarks.controller import generate_sequence
     from robot_agent.controller import Controller
     from robot_agent.settings import ControllerSettings
 
@@ -241,21 +241,12 @@ def test_the_fit_check_on_partly_labelled_samples_decides_as_on_fully_labelled_o
     assert decisions[0] and not decisions[-1]  # both outcomes were compared
 
 
-def test_without_replay_of_skipped_scans_a_skip_labels_only_what_the_check_needs():
-    learner, samples = ready_learner(replay_skipped_scans=False)
-    replay = list(learner._replay)
+def test_a_skipped_scan_is_labelled_in_full_and_replayed():
+    learner, _ = ready_learner()
     fresh = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
     assert learner.update(fresh, stamp=POSE.stamp + 0.05).skipped
-    assert fresh._labeler._labels is None  # only what the check needed
-    assert len(learner._replay) == len(replay) and all(a is b for a, b in zip(learner._replay, replay))
-    # the default: every scan replayed, a skipped one unlabelled (lazy_replay_labels); without
-    # lazy labels it is labelled in full first
-    for lazy in (True, False):
-        before, _ = ready_learner(lazy_replay_labels=lazy)
-        fresh = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
-        assert before.update(fresh, stamp=POSE.stamp + 0.05).skipped
-        assert (fresh._labeler._labels is None) == lazy
-        assert before._replay[-1] is fresh if lazy else before._replay[-1] is not fresh
+    assert fresh._labeler._labels is not None
+    assert len(learner._replay[-1]) == len(fresh)
 
 
 def test_the_snapshot_is_exported_again_only_when_the_weights_change():
@@ -269,41 +260,20 @@ def test_the_snapshot_is_exported_again_only_when_the_weights_change():
     assert learner.snapshot().weights[-1] == pytest.approx(first.weights[-1] + 0.1, abs=1e-6)
 
 
-@pytest.mark.parametrize("weighted", [False, True])
-def test_the_gradient_by_hand_is_autograd_s(weighted):
-    from robot_agent.barrier import _weighted_mse_gradient
+def test_the_gradient_by_hand_is_autograd_s():
+    from robot_agent.barrier import _mse_gradient
 
     learner, samples = ready_learner()
     rng = np.random.default_rng(2)
     idx = rng.integers(len(samples), size=512)
     x = learner._inputs(torch.as_tensor(samples.points[idx], dtype=torch.float32))
     labels = torch.as_tensor(samples.labels[idx], dtype=torch.float32)
-    weights = torch.as_tensor(rng.uniform(0.5, 3.0, 512), dtype=torch.float32) if weighted else None
     with torch.no_grad():
-        _weighted_mse_gradient(learner._layers, x, labels, weights)
+        _mse_gradient(learner._layers, x, labels)
     by_hand = learner._grad.clone()
     params = list(learner.net.parameters())
     for p in params:
         p.grad = None
-    loss = ((learner.net(x) - labels) ** 2 * (1.0 if weights is None else weights)).mean()
+    loss = ((learner.net(x) - labels) ** 2).mean()
     expected = torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, params)])
     np.testing.assert_allclose(by_hand.numpy(), expected.numpy(), rtol=1e-4, atol=1e-7)
-
-
-def test_a_skipped_scan_replayed_unlabelled_trains_as_a_labelled_one():
-    # lazy_replay_labels: the skipped scans enter the replay unlabelled, and the next update labels
-    # only the rows it draws from them: the same draws and labels, so the same weights
-    runs = []
-    for lazy in (True, False):
-        learner, _ = ready_learner(lazy_replay_labels=lazy)
-        skipped = []
-        for k in range(2):
-            samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
-            assert learner.update(samples, stamp=POSE.stamp + 0.05 * (k + 1)).skipped
-            skipped.append(samples)
-        moved = Pose(POSE.x, POSE.y, POSE.theta, stamp=POSE.stamp + 0.15)
-        scan = circle_scan(moved, center=np.array([0.5, 1.05]), radius=0.2)  # a new obstacle: trained
-        assert not learner.update(sample_scan(scan, moved, SamplingSettings()), stamp=moved.stamp).skipped
-        assert all((s._labeler._labels is None) == lazy for s in skipped)
-        runs.append(learner.snapshot().weights)
-    np.testing.assert_allclose(runs[0], runs[1], atol=1e-5)

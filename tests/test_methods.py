@@ -23,7 +23,8 @@ from nmpc_lbf.processes import nmpc_lbf_command
 from robot_agent import node
 from robot_agent.dwa import DwaController, choose, unicycle_arcs
 from robot_agent.methods import DEFAULT_METHOD, METHODS, build_controller, method_settings
-from robot_agent.nmpc import Nmpc, barrier_condition_values, lookahead_state, rollout
+from robot_agent.nmpc import Nmpc
+from robot_agent.nmpc_model import barrier_condition_values, lookahead_state, rollout
 from robot_agent.observation import Pose, Scan
 from robot_agent.scan_barrier import PAD, ScanBarrier, scan_returns
 from robot_agent.settings import ControllerSettings, DwaSettings, NmpcSettings, ScanBarrierSettings, SettingsError

@@ -13,11 +13,8 @@ import torch
 
 from robot_agent import barrier_export
 from robot_agent.barrier import BarrierLearner, BarrierSettings
-from robot_agent.nmpc import (
-    FALLBACK_BRAKE,
-    FALLBACK_SHIFTED,
-    FALLBACK_SLACK,
-    Nmpc,
+from robot_agent.nmpc import FALLBACK_BRAKE, FALLBACK_SHIFTED, FALLBACK_SLACK, Nmpc
+from robot_agent.nmpc_model import (
     barrier_condition_values,
     batched_barrier,
     inactive_tracks,
@@ -71,9 +68,8 @@ def test_batched_barrier_equals_exported_function():
     np.testing.assert_allclose(np.asarray(batched(points.T, params)).ravel(), expected, atol=1e-12)
 
 
-@pytest.mark.parametrize("solver", ["fatrop", "ipopt", "sqp"])
-def test_barrier_condition_holds_along_plan_toward_a_wall(solver, wall_barrier):
-    settings = NmpcSettings(solver=solver)
+def test_barrier_condition_holds_along_plan_toward_a_wall(wall_barrier):
+    settings = NmpcSettings()
     nmpc = Nmpc(settings, SIZES)
     state = lookahead_state(0.0, 0.0, 0.0, settings.lookahead)
     goal_behind_wall = np.array([2.0, 0.0, 0.0])
@@ -105,35 +101,8 @@ def test_without_condition_the_plan_goes_through_the_wall(wall_barrier):
 
 def replace_solver(nmpc: Nmpc, solver) -> None:
     """Every problem of the NMPC (with and without tracks) solved by `solver` instead."""
-    nmpc._problems = {
-        k: dataclasses.replace(p, solver=solver, rescue=p.rescue and solver) for k, p in nmpc._problems.items()
-    }
+    nmpc._problems = {k: dataclasses.replace(p, solver=solver) for k, p in nmpc._problems.items()}
     nmpc._problem = nmpc._problems[nmpc._problem.n_tracks]
-
-
-def test_sqp_gives_the_ipopt_plan_and_ipopt_takes_over_where_sqp_fails(wall_barrier):
-    """Solver "sqp" (qrqp) reaches IPOPT's optimum on warm-started steps toward a wall; a solve the
-    SQP gives up on is solved by the IPOPT built beside it (counted in rescues), not a fallback."""
-    goal, a = np.array([2.0, 0.0, 0.0]), NmpcSettings().lookahead
-    sqp, ipopt = Nmpc(NmpcSettings(solver="sqp"), SIZES), Nmpc(NmpcSettings(solver="ipopt"), SIZES)
-    state = lookahead_state(0.0, 0.0, 0.0, a)
-    for _ in range(5):
-        by_sqp, by_ipopt = sqp.solve(state, goal, wall_barrier), ipopt.solve(state, goal, wall_barrier)
-        assert by_sqp.success and by_sqp.fallback == "" and "ipopt" not in by_sqp.status
-        np.testing.assert_allclose(by_sqp.command, by_ipopt.command, atol=1e-3)  # the same optimum,
-        np.testing.assert_allclose(by_sqp.inputs, by_ipopt.inputs, atol=1e-2)  # each to its tolerance
-        state = by_sqp.states[1]
-    assert sqp.rescues == 0
-
-    def gives_up(**_):
-        raise RuntimeError("simulated SQP failure")
-
-    sqp._problems = {k: dataclasses.replace(p, solver=gives_up) for k, p in sqp._problems.items()}
-    sqp._problem = sqp._problems[0]
-    rescued = sqp.solve(state, goal, wall_barrier)
-    assert rescued.success and rescued.fallback == "" and "ipopt" in rescued.status
-    assert sqp.rescues == 1 and sqp.fallbacks == 0 and sqp.solver_failures == 0
-    np.testing.assert_allclose(rescued.command, ipopt.solve(state, goal, wall_barrier).command, atol=1e-3)
 
 
 def test_failed_solve_falls_back_to_shifted_plan_then_brakes(wall_barrier):
@@ -202,11 +171,10 @@ def test_track_distances_follow_the_constant_velocity_prediction():
     assert np.all(g[1] > 900)  # an unused slot never constrains
 
 
-@pytest.mark.parametrize("solver", ["fatrop", "ipopt", "sqp"])
-def test_an_oncoming_tracked_obstacle_is_kept_clear_along_its_predicted_path(solver, open_barrier):
+def test_an_oncoming_tracked_obstacle_is_kept_clear_along_its_predicted_path(open_barrier):
     """A disc (R = 0.4 with delta) comes head-on at 0.15 m/s: the learned barrier sees only free space,
     the track condition holds along every plan, and the closed loop never enters the moving disc."""
-    settings = NmpcSettings(solver=solver)
+    settings = NmpcSettings()
     nmpc = Nmpc(settings, SIZES)
     state = lookahead_state(0.0, 0.0, 0.0, settings.lookahead)
     obstacle = np.array([1.2, 0.02, -0.15, 0.0, 0.4])
@@ -220,7 +188,7 @@ def test_an_oncoming_tracked_obstacle_is_kept_clear_along_its_predicted_path(sol
         obstacle[:2] += settings.dt * obstacle[2:4]
         closest = min(closest, math.dist(state[:2], obstacle[:2]) - obstacle[4])
     assert closest > -1e-3
-    without = Nmpc(NmpcSettings(solver=solver, track_slots=0), SIZES)
+    without = Nmpc(NmpcSettings(track_slots=0), SIZES)
     state, obstacle = lookahead_state(0.0, 0.0, 0.0, settings.lookahead), np.array([1.2, 0.02, -0.15, 0.0, 0.4])
     closest = math.inf
     for _ in range(60):

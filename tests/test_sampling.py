@@ -91,15 +91,6 @@ def test_paper_label_calls_a_point_beside_an_obstacle_safe_nearest_return_does_n
     assert nearest.labels[beside] == pytest.approx(gap - 0.2, abs=1e-3) and nearest.labels[beside] < -0.15
 
 
-def test_occluded_unsafe_marks_the_shadow():
-    settings = SamplingSettings(**{**SETTINGS.__dict__, "occluded_unsafe": True})
-    samples = sample_scan(SCAN, POSE, settings)
-    ray0 = samples.labels[rows(samples, 0)]
-    assert np.all(ray0[D > 0.6] <= -0.2) and ray0[0] > 0  # behind the return unsafe, before it not
-    free_ray = sample_scan(SCAN, POSE, SETTINGS).labels[rows(samples, 1)]
-    np.testing.assert_allclose(samples.labels[rows(samples, 1)], free_ray)  # no shadow on a free ray
-
-
 def test_nearest_return_equals_brute_force_on_a_random_scan():
     rng = np.random.default_rng(4)
     ranges = rng.uniform(0.05, 4.0, 360)
@@ -126,26 +117,6 @@ def test_bad_settings_are_errors():
         SamplingSettings(samples_per_ray=0)
 
 
-@pytest.mark.parametrize("stride", [2, 5, 8])
-def test_label_bound_keeps_every_sample_and_its_label(stride):
-    # an open room (most labels clipped) and a cluttered random scan (few): the bounded labels
-    # are the full computation's, for the same samples
-    rng = np.random.default_rng(7)
-    open_room = np.full(360, 3.0) / np.maximum(np.abs(np.cos(np.deg2rad(np.arange(360)))), 0.5)
-    cluttered = rng.uniform(0.05, 4.0, 360)
-    cluttered[rng.random(360) < 0.2] = np.inf
-    clipped = []
-    for ranges in (open_room, cluttered):
-        scan = Scan(ranges, -np.pi, np.deg2rad(1.0), 0.12, 3.5, stamp=0.0)
-        pose = Pose(-0.4, 0.7, 2.0)
-        full = sample_scan(scan, pose, SamplingSettings(label_bound_stride=1))
-        bounded = sample_scan(scan, pose, SamplingSettings(label_bound_stride=stride))
-        np.testing.assert_array_equal(bounded.points, full.points)
-        np.testing.assert_array_equal(bounded.labels, full.labels)
-        clipped.append(np.mean(full.labels == SamplingSettings().label_clip))
-    assert clipped[0] > 0.5 and clipped[1] < 0.5  # both paths were taken
-
-
 def cluttered_scans():
     rng = np.random.default_rng(11)
     open_room = np.full(360, 3.0) / np.maximum(np.abs(np.cos(np.deg2rad(np.arange(360)))), 0.5)
@@ -155,11 +126,10 @@ def cluttered_scans():
         yield Scan(ranges, -np.pi, np.deg2rad(1.0), 0.12, 3.5, stamp=0.0), Pose(-0.4, 0.7, 2.0)
 
 
-@pytest.mark.parametrize("occluded_unsafe", [False, True])
-def test_labels_computed_in_part_are_the_full_labels(occluded_unsafe):
+def test_labels_computed_in_part_are_the_full_labels():
     # negative_labels (only the returns within delta of a sample's distance) is min(labels, 0)
     # bitwise; labels_at a subset equals labels there; windowed full labels equal the brute force
-    settings = SamplingSettings(occluded_unsafe=occluded_unsafe)
+    settings = SamplingSettings()
     for scan, pose in cluttered_scans():
         full = sample_scan(scan, pose, settings).labels
         part = sample_scan(scan, pose, settings)

@@ -1,0 +1,125 @@
+"""The NMPC's prediction model and barriers, in numpy and CasADi alike.
+
+The state x = (px, py, theta) is the look-ahead point p = axle + a (cos theta, sin theta) of the
+paper's modified unicycle, whose exact kinematics x(k+1) = x(k) + f(x(k), u(k)) Ts with u = (v, w)
+make w enter the barrier condition h(p(k+1)) - h(p(k)) + gamma h(p(k)) >= 0. A tracked moving
+obstacle is a disc whose centre moves at constant velocity; a barrier is any `BarrierModel`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol, Sequence, runtime_checkable
+
+import casadi
+import numpy as np
+
+from robot_agent import barrier_export
+
+NX, NU = 3, 2
+
+
+def lookahead_state(axle_x: float, axle_y: float, theta: float, a: float) -> np.ndarray:
+    """The modified unicycle's state (px, py, theta) for an axle-centre pose."""
+    return np.array([axle_x + a * math.cos(theta), axle_y + a * math.sin(theta), theta])
+
+
+def model_step(state: np.ndarray, u: np.ndarray, dt: float, a: float) -> np.ndarray:
+    """x(k+1) = x(k) + f(x(k), u(k)) dt, the paper's Eq. (1), in numpy (rows or one state)."""
+    th = state[..., 2]
+    v, w = u[..., 0], u[..., 1]
+    step = np.stack([v * np.cos(th) - a * w * np.sin(th), v * np.sin(th) + a * w * np.cos(th), w], axis=-1)
+    return state + dt * step
+
+
+def rollout(state: np.ndarray, inputs: np.ndarray, dt: float, a: float) -> np.ndarray:
+    """States (N+1, 3) from a start state and inputs (N, 2): model_step in plain floats (a numpy
+    call per step cost ~8 us each, a tenth of a millisecond per solve)."""
+    x, y, th = (float(v) for v in np.asarray(state, dtype=float).reshape(NX))
+    states = [(x, y, th)]
+    for v, w in np.asarray(inputs, dtype=float).reshape(-1, NU).tolist():
+        c, s = math.cos(th), math.sin(th)
+        x, y, th = x + dt * (v * c - a * w * s), y + dt * (v * s + a * w * c), th + dt * w
+        states.append((x, y, th))
+    return np.array(states)
+
+
+def barrier_condition_values(h: np.ndarray, gamma: float) -> np.ndarray:
+    """h(k+1) - h(k) + gamma h(k) for k = 0..N-1 from h over N+1 states."""
+    return h[1:] - (1.0 - gamma) * h[:-1]
+
+
+#: A tracked obstacle's row in the NMPC's parameters: centre x, y (now), velocity vx, vy, radius R
+#: (the obstacle's plus delta). An unused slot is a disc of radius 0 far away (INACTIVE_TRACK_OFFSET).
+TRACK_FIELDS = 5
+INACTIVE_TRACK_OFFSET = 1e3
+
+
+def track_distances(points: np.ndarray, times: np.ndarray, tracks: np.ndarray) -> np.ndarray:
+    """g = |p - (c + v t)| - R for every track (K, 5) at points (N, 2) at times (N,): (K, N)."""
+    tracks = np.asarray(tracks, dtype=float).reshape(-1, TRACK_FIELDS)
+    cx = tracks[:, 0:1] + tracks[:, 2:3] * times[None, :]
+    cy = tracks[:, 1:2] + tracks[:, 3:4] * times[None, :]
+    return np.hypot(points[None, :, 0] - cx, points[None, :, 1] - cy) - tracks[:, 4:5]
+
+
+def inactive_tracks(state: np.ndarray, count: int) -> np.ndarray:
+    """`count` unused track rows: radius 0, INACTIVE_TRACK_OFFSET m beside the state, at rest."""
+    rows = np.zeros((count, TRACK_FIELDS))
+    rows[:, 0] = state[0] + INACTIVE_TRACK_OFFSET
+    rows[:, 1] = state[1]
+    return rows
+
+
+def batched_barrier(layer_sizes: Sequence[int], points: casadi.MX, params: casadi.MX) -> casadi.MX:
+    """h_hat at the columns of points (2 x N) as a 1 x N row, in barrier_export's parameter layout
+    (each layer's weight out x in row-major then bias; then offset_x, offset_y, scale)."""
+    sizes = tuple(layer_sizes)
+    n_points = points.shape[1]
+    ones = casadi.DM.ones(1, n_points)
+    a = (points - casadi.mtimes(params[-3:-1], ones)) * params[-1]
+    k = 0
+    for layer, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+        w = casadi.reshape(params[k : k + n_out * n_in], n_in, n_out).T
+        k += n_out * n_in
+        b = params[k : k + n_out]
+        k += n_out
+        a = casadi.mtimes(w, a) + casadi.mtimes(b, ones)
+        if layer != len(sizes) - 2:
+            a = casadi.tanh(a)
+    return a
+
+
+@runtime_checkable
+class BarrierModel(Protocol):
+    """A barrier h(p) (h >= 0 safe) that the NMPC can constrain: h as a CasADi expression whose
+    parameters are NLP parameters (so the solver is built once), and the same h in numpy (for the
+    fallback's check, diagnostics and tests)."""
+
+    @property
+    def n_params(self) -> int:
+        """Length of the parameter vector."""
+
+    def casadi_batch(self, points: casadi.MX, params: casadi.MX) -> casadi.MX:
+        """h at the columns of points (2 x N) as a 1 x N row; params an n_params x 1 symbol."""
+
+    def evaluate(self, params: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """h at points (N, 2) in numpy float64 for a parameter vector: (N,)."""
+
+
+@dataclass(frozen=True)
+class NetworkBarrier:
+    """The learned barrier network h_hat (the paper's), parameters in barrier_export's layout."""
+
+    layer_sizes: tuple[int, ...] = barrier_export.PAPER_LAYER_SIZES
+
+    @property
+    def n_params(self) -> int:
+        return barrier_export.n_parameters(self.layer_sizes)
+
+    def casadi_batch(self, points: casadi.MX, params: casadi.MX) -> casadi.MX:
+        return batched_barrier(self.layer_sizes, points, params)
+
+    def evaluate(self, params: np.ndarray, points: np.ndarray) -> np.ndarray:
+        return barrier_export.evaluate_parameters(self.layer_sizes, params, points)
