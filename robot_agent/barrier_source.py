@@ -84,14 +84,25 @@ class LearnedBarrier:
             close()
 
 
-class ScanBarrierSource:
-    """scan_cbf's barrier: robot_agent.scan_barrier's h from this scan's returns."""
+class _NothingToLearn:
+    """A source whose barrier comes from the scan at hand (or nowhere): no learner, no snapshot."""
 
-    kind = "scan"
     learner = None
     snapshot = None
     updates = 0
     last_update = (None, 0.0, 0.0)
+
+    def learn(self, scan: Scan, pose: Pose) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+class ScanBarrierSource(_NothingToLearn):
+    """scan_cbf's barrier: robot_agent.scan_barrier's h from this scan's returns."""
+
+    kind = "scan"
 
     def __init__(self, settings: ControllerSettings):
         self.model: BarrierModel = ScanBarrier(settings.scan_barrier, settings.sampling.delta)
@@ -101,21 +112,11 @@ class ScanBarrierSource:
         params = self.model.parameters(scan, pose)
         return BarrierReading(params, True, True, 0.0, None, 1000 * (time.perf_counter() - t0), 0.0)
 
-    def learn(self, scan: Scan, pose: Pose) -> None:
-        pass
 
-    def close(self) -> None:
-        pass
-
-
-class NoBarrier:
+class NoBarrier(_NothingToLearn):
     """no_barrier: nothing to keep (the NMPC is built with barrier_condition false)."""
 
     kind = "none"
-    learner = None
-    snapshot = None
-    updates = 0
-    last_update = (None, 0.0, 0.0)
 
     def __init__(self, settings: ControllerSettings):
         # the NMPC still takes a model to build its (unused) parameters from
@@ -123,12 +124,6 @@ class NoBarrier:
 
     def read(self, scan: Scan, pose: Pose) -> BarrierReading:
         return BarrierReading(None, False, True, 0.0, None, 0.0, 0.0)
-
-    def learn(self, scan: Scan, pose: Pose) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
 
 
 SOURCES = {"learned": LearnedBarrier, "scan": ScanBarrierSource, "none": NoBarrier}
