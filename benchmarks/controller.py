@@ -27,13 +27,8 @@ import time
 import numpy as np
 
 from robot_agent.observation import Pose, Scan
-from robot_agent.settings import (
-    GROUPS,
-    ControllerSettings,
-    add_settings_arguments,
-    settings_from_args,
-    settings_from_overrides,
-)
+from robot_agent.settings import GROUPS, ControllerSettings
+from robot_agent.settings_cli import add_settings_arguments, settings_from_args, settings_from_overrides
 
 BOUNDS = (-2.5, -1.5, 2.5, 1.5)
 RAYS = 360

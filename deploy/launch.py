@@ -128,7 +128,7 @@ def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf") ->
     """Validate everything that can be checked before starting a process; LaunchError if bad.
     `method` (robot_agent.methods) is passed to every agent, the [agent] overrides on top of it."""
     from robot_agent.methods import method_settings
-    from robot_agent.settings import SettingsError
+    from robot_agent.settings_error import SettingsError
     from world_server.scenario import ScenarioError, load_scenario
 
     if not scenario_path.is_file():

@@ -141,7 +141,7 @@ def check_method_spec(spec: str, known: tuple[str, ...]) -> None:
     """ValueError unless spec is a known method, optionally with valid settings (NAME:key=value...)."""
     from evaluation.episode import parse_method
     from robot_agent.methods import method_settings
-    from robot_agent.settings import SettingsError
+    from robot_agent.settings_error import SettingsError
 
     name, overrides = parse_method(spec)
     if name not in known:

@@ -1,4 +1,5 @@
-"""The dwa method: a dynamic window approach on the robot's own scan, as a controller object.
+"""The dwa method: a dynamic window approach on the robot's own scan, and its settings (the
+controller object around it is robot_agent.dwa_controller).
 
 Every step: sample (v, w) in the window reachable within one control period from the current
 twist under the acceleration limits, roll each out as a unicycle for sim_time, discard the
@@ -41,32 +42,100 @@ Where this one differs, and why:
   period; odometry's twist is not part of the controller's input). Rollouts hold the sampled
   (v, w) from the start (it is reachable within one period by construction).
 - No admissible rollout: the command is (0, 0) (fallback "brake").
-
-Diagnostics fill the NMPC's fields: solve_ms is the DWA's compute time, solver_success true,
-solver_status "<admissible>/<sampled> admissible", min_predicted_h the chosen rollout's least
-distance to a return minus (radius + margin) (>= 0 when admissible from a clear start).
-The plan is the chosen rollout at the control period for sim_time.
 """
 
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from robot_agent.controller import PHASE_IDLE, PHASE_NAVIGATING, PHASE_REACHED, Diagnostics, StepResult
-from robot_agent.observation import Pose, Scan, checked_goal
 from robot_agent.sampling import nearest_distances
-from robot_agent.scan_barrier import scan_returns
-from robot_agent.settings import ControllerSettings, DwaSettings
+from robot_agent.settings_error import SettingsError
 
 FALLBACK_BRAKE = "brake"
 #: Bound on the float32 error of the checked poses' distances (coordinates within a few metres of
 #: the robot): they are compared with this much slack, m.
 FLOAT32_SLACK = 1e-6
 LETHAL_COST = 252.0  # the costmap's highest non-lethal cost (INSCRIBED_INFLATED_OBSTACLE - 1)
+
+
+@dataclass(frozen=True)
+class DwaSettings:
+    """The dwa method (robot_agent.dwa): Nav2 DWB's dynamic window with the TurtleBot3 Burger's
+    published defaults (turtlebot3_navigation2 param/burger.yaml) where they apply."""
+
+    dwa_sim_time: float = 1.7
+    """Time each sampled (v, w) is rolled out, s (DWB sim_time)."""
+    dwa_vx_samples: int = 20
+    """Samples of v in the dynamic window (DWB vx_samples)."""
+    dwa_vtheta_samples: int = 40
+    """Samples of w in the dynamic window (DWB vtheta_samples)."""
+    dwa_acc_lim_x: float = 2.5
+    """Linear acceleration and deceleration limit, m/s^2 (DWB acc_lim_x, -decel_lim_x)."""
+    dwa_acc_lim_theta: float = 3.2
+    """Angular acceleration and deceleration limit, rad/s^2 (DWB acc_lim_theta, -decel_lim_theta)."""
+    dwa_min_vel_x: float = 0.0
+    """Lowest v, m/s (DWB min_vel_x: forward only)."""
+    dwa_max_vel_x: float = 0.22
+    """Highest v, m/s (DWB max_vel_x, the Burger's top speed)."""
+    dwa_max_vel_theta: float = 1.0
+    """Highest |w|, rad/s (DWB max_vel_theta; below the Burger's own w_max)."""
+    dwa_linear_granularity: float = 0.05
+    """Largest step between checked poses of a rollout at top speed, m (DWB linear_granularity)."""
+    dwa_robot_radius: float = 0.105
+    """Robot radius, m (the costmap's robot_radius)."""
+    dwa_safety_margin: float = 0.02
+    """Clearance beyond the robot radius each rollout pose must keep from every return, m.
+    Each checked pose also keeps the distance a disc between two checked poses can lose, computed."""
+    dwa_obstacle_scale: float = 0.02
+    """Weight of the largest inflation cost (0..252) along the rollout (DWB BaseObstacle.scale)."""
+    dwa_inflation_radius: float = 0.55
+    """Distance beyond which the inflation cost is 0, m (costmap inflation_radius)."""
+    dwa_cost_scaling_factor: float = 3.0
+    """Decay of the inflation cost 252 exp(-factor (d - radius)), 1/m (cost_scaling_factor)."""
+    dwa_goal_dist_scale: float = 24.0
+    """Weight of the rollout end's distance to the goal, in cells (DWB GoalDist.scale)."""
+    dwa_goal_align_scale: float = 24.0
+    """Weight of the goal distance of a point ahead of the rollout's end (DWB GoalAlign.scale)."""
+    dwa_forward_point_distance: float = 0.1
+    """How far ahead of the rollout's end GoalAlign's point is, m (DWB forward_point_distance)."""
+    dwa_speed_scale: float = 30.0
+    """Weight of the speed term (max_vel_x - v) / max_vel_x (Fox et al. 1997; not a DWB critic).
+    Without enough of it the robot stood still facing an obstacle in front of its goal."""
+    dwa_resolution: float = 0.05
+    """Cell size, m, that turns distances into DWB's units (its critics count costmap cells)."""
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.dwa_sim_time > 0, "dwa_sim_time must be > 0"),
+            (self.dwa_vx_samples >= 1 and self.dwa_vtheta_samples >= 1, "dwa_vx_samples, dwa_vtheta_samples >= 1"),
+            (self.dwa_acc_lim_x > 0 and self.dwa_acc_lim_theta > 0, "dwa_acc_lim_x, dwa_acc_lim_theta must be > 0"),
+            (
+                0 <= self.dwa_min_vel_x <= self.dwa_max_vel_x and self.dwa_max_vel_x > 0,
+                "0 <= dwa_min_vel_x <= dwa_max_vel_x, dwa_max_vel_x > 0",
+            ),
+            (self.dwa_max_vel_theta > 0, "dwa_max_vel_theta must be > 0"),
+            (self.dwa_linear_granularity > 0 and self.dwa_resolution > 0, "dwa_linear_granularity, dwa_resolution > 0"),
+            (self.dwa_robot_radius > 0 and self.dwa_safety_margin >= 0, "dwa_robot_radius > 0, dwa_safety_margin >= 0"),
+            (self.dwa_inflation_radius >= self.dwa_robot_radius, "dwa_inflation_radius must be >= dwa_robot_radius"),
+            (
+                min(
+                    self.dwa_obstacle_scale,
+                    self.dwa_goal_dist_scale,
+                    self.dwa_goal_align_scale,
+                    self.dwa_speed_scale,
+                    self.dwa_cost_scaling_factor,
+                    self.dwa_forward_point_distance,
+                )
+                >= 0,
+                "dwa scales must be >= 0",
+            ),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise SettingsError(message)
 
 
 @dataclass(frozen=True)
@@ -148,6 +217,24 @@ def dynamic_window(settings: DwaSettings, twist: tuple[float, float], dt: float)
     return v.ravel(), w.ravel()
 
 
+def rollout_costs(
+    settings: DwaSettings, v: np.ndarray, end: np.ndarray, least: np.ndarray, to_goal: np.ndarray
+) -> np.ndarray:
+    """Each rollout's cost (n,): BaseObstacle on its least distance `least` to a return, GoalDist and
+    GoalAlign from its end pose `end` (n, 3, relative to the robot) to the goal at `to_goal`, and
+    the speed term of its v."""
+    s = settings
+    goal_dist = np.hypot(end[:, 0] - to_goal[0], end[:, 1] - to_goal[1]) / s.dwa_resolution
+    forward = end[:, :2] + s.dwa_forward_point_distance * np.stack([np.cos(end[:, 2]), np.sin(end[:, 2])], axis=1)
+    goal_align = np.hypot(forward[:, 0] - to_goal[0], forward[:, 1] - to_goal[1]) / s.dwa_resolution
+    return (
+        s.dwa_obstacle_scale * inflation_cost(least, s)
+        + s.dwa_goal_dist_scale * goal_dist
+        + s.dwa_goal_align_scale * goal_align
+        + s.dwa_speed_scale * (s.dwa_max_vel_x - v) / s.dwa_max_vel_x
+    )
+
+
 def choose(
     settings: DwaSettings,
     pose: tuple[float, float, float],
@@ -196,111 +283,7 @@ def choose(
     if n_ok == 0:
         return DwaChoice((0.0, 0.0), 0, len(v), current, keep, FALLBACK_BRAKE)
 
-    end = arcs[:, -1, :]
     to_goal = np.array(goal[:2]) - np.array(pose[:2])
-    goal_dist = np.hypot(end[:, 0] - to_goal[0], end[:, 1] - to_goal[1]) / s.dwa_resolution
-    forward = end[:, :2] + s.dwa_forward_point_distance * np.stack([np.cos(end[:, 2]), np.sin(end[:, 2])], axis=1)
-    goal_align = np.hypot(forward[:, 0] - to_goal[0], forward[:, 1] - to_goal[1]) / s.dwa_resolution
-    cost = (
-        s.dwa_obstacle_scale * inflation_cost(least, s)
-        + s.dwa_goal_dist_scale * goal_dist
-        + s.dwa_goal_align_scale * goal_align
-        + s.dwa_speed_scale * (s.dwa_max_vel_x - v) / s.dwa_max_vel_x
-    )
-    cost = np.where(admissible, cost, np.inf)
+    cost = np.where(admissible, rollout_costs(s, v, arcs[:, -1, :], least, to_goal), np.inf)
     best = int(np.argmin(cost))  # the first of equal costs: deterministic
     return DwaChoice((float(v[best]), float(w[best])), n_ok, len(v), float(least[best]), keep, "")
-
-
-class DwaController:
-    """The dwa method behind the Controller interface (robot_agent.methods). No barrier, nothing to
-    learn: it moves from the first scan."""
-
-    def __init__(self, settings: ControllerSettings | None = None, goal: tuple[float, ...] | None = None):
-        self.settings = settings or ControllerSettings()
-        self.goal: tuple[float, ...] | None = None
-        self._reached = False
-        self._step = 0
-        self._twist = (0.0, 0.0)
-        self.fallbacks = 0
-        if goal is not None:
-            self.set_goal(goal)
-
-    def set_goal(self, goal: tuple[float, ...] | None) -> None:
-        """(x, y) or (x, y, theta) in the odometry frame (the heading is not used); None stops."""
-        goal = checked_goal(goal)
-        if goal != self.goal:
-            self.goal = goal
-            self._reached = False
-
-    def barrier_snapshot(self) -> None:
-        """No learned barrier: None (the agent then publishes no nmpc/barrier)."""
-        return None
-
-    def learn(self) -> None:
-        """Nothing to learn."""
-
-    def close(self) -> None:
-        """Nothing to release."""
-
-    def step(self, scan: Scan, pose: Pose) -> StepResult:
-        """One control step: the DWA's command for this scan and pose."""
-        t_start = time.perf_counter()
-        if not all(math.isfinite(v) for v in (pose.x, pose.y, pose.theta)):
-            raise ValueError(f"pose must be finite, got ({pose.x}, {pose.y}, {pose.theta})")
-        s, dt = self.settings.dwa, self.settings.nmpc.dt
-        goal_distance = math.hypot(pose.x - self.goal[0], pose.y - self.goal[1]) if self.goal else 0.0
-        phase = self._phase(goal_distance)
-        choice = None
-        solve_ms = 0.0
-        if phase == PHASE_NAVIGATING:
-            t0 = time.perf_counter()
-            returns, _ = scan_returns(scan, pose)
-            choice = choose(s, (pose.x, pose.y, pose.theta), self._twist, self.goal[:2], returns, dt)
-            solve_ms = 1000 * (time.perf_counter() - t0)
-            command = choice.command
-            if choice.fallback:
-                self.fallbacks += 1
-        else:
-            command = (0.0, 0.0)
-        v, w = (float(c) if math.isfinite(c) else 0.0 for c in command)
-        self._twist = (v, w)
-        n_plan = max(1, math.ceil(s.dwa_sim_time / dt - 1e-9))
-        arcs = unicycle_arcs(np.array([v]), np.array([w]), pose.theta, dt * np.arange(n_plan + 1))[0]
-        plan = arcs + np.array([pose.x, pose.y, 0.0])
-        margin = s.dwa_robot_radius + s.dwa_safety_margin
-        min_h = choice.min_clearance - margin if choice is not None and math.isfinite(choice.min_clearance) else 0.0
-        diagnostics = Diagnostics(
-            step=self._step,
-            phase=phase,
-            sample_ms=0.0,
-            train_ms=0.0,
-            solve_ms=solve_ms,
-            step_ms=1000 * (time.perf_counter() - t_start),
-            solver_status=f"{choice.admissible}/{choice.sampled} admissible" if choice else "",
-            solver_success=choice is not None,
-            solver_iterations=1 if choice else 0,
-            barrier_loss=0.0,
-            barrier_accuracy=0.0,
-            false_safe_rate=0.0,
-            false_safe_rate_near=0.0,
-            barrier_trusted=False,
-            barrier_age_s=0.0,
-            min_predicted_h=float(min_h),
-            max_slack=0.0,
-            fallback=choice.fallback if choice else "",
-            fallbacks_total=self.fallbacks,
-            solver_failures_total=0,
-            goal_distance_m=goal_distance,
-        )
-        self._step += 1
-        return StepResult(command=(v, w), plan=plan, diagnostics=diagnostics)
-
-    def _phase(self, goal_distance: float) -> str:
-        if self.goal is None:
-            return PHASE_IDLE
-        if self._reached and goal_distance > self.settings.nmpc.e_ref:
-            self._reached = False  # pushed away: go back
-        if goal_distance <= self.settings.reached_radius:
-            self._reached = True
-        return PHASE_REACHED if self._reached else PHASE_NAVIGATING

@@ -34,7 +34,9 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-from robot_agent.settings import ControllerSettings, SettingsError, settings_from_overrides
+from robot_agent.settings import ControllerSettings
+from robot_agent.settings_cli import settings_from_overrides
+from robot_agent.settings_error import SettingsError
 
 METHODS: tuple[str, ...] = ("nmpc_lbf", "paper", "scan_cbf", "dwa", "no_barrier")
 DEFAULT_METHOD = "nmpc_lbf"
@@ -88,7 +90,7 @@ def build_controller(method: str, overrides: Mapping[str, Any] | None = None, go
     """A controller for the method (Controller, or DwaController for dwa), built once per robot."""
     settings = method_settings(method, overrides)
     if method == "dwa":
-        from robot_agent.dwa import DwaController
+        from robot_agent.dwa_controller import DwaController
 
         return DwaController(settings, goal)
     from robot_agent.controller import Controller

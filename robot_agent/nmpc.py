@@ -60,13 +60,13 @@ from robot_agent.nmpc_model import (
     TRACK_FIELDS,
     BarrierModel,
     NetworkBarrier,
+    NmpcSettings,
     barrier_condition_values,
     inactive_tracks,
     rollout,
     track_distances,
 )
 from robot_agent.nmpc_problem import build_problem
-from robot_agent.settings import NmpcSettings
 
 FALLBACK_NONE, FALLBACK_SHIFTED, FALLBACK_BRAKE = "", "shifted_plan", "brake"
 FALLBACK_SLACK = "slack_brake"  # converged, but only by giving up the barrier condition (slack_tolerance)

@@ -4,6 +4,9 @@ The state x = (px, py, theta) is the look-ahead point p = axle + a (cos theta, s
 paper's modified unicycle, whose exact kinematics x(k+1) = x(k) + f(x(k), u(k)) Ts with u = (v, w)
 make w enter the barrier condition h(p(k+1)) - h(p(k)) + gamma h(p(k)) >= 0. A tracked moving
 obstacle is a disc whose centre moves at constant velocity; a barrier is any `BarrierModel`.
+
+`NmpcSettings`, the problem's settings, are here rather than in robot_agent.nmpc because
+robot_agent.nmpc_problem builds the NLP from them and robot_agent.nmpc imports nmpc_problem.
 """
 
 from __future__ import annotations
@@ -16,8 +19,90 @@ import casadi
 import numpy as np
 
 from robot_agent import barrier_export
+from robot_agent.settings_error import SettingsError
 
 NX, NU = 3, 2
+
+
+@dataclass(frozen=True)
+class NmpcSettings:
+    """The NMPC-LBF optimal-control problem (paper, Eq. NMPC-LBF) and how it is solved."""
+
+    horizon: int = 20
+    """Prediction horizon Np, steps."""
+    dt: float = 0.05
+    """Sampling time Ts, s (must equal the world's control period)."""
+    q_weights: tuple[float, float, float] = (5.0, 5.0, 0.05)
+    """State cost weights Q = diag(qx, qy, qtheta) on the look-ahead point, 3 values.
+    qtheta counts only when the goal has a heading."""
+    r_weights: tuple[float, float] = (2.0, 0.5)
+    """Input cost weights R = diag(rv, rw) on (v, w), 2 values."""
+    gamma: float = 0.1
+    """Decay rate of the barrier condition h(k+1) - h(k) + gamma h(k) >= 0, in (0, 1]."""
+    e_ref: float = 0.1
+    """Goal tolerance on the axle centre, m (as the world judges success)."""
+    lookahead: float = 0.05
+    """Distance a of the controlled point ahead of the axle, m (> 0).
+    delta must exceed the robot radius + a for the barrier at that point to protect the whole body."""
+    v_max: float = 0.22
+    """Bound on |v|, m/s (the TurtleBot3 Burger's)."""
+    w_max: float = 2.84
+    """Bound on |w|, rad/s (the TurtleBot3 Burger's)."""
+    allow_reverse: bool = True
+    """Allow reversing: true -v_max <= v <= v_max (the paper's bounds), false v >= 0.
+    A forward-only robot that overshoots its goal must turn round, which the horizon does not see."""
+    state_bounds: tuple[float, float, float, float] | None = None
+    """Optional box xmin,ymin,xmax,ymax on the look-ahead point, m (none: unbounded)."""
+    barrier_condition: bool = True
+    """Keep the barrier condition in the constraints (false: the plain NMPC)."""
+    slack_weight: float = 1e4
+    """L1 weight on the barrier condition's slack (> 0).
+    The slack keeps a solve feasible where a hard condition is not (h_hat slightly negative at the robot)."""
+    slack_tolerance: float = 1e-3
+    """Most slack a solve may need and still be applied; above it the robot brakes.
+    Driving on with the slack pushed the neighbours deeper into the band in dense swaps; 1e9
+    keeps the paper's soft condition."""
+    side_bias: float = 0.3
+    """Weight of a cost on w that prefers turning right where the barrier is nearly active (0: off).
+    The cost side_bias * w * sigma((side_bias_h_on - h) / side_bias_h_width) makes robots meeting
+    head-on pass each other on the right, without communication."""
+    side_bias_h_on: float = 0.35
+    """Barrier value below which the side bias is switched on (smoothly), barrier units."""
+    side_bias_h_width: float = 0.05
+    """Width of the side bias's smooth switch, barrier units."""
+    track_slots: int = 4
+    """Tracked moving obstacles the NMPC keeps clear of, each by its own condition (0: none).
+    Each is a barrier condition on the obstacle's predicted position; it needs the barrier
+    condition and the local planner's grid (by which the tracker tells moving from static)."""
+    track_gamma: float = 0.2
+    """Decay rate of the tracked obstacles' barrier condition, in (0, 1].
+    The condition is g(k+1) - g(k) + track_gamma g(k) >= 0, g the look-ahead point's distance to the
+    obstacle's predicted disc inflated by delta."""
+    max_iterations: int = 50
+    """Iteration cap per solve; an unfinished solve is a failure and falls back."""
+    tolerance: float = 1e-4
+    """Solver convergence tolerance."""
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.horizon >= 2, "horizon must be >= 2"),
+            (self.dt > 0, "dt must be > 0"),
+            (len(self.q_weights) == 3 and min(self.q_weights) >= 0, "q_weights: 3 values >= 0"),
+            (len(self.r_weights) == 2 and min(self.r_weights) > 0, "r_weights: 2 values > 0"),
+            (0 < self.gamma <= 1, "gamma must be in (0, 1]"),
+            (self.e_ref > 0, "e_ref must be > 0"),
+            (self.lookahead > 0, "lookahead a must be > 0 (w must enter the barrier condition)"),
+            (self.v_max > 0 and self.w_max > 0, "v_max and w_max must be > 0"),
+            (self.slack_weight > 0, "slack_weight must be > 0"),
+            (self.slack_tolerance >= 0, "slack_tolerance must be >= 0"),
+            (self.side_bias >= 0 and self.side_bias_h_width > 0, "side_bias >= 0, side_bias_h_width > 0"),
+            (self.track_slots >= 0 and 0 < self.track_gamma <= 1, "track_slots >= 0, 0 < track_gamma <= 1"),
+            (self.max_iterations >= 1 and self.tolerance > 0, "max_iterations >= 1, tolerance > 0"),
+            (self.state_bounds is None or len(self.state_bounds) == 4, "state_bounds: 4 values or None"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise SettingsError(message)
 
 
 def lookahead_state(axle_x: float, axle_y: float, theta: float, a: float) -> np.ndarray:

@@ -16,8 +16,7 @@ from dataclasses import dataclass
 import casadi
 import numpy as np
 
-from robot_agent.nmpc_model import NU, NX, TRACK_FIELDS, BarrierModel
-from robot_agent.settings import NmpcSettings
+from robot_agent.nmpc_model import NU, NX, TRACK_FIELDS, BarrierModel, NmpcSettings
 
 
 @dataclass(frozen=True)

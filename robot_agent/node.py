@@ -357,7 +357,7 @@ Exit codes: 0 stopped by SIGINT/SIGTERM (after braking), 2 bad arguments."""
 
 def build_parser() -> argparse.ArgumentParser:
     from robot_agent.methods import DEFAULT_METHOD, METHODS
-    from robot_agent.settings import add_settings_arguments
+    from robot_agent.settings_cli import add_settings_arguments
 
     parser = argparse.ArgumentParser(
         prog="nmpc-lbf agent",
@@ -420,7 +420,8 @@ def node_settings_from_args(parser: argparse.ArgumentParser, args: argparse.Name
     if not args.pair_tolerance >= 0:
         parser.error("--pair-tolerance must be >= 0")
     from robot_agent.methods import method_settings
-    from robot_agent.settings import SettingsError, overrides_from_args
+    from robot_agent.settings_cli import overrides_from_args
+    from robot_agent.settings_error import SettingsError
 
     overrides = overrides_from_args(args)
     try:

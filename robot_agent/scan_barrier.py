@@ -31,17 +31,45 @@ Decisions:
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import casadi
 import numpy as np
 
 from robot_agent.observation import Pose, Scan
-from robot_agent.settings import ScanBarrierSettings
+from robot_agent.settings_error import SettingsError
 
 #: Coordinate of the padding returns, m: exp(-k * 1e4) is exactly 0 for any k > 0.075 1/m.
 PAD = 1.0e4
 #: |p - r| is computed as sqrt(|p - r|^2 + EPS2): finite gradient at a return (error 1e-4 m there).
 EPS2 = 1.0e-8
+
+
+@dataclass(frozen=True)
+class ScanBarrierSettings:
+    """The scan_cbf method's barrier, computed from the scan's returns (robot_agent.scan_barrier):
+    h(p) = -1/k log(exp(-k scan_cap) + sum_i exp(-k |p - r_i|)) - delta, delta the sampling's."""
+
+    scan_sharpness: float = 50.0
+    """Sharpness k of the smooth minimum over the returns, 1/m.
+    The smooth minimum is never above the nearest distance and at most log(n) / k below it for n
+    returns about equally near, so h errs on the safe side."""
+    scan_max_returns: int = 64
+    """Returns kept, the nearest after thinning (a fixed count, so the NLP is built once).
+    Unused slots are padded with far points that contribute exactly 0."""
+    scan_spacing: float = 0.05
+    """Thinning cell size, m: at most one return (the nearest) per square cell.
+    A wall seen by many rays then does not weigh as many points in the smooth minimum."""
+    scan_range: float = 1.5
+    """Only returns within this distance of the robot are used, m (the learned method's d_max)."""
+    scan_cap: float = 0.95
+    """Distance cap c, m: h <= c - delta, so free space reads as safe as in the learned barrier."""
+
+    def __post_init__(self) -> None:
+        if not (self.scan_sharpness > 0 and self.scan_spacing >= 0 and self.scan_range > 0 and self.scan_cap > 0):
+            raise SettingsError("scan_sharpness, scan_range and scan_cap must be > 0, scan_spacing >= 0")
+        if self.scan_max_returns < 1:
+            raise SettingsError("scan_max_returns must be >= 1")
 
 
 def scan_returns(scan: Scan, pose: Pose) -> tuple[np.ndarray, np.ndarray]:

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from nmpc_lbf.cli import SUBCOMMANDS
-from robot_agent.settings import _default, _leaf_fields, default_text, first_sentence
+from robot_agent.settings_cli import _default, _leaf_fields, default_text, first_sentence
 
 #: Longest help of one option after formatting ("%(default)s" expanded): about two lines at 80 columns.
 MAX_HELP_CHARS = 160

@@ -12,15 +12,12 @@ import pytest
 import torch
 
 from nmpc_lbf.wire import codec
-from robot_agent.controller import Controller, Diagnostics
+from robot_agent.controller import Controller
 from robot_agent.observation import Pose, Scan
-from robot_agent.settings import (
-    ControllerSettings,
-    SettingsError,
-    add_settings_arguments,
-    settings_from_args,
-    settings_from_overrides,
-)
+from robot_agent.settings import ControllerSettings
+from robot_agent.settings_cli import add_settings_arguments, settings_from_args, settings_from_overrides
+from robot_agent.settings_error import SettingsError
+from robot_agent.step_result import Diagnostics
 
 torch.set_num_threads(1)
 

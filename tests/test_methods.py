@@ -21,13 +21,15 @@ from hypothesis import strategies as st
 from evaluation.episode import run_episode
 from nmpc_lbf.processes import nmpc_lbf_command
 from robot_agent import node
-from robot_agent.dwa import DwaController, choose, unicycle_arcs
+from robot_agent.dwa import DwaSettings, choose, unicycle_arcs
+from robot_agent.dwa_controller import DwaController
 from robot_agent.methods import DEFAULT_METHOD, METHODS, build_controller, method_settings
 from robot_agent.nmpc import Nmpc
-from robot_agent.nmpc_model import barrier_condition_values, lookahead_state, rollout
+from robot_agent.nmpc_model import NmpcSettings, barrier_condition_values, lookahead_state, rollout
 from robot_agent.observation import Pose, Scan
-from robot_agent.scan_barrier import PAD, ScanBarrier, scan_returns
-from robot_agent.settings import ControllerSettings, DwaSettings, NmpcSettings, ScanBarrierSettings, SettingsError
+from robot_agent.scan_barrier import PAD, ScanBarrier, ScanBarrierSettings, scan_returns
+from robot_agent.settings import ControllerSettings
+from robot_agent.settings_error import SettingsError
 from world_server.scenario import load_scenario
 
 torch.set_num_threads(1)

@@ -15,6 +15,7 @@ from robot_agent import barrier_export
 from robot_agent.barrier import BarrierLearner, BarrierSettings
 from robot_agent.nmpc import FALLBACK_BRAKE, FALLBACK_SHIFTED, FALLBACK_SLACK, Nmpc
 from robot_agent.nmpc_model import (
+    NmpcSettings,
     barrier_condition_values,
     batched_barrier,
     inactive_tracks,
@@ -24,7 +25,6 @@ from robot_agent.nmpc_model import (
 )
 from robot_agent.observation import Pose, Scan
 from robot_agent.sampling import sample_scan
-from robot_agent.settings import NmpcSettings
 
 SIZES = barrier_export.PAPER_LAYER_SIZES
 

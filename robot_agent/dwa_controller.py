@@ -1,0 +1,118 @@
+"""The dwa method behind the Controller interface (robot_agent.methods): robot_agent.dwa's choice
+of (v, w) every step, the goal and phases as the NMPC controller's, no barrier and nothing to learn.
+
+Diagnostics fill the NMPC's fields: solve_ms is the DWA's compute time, solver_success true,
+solver_status "<admissible>/<sampled> admissible", min_predicted_h the chosen rollout's least
+distance to a return minus (radius + margin) (>= 0 when admissible from a clear start).
+The plan is the chosen rollout at the control period for sim_time.
+
+It is apart from robot_agent.dwa because it takes the whole ControllerSettings (the NMPC's dt and
+e_ref, reached_radius), and robot_agent.settings imports robot_agent.dwa for DwaSettings.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from robot_agent.dwa import choose, unicycle_arcs
+from robot_agent.observation import Pose, Scan, checked_goal
+from robot_agent.scan_barrier import scan_returns
+from robot_agent.settings import ControllerSettings
+from robot_agent.step_result import PHASE_IDLE, PHASE_NAVIGATING, PHASE_REACHED, Diagnostics, StepResult
+
+
+class DwaController:
+    """The dwa method behind the Controller interface (robot_agent.methods). No barrier, nothing to
+    learn: it moves from the first scan."""
+
+    def __init__(self, settings: ControllerSettings | None = None, goal: tuple[float, ...] | None = None):
+        self.settings = settings or ControllerSettings()
+        self.goal: tuple[float, ...] | None = None
+        self._reached = False
+        self._step = 0
+        self._twist = (0.0, 0.0)
+        self.fallbacks = 0
+        if goal is not None:
+            self.set_goal(goal)
+
+    def set_goal(self, goal: tuple[float, ...] | None) -> None:
+        """(x, y) or (x, y, theta) in the odometry frame (the heading is not used); None stops."""
+        goal = checked_goal(goal)
+        if goal != self.goal:
+            self.goal = goal
+            self._reached = False
+
+    def barrier_snapshot(self) -> None:
+        """No learned barrier: None (the agent then publishes no nmpc/barrier)."""
+        return None
+
+    def learn(self) -> None:
+        """Nothing to learn."""
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+    def step(self, scan: Scan, pose: Pose) -> StepResult:
+        """One control step: the DWA's command for this scan and pose."""
+        t_start = time.perf_counter()
+        if not all(math.isfinite(v) for v in (pose.x, pose.y, pose.theta)):
+            raise ValueError(f"pose must be finite, got ({pose.x}, {pose.y}, {pose.theta})")
+        s, dt = self.settings.dwa, self.settings.nmpc.dt
+        goal_distance = math.hypot(pose.x - self.goal[0], pose.y - self.goal[1]) if self.goal else 0.0
+        phase = self._phase(goal_distance)
+        choice = None
+        solve_ms = 0.0
+        if phase == PHASE_NAVIGATING:
+            t0 = time.perf_counter()
+            returns, _ = scan_returns(scan, pose)
+            choice = choose(s, (pose.x, pose.y, pose.theta), self._twist, self.goal[:2], returns, dt)
+            solve_ms = 1000 * (time.perf_counter() - t0)
+            command = choice.command
+            if choice.fallback:
+                self.fallbacks += 1
+        else:
+            command = (0.0, 0.0)
+        v, w = (float(c) if math.isfinite(c) else 0.0 for c in command)
+        self._twist = (v, w)
+        n_plan = max(1, math.ceil(s.dwa_sim_time / dt - 1e-9))
+        arcs = unicycle_arcs(np.array([v]), np.array([w]), pose.theta, dt * np.arange(n_plan + 1))[0]
+        plan = arcs + np.array([pose.x, pose.y, 0.0])
+        margin = s.dwa_robot_radius + s.dwa_safety_margin
+        min_h = choice.min_clearance - margin if choice is not None and math.isfinite(choice.min_clearance) else 0.0
+        diagnostics = Diagnostics(
+            step=self._step,
+            phase=phase,
+            sample_ms=0.0,
+            train_ms=0.0,
+            solve_ms=solve_ms,
+            step_ms=1000 * (time.perf_counter() - t_start),
+            solver_status=f"{choice.admissible}/{choice.sampled} admissible" if choice else "",
+            solver_success=choice is not None,
+            solver_iterations=1 if choice else 0,
+            barrier_loss=0.0,
+            barrier_accuracy=0.0,
+            false_safe_rate=0.0,
+            false_safe_rate_near=0.0,
+            barrier_trusted=False,
+            barrier_age_s=0.0,
+            min_predicted_h=float(min_h),
+            max_slack=0.0,
+            fallback=choice.fallback if choice else "",
+            fallbacks_total=self.fallbacks,
+            solver_failures_total=0,
+            goal_distance_m=goal_distance,
+        )
+        self._step += 1
+        return StepResult(command=(v, w), plan=plan, diagnostics=diagnostics)
+
+    def _phase(self, goal_distance: float) -> str:
+        if self.goal is None:
+            return PHASE_IDLE
+        if self._reached and goal_distance > self.settings.nmpc.e_ref:
+            self._reached = False  # pushed away: go back
+        if goal_distance <= self.settings.reached_radius:
+            self._reached = True
+        return PHASE_REACHED if self._reached else PHASE_NAVIGATING

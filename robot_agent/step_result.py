@@ -1,0 +1,54 @@
+"""What every controller's step returns (robot_agent.controller's and robot_agent.dwa_controller's):
+the command, the plan and one `Diagnostics` record, and the phases a step can be in."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from robot_agent.tracker import Track
+
+PHASE_IDLE, PHASE_LEARNING, PHASE_NAVIGATING, PHASE_REACHED = "idle", "learning", "navigating", "reached"
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    """One control step; exactly the fields of nmpc_lbf_msgs/msg/NmpcDiagnostics without header.
+
+    Unknown values are 0.0 (never NaN). goal_distance_m is the AXLE centre's distance to the goal
+    (the world's success test), 0.0 without a goal.
+    """
+
+    step: int
+    phase: str
+    sample_ms: float
+    train_ms: float
+    solve_ms: float
+    step_ms: float
+    solver_status: str
+    solver_success: bool
+    solver_iterations: int
+    barrier_loss: float
+    barrier_accuracy: float
+    false_safe_rate: float
+    false_safe_rate_near: float
+    barrier_trusted: bool
+    barrier_age_s: float
+    min_predicted_h: float
+    max_slack: float
+    fallback: str
+    fallbacks_total: int
+    solver_failures_total: int
+    goal_distance_m: float
+    cpu_ms: float = 0.0  # the agent process's CPU time of the previous control cycle (the node fills it in)
+
+
+@dataclass(frozen=True)
+class StepResult:
+    command: tuple[float, float]  # (v m/s, w rad/s), always finite and within the robot's bounds
+    plan: np.ndarray  # (Np + 1, 3) predicted axle poses (x, y, theta), row 0 = now
+    diagnostics: Diagnostics
+    subgoal: tuple[float, float] | None = None  # where the NMPC heads (the local planner's), None = no planner
+    local_path: np.ndarray | None = None  # (N, 2) the local planner's path, robot first; None = no planner
+    tracks: tuple[Track, ...] = ()  # the moving obstacles the NMPC kept clear of in this step
