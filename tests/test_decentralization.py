@@ -168,9 +168,12 @@ def test_violations_flags_a_session_that_reads_ground_truth_or_a_neighbour(route
 @pytest.mark.integration
 def test_running_agents_touch_only_their_own_keys_and_clock(processes, router):
     with open_session(router) as observer:
+        # --duration: tb3_1 drives alone until tb3_2's agent is up, which on a loaded machine took
+        # longer than the scenario's 40 s of simulation (the world had finished, tb3_2 saw nothing)
         processes.start(
-            "world", "world", str(SCENARIO), "--connect", router, "--step-timeout", "2", ready="world ready"
-        )
+            "world", "world", str(SCENARIO), "--connect", router, "--step-timeout", "2", "--duration", "600",
+            ready="world ready",
+        )  # fmt: skip
         watch = Watch(observer)
         try:
             zid_1 = start_agent(processes, router, observer, "tb3_1", ["1.0", "0.5"])
