@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import os
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+from nmpc_lbf.processes import single_threaded
+
+single_threaded()  # before numpy loads its pool
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402

@@ -109,7 +109,7 @@ def _barrier_used(controller, scan, pose):
     if source == "scan":
         return model, model.parameters(scan, pose)
     if source == "learned":
-        return model, getattr(controller, "_params", None)
+        return model, controller.barrier.params  # read before learn(): the vector this step solved with
     return None, None
 
 
@@ -764,7 +764,3 @@ def main(argv: list[str] | None = None) -> int:
     print(summarize(trace, reports))
     print(disturbance_summary(trace, args.window))
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

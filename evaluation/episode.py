@@ -214,10 +214,12 @@ def _control_step(world: World, scenario: Scenario, controllers: dict, tracks: d
         t0 = time.perf_counter()
         result = controller.step(scan, pose)
         commands[name] = safe_command(result.command)
+        t_hook = time.perf_counter()
         hooks.robot_step(world, name, scan, pose, controller, result)
+        hook_s = time.perf_counter() - t_hook  # the caller's, not the controller's
         controller.learn()
         track = tracks[name]
-        track.compute_ms.append(1000 * (time.perf_counter() - t0))
+        track.compute_ms.append(1000 * (time.perf_counter() - t0 - hook_s))
         _record_diagnostics(track, result, world.t)
     return commands
 

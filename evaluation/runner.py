@@ -119,7 +119,7 @@ def run_task(task: Task, options: RunOptions) -> dict:
             wall_s=round(time.perf_counter() - started, 3),
         )
     finally:
-        # Controllers freeze the heap (gc.freeze) for their loop; a worker runs many episodes, so
+        # run_episode freezes the heap (gc.freeze) for its loop; a worker runs many episodes, so
         # unfreeze and collect what the finished one left in reference cycles.
         gc.unfreeze()
         gc.collect()

@@ -186,8 +186,8 @@ class BarrierLearner:
         # Adam is elementwise: one fused step over the flat vector is the per-layer Adam, cheaper.
         self._optimizer = torch.optim.Adam([self._flat], lr=settings.learning_rate, fused=True)
         self._offset = np.zeros(2)
-        # per scan an (N, 4) table: global x, y, label, weight; or the unlabelled Samples of a skip
-        self._replay: list[torch.Tensor | Samples] = []
+        # per scan an (N, 3) table: global x, y, label
+        self._replay: list[torch.Tensor] = []
         self._stamp = float("nan")
         self.trusted = False
         self.ready = False
@@ -290,7 +290,7 @@ class BarrierLearner:
         """
         s = self.settings
         k, rng = s.fit_check_samples, self._check_rng
-        negative = samples.negative_labels()  # the unsafe samples' labels exactly, without the rest
+        negative = samples.negative_labels()  # min(label, 0): the unsafe samples' labels
         unsafe = np.flatnonzero(negative < 0)
         near = unsafe[samples.distances[unsafe] <= s.near_radius]
         overall = unsafe if len(unsafe) <= k else rng.choice(unsafe, k, replace=False)

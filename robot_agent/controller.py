@@ -32,7 +32,7 @@ from robot_agent.local_planner import LocalPlanner
 from robot_agent.nmpc import Nmpc, NmpcResult
 from robot_agent.nmpc_model import lookahead_state
 from robot_agent.observation import Pose, Scan, checked_goal
-from robot_agent.reference import ReferenceShaper, heading_point, position_scale
+from robot_agent.reference import ReferenceShaper, position_scale
 from robot_agent.settings import ControllerSettings
 from robot_agent.step_result import (
     PHASE_IDLE,
@@ -170,7 +170,7 @@ class Controller:
 
     def _act(self, phase: str, stale: bool, t: float, axle, state, params, goal_distance: float) -> tuple:
         """(command, axle plan, NMPC result or None) for this phase: the solve only when navigating
-        with a fresh barrier; standing still (and a cold warm start) otherwise."""
+        with a fresh barrier; otherwise standing still, with a cold warm start except when reached."""
         standing = np.tile(axle, (self.settings.nmpc.horizon + 1, 1))
         if phase == PHASE_NAVIGATING and stale:
             self.nmpc.reset_warm_start()
@@ -286,10 +286,6 @@ class Controller:
         if goal_distance <= self.settings.reached_radius:
             self._reached = True
         return PHASE_REACHED if self._reached else PHASE_NAVIGATING
-
-    def _heading_point(self) -> tuple[float, ...]:
-        """The goal, or the local planner's subgoal while that is not the goal itself."""
-        return heading_point(self.goal, self.subgoal)
 
     def _axle_plan(self, states: np.ndarray) -> np.ndarray:
         a = self.settings.nmpc.lookahead

@@ -110,7 +110,6 @@ class OccupancyGrid:
     """A square rolling window of evidence in the odometry frame; cell (i, j) is x index i, y index j."""
 
     EVIDENCE_MIN, EVIDENCE_MAX = -2.0, 6.0
-    FREE_EVIDENCE = -1.0  # at or below: the cell has been seen free (several rays through it)
 
     def __init__(self, settings: LocalPlannerSettings = LocalPlannerSettings()):
         self.s = settings
@@ -118,8 +117,6 @@ class OccupancyGrid:
         self.n = int(round(settings.planner_window / self.res))
         self.evidence = np.zeros((self.n, self.n), dtype=np.float32)
         self.seen = np.zeros((self.n, self.n), dtype=bool)
-        #: cells seen free at some time: what occupies one now moved there (a wall's never was)
-        self.was_free = np.zeros((self.n, self.n), dtype=bool)
         self.origin_index = np.zeros(2, dtype=np.int64)  # global cell index of local cell (0, 0)
         self.stamp: float | None = None
 
@@ -148,11 +145,9 @@ class OccupancyGrid:
         if self.stamp is None or np.any(np.abs(shift) >= self.n):
             self.evidence[:] = 0.0
             self.seen[:] = False
-            self.was_free[:] = False
         else:
             self.evidence = _shifted(self.evidence, shift, 0.0)
             self.seen = _shifted(self.seen, shift, False)
-            self.was_free = _shifted(self.was_free, shift, False)
         self.origin_index = want
 
     # -- marking ---------------------------------------------------------------------------------
@@ -185,7 +180,6 @@ class OccupancyGrid:
         evidence[hits] += 1.0
         seen[free | hits] = True
         np.clip(self.evidence, self.EVIDENCE_MIN, self.EVIDENCE_MAX, out=self.evidence)
-        self.was_free |= self.evidence <= self.FREE_EVIDENCE
 
     def _mask_of(self, points: np.ndarray) -> np.ndarray:
         """Flat boolean mask of the window's cells that contain at least one of the points."""
@@ -204,13 +198,6 @@ class OccupancyGrid:
         inside = self.inside(cells)
         i, j = np.clip(cells[:, 0], 0, self.n - 1), np.clip(cells[:, 1], 0, self.n - 1)
         return np.where(inside, self.evidence[i, j], 0.0)
-
-    def was_free_at(self, points: np.ndarray) -> np.ndarray:
-        """Per point (N, 2): whether its cell has been seen free (False outside the window)."""
-        cells = self.cell_of(points)
-        inside = self.inside(cells)
-        i, j = np.clip(cells[:, 0], 0, self.n - 1), np.clip(cells[:, 1], 0, self.n - 1)
-        return inside & self.was_free[i, j]
 
     def clearance(self) -> np.ndarray:
         """Distance, m, from each cell centre to the nearest occupied cell centre (inf if none)."""

@@ -87,7 +87,7 @@ class NmpcResult:
     solve_ms: float
     max_slack: float
     min_predicted_h: float  # min of h_hat over the plan's states (nan without a barrier)
-    fallback: str  # "", "shifted_plan" or "brake"
+    fallback: str  # "", "shifted_plan", "brake" or "slack_brake"
 
 
 class Nmpc:
@@ -147,7 +147,6 @@ class Nmpc:
 
     def reset_warm_start(self) -> None:
         """Forget the previous solution: the next solve starts from rest at the current state."""
-        self._prev_states: np.ndarray | None = None
         self._prev_inputs: np.ndarray | None = None
         self._lam_x = np.zeros(self._nw)
         self._lam_g = np.zeros(self._problem.ng)
@@ -226,7 +225,7 @@ class Nmpc:
 
         states, inputs, slack = self._unpack(w)
         if converged and self._usable(states, inputs, slack):
-            self._prev_states, self._prev_inputs = states, inputs
+            self._prev_inputs = inputs
             if out is not None:
                 self._lam_x = np.asarray(out["lam_x"]).ravel()
                 self._lam_g = np.asarray(out["lam_g"]).ravel()

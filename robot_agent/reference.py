@@ -23,8 +23,10 @@ from robot_agent.local_planner import LocalPlanner
 from robot_agent.nmpc_model import BarrierModel
 from robot_agent.settings import ControllerSettings
 
-BACKUP_MAX_S = 2.0  # a back-up ends after this long, or once the robot is within 5 cm of its reference
+BACKUP_MAX_S = 2.0  # a back-up ends after this long at the latest
 STILL_M = 0.03  # an axle that stayed within this of where it was counts as standing still
+PRESSED_H = 0.05  # a barrier below this at the robot: pressed against an obstacle
+BACKED_UP_M = 0.05  # a back-up ends once the axle is this near the back-up's reference
 
 
 class ReferenceShaper:
@@ -120,7 +122,7 @@ class ReferenceShaper:
             return None
         if max(math.dist(first[1:], p[1:]) for p in self._axle_history) > STILL_M:
             return None
-        if float(self.model.evaluate(params, state[None, :2])[0]) > 0.05:
+        if float(self.model.evaluate(params, state[None, :2])[0]) > PRESSED_H:
             return None
         theta = float(axle[2])
         back = axle[:2] - s.stall_backup_distance * np.array([math.cos(theta), math.sin(theta)])
@@ -132,7 +134,7 @@ class ReferenceShaper:
     def _backing_up(self, t: float, axle) -> np.ndarray | None:
         """The back-up's reference until it ends; then the robot plans afresh (detour and planner reset)."""
         until, reference = self._backup
-        if t < until and math.dist(axle[:2], reference[:2]) > 0.05:
+        if t < until and math.dist(axle[:2], reference[:2]) > BACKED_UP_M:
             return reference
         self._backup = None
         self._axle_history.clear()

@@ -23,8 +23,8 @@ Decisions on readings (REP-117):
 
 Speed: nearest_return labels by a blocked float32 |a|^2 + |b|^2 - 2ab distance (error < 2e-4 m)
 per group of sample distances, with only the returns that can give a label below label_clip.
-Labels are computed when asked for (`Samples`): a learner that only checks its network on the scan
-asks for min(h, 0), which the returns within delta of a sample's distance decide.
+Labels are computed when first asked for (`Samples`), all, a subset, or min(h, 0) alone (which the
+returns within delta of a sample's distance decide); the learner labels every scan in full.
 """
 
 from __future__ import annotations

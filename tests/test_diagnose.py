@@ -117,3 +117,14 @@ def test_the_subcommand_runs_a_scenario_and_prints_the_summary(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "scenario head_on, method nmpc_lbf: 2 robots, 40 steps (2.0 s simulated" in out.stdout
     assert "0 robots collided, 0 first contacts" in out.stdout
+
+
+def test_the_learned_barrier_the_robots_solved_with_is_recorded():
+    """nmpc_lbf: once a robot navigates, h_now is the learned barrier at its look-ahead point
+    (finite), and it matches what the controller's diagnostics report as the plan's first h."""
+    trace = run_traced(parse_scenario(HEAD_ON, "head_on"), "nmpc_lbf", until=3.0)
+    navigating = trace.phase[: len(trace.h_now)] == "navigating"
+    assert navigating.any(), "no robot left start-up within 3 s"
+    assert np.all(np.isfinite(trace.h_now[navigating]))
+    assert np.all(np.isfinite(trace.h_next[navigating]))
+    assert np.all(trace.min_pred_h[navigating] <= trace.h_now[navigating] + 1e-6)

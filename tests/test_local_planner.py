@@ -224,16 +224,3 @@ def test_an_absurd_goal_or_pose_allocates_nothing_big_and_gives_a_finite_subgoal
     finally:
         tracemalloc.stop()
     assert peak < 32 * 2**20, f"{peak / 2**20:.0f} MB for goal ({gx}, {gy}), pose ({px}, {py})"
-
-
-def test_cells_seen_free_remember_it_so_a_robot_that_stops_there_is_no_wall():
-    """was_free: a robot that drove into free space and stands still is settled (occupied) in cells
-    seen free before; a wall's cells never were."""
-    grid = OccupancyGrid()
-    pose = Pose(0.0, 0.0, 0.0)
-    integrate(grid, pose, WALL, times=5)  # the wall alone: the space before it is seen free
-    integrate(grid, pose, WALL, [(0.6, 0.0, 0.105)], times=10, t0=1.0)  # then a robot comes and stays
-    assert cell_value(grid, grid.occupied(), 1.02, 0.5) and cell_value(grid, grid.occupied(), 0.49, 0.0)
-    points = np.array([[0.49, 0.0], [1.02, 0.5], [1.02, -0.5]])
-    np.testing.assert_array_equal(grid.was_free_at(points), [True, False, False])
-    assert not grid.was_free_at(np.array([[50.0, 0.0]]))[0]  # outside the window
