@@ -35,12 +35,12 @@ from robot_agent.observation import Pose, Scan, checked_goal
 from robot_agent.reference import ReferenceShaper, position_scale
 from robot_agent.settings import ControllerSettings
 from robot_agent.step_result import (
-    PHASE_IDLE,
-    PHASE_LEARNING,
     PHASE_NAVIGATING,
     PHASE_REACHED,
     Diagnostics,
+    GoalLatch,
     StepResult,
+    check_finite_pose,
 )
 from robot_agent.tracker import Track, Tracker
 
@@ -71,7 +71,7 @@ class Controller:
         self.subgoal: tuple[float, float] | None = None
         self.local_path: np.ndarray | None = None
         self.goal: tuple[float, ...] | None = None
-        self._reached = False
+        self._goal_latch = GoalLatch(self.settings.reached_radius, self.settings.nmpc.e_ref)
         self._step = 0
         self._theta: float | None = None
         #: a barrier older than this (s of scan time) is not used: the robot brakes instead
@@ -91,7 +91,7 @@ class Controller:
         goal = checked_goal(goal)
         if goal != self.goal:
             self.goal = goal
-            self._reached = False
+            self._goal_latch.reached = False
             self.nmpc.reset_warm_start()
             self.shaper.reset()
             if self.planner is not None:
@@ -139,8 +139,7 @@ class Controller:
         `step` runs it first). With train_before_solve this scan is learned first (age 0).
         """
         t_start = time.perf_counter()
-        if not all(math.isfinite(v) for v in (pose.x, pose.y, pose.theta)):
-            raise ValueError(f"pose must be finite, got ({pose.x}, {pose.y}, {pose.theta})")
+        check_finite_pose(pose)
         self.learn()
         if self.settings.train_before_solve:
             self._pending = (scan, pose)
@@ -150,7 +149,7 @@ class Controller:
         barrier = self.barrier.read(scan, pose)
         state = lookahead_state(pose.x, pose.y, theta, self.settings.nmpc.lookahead)
         goal_distance = self._goal_distance(axle)
-        phase = self._phase(goal_distance, barrier.ready)
+        phase = self._goal_latch.phase(self.goal is not None, goal_distance, barrier.ready)
         self._perceive(scan, pose)
         stale = barrier.age_s > self.max_barrier_age_s
         command, plan, solve = self._act(phase, stale, scan.stamp, axle, state, barrier.params, goal_distance)
@@ -275,17 +274,6 @@ class Controller:
         if self.goal is None:
             return 0.0
         return math.hypot(axle[0] - self.goal[0], axle[1] - self.goal[1])
-
-    def _phase(self, goal_distance: float, ready: bool) -> str:
-        if self.goal is None:
-            return PHASE_IDLE
-        if not ready:
-            return PHASE_LEARNING
-        if self._reached and goal_distance > self.settings.nmpc.e_ref:
-            self._reached = False  # pushed away: go back
-        if goal_distance <= self.settings.reached_radius:
-            self._reached = True
-        return PHASE_REACHED if self._reached else PHASE_NAVIGATING
 
     def _axle_plan(self, states: np.ndarray) -> np.ndarray:
         a = self.settings.nmpc.lookahead

@@ -21,7 +21,13 @@ from robot_agent.dwa import choose, unicycle_arcs
 from robot_agent.observation import Pose, Scan, checked_goal
 from robot_agent.scan_barrier import scan_returns
 from robot_agent.settings import ControllerSettings
-from robot_agent.step_result import PHASE_IDLE, PHASE_NAVIGATING, PHASE_REACHED, Diagnostics, StepResult
+from robot_agent.step_result import (
+    PHASE_NAVIGATING,
+    Diagnostics,
+    GoalLatch,
+    StepResult,
+    check_finite_pose,
+)
 
 
 class DwaController:
@@ -31,7 +37,7 @@ class DwaController:
     def __init__(self, settings: ControllerSettings | None = None, goal: tuple[float, ...] | None = None):
         self.settings = settings or ControllerSettings()
         self.goal: tuple[float, ...] | None = None
-        self._reached = False
+        self._goal_latch = GoalLatch(self.settings.reached_radius, self.settings.nmpc.e_ref)
         self._step = 0
         self._twist = (0.0, 0.0)
         self.fallbacks = 0
@@ -43,7 +49,7 @@ class DwaController:
         goal = checked_goal(goal)
         if goal != self.goal:
             self.goal = goal
-            self._reached = False
+            self._goal_latch.reached = False
 
     def barrier_snapshot(self) -> None:
         """No learned barrier: None (the agent then publishes no nmpc/barrier)."""
@@ -58,11 +64,10 @@ class DwaController:
     def step(self, scan: Scan, pose: Pose) -> StepResult:
         """One control step: the DWA's command for this scan and pose."""
         t_start = time.perf_counter()
-        if not all(math.isfinite(v) for v in (pose.x, pose.y, pose.theta)):
-            raise ValueError(f"pose must be finite, got ({pose.x}, {pose.y}, {pose.theta})")
+        check_finite_pose(pose)
         s, dt = self.settings.dwa, self.settings.nmpc.dt
         goal_distance = math.hypot(pose.x - self.goal[0], pose.y - self.goal[1]) if self.goal else 0.0
-        phase = self._phase(goal_distance)
+        phase = self._goal_latch.phase(self.goal is not None, goal_distance)
         choice = None
         solve_ms = 0.0
         if phase == PHASE_NAVIGATING:
@@ -107,12 +112,3 @@ class DwaController:
         )
         self._step += 1
         return StepResult(command=(v, w), plan=plan, diagnostics=diagnostics)
-
-    def _phase(self, goal_distance: float) -> str:
-        if self.goal is None:
-            return PHASE_IDLE
-        if self._reached and goal_distance > self.settings.nmpc.e_ref:
-            self._reached = False  # pushed away: go back
-        if goal_distance <= self.settings.reached_radius:
-            self._reached = True
-        return PHASE_REACHED if self._reached else PHASE_NAVIGATING

@@ -3,6 +3,7 @@ the command, the plan and one `Diagnostics` record, and the phases a step can be
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -10,6 +11,32 @@ import numpy as np
 from robot_agent.tracker import Track
 
 PHASE_IDLE, PHASE_LEARNING, PHASE_NAVIGATING, PHASE_REACHED = "idle", "learning", "navigating", "reached"
+
+
+class GoalLatch:
+    """Every controller's phase rule: within reached_radius of the goal the robot stops and holds
+    (phase "reached") until it is pushed out beyond e_ref; without a goal it is idle."""
+
+    def __init__(self, reached_radius: float, e_ref: float):
+        self.reached_radius, self.e_ref = reached_radius, e_ref
+        self.reached = False
+
+    def phase(self, has_goal: bool, goal_distance: float, ready: bool = True) -> str:
+        if not has_goal:
+            return PHASE_IDLE
+        if not ready:
+            return PHASE_LEARNING
+        if self.reached and goal_distance > self.e_ref:
+            self.reached = False  # pushed away: go back
+        if goal_distance <= self.reached_radius:
+            self.reached = True
+        return PHASE_REACHED if self.reached else PHASE_NAVIGATING
+
+
+def check_finite_pose(pose) -> None:
+    """ValueError unless the pose's x, y and theta are finite (a controller never steps on NaN)."""
+    if not all(math.isfinite(v) for v in (pose.x, pose.y, pose.theta)):
+        raise ValueError(f"pose must be finite, got ({pose.x}, {pose.y}, {pose.theta})")
 
 
 @dataclass(frozen=True)
