@@ -42,14 +42,28 @@ class Declaration:
     session: str  # Zenoh id of the client session that declared it
 
 
-def router_sessions(session: zenoh.Session) -> set[str]:
-    """Zenoh ids of the client sessions connected to the router."""
-    ids = set()
-    for reply in session.get("@/*/router", timeout=2.0):
+def router_sessions(session: zenoh.Session) -> set[str] | None:
+    """Zenoh ids of the client sessions connected to the router; None when the router did not answer.
+
+    On a loaded machine the admin query can time out with no reply, which must not read as "no
+    sessions".
+    """
+    ids, answered = set(), False
+    for reply in session.get("@/*/router", timeout=5.0):
         if reply.ok is not None:
+            answered = True
             info = json.loads(reply.ok.payload.to_string())
             ids |= {s["peer"] for s in info.get("sessions", []) if s.get("whatami") == "client"}
-    return ids
+    return ids if answered else None
+
+
+def answered_sessions(session: zenoh.Session, attempts: int = 6) -> set[str]:
+    """The router's client sessions, asking again until it answers."""
+    for _ in range(attempts):
+        ids = router_sessions(session)
+        if ids is not None:
+            return ids
+    raise AssertionError(f"the router's admin space did not answer in {attempts} queries")
 
 
 def router_declarations(session: zenoh.Session) -> set[Declaration]:
@@ -118,11 +132,18 @@ class Watch:
 
 def start_agent(processes, router: str, session: zenoh.Session, robot: str, goal: list[str]) -> str:
     """Start the agent of `robot`; return its session's Zenoh id, found by observing the router."""
-    before = router_sessions(session)
+    before = answered_sessions(session)
     processes.start(
         robot, "agent", "--robot", robot, "--goal", *goal, "--connect", router, ready="agent ready", timeout=120
     )
-    new = router_sessions(session) - before
+    # the router lists a session a moment after the agent logs "ready"; CI once read it too early
+    new: set[str] = set()
+    wait_until(
+        lambda: new.update(answered_sessions(session) - before) or new,
+        30.0,
+        f"a new client session on the router for the agent of {robot}",
+        period=0.2,
+    )
     assert len(new) == 1, f"expected exactly one new session for the agent of {robot}, saw {new}"
     (zid,) = new
     assert zid in processes.log(robot), "the session the router saw is the one the agent logged"
