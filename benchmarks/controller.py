@@ -121,7 +121,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
 
     controller = Controller(settings, sequence.goal)
     freeze_heap()
-    control, update, sample, solve, iterations, planner, tracker = [], [], [], [], [], [], []
+    control, update, sample, solve, iterations, planner, tracker, monitor = [], [], [], [], [], [], [], []
     train = []  # the update's training share (training, checking and judging), wall ms
     control_cpu, update_cpu, step_cpu, false_safe, skipped, untrusted = [], [], [], [], 0, 0
     fallbacks = failures = navigating = tracked = learned = 0
@@ -147,6 +147,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
                 solve.append(d.solve_ms)
                 planner.append(controller.plan_ms)  # the grid and the search run every planner_period steps
                 tracker.append(controller.track_ms)
+                monitor.append(controller.monitor.last_ms)
                 tracked += bool(result.tracks)  # the scene is static: every moving track is a false one
                 iterations.append(d.solver_iterations)
                 step_cpu.append(1000 * (p2 - p0))
@@ -181,6 +182,8 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
         "solve_ms": _stats(solve),
         "planner_ms": _stats(planner),
         "tracker_ms": _stats(tracker),
+        "monitor_ms": _stats(monitor),
+        "monitor_interventions": controller.monitor.interventions,
         "moving_track_steps": tracked,
         "sample_ms": _stats(sample),
         "train_ms": _stats(train),
@@ -247,6 +250,9 @@ def _table(results: dict[str, dict]) -> str:
         ("local planner p95 ms", lambda r: r["planner_ms"]["p95"]),
         ("tracker mean ms", lambda r: r["tracker_ms"]["mean"]),
         ("tracker p95 ms", lambda r: r["tracker_ms"]["p95"]),
+        ("safety monitor mean ms", lambda r: r.get("monitor_ms", {}).get("mean", 0.0)),
+        ("safety monitor p95 ms", lambda r: r.get("monitor_ms", {}).get("p95", 0.0)),
+        ("monitor interventions", lambda r: r.get("monitor_interventions", 0)),
         ("steps with moving tracks", lambda r: r.get("moving_track_steps", 0)),
         ("iterations p50", lambda r: r["iterations"]["p50"]),
         ("barrier updates", lambda r: r["updates"]),

@@ -78,6 +78,7 @@ class RobotTrack:
     fallbacks: int = 0
     solver_failures: int = 0
     max_slack: float = 0.0
+    monitor_interventions: int = 0  # commands the safety monitor slowed or stopped
     started_moving_s: float | None = None  # the first step commanding |v| > 1 mm/s
 
     @property
@@ -126,7 +127,8 @@ class EpisodeRun:
             lines.append(
                 f"{name}: reached={r.reached} collided={r.collided} t_goal={r.reached_t} err={r.final_error():.3f} "
                 f"clr_obs={r.min_clearance_obstacle:.3f} clr_rob={robot} fallbacks={r.fallbacks} "
-                f"failures={r.solver_failures} max_slack={r.max_slack:.2e} start={r.started_moving_s} "
+                f"failures={r.solver_failures} monitor={r.monitor_interventions} max_slack={r.max_slack:.2e} "
+                f"start={r.started_moving_s} "
                 f"solve p50/p95={solve[0]:.1f}/{solve[1]:.1f} ms"
             )
         return "\n".join(lines)
@@ -232,6 +234,7 @@ def _record_diagnostics(track: RobotTrack, result, t: float) -> None:
     track.fallbacks = d.fallbacks_total
     track.solver_failures = d.solver_failures_total
     track.max_slack = max(track.max_slack, d.max_slack)
+    track.monitor_interventions = d.monitor_interventions_total
     if track.started_moving_s is None and abs(result.command[0]) > 1e-3:
         track.started_moving_s = t
 
@@ -303,6 +306,8 @@ def episode_metrics(world: World, tracks: dict, settings: EpisodeSettings, wall_
         "compute_ms_p95": _percentile(compute_ms, 95),
         "solver_failures": sum(t.solver_failures for t in tracks.values()),
         "fallbacks": sum(t.fallbacks for t in tracks.values()),
+        "monitor_interventions": sum(t.monitor_interventions for t in tracks.values()),
+        "robot_minutes": round(len(names) * world.t / 60.0, 4),
         "sim_time_s": round(world.t, 3),
         "ended": "stalled" if stalled else (world.finish_reason or "stopped"),
         "wall_s": round(wall_s, 3),

@@ -40,6 +40,8 @@ CSV_COLUMNS = (
     "compute_ms_p95",
     "solver_failures",
     "fallbacks",
+    "monitor_interventions",
+    "robot_minutes",
     "sim_time_s",
     "ended",
     "wall_s",
@@ -83,7 +85,15 @@ def cell(rows: list[dict]) -> dict:
         "min_clearance_robot_m": min(robot_clearances) if robot_clearances else None,
         "deadlocked_robots": sum(r.get("deadlocked_robots") or 0 for r in rows),
         "median_step_ms_p95": _median([r.get("step_ms_p95") for r in rows]),
+        "monitor_interventions": sum(r.get("monitor_interventions") or 0 for r in rows),
+        "monitor_per_robot_minute": _per_robot_minute(rows),
     }
+
+
+def _per_robot_minute(rows: list[dict]) -> float | None:
+    """The safety monitor's interventions per robot-minute of simulation over the rows (None: no time)."""
+    minutes = sum(r.get("robot_minutes") or 0.0 for r in rows)
+    return round(sum(r.get("monitor_interventions") or 0 for r in rows) / minutes, 3) if minutes > 0 else None
 
 
 def ordered(values: list[str], preferred: list[str] | tuple[str, ...] = ()) -> list[str]:
@@ -162,6 +172,10 @@ def table_markdown(summary: dict) -> str:
             f" / {number(c['min_clearance_robot_m'], '.3f')} m"
         )
 
+    def monitor(c):
+        rate = c.get("monitor_per_robot_minute")
+        return "-" if rate is None else f"{rate:.2f} ({c.get('monitor_interventions', 0)})"
+
     methods = summary["methods"]
     lines = [
         f"# Suite {summary['suite']}: {summary['episodes']} episodes",
@@ -176,6 +190,8 @@ def table_markdown(summary: dict) -> str:
     lines += [row(m, failures) for m in methods]
     lines += ["", "Median makespan of successful episodes; least clearance to obstacles / to robots:", "", header, rule]
     lines += [row(m, clearance) for m in methods]
+    lines += ["", "Safety monitor: commands slowed or stopped per robot-minute (total):", "", header, rule]
+    lines += [row(m, monitor) for m in methods]
     return "\n".join(lines) + "\n"
 
 

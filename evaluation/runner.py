@@ -223,6 +223,8 @@ def metrics_from_run(episode: Episode, run_dir: Path, wall_s: float, settings: E
         "compute_ms_p95": None,
         "solver_failures": sum(r["solver_failures"] for r in robots.values()),
         "fallbacks": sum(r["fallbacks"] for r in robots.values()),
+        "monitor_interventions": int(summary.get("monitor_interventions", 0)),
+        "robot_minutes": round(len(specs) * float(summary.get("sim_time_s") or 0.0) / 60.0, 4),
         "sim_time_s": summary.get("sim_time_s"),
         "ended": "launcher",
         "wall_s": round(wall_s, 3),

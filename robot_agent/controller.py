@@ -4,6 +4,7 @@ One step (the paper's Algorithm 1, one loop iteration):
     scan, pose -> barrier source (robot_agent.barrier_source: learned, scan or none) -> barrier
                -> perception (robot_agent.tracker, robot_agent.local_planner) -> tracks, subgoal
                -> reference (robot_agent.reference) -> Nmpc.solve with the barrier condition -> command
+               -> safety monitor on the raw scan (robot_agent.safety_monitor) -> command
 `step` solves with the barrier of the previous scan, and `learn` (run by the caller after the
 command is out) trains on this one, so the control latency is the solve alone and the barrier is
 Ts old; `train_before_solve` gives the paper's order (learn, then solve).
@@ -33,6 +34,7 @@ from robot_agent.nmpc import Nmpc, NmpcResult
 from robot_agent.nmpc_model import lookahead_state
 from robot_agent.observation import Pose, Scan, checked_goal
 from robot_agent.reference import ReferenceShaper, position_scale
+from robot_agent.safety_monitor import SafetyMonitor
 from robot_agent.settings import ControllerSettings
 from robot_agent.step_result import (
     PHASE_NAVIGATING,
@@ -41,6 +43,7 @@ from robot_agent.step_result import (
     GoalLatch,
     StepResult,
     check_finite_pose,
+    monitored,
 )
 from robot_agent.tracker import Track, Tracker
 
@@ -67,6 +70,8 @@ class Controller:
         #: moving obstacles from this robot's scans (robot_agent.tracker); needs the planner's grid
         self.tracker = Tracker(self.settings.tracker) if self.nmpc.n_tracks and self.planner is not None else None
         self.shaper = ReferenceShaper(self.settings, self.barrier_model, self.planner)
+        #: the last check of every command, on the raw scan (robot_agent.safety_monitor)
+        self.monitor = SafetyMonitor(self.settings.monitor, self.settings.nmpc.dt)
         self.tracks: list[Track] = []
         self.subgoal: tuple[float, float] | None = None
         self.local_path: np.ndarray | None = None
@@ -157,7 +162,8 @@ class Controller:
             self._pending = (scan, pose)
         diagnostics = self._diagnostics(phase, stale, barrier, solve, state, goal_distance, t_start)
         self._step += 1
-        return self._result((_finite(command[0]), _finite(command[1])), plan, diagnostics)
+        result = self._result((_finite(command[0]), _finite(command[1])), plan, diagnostics)
+        return monitored(result, self.monitor, scan)
 
     # ---- one step's parts ----------------------------------------------------------------------
 

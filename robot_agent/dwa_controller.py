@@ -19,6 +19,7 @@ import numpy as np
 
 from robot_agent.dwa import choose, unicycle_arcs
 from robot_agent.observation import Pose, Scan, checked_goal
+from robot_agent.safety_monitor import SafetyMonitor
 from robot_agent.scan_barrier import scan_returns
 from robot_agent.settings import ControllerSettings
 from robot_agent.step_result import (
@@ -27,6 +28,7 @@ from robot_agent.step_result import (
     GoalLatch,
     StepResult,
     check_finite_pose,
+    monitored,
 )
 
 
@@ -41,6 +43,7 @@ class DwaController:
         self._step = 0
         self._twist = (0.0, 0.0)
         self.fallbacks = 0
+        self.monitor = SafetyMonitor(self.settings.monitor, self.settings.nmpc.dt)
         if goal is not None:
             self.set_goal(goal)
 
@@ -81,7 +84,6 @@ class DwaController:
         else:
             command = (0.0, 0.0)
         v, w = (float(c) if math.isfinite(c) else 0.0 for c in command)
-        self._twist = (v, w)
         n_plan = max(1, math.ceil(s.dwa_sim_time / dt - 1e-9))
         arcs = unicycle_arcs(np.array([v]), np.array([w]), pose.theta, dt * np.arange(n_plan + 1))[0]
         plan = arcs + np.array([pose.x, pose.y, 0.0])
@@ -111,4 +113,6 @@ class DwaController:
             goal_distance_m=goal_distance,
         )
         self._step += 1
-        return StepResult(command=(v, w), plan=plan, diagnostics=diagnostics)
+        result = monitored(StepResult(command=(v, w), plan=plan, diagnostics=diagnostics), self.monitor, scan)
+        self._twist = result.command  # the window is around what the base was told
+        return result

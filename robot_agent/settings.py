@@ -4,7 +4,8 @@ dataclass, with the paper's defaults written once.
 Each group lives beside the module it configures: `NmpcSettings` (robot_agent.nmpc_model: the
 optimal-control problem), `SamplingSettings` (sampling), `BarrierSettings` (barrier: the learning),
 `ScanBarrierSettings` (scan_barrier: the scan_cbf method), `DwaSettings` (dwa: the dwa method),
-`LocalPlannerSettings` (local_planner) and `TrackerSettings` (tracker). robot_agent.settings_cli
+`LocalPlannerSettings` (local_planner), `TrackerSettings` (tracker) and `SafetyMonitorSettings`
+(safety_monitor). robot_agent.settings_cli
 derives the command line, --help and the scenario's [agent] table from these dataclasses.
 
 Leaf field names are unique across the groups, so a flat key names one field (the method groups'
@@ -23,6 +24,7 @@ from robot_agent.barrier import BarrierSettings
 from robot_agent.dwa import DwaSettings
 from robot_agent.local_planner import LocalPlannerSettings
 from robot_agent.nmpc_model import NmpcSettings
+from robot_agent.safety_monitor import SafetyMonitorSettings
 from robot_agent.sampling import SamplingSettings
 from robot_agent.scan_barrier import ScanBarrierSettings
 from robot_agent.settings_error import SettingsError
@@ -45,6 +47,8 @@ class ControllerSettings:
     heads straight for the goal as the paper does."""
     tracker: TrackerSettings = field(default_factory=TrackerSettings)
     """Moving obstacles from the robot's own scans (robot_agent.tracker), for the NMPC's track_slots."""
+    monitor: SafetyMonitorSettings = field(default_factory=SafetyMonitorSettings)
+    """The last check of every command against the raw scan (robot_agent.safety_monitor)."""
     barrier_source: BarrierSource = "learned"
     """The NMPC's barrier: "learned" (NMPC-LBF), "scan" (this scan's returns) or "none".
     "scan" is the scan_cbf method's; "none" needs barrier_condition false; with either nothing is
@@ -95,4 +99,4 @@ class ControllerSettings:
 
 
 #: The dataclass groups of ControllerSettings; their leaf fields are flat settings too.
-GROUPS = ("nmpc", "sampling", "barrier", "scan_barrier", "dwa", "local_planner", "tracker")
+GROUPS = ("nmpc", "sampling", "barrier", "scan_barrier", "dwa", "local_planner", "tracker", "monitor")

@@ -3,11 +3,14 @@ the command, the plan and one `Diagnostics` record, and the phases a step can be
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from robot_agent.observation import Scan
+from robot_agent.safety_monitor import SafetyMonitor
 from robot_agent.tracker import Track
 
 PHASE_IDLE, PHASE_LEARNING, PHASE_NAVIGATING, PHASE_REACHED = "idle", "learning", "navigating", "reached"
@@ -69,6 +72,10 @@ class Diagnostics:
     solver_failures_total: int
     goal_distance_m: float
     cpu_ms: float = 0.0  # the agent process's CPU time of the previous control cycle (the node fills it in)
+    monitor_action: str = ""  # the safety monitor's: "" (command untouched), "slow" or "stop"
+    monitor_scale: float = 1.0  # the factor it applied to v and w
+    monitor_clearance_m: float = 0.0  # the body's distance to the scan's nearest return (0: monitor off)
+    monitor_interventions_total: int = 0  # commands it slowed or stopped so far
 
 
 @dataclass(frozen=True)
@@ -79,3 +86,17 @@ class StepResult:
     subgoal: tuple[float, float] | None = None  # where the NMPC heads (the local planner's), None = no planner
     local_path: np.ndarray | None = None  # (N, 2) the local planner's path, robot first; None = no planner
     tracks: tuple[Track, ...] = ()  # the moving obstacles the NMPC kept clear of in this step
+
+
+def monitored(result: StepResult, monitor: SafetyMonitor, scan: Scan) -> StepResult:
+    """The step's result with its command checked by the safety monitor, and what it did in the
+    diagnostics (the plan stays the one the controller chose)."""
+    verdict = monitor.check(scan, result.command)
+    diagnostics = dataclasses.replace(
+        result.diagnostics,
+        monitor_action=verdict.action,
+        monitor_scale=verdict.scale,
+        monitor_clearance_m=verdict.clearance_m if math.isfinite(verdict.clearance_m) else 0.0,
+        monitor_interventions_total=monitor.interventions,
+    )
+    return dataclasses.replace(result, command=verdict.command, diagnostics=diagnostics)

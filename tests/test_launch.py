@@ -3,11 +3,13 @@ as flags, a crashed agent detected and reported, Ctrl-C stopping every process w
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import time
 import tomllib
 
+import numpy as np
 import psutil
 import pytest
 import tomli_w
@@ -218,3 +220,36 @@ def test_collision_exits_3_and_the_agent_overrides_reach_the_agent(tmp_path):
     done = run(str(path), "--out", str(tmp_path / "out"), "--quiet", timeout=300)
     assert done.returncode == EXIT_COLLISION, done.stdout + done.stderr
     assert "collision" in done.stdout
+
+
+@pytest.mark.integration
+def test_the_safety_monitor_alone_keeps_a_blind_robot_off_the_obstacle_as_in_process(tmp_path):
+    """no_barrier drives straight at the circle; with the monitor on it stops short of it (a
+    timeout, no collision), every intervention is in the recording and summary.json, and the
+    in-process episode of the same scenario does exactly the same."""
+    from nmpc_log.rundata import load_run
+
+    from evaluation.episode import run_episode
+    from world_server.scenario import load_scenario
+
+    path = one_robot(tmp_path / "monitored.toml", "monitored", 8.0, {"safety_monitor": True})
+    out = tmp_path / "out"
+    done = run(str(path), "--out", str(out), "--method", "no_barrier", "--quiet", timeout=300)
+    assert done.returncode == EXIT_TIMEOUT, done.stdout + done.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    robot = summary["robots"]["tb3_1"]
+    assert summary["collisions"] == 0 and robot["min_clearance_obstacle_m"] > 0.0
+    assert robot["monitor_stops"] > 0 and summary["monitor_interventions"] == robot["monitor_interventions"]
+    recorded = load_run(out / "run.mcap")
+    assert len(recorded.monitor_actions["tb3_1"]) == robot["monitor_interventions"]
+    assert (out / "plots" / "trajectories.png").stat().st_size > 1000
+
+    in_process = run_episode(load_scenario(path), "no_barrier")
+    assert in_process.metrics["collisions"] == 0
+    # the agent also answers the world's last scan, at the end time, which no world step follows
+    answered = recorded.monitor_actions["tb3_1"][:, 0] < in_process.metrics["sim_time_s"] - 1e-6
+    assert in_process.metrics["monitor_interventions"] == int(answered.sum())
+    truth = recorded.ground_truth["tb3_1"]
+    poses = in_process.trajectories()["tb3_1"]
+    assert len(poses) == len(truth.t)
+    np.testing.assert_allclose(np.column_stack([truth.x, truth.y]), poses[:, :2], atol=1e-6)

@@ -22,7 +22,18 @@ from nmpc_log.synthetic import (
     write_two_robots_passing,
 )
 
-TOP_KEYS = ["scenario", "mode", "sim_time_s", "wall_time_s", "success", "collisions", "makespan_s", "robots", "gaps"]
+TOP_KEYS = [
+    "scenario",
+    "mode",
+    "sim_time_s",
+    "wall_time_s",
+    "success",
+    "collisions",
+    "makespan_s",
+    "monitor_interventions",
+    "robots",
+    "gaps",
+]
 ROBOT_KEYS = [
     "reached",
     "time_to_goal_s",
@@ -34,6 +45,9 @@ ROBOT_KEYS = [
     "steps",
     "fallbacks",
     "solver_failures",
+    "monitor_interventions",
+    "monitor_stops",
+    "monitor_min_scale",
     "step_ms",
     "solve_ms",
     "train_ms",
@@ -276,3 +290,44 @@ def test_a_recording_with_nothing_recorded_for_a_while_reports_the_gap_and_shade
     mark_gaps(ax, load_run(tmp_path / "gap.mcap"))  # what goal_distance.png and controls.png shade
     (shade,) = ax.patches
     assert (shade.get_x(), shade.get_width()) == pytest.approx((gaps["longest_at_s"], gaps["longest_s"]), abs=1e-3)
+
+
+def test_a_recording_made_before_the_diagnostics_gained_fields_still_decodes_them(tmp_path):
+    """A recording carries its own schemas: diagnostics recorded with the NmpcDiagnostics of before
+    the safety monitor (no monitor_* fields) decode with that schema, not today's."""
+    from mcap.writer import Writer
+    from nmpc_log.rundata import load_run
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    from nmpc_lbf.wire.codec import MSG_DIR, stamp_from_seconds
+
+    name = "nmpc_lbf_msgs/msg/NmpcDiagnostics"
+    text = (MSG_DIR / "NmpcDiagnostics.msg").read_text()
+    old_text = text[: text.index("# the safety monitor")]
+    old = get_typestore(Stores.ROS2_HUMBLE)
+    old.register(get_types_from_msg(old_text, name))
+    header = old.types["std_msgs/msg/Header"]
+    path = tmp_path / "old.mcap"
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start(profile="ros2", library="test")
+        schema = writer.register_schema(name, "ros2msg", old.generate_msgdef(name, ros_version=2)[0].encode())
+        channel = writer.register_channel("/tb3_1/nmpc/diagnostics", "cdr", schema)
+        for step in range(3):
+            stamp = stamp_from_seconds(0.05 * step)
+            msg = old.types[name](
+                header=header(stamp=stamp, frame_id="tb3_1/odom"), step=step, phase="navigating", sample_ms=1.0,
+                train_ms=2.0, solve_ms=3.0, step_ms=4.0, solver_status="ok", solver_success=True,
+                solver_iterations=2, barrier_loss=0.0, barrier_accuracy=1.0, false_safe_rate=0.0,
+                false_safe_rate_near=0.0, barrier_trusted=True, barrier_age_s=0.05, min_predicted_h=0.1,
+                max_slack=0.0, fallback="", fallbacks_total=0, solver_failures_total=0, goal_distance_m=1.0,
+                cpu_ms=5.0,
+            )  # fmt: skip
+            t = int(0.05e9 * step)
+            writer.add_message(channel, t, bytes(old.serialize_cdr(msg, name)), t)
+        writer.finish()
+    run = load_run(path)
+    assert not run.undecodable
+    np.testing.assert_array_equal(run.diagnostics["tb3_1"]["step"], [0, 1, 2])
+    np.testing.assert_array_equal(run.diagnostics["tb3_1"]["monitor_interventions_total"], [0, 0, 0])
+    assert "tb3_1" not in run.monitor_actions

@@ -205,6 +205,7 @@ class RawMessage:
     log_time: int  # ns, receive time
     publish_time: int  # ns
     data: bytes
+    schema: str = ""  # the channel's schema text as recorded ("" on a schemaless channel)
 
 
 @dataclass
@@ -261,9 +262,14 @@ def _has_index(path: str | Path) -> bool:
 
 
 def _raw(schema: Schema | None, channel: Channel, message: Message) -> RawMessage:
-    typename = schema.name if schema is not None and schema.id != 0 else None
+    typed = schema is not None and schema.id != 0
     return RawMessage(
-        key_of_topic(channel.topic), typename, message.log_time, message.publish_time, bytes(message.data)
+        key_of_topic(channel.topic),
+        schema.name if typed else None,
+        message.log_time,
+        message.publish_time,
+        bytes(message.data),
+        schema.data.decode("utf-8", "replace") if typed else "",
     )
 
 

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nmpc_log.rundata import RunData
+from nmpc_log.rundata import MONITOR_ACTIONS, RunData
 from nmpc_log.scene import ROBOT_RADIUS
 
 
@@ -181,6 +181,16 @@ def count_collisions(run: RunData) -> tuple[int, dict[str, int]]:
     return len(incidents), dict(per_robot)
 
 
+def monitor_summary(run: RunData, robot: str) -> dict:
+    """How often the robot's safety monitor slowed or stopped its command (robot_agent.safety_monitor)."""
+    actions = run.monitor_actions.get(robot, np.zeros((0, 3)))
+    return {
+        "monitor_interventions": int(len(actions)),
+        "monitor_stops": int(np.sum(actions[:, 1] == MONITOR_ACTIONS["stop"])),
+        "monitor_min_scale": _round(float(actions[:, 2].min())) if len(actions) else None,
+    }
+
+
 def robot_summary(
     run: RunData,
     robot: str,
@@ -227,6 +237,7 @@ def robot_summary(
         "steps": steps,
         "fallbacks": fallbacks,
         "solver_failures": solver_failures,
+        **monitor_summary(run, robot),
         "step_ms": _percentiles(diag.get("step_ms", empty), with_max=True),
         "solve_ms": _percentiles(diag.get("solve_ms", empty)[diag.get("solve_ms", empty) > 0]),
         "train_ms": _percentiles(diag.get("train_ms", empty)[diag.get("train_ms", empty) > 0]),
@@ -257,6 +268,7 @@ def summarize(run: RunData, settings: MetricSettings = MetricSettings()) -> dict
         "success": bool(all_reached and total_collisions == 0),
         "collisions": total_collisions,
         "makespan_s": _round(makespan),
+        "monitor_interventions": sum(r["monitor_interventions"] for r in robots.values()),
         "robots": robots,
         "gaps": gaps_summary(run, settings, t0),
     }

@@ -154,6 +154,7 @@ def plot_trajectories(run: RunData, summary: dict, path: Path, settings: PlotSet
             ax.plot(*goal, marker="*", color=color, markersize=14, markeredgecolor="black", zorder=5, linestyle="none")
         _draw_local_planner(ax, run, robot, goal, color)
         _draw_tracks(ax, run, robot, color)
+        _draw_monitor(ax, run, robot)
     collisions = [e for e in run.events if e.kind == "collision"]
     if collisions:
         ax.plot(
@@ -222,6 +223,24 @@ def _draw_tracks(ax, run: RunData, robot: str, color, every_s: float = 0.5) -> N
     _, first = np.unique(np.column_stack([tracks[:, 1].astype(np.int64), buckets]), axis=0, return_index=True)
     shown = tracks[first]
     ax.plot(shown[:, 2], shown[:, 3], "x", color=color, markersize=3, alpha=0.5, zorder=2)
+
+
+def _draw_monitor(ax, run: RunData, robot: str) -> None:
+    """Where the robot's safety monitor slowed (orange triangles) or stopped (black squares) its
+    command: the robot's position at each such step."""
+    actions = run.monitor_actions.get(robot)
+    traj = run.ground_truth.get(robot)
+    if actions is None or not len(actions) or traj is None or not traj.t.size:
+        return
+    x, y = np.interp(actions[:, 0], traj.t, traj.x), np.interp(actions[:, 0], traj.t, traj.y)
+    for code, marker, color, label in ((1, "v", "orange", "monitor slowed"), (2, "s", "black", "monitor stopped")):
+        chosen = actions[:, 1] == code
+        if np.any(chosen):
+            labels = {line.get_label() for line in ax.get_lines()}
+            ax.plot(
+                x[chosen], y[chosen], marker, color=color, markersize=4, linestyle="none", zorder=5,
+                label=None if label in labels else label,
+            )  # fmt: skip
 
 
 def mark_gaps(ax, run: RunData) -> None:

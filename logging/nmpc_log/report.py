@@ -47,7 +47,7 @@ def result_table(summary: dict) -> str:
     )
     cols = (
         f"{'robot':<12} {'reached':>7} {'t_goal s':>9} {'err m':>7} {'path m':>7} {'clr obs m':>9} {'clr rob m':>9} "
-        f"{'coll':>4} {'steps':>6} {'fallb':>5} {'step p95 ms':>11} {'solve p95':>9} {'train p95':>9}"
+        f"{'coll':>4} {'steps':>6} {'fallb':>5} {'monit':>5} {'step p95 ms':>11} {'solve p95':>9} {'train p95':>9}"
     )
     lines = [head, cols]
 
@@ -59,6 +59,7 @@ def result_table(summary: dict) -> str:
             f"{name:<12} {str(r['reached']):>7} {fmt(r['time_to_goal_s'], '9.2f')} {fmt(r['final_error_m'], '7.3f')} "
             f"{fmt(r['path_length_m'], '7.2f')} {fmt(r['min_clearance_obstacle_m'], '9.3f')} "
             f"{fmt(r['min_clearance_robot_m'], '9.3f')} {r['collisions']:>4} {r['steps']:>6} {r['fallbacks']:>5} "
+            f"{r.get('monitor_interventions', 0):>5} "
             f"{r['step_ms']['p95']:>11.2f} {r['solve_ms']['p95']:>9.2f} {r['train_ms']['p95']:>9.2f}"
         )
     lines.append(gaps_line(summary.get("gaps")))

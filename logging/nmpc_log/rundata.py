@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nmpc_lbf.wire.codec import decode
+from nmpc_lbf.wire.codec import decode_recorded
 from nmpc_lbf.wire.keys import CLOCK, WORLD_EVENTS, WORLD_MARKERS, contract_key, robot_of_key
 from nmpc_log.mcap_io import header_stamp_ns, iter_messages
 from nmpc_log.scene import Scene, marker_stamp
@@ -34,7 +34,10 @@ DIAGNOSTIC_FIELDS = (
     "solver_failures_total",
     "goal_distance_m",
     "min_predicted_h",
+    "monitor_interventions_total",
 )
+#: The safety monitor's actions as numbers in RunData.monitor_actions.
+MONITOR_ACTIONS = {"slow": 1, "stop": 2}
 
 
 @dataclass
@@ -76,6 +79,7 @@ class RunData:
     commands: dict[str, np.ndarray] = field(default_factory=dict)  # (N, 3): t, v, w
     diagnostics: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # field -> (N,)
     fallback_kinds: dict[str, Counter] = field(default_factory=dict)
+    monitor_actions: dict[str, np.ndarray] = field(default_factory=dict)  # (N, 3): t, 1 slow | 2 stop, scale
     barriers: dict[str, list[Barrier]] = field(default_factory=dict)
     events: list[Event] = field(default_factory=list)
     scenes: list[tuple[float, Scene]] = field(default_factory=list)  # (stamp, scene), stamps ascending
@@ -187,6 +191,7 @@ def load_run(path: str | Path) -> RunData:
     commands: dict[str, list] = defaultdict(list)
     diags: dict[str, list] = defaultdict(list)
     fallbacks: dict[str, Counter] = defaultdict(Counter)
+    monitor: dict[str, list] = defaultdict(list)
     subgoals: dict[str, list] = defaultdict(list)
     tracks: dict[str, list] = {}
     marker_arrays = []
@@ -221,7 +226,7 @@ def load_run(path: str | Path) -> RunData:
         ):
             continue
         try:
-            msg = decode(m.data, m.typename)
+            msg = decode_recorded(m.data, m.typename, m.schema)
         except Exception:  # a publisher that sent bad bytes: count, go on
             run.undecodable[m.key] += 1
             continue
@@ -242,7 +247,10 @@ def load_run(path: str | Path) -> RunData:
             else:  # a Twist (--cmd-vel-type twist): the recorder's publish time is the clock it came at
                 commands[robot].append((m.publish_time * 1e-9, msg.linear.x, msg.angular.z))
         elif suffix == "nmpc/diagnostics":
-            diags[robot].append(tuple(getattr(msg, f) for f in DIAGNOSTIC_FIELDS))
+            diags[robot].append(tuple(getattr(msg, f, 0) for f in DIAGNOSTIC_FIELDS))  # older recordings lack some
+            action = MONITOR_ACTIONS.get(getattr(msg, "monitor_action", ""))
+            if action:
+                monitor[robot].append((_seconds(msg.header.stamp), action, msg.monitor_scale))
             if msg.fallback:
                 fallbacks[robot][msg.fallback] += 1
         elif suffix == "nmpc/barrier":
@@ -269,6 +277,8 @@ def load_run(path: str | Path) -> RunData:
         run.ground_truth[robot] = Trajectory(a[:, 0], a[:, 1], a[:, 2], a[:, 3])
     for robot, rows in commands.items():
         run.commands[robot] = np.array(sorted(rows), dtype=float).reshape(-1, 3)
+    for robot, rows in monitor.items():
+        run.monitor_actions[robot] = np.array(sorted(rows), dtype=float).reshape(-1, 3)
     for robot, rows in subgoals.items():
         run.subgoals[robot] = np.array(sorted(rows), dtype=float).reshape(-1, 3)
     for robot in run.local_paths:

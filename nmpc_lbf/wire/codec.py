@@ -36,6 +36,21 @@ def decode(data: bytes | bytearray | memoryview, typename: str) -> Any:
     return TYPESTORE.deserialize_cdr(bytes(data), typename)
 
 
+def decode_recorded(data: bytes | bytearray | memoryview, typename: str, schema: str = "") -> Any:
+    """Like decode, with the schema a recording carries when it is not today's (a recording made
+    before a message gained fields still decodes, with the fields it had)."""
+    if not schema or schema == msgdef(typename):
+        return decode(data, typename)
+    return _recorded_typestore(typename, schema).deserialize_cdr(bytes(data), typename)
+
+
+@lru_cache(maxsize=32)
+def _recorded_typestore(typename: str, schema: str):
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    store.register(get_types_from_msg(schema, typename))
+    return store
+
+
 @lru_cache(maxsize=None)
 def msgdef(typename: str) -> str:
     """The ros2msg schema text of `typename` with its dependencies, as MCAP's ros2 profile wants."""

@@ -34,3 +34,10 @@ float64 goal_distance_m
 # start of the previous control step to the start of this one: the cost of one control cycle,
 # milliseconds (0 on the first step)
 float64 cpu_ms
+# the safety monitor (robot_agent.safety_monitor) on this step's command: monitor_action ""
+# (untouched), "slow" or "stop"; the factor it applied to v and w; the body's distance to the
+# scan's nearest return, metres (0 with the monitor off); commands slowed or stopped so far
+string monitor_action
+float64 monitor_scale
+float64 monitor_clearance_m
+uint32 monitor_interventions_total
