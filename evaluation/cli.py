@@ -100,6 +100,14 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         help="stop an episode once every unfinished robot stood still S s (static scenes; 0: never) "
         "(default: %(default)s)",
     )
+    parser.add_argument(
+        "--perturb",
+        type=number(minimum=0, integer=True),
+        default=None,
+        metavar="K",
+        help="run each episode K times, starts jittered up to 2 cm and 2 deg, another noise seed "
+        "(default: the suite's perturbations, else 0)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress, only the table at the end")
     args = parser.parse_args(argv)
     if args.report is None and args.suite is None:
@@ -127,7 +135,12 @@ def load_tasks(args: argparse.Namespace):
     methods = _split(args.methods) or tuple(suite.methods)
     for spec in methods:
         check_method_spec(spec, METHODS)
-    episodes = suite.episodes()
+    from evaluation.perturbation import PerturbationError
+
+    try:
+        episodes = suite.episodes(args.perturb)
+    except PerturbationError as exc:
+        raise ValueError(str(exc)) from None
     families = _split(args.families)
     if families:
         missing = sorted(set(families) - {e.family for e in episodes})
@@ -207,7 +220,7 @@ def failed_episodes(rows: list[dict], out: Path) -> list[tuple[dict, object]]:
     for row in rows:
         if row["outcome"] == SUCCESS:
             continue
-        path = out / "failures" / row["family"] / f"{row['index']:03d}" / "scenario.toml"
+        path = out / "failures" / row["episode"] / "scenario.toml"  # <family>/<folder>
         try:
             scenario = load_scenario(path) if path.exists() else None
         except ScenarioError:
@@ -224,12 +237,12 @@ def write_failures(rows: list[dict], episodes_by_id: dict, out: Path) -> list[di
             failed.setdefault(row["episode"], []).append(f"{row['method']}: {row['outcome']}")
     for episode_id, lines in failed.items():
         episode = episodes_by_id[episode_id]
-        folder = out / "failures" / episode.family / f"{episode.index:03d}"
+        folder = out / "failures" / episode.family / episode.folder
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "scenario.toml").write_text(episode.to_toml())
         (folder / "methods.txt").write_text(
             "\n".join(lines) + f"\n\nreproduce: nmpc-lbf run {folder}/scenario.toml "
-            f"--out runs/{episode.family}_{episode.index:03d} --method METHOD\n"
+            f"--out runs/{episode.id.replace('/', '_')} --method METHOD\n"
         )
     return [r for r in rows if r["episode"] in failed]
 
@@ -249,7 +262,7 @@ def rerun_default_failures(
     done = []
     for i, row in enumerate(failed, 1):
         episode = episodes_by_id[row["episode"]]
-        folder = out / "failures" / episode.family / f"{episode.index:03d}"
+        folder = out / "failures" / episode.family / episode.folder
         if not quiet:
             print(f"failure {i}/{len(failed)}: {row['episode']} {method} through nmpc-lbf run ...", flush=True)
         code = launcher_run(folder / "scenario.toml", folder / method, method)

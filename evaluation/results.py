@@ -24,6 +24,7 @@ CSV_COLUMNS = (
     "episode",
     "index",
     "seed",
+    "perturbation",
     "method",
     "outcome",
     "robots",
@@ -87,6 +88,26 @@ def cell(rows: list[dict]) -> dict:
         "median_step_ms_p95": _median([r.get("step_ms_p95") for r in rows]),
         "monitor_interventions": sum(r.get("monitor_interventions") or 0 for r in rows),
         "monitor_per_robot_minute": _per_robot_minute(rows),
+        **_every_perturbation(rows),
+    }
+
+
+def base_episode(row: dict) -> str:
+    """The row's episode without its perturbation: `<family>/<index>`."""
+    episode = row["episode"]
+    return episode.rsplit("/p", 1)[0] if row.get("perturbation") is not None else episode
+
+
+def _every_perturbation(rows: list[dict]) -> dict:
+    """Episodes (over their perturbations) and the share of them whose every row
+    succeeded: with perturbations, the episodes that succeed under all K."""
+    by_episode: dict[tuple, list[bool]] = {}
+    for r in rows:
+        by_episode.setdefault(base_episode(r), []).append(r["outcome"] == SUCCESS)
+    n = len(by_episode)
+    return {
+        "base_episodes": n,
+        "all_perturbations_success_rate": (sum(all(v) for v in by_episode.values()) / n) if n else 0.0,
     }
 
 
@@ -120,7 +141,8 @@ def summarize(
         "suite": suite or (rows[0]["suite"] if rows else ""),
         "methods": method_names,
         "families": family_names,
-        "episodes": len({r["episode"] for r in rows}),
+        "episodes": len({base_episode(r) for r in rows}),
+        "perturbations": max((r["perturbation"] + 1 for r in rows if r.get("perturbation") is not None), default=0),
         "results": results,
     }
 
@@ -176,9 +198,13 @@ def table_markdown(summary: dict) -> str:
         rate = c.get("monitor_per_robot_minute")
         return "-" if rate is None else f"{rate:.2f} ({c.get('monitor_interventions', 0)})"
 
+    def every_perturbation(c):
+        return f"{_percent(c['all_perturbations_success_rate'])} (of {c['base_episodes']})"
+
     methods = summary["methods"]
+    k = summary.get("perturbations", 0)
     lines = [
-        f"# Suite {summary['suite']}: {summary['episodes']} episodes",
+        f"# Suite {summary['suite']}: {summary['episodes']} episodes" + (f" x {k} perturbations" if k else ""),
         "",
         "Success rate [Wilson 95 % interval] (episodes):",
         "",
@@ -192,6 +218,9 @@ def table_markdown(summary: dict) -> str:
     lines += [row(m, clearance) for m in methods]
     lines += ["", "Safety monitor: commands slowed or stopped per robot-minute (total):", "", header, rule]
     lines += [row(m, monitor) for m in methods]
+    if k:
+        lines += ["", f"Episodes that succeed under every one of their {k} perturbations:", "", header, rule]
+        lines += [row(m, every_perturbation) for m in methods]
     return "\n".join(lines) + "\n"
 
 

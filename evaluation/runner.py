@@ -54,7 +54,7 @@ class Task:
 
     @property
     def slug(self) -> str:
-        return f"{self.episode.family}_{self.episode.index:03d}_{self.method_slug}"
+        return f"{self.episode.family}_{self.episode.folder.replace('/', '_')}_{self.method_slug}"
 
     def cost(self) -> float:
         """A rough size for scheduling: robots x simulated seconds."""
@@ -78,6 +78,7 @@ def base_row(task: Task) -> dict:
         "episode": e.id,
         "index": e.index,
         "seed": e.seed,
+        "perturbation": e.perturbation,
         "method": task.method,
     }
 
@@ -163,7 +164,7 @@ def launcher_run(scenario_path: Path, out: Path, method: str, timeout_s: float |
 
 
 def _run_through_launcher(task: Task, options: RunOptions) -> tuple[dict, dict]:
-    out = options.out / "runs" / task.episode.family / f"{task.episode.index:03d}" / task.method_slug
+    out = options.out / "runs" / task.episode.family / task.episode.folder / task.method_slug
     out.mkdir(parents=True, exist_ok=True)
     method, variant = parse_method(task.method)
     scenario = dict(task.episode.scenario)

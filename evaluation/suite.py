@@ -49,10 +49,17 @@ class Episode:
     seed: int
     scenario: dict  # a scenario (docs/scenario.md), TOML-ready; world.seed = seed (a file's own seed is kept)
     methods: tuple[str, ...] | None  # the family's restriction of the suite's methods, None = all of them
+    perturbation: int | None = None  # which seeded perturbation (evaluation.perturbation), None = as generated
 
     @property
     def id(self) -> str:
-        return f"{self.family}/{self.index:03d}"
+        """`<family>/<index>`, and `/p<k>` for perturbation k."""
+        return f"{self.family}/{self.folder}"
+
+    @property
+    def folder(self) -> str:
+        """`<index>` (3 digits), or `<index>/p<k>` for perturbation k: where its files go under the family's."""
+        return f"{self.index:03d}" + ("" if self.perturbation is None else f"/p{self.perturbation}")
 
     def to_toml(self) -> str:
         return tomli_w.dumps(self.scenario)
@@ -117,10 +124,18 @@ class Suite:
     methods: tuple[str, ...]
     path: Path
     families: tuple[FamilySpec, ...]
+    perturbations: int = 0  # K: each episode runs as K seeded perturbations (0: once, as generated)
 
-    def episodes(self) -> list[Episode]:
-        """Every episode, family by family in file order, index by index."""
-        return [self.episode(family, index) for family in self.families for index in range(family.episodes)]
+    def episodes(self, perturbations: int | None = None) -> list[Episode]:
+        """Every episode, family by family in file order, index by index; with K perturbations
+        (default: the suite's), each episode's K perturbed versions instead of the episode itself."""
+        from evaluation.perturbation import perturbed
+
+        count = self.perturbations if perturbations is None else perturbations
+        plain = [self.episode(family, index) for family in self.families for index in range(family.episodes)]
+        if count == 0:
+            return plain
+        return [perturbed(episode, k) for episode in plain for k in range(count)]
 
     def episode(self, family: FamilySpec, index: int) -> Episode:
         seed = episode_seed(self.seed, family.name, index)
@@ -143,8 +158,8 @@ def episode_seed(suite_seed: int, family: str, index: int) -> int:
 
 
 def write_episode(episode: Episode, out_dir: Path) -> Path:
-    """Write out_dir/<family>/<index:03d>.toml, runnable with `nmpc-lbf run`; return its path."""
-    path = Path(out_dir) / episode.family / f"{episode.index:03d}.toml"
+    """Write out_dir/<family>/<folder>.toml (Episode.folder), runnable with `nmpc-lbf run`; return its path."""
+    path = Path(out_dir) / episode.family / f"{episode.folder}.toml"
     path.parent.mkdir(parents=True, exist_ok=True)
     header = f"# suite {episode.suite}, episode {episode.id} ({episode.kind}), seed {episode.seed}\n"
     path.write_text(header + episode.to_toml())
@@ -171,16 +186,17 @@ class _Reader:
         head = data.get("suite", {})
         if not isinstance(head, dict):
             self.fail("suite", f"expected a table [suite], got {value_kind(head)}")
-        self.keys(head, "suite", ("name", "seed", "methods"))
+        self.keys(head, "suite", ("name", "seed", "methods", "perturbations"))
         name = self.name(head.get("name", self.path.stem), "suite.name")
         seed = self.integer(head.get("seed", 0), "suite.seed", 0)
+        perturbations = self.integer(head.get("perturbations", 0), "suite.perturbations", 0)
         methods = self.methods(head.get("methods", list(DEFAULT_METHODS)), "suite.methods")
         tables = data.get("family")
         if not isinstance(tables, list) or not tables:
             self.fail("family", "expected at least one [[family]] table")
         families = [self.family(table, f"family[{i}]") for i, table in enumerate(tables)]
         self.unique_names(families)
-        suite = Suite(name, seed, methods, self.path, tuple(families))
+        suite = Suite(name, seed, methods, self.path, tuple(families), perturbations)
         for family in suite.families:  # a file family's overrides must leave a valid scenario: fail now, not later
             if family.kind == FILE_KIND:
                 for index in range(family.episodes):
