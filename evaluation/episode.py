@@ -9,8 +9,8 @@ episode and the same scenario through the real launcher agree (tests check 1e-6 
 
 Per step: observe -> every live robot's controller.step -> learn (after the command, as the node
 does) -> world.step. The episode ends when the world does (every robot reached or collided, or the
-scenario's duration), or early when every unfinished robot has stood still for `stall_s` in a
-static scene (a deadlock; reported as a timeout with those robots deadlocked).
+scenario's duration), or, if asked (`stall_s`), early when every unfinished robot has stood still
+that long in a static scene (reported as a timeout, ended "stalled").
 
 This is the one in-process loop: the suite, the tests, the tuning script and the collision
 diagnostics all run it, adding what they need through EpisodeHooks rather than a copy of the loop.
@@ -37,9 +37,11 @@ from world_server.sim import COLLISION, GOAL_REACHED, World
 class EpisodeSettings:
     """How an episode is run and judged (not how the robots are controlled)."""
 
-    stall_s: float = 20.0
+    stall_s: float = 0.0
     """End early when every unfinished robot moved less than stall_distance_m over this many s of
-    simulation time in a scene without moving obstacles (0 disables)."""
+    simulation time in a scene without moving obstacles (0: never, the default). Off by default
+    because a robot that stood still can go on (its barrier keeps learning, its back-up recovery
+    fires): 20 s cut a 3-robot crossing at 34.3 s that `nmpc-lbf run` finished at 47.55 s."""
     stall_distance_m: float = 0.05
     """Displacement below which a robot counts as standing still."""
     deadlock_window_s: float = 10.0
