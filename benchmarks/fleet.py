@@ -113,7 +113,7 @@ def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
     """Deadlines, latency and step times of every robot from a recording."""
     from nmpc_log.mcap_io import header_stamp_ns, iter_messages
 
-    from nmpc_lbf.wire.codec import decode
+    from nmpc_lbf.wire.codec import decode_recorded
 
     scans: dict[str, dict[int, int]] = {r: {} for r in robots}  # stamp -> first receive time (ns)
     cmds: dict[str, dict[int, int]] = {r: {} for r in robots}
@@ -133,12 +133,12 @@ def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
         elif kind == "cmd_vel":
             cmds[robot].setdefault(stamp, m.log_time)
         elif kind == "nmpc/diagnostics" and stamp >= warmup_ns:
-            diagnostics = decode(m.data, m.typename)
+            diagnostics = decode_recorded(m.data, m.typename, m.schema)
             step_ms.append(diagnostics.step_ms)
             if diagnostics.cpu_ms > 0 and diagnostics.phase == "navigating":  # 0: the agent's first step
                 cpu_ms.append(diagnostics.cpu_ms)  # the cycle before this navigating step
         elif kind == "ground_truth":
-            p = decode(m.data, m.typename).pose.pose.position
+            p = decode_recorded(m.data, m.typename, m.schema).pose.pose.position
             start.setdefault(robot, (p.x, p.y))
             last[robot] = (p.x, p.y)
     steps = missed = answered_steps = 0

@@ -208,7 +208,10 @@ def export(episodes, out: Path) -> int:
 
     for episode in episodes:
         write_episode(episode, out)
-    print(f"wrote {len(episodes)} scenarios to {out}/<family>/<index>.toml")
+    layout = (
+        "<family>/<index>/p<k>.toml" if any(e.perturbation is not None for e in episodes) else "<family>/<index>.toml"
+    )
+    print(f"wrote {len(episodes)} scenarios to {out}/{layout}")
     return EXIT_OK
 
 
@@ -287,6 +290,23 @@ def report(out: Path, suite_name: str | None = None, methods: tuple = (), famili
     return summary
 
 
+def suite_perturbations(suite, args: argparse.Namespace) -> int:
+    """K of this sweep: --perturb, else the suite's."""
+    return suite.perturbations if args.perturb is None else args.perturb
+
+
+def resumable(out: Path, perturbations: int) -> None:
+    """ValueError if out/'s rows were made with another number of perturbations (--resume would mix them)."""
+    manifest = out / "eval.json"
+    if manifest.exists():
+        before = json.loads(manifest.read_text()).get("perturbations", 0)
+        if before != perturbations:
+            raise ValueError(
+                f"{out} was run with {before} perturbations, this sweep has {perturbations}: "
+                "resume with the same --perturb, or use another --out"
+            )
+
+
 def write_manifest(out: Path, args: argparse.Namespace, suite, methods, families, tasks: int) -> None:
     out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(suite.path, out / "suite.toml")
@@ -296,6 +316,7 @@ def write_manifest(out: Path, args: argparse.Namespace, suite, methods, families
         "methods": list(methods),
         "families": list(families),
         "tasks": tasks,
+        "perturbations": suite_perturbations(suite, args),
         "transport": args.transport,
         "workers": args.workers,
         "dask": args.dask,
@@ -318,6 +339,12 @@ def run_suite(args: argparse.Namespace) -> int:
     from robot_agent.methods import DEFAULT_METHOD
 
     out = args.out
+    if args.resume:
+        try:
+            resumable(out, suite_perturbations(suite, args))
+        except ValueError as exc:
+            print(f"nmpc-lbf eval: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     tasks = tasks_of(episodes, methods)
     families = tuple(dict.fromkeys(e.family for e in episodes))
     write_manifest(out, args, suite, methods, families, len(tasks))

@@ -2,11 +2,12 @@
 
 Independent of the NMPC and of the learned barrier, as Nav2's collision_monitor is of its planner:
 the robot's footprint (a circle of the robot's radius plus a margin around the axle) is swept
-along the command's arc for as far as the base goes before it stands still: the command held for
-one control period plus the latency, then braking at the acceleration limit. If a return of the
-current scan is in the way, the command is scaled (v and w together, so the arc stays the same)
-to the largest fraction whose stopping path is clear; below a crawl it is stopped. It never adds
-motion of its own.
+along the command's arc for as far as the base goes before it stands still: the previous command
+runs on for the latency, then this one for one control period, then the base brakes at its
+acceleration limit. If a return of the current scan is in the way, the command is scaled (v and w
+together, so the arc stays the same) to the largest fraction whose stopping path is clear; below
+a crawl its v is stopped and its w kept (turning in place moves no part of a circular footprint).
+It never adds motion of its own.
 
 "In the way" for a return at distance d from the axle: the swept footprint comes closer to it
 than min(radius + margin, d). A return already inside the margin therefore only blocks motion
@@ -50,7 +51,7 @@ class SafetyMonitorSettings:
     monitor_decel: float = 1.0
     """Braking the monitor counts on, m/s^2 (the TurtleBot3 base's linear acceleration limit)."""
     monitor_latency_s: float = 0.05
-    """Time before a new command takes effect, s, on top of the control period the command is held."""
+    """Time before a new command takes effect, s: the previous one runs on meanwhile."""
 
     def __post_init__(self) -> None:
         if not (self.monitor_margin >= 0 and self.monitor_decel > 0 and self.monitor_latency_s >= 0):
@@ -63,7 +64,7 @@ class MonitorVerdict:
 
     command: tuple[float, float]  # (v, w) to publish
     action: str  # ACTION_NONE (untouched), ACTION_SLOW or ACTION_STOP
-    scale: float  # the factor applied to v and w, 1 when untouched, 0 when stopped
+    scale: float  # the factor applied to v and w, 1 when untouched; 0 when stopped (v only: w is kept)
     clearance_m: float  # the body's distance to the scan's nearest return, m (range_max - radius if none)
 
 
@@ -103,25 +104,34 @@ class SafetyMonitor:
         if not dt > 0:
             raise ValueError(f"dt must be > 0, got {dt}")
         self.settings = settings
-        self.hold_s = dt + settings.monitor_latency_s
+        self.dt = dt
         self.keep = radius + settings.monitor_margin
         self.radius = radius
         self.interventions = 0
+        self.previous_v = 0.0  # the last v let out: it runs on for the latency
         self.last_ms = 0.0  # wall time of the last check, ms (for the benchmark)
 
-    def stopping_length(self, speed: float) -> float:
-        """Path length the axle covers at `speed` m/s before it stands still: held, then braking."""
-        return speed * self.hold_s + speed * speed / (2.0 * self.settings.monitor_decel)
+    def committed_length(self, v: float) -> float:
+        """Path length along v's direction that the previous command still covers during the latency."""
+        along = self.previous_v * math.copysign(1.0, v)  # negative: it was moving the other way
+        return max(0.0, along) * self.settings.monitor_latency_s
 
-    def allowed_speed(self, length: float) -> float:
-        """The largest speed whose stopping length is `length` m."""
-        a, hold = self.settings.monitor_decel, self.hold_s
-        return a * (math.sqrt(hold * hold + 2.0 * length / a) - hold)
+    def stopping_length(self, speed: float, committed: float = 0.0) -> float:
+        """Path length the axle covers before it stands still: `committed`, then `speed` m/s held
+        for one control period, then braking."""
+        return committed + speed * self.dt + speed * speed / (2.0 * self.settings.monitor_decel)
+
+    def allowed_speed(self, length: float, committed: float = 0.0) -> float:
+        """The largest speed whose stopping length is `length` m (0 if `committed` alone exceeds it)."""
+        a, hold = self.settings.monitor_decel, self.dt
+        room = max(0.0, length - committed)
+        return a * (math.sqrt(hold * hold + 2.0 * room / a) - hold)
 
     def check(self, scan: Scan, command: tuple[float, float]) -> MonitorVerdict:
         """The command to publish for this scan, and what was done to it."""
         t0 = time.perf_counter()
         verdict = self._verdict(scan, float(command[0]), float(command[1]))
+        self.previous_v = verdict.command[0]
         self.last_ms = 1000.0 * (time.perf_counter() - t0)
         return verdict
 
@@ -133,13 +143,14 @@ class SafetyMonitor:
         clearance -= self.radius
         if v == 0.0:  # turning in place: the circular footprint does not move
             return MonitorVerdict((v, w), ACTION_NONE, 1.0, clearance)
-        length = self.stopping_length(abs(v))
+        committed = self.committed_length(v)
+        length = self.stopping_length(abs(v), committed)
         free = free_length(points, v, w, length, self.keep)
         if free >= length:
             return MonitorVerdict((v, w), ACTION_NONE, 1.0, clearance)
         self.interventions += 1
-        speed = self.allowed_speed(free)
+        speed = self.allowed_speed(free, committed)
         if speed < _CRAWL:
-            return MonitorVerdict((0.0, 0.0), ACTION_STOP, 0.0, clearance)
+            return MonitorVerdict((0.0, w), ACTION_STOP, 0.0, clearance)
         scale = speed / abs(v)
         return MonitorVerdict((v * scale, w * scale), ACTION_SLOW, scale, clearance)

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
 
 from nmpc_log.mcap_io import iter_messages
 
 from nmpc_lbf.wire.codec import decode_recorded, stamp_key
+from robot_agent.methods import method_settings
 from robot_agent.ros_messages import scan_from_msg
-from robot_agent.safety_monitor import SafetyMonitor, SafetyMonitorSettings
+from robot_agent.safety_monitor import SafetyMonitor
 
 
 def answered_scans(path: str, robot: str, start: float, end: float) -> list[tuple[float, object, tuple]]:
@@ -45,8 +45,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--dt", type=float, default=0.05, help="the control period, s (default: 0.05)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="monitor settings")
     args = parser.parse_args(argv)
-    settings = replace(SafetyMonitorSettings(), **{k: float(v) for k, v in (s.split("=", 1) for s in args.set)})
-    monitor = SafetyMonitor(settings, args.dt)
+    overrides = dict(pair.split("=", 1) for pair in args.set)
+    monitor = SafetyMonitor(method_settings("nmpc_lbf", overrides).monitor, args.dt)
     for t, scan, (v, w) in answered_scans(args.mcap, args.robot, args.start, args.end):
         verdict = monitor.check(scan, (v, w))
         print(

@@ -64,3 +64,17 @@ def test_same_run_without_the_barrier_condition_collides(two_circles):
     robot = outcome.tracks["tb3_1"]
     assert robot.collided, outcome.table()
     assert robot.min_clearance_obstacle < 0.0
+
+
+def test_the_stall_cut_off_ends_an_episode_early_only_when_asked(two_circles):
+    """The safety monitor holds a blind robot in front of the first circle: with stall_s the episode
+    ends early as a timeout, ended "stalled"; without (the default) it runs its whole duration."""
+    from evaluation.episode import EpisodeSettings
+
+    scenario = load_scenario(two_circles)
+    cut = run_episode(scenario, "no_barrier:safety_monitor=true", EpisodeSettings(stall_s=2.0))
+    assert cut.metrics["outcome"] == "timeout" and cut.metrics["ended"] == "stalled"
+    assert cut.metrics["sim_time_s"] < 15.0 and cut.metrics["collisions"] == 0
+    assert cut.metrics["monitor_interventions"] > 0
+    full = run_episode(scenario, "no_barrier:safety_monitor=true", until=16.0)
+    assert full.metrics["ended"] != "stalled" and full.metrics["sim_time_s"] == pytest.approx(16.0)

@@ -241,7 +241,7 @@ def test_the_safety_monitor_alone_keeps_a_blind_robot_off_the_obstacle_as_in_pro
     assert summary["collisions"] == 0 and robot["min_clearance_obstacle_m"] > 0.0
     assert robot["monitor_stops"] > 0 and summary["monitor_interventions"] == robot["monitor_interventions"]
     recorded = load_run(out / "run.mcap")
-    assert len(recorded.monitor_actions["tb3_1"]) == robot["monitor_interventions"]
+    assert recorded.diagnostics["tb3_1"]["monitor_interventions_total"][-1] == robot["monitor_interventions"]
     assert (out / "plots" / "trajectories.png").stat().st_size > 1000
 
     in_process = run_episode(load_scenario(path), "no_barrier")

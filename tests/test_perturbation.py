@@ -128,3 +128,13 @@ def test_eval_perturb_runs_every_perturbation_end_to_end(tmp_path):
         for robot in scenario.robots:
             first = row["trajectories"][robot.name][0]
             np.testing.assert_allclose(first, robot.start[:2], atol=1e-3)
+
+
+def test_resume_refuses_rows_made_with_another_number_of_perturbations(tmp_path):
+    from evaluation.cli import resumable
+
+    (tmp_path / "eval.json").write_text(json.dumps({"perturbations": 2}))
+    resumable(tmp_path, 2)
+    with pytest.raises(ValueError, match="2 perturbations, this sweep has 3"):
+        resumable(tmp_path, 3)
+    resumable(tmp_path / "fresh", 3)  # nothing there yet

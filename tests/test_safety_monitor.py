@@ -31,6 +31,13 @@ def scan_of(ranges, range_min: float = 0.12, range_max: float = 3.5) -> Scan:
     return Scan(np.asarray(ranges, dtype=float), -math.pi, 2 * math.pi / RAYS, range_min, range_max, 0.0)
 
 
+def post_scan(bearing: float, distance: float) -> Scan:
+    """One return (a thin post) at `distance` m from the axle in direction `bearing`."""
+    ranges = np.full(RAYS, np.inf)
+    ranges[int(round((bearing + math.pi) / (2 * math.pi / RAYS))) % RAYS] = distance
+    return scan_of(ranges)
+
+
 def wall_scan(normal_angle: float, distance: float) -> Scan:
     """A straight wall `distance` m from the axle, its nearest point in direction `normal_angle`."""
     c = np.cos(ANGLES - normal_angle)
@@ -75,10 +82,28 @@ def test_a_command_straight_at_a_near_wall_is_stopped():
     assert mon.interventions == 1
 
 
+def test_a_stop_keeps_the_turn_so_a_robot_at_a_post_can_turn_away():
+    verdict = monitor().check(post_scan(math.radians(30), ROBOT_RADIUS + 0.021), (0.05, -2.84))
+    assert verdict.action == ACTION_STOP and verdict.command == (0.0, -2.84)
+
+
+def test_the_previous_command_runs_on_for_the_latency():
+    scan = wall_scan(0.0, KEEP + 0.03)
+    fresh = monitor().check(scan, (0.2, 0.0))
+    moving = monitor()
+    moving.previous_v = 0.22  # it was driving at the wall: 11 mm more before the new command acts
+    assert moving.committed_length(0.2) == pytest.approx(0.22 * 0.05)
+    late = moving.check(scan, (0.2, 0.0))
+    assert late.command[0] < fresh.command[0] <= 0.2
+    reversing = monitor()
+    reversing.previous_v = -0.2  # backing away from the wall: nothing is committed towards it
+    assert reversing.committed_length(0.2) == 0.0
+
+
 def test_a_command_at_a_wall_inside_its_stopping_path_is_slowed_to_what_can_stop_in_time():
     mon = monitor()
-    scan = wall_scan(0.0, KEEP + 0.015)  # 15 mm beyond the margin; the full command needs 46 mm to stop
-    assert mon.stopping_length(0.22) == pytest.approx(0.22 * 0.1 + 0.22**2 / 2)
+    scan = wall_scan(0.0, KEEP + 0.015)  # 15 mm beyond the margin; the full command needs 35 mm to stop
+    assert mon.stopping_length(0.22) == pytest.approx(0.22 * 0.05 + 0.22**2 / 2)
     verdict = mon.check(scan, (0.22, 0.4))
     assert verdict.action == ACTION_SLOW and 0.2 < verdict.scale < 0.8
     v, w = verdict.command
@@ -89,7 +114,7 @@ def test_a_command_at_a_wall_inside_its_stopping_path_is_slowed_to_what_can_stop
 
 def test_a_wall_beyond_the_stopping_path_leaves_the_command_untouched():
     mon = monitor()
-    verdict = mon.check(wall_scan(0.0, KEEP + 0.05), (0.22, 0.0))  # stops 4 mm short of the margin
+    verdict = mon.check(wall_scan(0.0, KEEP + 0.04), (0.22, 0.0))  # stops 5 mm short of the margin
     assert verdict.action == ACTION_NONE and verdict.command == (0.22, 0.0) and verdict.scale == 1.0
     assert mon.interventions == 0
 
@@ -146,17 +171,23 @@ def test_off_it_passes_every_command_through():
     v=st.floats(-0.22, 0.22).filter(lambda v: abs(v) > 1e-3),
     w=st.floats(-2.84, 2.84),
     normal=st.floats(-math.pi, math.pi),
-    distance=st.floats(0.125, 0.4),
+    distance=st.floats(ROBOT_RADIUS + 0.001, 0.4),
+    post=st.booleans(),
 )
-def test_the_command_it_lets_out_keeps_the_margin_along_its_whole_stopping_path(v, w, normal, distance):
+def test_the_command_it_lets_out_keeps_the_margin_and_a_safe_one_is_left_alone(v, w, normal, distance, post):
     mon = monitor()
-    scan = wall_scan(normal, distance)
+    scan = post_scan(normal, distance) if post else wall_scan(normal, distance)
+    safe = swept_gap(scan, (v, w), mon) > 1e-3  # computed independently, before the monitor
     verdict = mon.check(scan, (v, w))
     assert swept_gap(scan, verdict.command, mon) > -1e-3
+    if safe:
+        assert verdict.action == ACTION_NONE
     if verdict.action == ACTION_NONE:
         assert verdict.command == (v, w)
+    elif verdict.action == ACTION_STOP:
+        assert verdict.command == (0.0, w)
     else:
-        assert 0.0 <= verdict.scale < 1.0
+        assert 0.0 < verdict.scale < 1.0
         assert verdict.command == pytest.approx((v * verdict.scale, w * verdict.scale))
 
 
@@ -173,14 +204,17 @@ def test_a_controller_step_reports_what_the_monitor_did_in_its_diagnostics():
     finally:
         controller.close()
     d = result.diagnostics
-    assert d.monitor_action == ACTION_STOP and result.command == (0.0, 0.0)
+    assert d.monitor_action == ACTION_STOP and result.command[0] == 0.0
     assert d.monitor_scale == 0.0 and d.monitor_interventions_total == 1
     assert d.monitor_clearance_m == pytest.approx(KEEP - 0.005 - ROBOT_RADIUS, abs=1e-6)
     assert d.solver_success  # the NMPC did solve: the stop is the monitor's
 
 
-def test_the_dwa_controller_runs_it_too():
-    controller = build_controller("dwa", goal=(2.0, 0.0))
-    result = controller.step(wall_scan(math.pi / 2, 0.4), Pose(0.0, 0.0, 0.0, 0.0))
-    assert result.diagnostics.monitor_clearance_m == pytest.approx(0.4 - ROBOT_RADIUS, abs=1e-6)
-    assert result.diagnostics.monitor_action == ACTION_NONE
+def test_the_dwa_controller_runs_it_and_its_window_follows_the_command_sent():
+    # the DWA keeps 1 mm from a wall 0.2 m ahead, the monitor 9.4 cm: it slows or stops what the DWA chose
+    controller = build_controller("dwa", {"dwa_safety_margin": 0.001, "monitor_margin": 0.094}, goal=(2.0, 0.0))
+    result = controller.step(wall_scan(0.0, 0.2), Pose(0.0, 0.0, 0.0, 0.0))
+    d = result.diagnostics
+    assert d.monitor_clearance_m == pytest.approx(0.2 - ROBOT_RADIUS, abs=1e-6)
+    assert d.monitor_action in (ACTION_SLOW, ACTION_STOP) and d.monitor_interventions_total == 1
+    assert controller._twist == result.command

@@ -205,7 +205,7 @@ class RawMessage:
     log_time: int  # ns, receive time
     publish_time: int  # ns
     data: bytes
-    schema: str = ""  # the channel's schema text as recorded ("" on a schemaless channel)
+    schema: str = ""  # the channel's ros2msg schema text as recorded ("" when schemaless or another encoding)
 
 
 @dataclass
@@ -263,13 +263,14 @@ def _has_index(path: str | Path) -> bool:
 
 def _raw(schema: Schema | None, channel: Channel, message: Message) -> RawMessage:
     typed = schema is not None and schema.id != 0
+    text = schema.data.decode("utf-8", "replace") if typed and schema.encoding == SCHEMA_ENCODING else ""
     return RawMessage(
         key_of_topic(channel.topic),
         schema.name if typed else None,
         message.log_time,
         message.publish_time,
         bytes(message.data),
-        schema.data.decode("utf-8", "replace") if typed else "",
+        text,
     )
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from rosbags.rosbag2 import StoragePlugin, Writer
 
-from nmpc_lbf.wire.codec import TYPESTORE
+from nmpc_lbf.wire.codec import recorded_typestore
 from nmpc_log.mcap_io import iter_messages, topic_of_key
 
 FOLDER_NAME = "rosbag2"
@@ -38,8 +38,9 @@ def export_rosbag2(mcap: str | Path, out: str | Path) -> dict[str, int]:
             if message.typename is None:
                 continue
             connection = connections.get((message.key, message.typename))
-            if connection is None:
-                connection = writer.add_connection(topic_of_key(message.key), message.typename, typestore=TYPESTORE)
+            if connection is None:  # the recording's own schema, which an older recording's bytes follow
+                store = recorded_typestore(message.typename, message.schema)
+                connection = writer.add_connection(topic_of_key(message.key), message.typename, typestore=store)
                 connections[message.key, message.typename] = connection
             writer.write(connection, message.log_time, message.data)
             counts[connection.topic] = counts.get(connection.topic, 0) + 1

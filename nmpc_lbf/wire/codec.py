@@ -37,17 +37,27 @@ def decode(data: bytes | bytearray | memoryview, typename: str) -> Any:
 
 
 def decode_recorded(data: bytes | bytearray | memoryview, typename: str, schema: str = "") -> Any:
-    """Like decode, with the schema a recording carries when it is not today's (a recording made
-    before a message gained fields still decodes, with the fields it had)."""
-    if not schema or schema == msgdef(typename):
+    """Like decode, with the ros2msg schema a recording carries when it is not today's (a recording
+    made before a message gained fields still decodes, with the fields it had). A schema that does
+    not parse falls back to today's type."""
+    store = recorded_typestore(typename, schema)
+    if store is TYPESTORE:
         return decode(data, typename)
-    return _recorded_typestore(typename, schema).deserialize_cdr(bytes(data), typename)
+    return store.deserialize_cdr(bytes(data), typename)
 
 
 @lru_cache(maxsize=32)
-def _recorded_typestore(typename: str, schema: str):
-    store = get_typestore(Stores.ROS2_HUMBLE)
-    store.register(get_types_from_msg(schema, typename))
+def recorded_typestore(typename: str, schema: str):
+    """The typestore to read `typename` recorded with the ros2msg `schema` by: today's (TYPESTORE)
+    when the schema is today's, empty, or does not parse; else one of that schema alone (it
+    carries its dependencies)."""
+    if not schema or schema == msgdef(typename):
+        return TYPESTORE
+    store = get_typestore(Stores.EMPTY)
+    try:
+        store.register(get_types_from_msg(schema, typename))
+    except Exception:  # noqa: BLE001 - rosbags raises several kinds; today's type is the fallback
+        return TYPESTORE
     return store
 
 
