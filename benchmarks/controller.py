@@ -21,8 +21,10 @@ import math
 import os
 import platform
 import resource
+import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -269,8 +271,15 @@ def _table(results: dict[str, dict]) -> str:
     header = f"{'':<26}" + "".join(f"{n:>{width}}" for n in names)
     header += "".join(f"{'ratio ' + str(i):>10}" for i in range(1, len(names)))  # each / the first
     lines = [header]
+
+    def value(get, result) -> float:
+        try:
+            return float(get(result))
+        except (KeyError, TypeError):  # a figure an older commit's benchmark did not report
+            return float("nan")
+
     for label, get in rows:
-        values = [get(results[n]) for n in names]
+        values = [value(get, results[n]) for n in names]
         line = f"{label:<26}" + "".join(f"{v:>{width}.2f}" for v in values)
         line += "".join(f"{(v / values[0] if values[0] else float('nan')):>10.2f}" for v in values[1:])
         lines.append(line)
@@ -284,6 +293,66 @@ sequence of scans and poses (no world, no Zenoh): Controller.step, then
 Controller.learn, as the agent node runs them. Prints a table (and ratios with
 --compare); --json writes the results. The settings below configure the run.
 Exit codes: 0 measured, 2 bad arguments."""
+
+
+class BaselineError(RuntimeError):
+    """The baseline commit could not be checked out or benchmarked."""
+
+
+def _checkout(ref: str, into: Path) -> str:
+    """Commit REF of this checkout's repository as plain files in `into`; its full hash."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--verify", f"{ref}^{{commit}}"],
+            capture_output=True, text=True, check=True,
+        ).stdout.strip()  # fmt: skip
+        archive = subprocess.run(["git", "-C", str(root), "archive", commit], capture_output=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError) as exc:
+        detail = getattr(exc, "stderr", b"") or b""
+        detail = detail.decode() if isinstance(detail, bytes) else detail
+        raise BaselineError(f"cannot check out {ref!r} from {root}: {detail.strip() or exc}") from None
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    return commit
+
+
+def _run_tree(root: Path, steps: int, scene_seed: int, out: Path) -> dict:
+    """`nmpc-lbf bench controller` of the source tree at `root` (its packages first on the path),
+    in a fresh process; its JSON results."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), str(root / "logging")]))
+    command = [sys.executable, "-m", "nmpc_lbf.cli", "bench", "controller", "--steps", str(steps)]
+    command += ["--scene-seed", str(scene_seed), "--json", str(out)]
+    done = subprocess.run(command, cwd=root, env=env, capture_output=True, text=True)
+    if done.returncode != 0 or not out.exists():
+        raise BaselineError(f"the benchmark of {root} failed (exit {done.returncode}): {done.stderr.strip()[-600:]}")
+    return json.loads(out.read_text())
+
+
+def compare_with_baseline(ref: str, steps: int, scene_seed: int, rounds: int, json_path: str | None) -> int:
+    """This tree's and commit REF's benchmark, each in its own process, alternating for `rounds`;
+    the round with the lowest cpu_ms_per_step p50 counts for each. Prints the table with ratios."""
+    import tempfile
+
+    this_tree = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory(prefix="bench-baseline-") as tmp:
+        base_tree = Path(tmp) / "tree"
+        base_tree.mkdir()
+        commit = _checkout(ref, base_tree)
+        names = {f"baseline {commit[:7]}": base_tree, "this tree": this_tree}
+        results: dict[str, dict] = {}
+        for round_index in range(rounds):
+            for name, root in names.items():
+                print(f"round {round_index + 1}/{rounds}: {name} ...", flush=True)
+                result = _run_tree(root, steps, scene_seed, Path(tmp) / f"{round_index}-{len(results)}.json")
+                if name not in results or result["cpu_ms_per_step"]["p50"] < results[name]["cpu_ms_per_step"]["p50"]:
+                    results[name] = result
+    print(_table(results))
+    info = machine()
+    print(f"machine: {info['cpu']}, {info['cores']} cores, load {info['load_avg']}")
+    if json_path:
+        with open(json_path, "w") as f:
+            json.dump({"baseline": commit, "rounds": rounds, "machine": info, **results}, f, indent=2)
+    return 0
 
 
 def main(argv: list[str]) -> int:
@@ -312,6 +381,11 @@ def main(argv: list[str]) -> int:
         help="also run with these setting overrides and print ratios; repeatable, e.g. --compare fit_check=false",
     )
     parser.add_argument(
+        "--baseline",
+        metavar="REF",
+        help="also run commit REF's own benchmark (its defaults), alternating with this tree's, and print ratios",
+    )
+    parser.add_argument(
         "--rounds",
         type=int,
         default=1,
@@ -325,6 +399,15 @@ def main(argv: list[str]) -> int:
         if any("=" not in item for item in items):
             parser.error("--compare takes KEY=VALUE ...")
         compares.append(dict(item.split("=", 1) for item in items))
+
+    if args.baseline:
+        if compares or args.compare_paper:
+            parser.error("--baseline compares the two trees' defaults: it takes no --compare or --compare-paper")
+        try:
+            return compare_with_baseline(args.baseline, args.steps, args.scene_seed, max(args.rounds, 1), args.json)
+        except BaselineError as exc:
+            print(f"nmpc-lbf bench controller: {exc}", file=sys.stderr)
+            return 2
 
     import torch
 

@@ -23,3 +23,26 @@ def test_bench_controller_compares_two_configurations_with_planner_and_tracker_r
         assert 0 <= run["moving_track_steps"] <= run["navigating_steps"]
     assert results["tracker_ms"]["mean"] > 0 and results["track_slots=0"]["tracker_ms"]["mean"] == 0.0
     assert results["track_slots=0"]["moving_track_steps"] == 0  # no tracker, no tracks
+
+
+def test_the_safety_monitor_has_its_own_rows(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert bench.main(["--steps", "30", "--json", str(out)]) == 0
+    assert "safety monitor mean ms" in capsys.readouterr().out
+    results = json.loads(out.read_text())
+    assert results["monitor_ms"]["mean"] > 0 and results["monitor_interventions"] >= 0
+
+
+def test_baseline_runs_another_commits_benchmark_beside_this_trees(tmp_path, capsys):
+    import subprocess
+
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    out = tmp_path / "both.json"
+    assert bench.main(["--baseline", "HEAD", "--steps", "20", "--json", str(out)]) == 0
+    assert "ratio 1" in capsys.readouterr().out
+    results = json.loads(out.read_text())
+    assert results["baseline"] == head
+    for name in (f"baseline {head[:7]}", "this tree"):
+        assert results[name]["steps"] == 20 and results[name]["cpu_ms_per_step"]["p50"] > 0
+    assert bench.main(["--baseline", "no-such-ref", "--steps", "20"]) == 2
+    assert "no-such-ref" in capsys.readouterr().err
