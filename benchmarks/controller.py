@@ -409,10 +409,17 @@ def main(argv: list[str]) -> int:
             print(f"nmpc-lbf bench controller: {exc}", file=sys.stderr)
             return 2
 
+    from robot_agent.settings_error import SettingsError
+
+    try:
+        settings = settings_from_args(args)
+        compared = {" ".join(f"{k}={v}" for k, v in o.items()): settings_from_overrides(o, settings) for o in compares}
+    except SettingsError as exc:
+        parser.error(str(exc))
+
     import torch
 
     torch.set_num_threads(1)
-    settings = settings_from_args(args)
     sequence = generate_sequence(args.steps, args.scene_seed)
     print(
         f"bench controller: {args.steps} steps, {RAYS} rays, Np={settings.nmpc.horizon}, solver=ipopt, one thread",
@@ -421,8 +428,7 @@ def main(argv: list[str]) -> int:
     configs = {"default": settings}
     if args.compare_paper:
         configs["paper"] = settings_from_overrides(PAPER_OVERRIDES, settings)
-    for overrides in compares:
-        configs[" ".join(f"{k}={v}" for k, v in overrides.items())] = settings_from_overrides(overrides, settings)
+    configs.update(compared)
     results: dict[str, dict] = {}
     for _ in range(max(args.rounds, 1)):
         for name, config in configs.items():

@@ -190,12 +190,13 @@ def run_episode(
     }
     stall_steps = int(round(settings.stall_s / world.dt)) if settings.stall_s > 0 else 0
     stalled = False
+    incidents: set = set()  # collisions, a robot-robot contact once although both robots report it
     wall0 = time.perf_counter()
     try:
         while not world.finished and (until is None or world.t < until - 1e-9):
             commands = _control_step(world, scenario, controllers, tracks, hooks)
             events = world.step(commands)
-            _record_step(world, events, tracks)
+            _record_step(world, events, tracks, incidents)
             if hooks.world_step(world, commands, events):
                 break
             if stall_steps and not world.scene.has_moving and _stalled(world, tracks, stall_steps, settings):
@@ -204,7 +205,7 @@ def run_episode(
     finally:
         for controller in controllers.values():
             controller.close()
-    metrics = episode_metrics(world, tracks, settings, time.perf_counter() - wall0, stalled)
+    metrics = episode_metrics(world, tracks, settings, time.perf_counter() - wall0, stalled, len(incidents))
     return EpisodeRun(metrics, tracks)
 
 
@@ -241,7 +242,7 @@ def _record_diagnostics(track: RobotTrack, result, t: float) -> None:
         track.started_moving_s = t
 
 
-def _record_step(world: World, events: list, tracks: dict) -> None:
+def _record_step(world: World, events: list, tracks: dict, incidents: set) -> None:
     for name, clearance in world.clearances().items():
         track = tracks[name]
         track.poses.append(world.pose(name))
@@ -253,6 +254,8 @@ def _record_step(world: World, events: list, tracks: dict) -> None:
             tracks[event.robot].reached_t = round(event.t, 3)
         elif event.kind == COLLISION:
             tracks[event.robot].collisions += 1
+            party = frozenset((event.robot, event.other)) if event.other in tracks else (event.robot, event.other)
+            incidents.add((round(event.t, 6), party))
 
 
 def _stalled(world: World, tracks: dict, steps: int, settings: EpisodeSettings) -> bool:
@@ -268,11 +271,12 @@ def _finite_or_none(value: float, digits: int = 4) -> float | None:
     return round(float(value), digits) if math.isfinite(value) else None
 
 
-def episode_metrics(world: World, tracks: dict, settings: EpisodeSettings, wall_s: float, stalled: bool) -> dict:
-    """The result row's metrics (docs/outputs.md) from the robots' tracks."""
+def episode_metrics(
+    world: World, tracks: dict, settings: EpisodeSettings, wall_s: float, stalled: bool, collisions: int
+) -> dict:
+    """The result row's metrics (docs/outputs.md) from the robots' tracks; `collisions` counts incidents."""
     names = list(tracks)
     reached = [n for n in names if tracks[n].reached_t is not None and not world.has_collided(n)]
-    collisions = sum(t.collisions for t in tracks.values())
     if collisions:
         outcome = COLLIDED
     elif len(reached) == len(names):

@@ -78,3 +78,31 @@ def test_the_stall_cut_off_ends_an_episode_early_only_when_asked(two_circles):
     assert cut.metrics["monitor_interventions"] > 0
     full = run_episode(scenario, "no_barrier:safety_monitor=true", until=16.0)
     assert full.metrics["ended"] != "stalled" and full.metrics["sim_time_s"] == pytest.approx(16.0)
+
+
+HEAD_ON = """
+[world]
+name = "head_on"
+bounds = [-1.5, -1.0, 1.5, 1.0]
+dt = 0.05
+duration = 10.0
+mode = "lockstep"
+
+[[robots]]
+name = "tb3_1"
+start = [-0.6, 0.0, 0.0]
+goal = [0.9, 0.0]
+
+[[robots]]
+name = "tb3_2"
+start = [0.6, 0.0, 3.14159]
+goal = [-0.9, 0.0]
+"""
+
+
+def test_a_robot_robot_contact_counts_as_one_collision_as_in_summary_json(tmp_path):
+    path = tmp_path / "head_on.toml"
+    path.write_text(HEAD_ON)
+    run = run_episode(load_scenario(path), "no_barrier")
+    assert all(track.collided for track in run.tracks.values())  # both robots report it
+    assert run.metrics["outcome"] == "collision" and run.metrics["collisions"] == 1

@@ -24,7 +24,7 @@ float64 barrier_age_s
 # barrier condition along the returned plan
 float64 min_predicted_h
 float64 max_slack
-# fallback: "" (none), "shifted_plan" or "brake"
+# fallback: "" (none), "shifted_plan", "brake" or "slack_brake"
 string fallback
 uint32 fallbacks_total
 uint32 solver_failures_total

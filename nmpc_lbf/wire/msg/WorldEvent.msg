@@ -9,5 +9,5 @@ string other
 # where it happened (ground truth), metres
 float64 x
 float64 y
-# free text: for run_finished the reason ("all_reached", "timeout", "stopped")
+# free text: for run_finished the reason ("all_reached", "collided", "timeout", "stopped")
 string detail
