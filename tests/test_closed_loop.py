@@ -38,9 +38,10 @@ goal = [1.5, 0.0]
 """
 
 
-# The right-hand-rule detour reads the learned barrier and the local planner steers round what the
-# scans show; both are off in both runs so that the barrier condition is the only difference.
-NO_DETOUR = {"detour_angle": 0.0, "planner": "none"}
+# The right-hand-rule detour reads the learned barrier, the local planner steers round what the
+# scans show and the safety monitor stops short of them; all are off in both runs so that the
+# barrier condition is the only difference.
+NO_DETOUR = {"detour_angle": 0.0, "planner": "none", "safety_monitor": False}
 
 
 @pytest.fixture

@@ -212,10 +212,12 @@ def test_timeout_exits_4(tmp_path):
 
 @pytest.mark.integration
 def test_collision_exits_3_and_the_agent_overrides_reach_the_agent(tmp_path):
-    # without the barrier condition, the detour, the side bias and the local planner the NMPC is
-    # the paper's plain NMPC: it drives straight into the obstacle it does not know; only the
-    # [agent] table says so
-    blind = {"barrier_condition": False, "detour_angle": 0.0, "side_bias": 0.0, "planner": "none"}
+    # without the barrier condition, the detour, the side bias, the local planner and the safety
+    # monitor the NMPC is the paper's plain NMPC: it drives straight into the obstacle it does not
+    # know; only the [agent] table says so
+    blind = {
+        "barrier_condition": False, "detour_angle": 0.0, "side_bias": 0.0, "planner": "none", "safety_monitor": False,
+    }  # fmt: skip
     path = one_robot(tmp_path / "blind.toml", "blind", 30.0, blind)
     done = run(str(path), "--out", str(tmp_path / "out"), "--quiet", timeout=300)
     assert done.returncode == EXIT_COLLISION, done.stdout + done.stderr
