@@ -290,6 +290,15 @@ def report(out: Path, suite_name: str | None = None, methods: tuple = (), famili
     return summary
 
 
+def episodes_text(episodes) -> str:
+    """ "62 episodes", or "7 episodes x 10 perturbations"."""
+    base = {(e.family, e.index) for e in episodes}
+    perturbations = len(episodes) // max(len(base), 1)
+    return f"{len(base)} episodes" + (
+        f" x {perturbations} perturbations" if episodes and episodes[0].perturbation is not None else ""
+    )
+
+
 def suite_perturbations(suite, args: argparse.Namespace) -> int:
     """K of this sweep: --perturb, else the suite's."""
     return suite.perturbations if args.perturb is None else args.perturb
@@ -352,7 +361,7 @@ def run_suite(args: argparse.Namespace) -> int:
     todo = pending_tasks(tasks, read_rows(results.path)) if args.resume else tasks
     if not args.quiet:
         print(
-            f"suite {suite.name}: {len(episodes)} episodes x methods {', '.join(methods)} = {len(tasks)} tasks"
+            f"suite {suite.name}: {episodes_text(episodes)} x methods {', '.join(methods)} = {len(tasks)} tasks"
             f"{f', {len(tasks) - len(todo)} already done' if args.resume else ''}; {args.transport}, "
             f"{'dask ' + args.dask if args.dask else f'{args.workers} workers'}",
             flush=True,
