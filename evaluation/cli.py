@@ -291,12 +291,12 @@ def report(out: Path, suite_name: str | None = None, methods: tuple = (), famili
 
 
 def episodes_text(episodes) -> str:
-    """ "62 episodes", or "7 episodes x 10 perturbations"."""
+    """The progress line's count: "62 episodes", or "7 episodes x 10 perturbations"."""
     base = {(e.family, e.index) for e in episodes}
-    perturbations = len(episodes) // max(len(base), 1)
-    return f"{len(base)} episodes" + (
-        f" x {perturbations} perturbations" if episodes and episodes[0].perturbation is not None else ""
-    )
+    text = f"{len(base)} episode{'' if len(base) == 1 else 's'}"
+    if episodes and episodes[0].perturbation is not None:
+        text += f" x {len(episodes) // len(base)} perturbations"
+    return text
 
 
 def suite_perturbations(suite, args: argparse.Namespace) -> int:
