@@ -89,6 +89,7 @@ class LaunchSettings:
     interrupt_grace: float = 0.8  # s between SIGTERM and SIGKILL after Ctrl-C (all must stop within 2 s)
     progress_period: float = 5.0  # s between plain progress lines when stdout is not a terminal
     method: str = "nmpc_lbf"  # every agent's controller (robot_agent.methods.METHODS)
+    realism: str | None = None  # the world's realism profile; None: the scenario's world.realism
     insecure: bool = False  # True: no authentication, no access control (anyone on the router may do anything)
     view: bool = False  # also start `nmpc-lbf view` (Foxglove WebSocket server)
     view_port: int = 8765  # its port on 127.0.0.1
@@ -124,9 +125,10 @@ def agent_flags(overrides: dict) -> list[str]:
     return flags
 
 
-def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf") -> Plan:
+def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf", realism: str | None = None) -> Plan:
     """Validate everything that can be checked before starting a process; LaunchError if bad.
-    `method` (robot_agent.methods) is passed to every agent, the [agent] overrides on top of it."""
+    `method` (robot_agent.methods) is passed to every agent, the [agent] overrides on top of it;
+    `realism` replaces the scenario's profile (the agents get its LiDAR offset, as a robot's TF would)."""
     from robot_agent.methods import method_settings
     from robot_agent.settings_error import SettingsError
     from world_server.scenario import ScenarioError, load_scenario
@@ -134,7 +136,7 @@ def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf") ->
     if not scenario_path.is_file():
         raise LaunchError(f"scenario file {scenario_path} does not exist")
     try:
-        scenario = load_scenario(scenario_path)
+        scenario = load_scenario(scenario_path, realism)
     except ScenarioError as exc:
         raise LaunchError(str(exc)) from None
     overrides = dict(scenario.agent)
@@ -147,6 +149,8 @@ def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf") ->
         if not abs(agent_dt - world_dt) <= 1e-12:  # NaN too
             raise LaunchError(f"{scenario_path}: [agent] dt = {overrides['dt']} must equal [world] dt = {world_dt}")
     overrides.setdefault("dt", world_dt)
+    if scenario.realism.lidar_offset:
+        overrides.setdefault("lidar_offset", scenario.realism.lidar_offset)
     try:
         method_settings(method, overrides)
     except (SettingsError, ValueError) as exc:
@@ -283,6 +287,7 @@ class Launch:
             str(s.ready_timeout),
             "--step-timeout",
             str(s.step_timeout),
+            *(["--realism", s.realism] if s.realism else []),
             *wire_flags,
         )
         self.world = world
@@ -443,6 +448,7 @@ exit codes (the first that applies):
 
 def parse_args(argv: list[str]) -> LaunchSettings:
     from robot_agent.methods import DEFAULT_METHOD, METHODS
+    from world_server.realism import PROFILES as REALISM_PROFILES
 
     parser = argparse.ArgumentParser(
         prog="nmpc-lbf run", description=HELP_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -490,6 +496,13 @@ def parse_args(argv: list[str]) -> LaunchSettings:
         help="the viewer's WebSocket port (default: %(default)s)",
     )
     parser.add_argument(
+        "--realism",
+        choices=sorted(REALISM_PROFILES),
+        default=None,
+        help="the world's realism profile: tb3_burger is a 5 Hz noisy LiDAR, 30 Hz odometry, a slow base "
+        "(default: the scenario's)",
+    )
+    parser.add_argument(
         "--cmd-vel-type",
         choices=("twist_stamped", "twist"),
         default=LaunchSettings.cmd_vel_type,
@@ -515,6 +528,7 @@ def parse_args(argv: list[str]) -> LaunchSettings:
         quiet=args.quiet,
         step_timeout=args.step_timeout,
         method=args.method,
+        realism=args.realism,
         view=args.view,
         view_port=args.view_port,
         cmd_vel_type=args.cmd_vel_type,
@@ -526,7 +540,7 @@ def parse_args(argv: list[str]) -> LaunchSettings:
 def main(argv: list[str]) -> int:
     settings = parse_args(argv)
     try:
-        plan = plan_run(settings.scenario, settings.mode, settings.method)
+        plan = plan_run(settings.scenario, settings.mode, settings.method, settings.realism)
     except LaunchError as exc:
         print(f"nmpc-lbf run: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -35,6 +35,7 @@ from evaluation.runner import (
 )
 from nmpc_lbf.arguments import nonnegative, number
 from nmpc_lbf.shipped import SUITES, argument_type
+from world_server.realism import PROFILES as REALISM_PROFILES
 
 EXIT_OK, EXIT_ERRORS, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -108,6 +109,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         help="run each episode K times, starts jittered up to 2 cm and 2 deg, another noise seed "
         "(default: the suite's perturbations, else 0)",
     )
+    parser.add_argument(
+        "--realism",
+        choices=sorted(REALISM_PROFILES),
+        default=None,
+        help="every episode's world realism profile, e.g. tb3_burger (default: the suite's realism, "
+        "where an episode sets none, else ideal)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress, only the table at the end")
     args = parser.parse_args(argv)
     if args.report is None and args.suite is None:
@@ -138,8 +146,8 @@ def load_tasks(args: argparse.Namespace):
     from evaluation.perturbation import PerturbationError
 
     try:
-        episodes = suite.episodes(args.perturb)
-    except PerturbationError as exc:
+        episodes = suite.episodes(args.perturb, args.realism)
+    except (PerturbationError, SuiteError) as exc:
         raise ValueError(str(exc)) from None
     families = _split(args.families)
     if families:
@@ -326,6 +334,7 @@ def write_manifest(out: Path, args: argparse.Namespace, suite, methods, families
         "families": list(families),
         "tasks": tasks,
         "perturbations": suite_perturbations(suite, args),
+        "realism": args.realism or suite.realism or "ideal",
         "transport": args.transport,
         "workers": args.workers,
         "dask": args.dask,

@@ -7,9 +7,12 @@ angles and ranges, quaternion yaw), and the command goes back through the agent'
 With one BLAS thread (nmpc_lbf.processes.single_threaded, as every agent runs) an in-process
 episode and the same scenario through the real launcher agree (tests check 1e-6 m).
 
-Per step: observe -> every live robot's controller.step -> learn (after the command, as the node
-does) -> world.step. The episode ends when the world does (every robot reached or collided, or the
-scenario's duration), or, if asked (`stall_s`), early when every unfinished robot has stood still
+Per step: observe -> every live robot's inputs filed as the node files them (its odometries and,
+when one is due, its scan, paired by robot_agent.pairing) -> controller.step on the newest scan
+and odometry at the tick -> learn (after the command, as the node does) -> world.step. Under a
+realism profile the scan comes every few ticks and the odometry at its own rate, as over Zenoh.
+The episode ends when the world does (every robot reached or collided, or the scenario's duration),
+or, if asked (`stall_s`), early when every unfinished robot has stood still
 that long in a static scene (reported as a timeout, ended "stalled").
 
 This is the one in-process loop: the suite, the tests, the tuning script and the collision
@@ -26,7 +29,8 @@ import numpy as np
 
 from evaluation.outcomes import COLLIDED, SUCCESS, TIMEOUT
 from nmpc_lbf.processes import freeze_heap
-from nmpc_lbf.wire.codec import decode, encode
+from nmpc_lbf.wire.codec import decode, encode, header, seconds_from_key, stamp_key
+from robot_agent.pairing import ObservationPairer
 from robot_agent.ros_messages import pose_from_odom, safe_command, scan_from_msg
 from world_server import messages
 from world_server.scenario import Scenario
@@ -136,19 +140,40 @@ class EpisodeRun:
         return "\n".join(lines)
 
 
-def wire_observation(robot: str, observation, scenario: Scenario):
-    """(Scan, Pose) exactly as an agent decodes them from the world server's messages."""
-    scan_msg = messages.laser_scan(robot, observation, scenario.lidar, scenario.world.dt)
-    odom_msg = messages.odometry(robot, observation, "odom")
-    scan = scan_from_msg(decode(encode(scan_msg, messages.LASER_SCAN), messages.LASER_SCAN))
-    pose = pose_from_odom(decode(encode(odom_msg, messages.ODOMETRY), messages.ODOMETRY))
-    return scan, pose
+def wire_observation(robot: str, observation, scenario: Scenario, scan_time: float | None = None):
+    """(Scan or None, [Pose, ...]) exactly as an agent decodes them from the world server's
+    messages: the step's scan (None when none is due) and its odometries, oldest first."""
+    scan = None
+    if observation.ranges is not None:
+        scan_msg = messages.laser_scan(robot, observation, scenario.lidar, scan_time or scenario.world.dt)
+        scan = scan_from_msg(decode(encode(scan_msg, messages.LASER_SCAN), messages.LASER_SCAN))
+    poses = [
+        pose_from_odom(decode(encode(messages.odometry(robot, sample, "odom"), messages.ODOMETRY), messages.ODOMETRY))
+        for sample in observation.odometry
+    ]
+    return scan, poses
+
+
+def file_observation(pairer: ObservationPairer, robot: str, observation, world: World) -> None:
+    """File one step's odometries, then its scan, in the pairer as the node's callbacks do (the
+    world server publishes them in that order, and Zenoh keeps it)."""
+    scan, poses = wire_observation(robot, observation, world.scenario, world.scan_period)
+    for pose in poses:
+        pairer.add_odom(_key(pose.stamp), pose)
+    if scan is not None:
+        pairer.add_scan(_key(scan.stamp), scan)
+
+
+def _key(t: float) -> int:
+    return stamp_key(header(t).stamp)
 
 
 def controller_overrides(scenario: Scenario) -> dict:
     """The scenario's [agent] table with dt set to the world's, as the launcher passes it."""
     overrides = dict(scenario.agent)
     overrides.setdefault("dt", scenario.world.dt)
+    if scenario.realism.lidar_offset:
+        overrides.setdefault("lidar_offset", scenario.realism.lidar_offset)
     return overrides
 
 
@@ -183,6 +208,7 @@ def run_episode(
     method, variant = parse_method(method)
     overrides = {**controller_overrides(scenario), **variant, **(overrides or {})}
     controllers = {spec.name: build_controller(method, overrides, spec.goal) for spec in scenario.robots}
+    pairers = {name: ObservationPairer() for name in controllers}  # the node's defaults
     freeze_heap()
     tracks = {
         spec.name: RobotTrack(np.array(spec.start, float), np.array(spec.goal[:2], float), [tuple(spec.start)])
@@ -194,7 +220,7 @@ def run_episode(
     wall0 = time.perf_counter()
     try:
         while not world.finished and (until is None or world.t < until - 1e-9):
-            commands = _control_step(world, scenario, controllers, tracks, hooks)
+            commands = _control_step(world, controllers, pairers, tracks, hooks)
             events = world.step(commands)
             _record_step(world, events, tracks, incidents)
             if hooks.world_step(world, commands, events):
@@ -209,15 +235,17 @@ def run_episode(
     return EpisodeRun(metrics, tracks)
 
 
-def _control_step(world: World, scenario: Scenario, controllers: dict, tracks: dict, hooks: EpisodeHooks) -> dict:
+def _control_step(world: World, controllers: dict, pairers: dict, tracks: dict, hooks: EpisodeHooks) -> dict:
     observations = world.observe()
+    t = seconds_from_key(_key(world.t))  # the tick as the node reads it from `clock`
     commands = {}
     for name, controller in controllers.items():
         if world.has_collided(name):
             continue
-        scan, pose = wire_observation(name, observations[name], scenario)
+        file_observation(pairers[name], name, observations[name], world)
+        scan, scan_pose, _, pose = pairers[name].newest()
         t0 = time.perf_counter()
-        result = controller.step(scan, pose)
+        result = controller.step(scan, pose, scan_pose=scan_pose, t=t)
         commands[name] = safe_command(result.command)
         t_hook = time.perf_counter()
         hooks.robot_step(world, name, scan, pose, controller, result)

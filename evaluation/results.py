@@ -25,6 +25,7 @@ CSV_COLUMNS = (
     "index",
     "seed",
     "perturbation",
+    "realism",
     "method",
     "outcome",
     "robots",

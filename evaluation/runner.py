@@ -79,6 +79,7 @@ def base_row(task: Task) -> dict:
         "index": e.index,
         "seed": e.seed,
         "perturbation": e.perturbation,
+        "realism": e.scenario["world"].get("realism", "ideal"),
         "method": task.method,
     }
 

@@ -10,6 +10,7 @@ changes no other family's episodes) and its index.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import re
 import tomllib
@@ -22,6 +23,7 @@ from typing import Any
 import tomli_w
 
 from evaluation.families import KINDS, GenerationError, generate
+from world_server.realism import PROFILES as REALISM_PROFILES
 from world_server.scenario import Scenario, ScenarioError, parse_scenario, read_toml, value_kind
 
 FILE_KIND = "file"
@@ -114,7 +116,7 @@ class FamilySpec:
             data.setdefault("lidar", {})["noise_std"] = self.noise_std
         if self.agent:
             data.setdefault("agent", {}).update(copy.deepcopy(self.agent))
-        return {k: data[k] for k in ("world", "lidar", "agent", "obstacles", "robots") if k in data}
+        return {k: data[k] for k in ("world", "lidar", "realism", "agent", "obstacles", "robots") if k in data}
 
 
 @dataclass(frozen=True)
@@ -125,14 +127,19 @@ class Suite:
     path: Path
     families: tuple[FamilySpec, ...]
     perturbations: int = 0  # K: each episode runs as K seeded perturbations (0: once, as generated)
+    realism: str = ""  # the world's realism profile where an episode's scenario sets none ("": ideal)
 
-    def episodes(self, perturbations: int | None = None) -> list[Episode]:
+    def episodes(self, perturbations: int | None = None, realism: str | None = None) -> list[Episode]:
         """Every episode, family by family in file order, index by index; with K perturbations
-        (default: the suite's), each episode's K perturbed versions instead of the episode itself."""
+        (default: the suite's), each episode's K perturbed versions instead of the episode itself.
+        `realism` (a profile name) replaces every episode's; else the suite's applies where the
+        episode's scenario sets none."""
         from evaluation.perturbation import perturbed
 
         count = self.perturbations if perturbations is None else perturbations
         plain = [self.episode(family, index) for family in self.families for index in range(family.episodes)]
+        if realism or self.realism:
+            plain = [with_realism(episode, realism, self.realism) for episode in plain]
         if count == 0:
             return plain
         return [perturbed(episode, k) for episode in plain for k in range(count)]
@@ -150,6 +157,21 @@ class Suite:
         except ScenarioError as exc:
             raise SuiteError(str(self.path), family.key, f"episode {index} is not a valid scenario: {exc}") from exc
         return episode
+
+
+def with_realism(episode: Episode, replace_with: str | None, default: str) -> Episode:
+    """The episode with its world's realism profile replaced (or set where it has none)."""
+    scenario = copy.deepcopy(episode.scenario)
+    world = scenario["world"]
+    if replace_with:
+        world["realism"] = replace_with
+    elif "realism" not in world:
+        world["realism"] = default
+    try:
+        parse_scenario(scenario, source=f"{episode.id} realism {world['realism']}")
+    except ScenarioError as exc:
+        raise SuiteError(str(episode.suite), "realism", str(exc)) from exc
+    return dataclasses.replace(episode, scenario=scenario)
 
 
 def episode_seed(suite_seed: int, family: str, index: int) -> int:
@@ -186,17 +208,20 @@ class _Reader:
         head = data.get("suite", {})
         if not isinstance(head, dict):
             self.fail("suite", f"expected a table [suite], got {value_kind(head)}")
-        self.keys(head, "suite", ("name", "seed", "methods", "perturbations"))
+        self.keys(head, "suite", ("name", "seed", "methods", "perturbations", "realism"))
         name = self.name(head.get("name", self.path.stem), "suite.name")
         seed = self.integer(head.get("seed", 0), "suite.seed", 0)
         perturbations = self.integer(head.get("perturbations", 0), "suite.perturbations", 0)
+        realism = head.get("realism", "")
+        if realism and realism not in REALISM_PROFILES:
+            self.fail("suite.realism", f"expected one of {', '.join(REALISM_PROFILES)}, got {value_kind(realism)}")
         methods = self.methods(head.get("methods", list(DEFAULT_METHODS)), "suite.methods")
         tables = data.get("family")
         if not isinstance(tables, list) or not tables:
             self.fail("family", "expected at least one [[family]] table")
         families = [self.family(table, f"family[{i}]") for i, table in enumerate(tables)]
         self.unique_names(families)
-        suite = Suite(name, seed, methods, self.path, tuple(families), perturbations)
+        suite = Suite(name, seed, methods, self.path, tuple(families), perturbations, realism)
         for family in suite.families:  # a file family's overrides must leave a valid scenario: fail now, not later
             if family.kind == FILE_KIND:
                 for index in range(family.episodes):

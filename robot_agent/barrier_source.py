@@ -1,6 +1,7 @@
 """Where a controller's barrier comes from, behind one interface: learned, from the scan, or none.
 
-`read(scan, pose)` gives the barrier the NMPC solves with this step; `learn(scan, pose)` runs after
+`read(t, scan, scan_pose)` gives the barrier the NMPC solves with at time t (the newest scan and
+the LiDAR's pose when it was taken); `learn(scan, pose)` runs after
 the command is out (the learned source trains there, off the latency path; the others do nothing).
 - "learned" (nmpc_lbf, paper): the tanh network trained online on this robot's scans. Until the
   learner first trusts it the barrier is not ready and the robot is held still.
@@ -53,13 +54,13 @@ class LearnedBarrier:
         #: (stats, sample ms, train ms) of the last update; read() reports it once
         self.last_update: tuple[object, float, float] = (None, 0.0, 0.0)
 
-    def read(self, scan: Scan, pose: Pose) -> BarrierReading:
+    def read(self, t: float, scan: Scan, scan_pose: Pose) -> BarrierReading:
         stats, sample_ms, train_ms = self.last_update
         self.last_update = (stats, 0.0, 0.0)  # each update's times are reported once
         trusted = bool(self.learner.trusted)
         ready = bool(getattr(self.learner, "ready", trusted))  # trusted once: start-up is over
         stamp = self.snapshot.stamp
-        age = scan.stamp - stamp if math.isfinite(stamp) else math.inf
+        age = t - stamp if math.isfinite(stamp) else math.inf
         return BarrierReading(self.params if ready else None, trusted, ready, age, stats, sample_ms, train_ms)
 
     def learn(self, scan: Scan, pose: Pose) -> None:
@@ -107,10 +108,10 @@ class ScanBarrierSource(_NothingToLearn):
     def __init__(self, settings: ControllerSettings):
         self.model: BarrierModel = ScanBarrier(settings.scan_barrier, settings.sampling.delta)
 
-    def read(self, scan: Scan, pose: Pose) -> BarrierReading:
+    def read(self, t: float, scan: Scan, scan_pose: Pose) -> BarrierReading:
         t0 = time.perf_counter()
-        params = self.model.parameters(scan, pose)
-        return BarrierReading(params, True, True, 0.0, None, 1000 * (time.perf_counter() - t0), 0.0)
+        params = self.model.parameters(scan, scan_pose)
+        return BarrierReading(params, True, True, t - scan.stamp, None, 1000 * (time.perf_counter() - t0), 0.0)
 
 
 class NoBarrier(_NothingToLearn):
@@ -122,7 +123,7 @@ class NoBarrier(_NothingToLearn):
         # the NMPC still takes a model to build its (unused) parameters from
         self.model: BarrierModel = NetworkBarrier(tuple(settings.barrier.layer_sizes))
 
-    def read(self, scan: Scan, pose: Pose) -> BarrierReading:
+    def read(self, t: float, scan: Scan, scan_pose: Pose) -> BarrierReading:
         return BarrierReading(None, False, True, 0.0, None, 0.0, 0.0)
 
 

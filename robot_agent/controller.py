@@ -32,7 +32,7 @@ from robot_agent.barrier_source import BarrierReading, barrier_source
 from robot_agent.local_planner import LocalPlanner
 from robot_agent.nmpc import Nmpc, NmpcResult
 from robot_agent.nmpc_model import lookahead_state
-from robot_agent.observation import Pose, Scan, checked_goal
+from robot_agent.observation import Pose, Scan, checked_goal, sensor_pose
 from robot_agent.reference import ReferenceShaper, position_scale
 from robot_agent.safety_monitor import SafetyMonitor
 from robot_agent.settings import ControllerSettings
@@ -79,9 +79,8 @@ class Controller:
         self._goal_latch = GoalLatch(self.settings.reached_radius, self.settings.nmpc.e_ref)
         self._step = 0
         self._theta: float | None = None
-        #: a barrier older than this (s of scan time) is not used: the robot brakes instead
-        self.max_barrier_age_s = 2 * self.settings.nmpc.dt + 1e-9
         self.stale_brakes = 0
+        self._scan_stamp: float | None = None  # the stamp of the newest scan seen
         self._pending: tuple[Scan, Pose] | None = None  # the scan `learn` trains on
         self.plan_ms = 0.0  # wall time of the last local planner call, ms
         self.plan_cpu_ms = 0.0  # and its thread CPU time
@@ -136,34 +135,49 @@ class Controller:
         """Release the barrier's resources (a background thread, if any)."""
         self.barrier.close()
 
-    def step(self, scan: Scan, pose: Pose) -> StepResult:
-        """One control step: solve the NMPC with the newest barrier and return the command to apply.
+    def step(self, scan: Scan, pose: Pose, scan_pose: Pose | None = None, t: float | None = None) -> StepResult:
+        """One control step at time `t` (default: the scan's stamp): solve the NMPC from `pose`
+        (the newest odometry) with the newest barrier and return the command to apply.
 
-        The barrier used is the one trained on the previous scan (age Ts); this scan is kept for
-        `learn()`, which the caller runs after publishing the command (if it does not, the next
-        `step` runs it first). With train_before_solve this scan is learned first (age 0).
+        `scan` is the newest scan and `scan_pose` the odometry pose at its stamp (default `pose`);
+        a scan seen before (same stamp) is neither learned nor perceived again, so the control
+        rate is not tied to the scan rate. The barrier used is the one trained on the previous
+        scan; a new scan is kept for `learn()`, which the caller runs after publishing the command
+        (if it does not, the next `step` runs it first). With train_before_solve a new scan is
+        learned first.
         """
         t_start = time.perf_counter()
         check_finite_pose(pose)
+        scan_pose = sensor_pose(scan_pose or pose, self.settings.lidar_offset)
+        t = scan.stamp if t is None else t
+        new_scan = scan.stamp != self._scan_stamp
+        self._scan_stamp = scan.stamp
         self.learn()
-        if self.settings.train_before_solve:
-            self._pending = (scan, pose)
+        if self.settings.train_before_solve and new_scan:
+            self._pending = (scan, scan_pose)
             self.learn()
         theta = self._unwrap(pose.theta)
         axle = np.array([pose.x, pose.y, theta])
-        barrier = self.barrier.read(scan, pose)
+        barrier = self.barrier.read(t, scan, scan_pose)
         state = lookahead_state(pose.x, pose.y, theta, self.settings.nmpc.lookahead)
         goal_distance = self._goal_distance(axle)
         phase = self._goal_latch.phase(self.goal is not None, goal_distance, barrier.ready)
-        self._perceive(scan, pose)
-        stale = barrier.age_s > self.max_barrier_age_s
-        command, plan, solve = self._act(phase, stale, scan.stamp, axle, state, barrier.params, goal_distance)
-        if not self.settings.train_before_solve:
-            self._pending = (scan, pose)
+        if new_scan:
+            self._perceive(scan, scan_pose)
+        stale = barrier.age_s > self._max_barrier_age(scan)
+        command, plan, solve = self._act(phase, stale, t, axle, state, barrier.params, goal_distance)
+        if new_scan and not self.settings.train_before_solve:
+            self._pending = (scan, scan_pose)
         diagnostics = self._diagnostics(phase, stale, barrier, solve, state, goal_distance, t_start)
         self._step += 1
         result = self._result((_finite(command[0]), _finite(command[1])), plan, diagnostics)
-        return monitored(result, self.monitor, scan)
+        return monitored(result, self.monitor, scan, scan_pose, pose)
+
+    def _max_barrier_age(self, scan: Scan) -> float:
+        """A barrier older than one scan period plus Ts is not used (2 Ts when the scan comes
+        every period): the robot brakes instead."""
+        dt = self.settings.nmpc.dt
+        return max(scan.scan_time, dt) + dt + 1e-9
 
     # ---- one step's parts ----------------------------------------------------------------------
 

@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from robot_agent.dwa import choose, unicycle_arcs
-from robot_agent.observation import Pose, Scan, checked_goal
+from robot_agent.observation import Pose, Scan, checked_goal, sensor_pose
 from robot_agent.safety_monitor import SafetyMonitor
 from robot_agent.scan_barrier import scan_returns
 from robot_agent.settings import ControllerSettings
@@ -64,10 +64,12 @@ class DwaController:
     def close(self) -> None:
         """Nothing to release."""
 
-    def step(self, scan: Scan, pose: Pose) -> StepResult:
-        """One control step: the DWA's command for this scan and pose."""
+    def step(self, scan: Scan, pose: Pose, scan_pose: Pose | None = None, t: float | None = None) -> StepResult:
+        """One control step: the DWA's command for the newest scan (taken at `scan_pose`, default
+        `pose`) from the newest odometry `pose`; `t` is not needed (the window has no memory)."""
         t_start = time.perf_counter()
         check_finite_pose(pose)
+        scan_pose = sensor_pose(scan_pose or pose, self.settings.lidar_offset)
         s, dt = self.settings.dwa, self.settings.nmpc.dt
         goal_distance = math.hypot(pose.x - self.goal[0], pose.y - self.goal[1]) if self.goal else 0.0
         phase = self._goal_latch.phase(self.goal is not None, goal_distance)
@@ -75,7 +77,7 @@ class DwaController:
         solve_ms = 0.0
         if phase == PHASE_NAVIGATING:
             t0 = time.perf_counter()
-            returns, _ = scan_returns(scan, pose)
+            returns, _ = scan_returns(scan, scan_pose)
             choice = choose(s, (pose.x, pose.y, pose.theta), self._twist, self.goal[:2], returns, dt)
             solve_ms = 1000 * (time.perf_counter() - t0)
             command = choice.command
@@ -113,6 +115,7 @@ class DwaController:
             goal_distance_m=goal_distance,
         )
         self._step += 1
-        result = monitored(StepResult(command=(v, w), plan=plan, diagnostics=diagnostics), self.monitor, scan)
+        result = StepResult(command=(v, w), plan=plan, diagnostics=diagnostics)
+        result = monitored(result, self.monitor, scan, scan_pose, pose)
         self._twist = result.command  # the window is around what the base was told
         return result

@@ -4,14 +4,17 @@ A thin shell around a controller of robot_agent.methods (`--method`, default nmp
 only its own robot (every key under `--key-prefix NS/` if given):
 
     subscribes  <robot>/scan, <robot>/odom, <robot>/goal_pose, clock
-    publishes   <robot>/cmd_vel (TwistStamped stamped with the scan it answers, or a plain Twist
+    publishes   <robot>/cmd_vel (TwistStamped stamped with the control tick it answers, or a plain Twist
                 with --cmd-vel-type twist), <robot>/nmpc/plan, diagnostics, subgoal, local_path,
                 tracks, and barrier (~1 Hz, only for a learned barrier)
     declares    the liveliness token <robot>/agent once the solver is built ("agent ready")
 
 Callbacks only decode, validate (robot_agent.ros_messages) and file; one worker thread runs the
-control step on the newest complete observation (robot_agent.pairing), then `controller.learn()`.
-Each stamp is answered at most once; oversized, garbage and stale inputs are skipped with
+control step at every tick (robot_agent.pairing.ControlTicks): each `clock` tick at least 0.75 Ts
+after the last, or without a clock (a real robot) every Ts of wall time, stamped with the newest
+odometry. A step takes the newest odometry as the pose and the newest scan with the odometry at its
+stamp (robot_agent.pairing), then runs `controller.learn()`; so a 5 Hz LiDAR still gets 20 Hz
+control. Each tick is answered at most once; oversized, garbage and stale inputs are skipped with
 rate-limited warnings; a failed step brakes; SIGINT/SIGTERM brakes, then exits 0.
 docs/architecture.md ("The agent, one control step") has the details.
 """
@@ -34,7 +37,7 @@ from typing import Callable  # noqa: E402
 
 from nmpc_lbf.arguments import positive  # noqa: E402
 from nmpc_lbf.processes import freeze_heap, stop_event_on_signals  # noqa: E402
-from nmpc_lbf.wire.codec import decode, encode, seconds_from_stamp, stamp_key  # noqa: E402
+from nmpc_lbf.wire.codec import decode, encode, seconds_from_key, seconds_from_stamp, stamp_key  # noqa: E402
 from nmpc_lbf.wire.keys import GlobalKeys, RobotKeys, add_key_prefix_argument, key_prefix  # noqa: E402
 from nmpc_lbf.wire.limits import SizeLimit, SizeLimitError, add_size_limit_argument, parse_size_limits  # noqa: E402
 from nmpc_lbf.wire.session import (  # noqa: E402
@@ -45,7 +48,7 @@ from nmpc_lbf.wire.session import (  # noqa: E402
     open_session,
 )
 from robot_agent.observation import Pose, Scan  # noqa: E402
-from robot_agent.pairing import ObservationPairer, Throttled  # noqa: E402
+from robot_agent.pairing import ControlTicks, ObservationPairer, Throttled  # noqa: E402
 from robot_agent.ros_messages import (  # noqa: E402
     BARRIER,
     CLOCK_TYPE,
@@ -98,6 +101,8 @@ class NodeSettings:
     """Unpaired scans kept while waiting for their odometry."""
     odom_slots: int = 32
     """Recent odometries kept to pair scans with (about 1 s of a TurtleBot3's 30 Hz odometry)."""
+    input_wait_s: float = 0.5
+    """Wall time a tick waits for the odometry or scan its stream's period says is due by then."""
     pair_tolerance_s: float = 0.1
     """A scan whose nearest odometry is farther than this in stamp is skipped (with a warning)."""
     key_prefix: str = ""
@@ -139,6 +144,8 @@ class AgentNode:
         self.steps = 0
         self.cycle_cpu_start: float | None = None  # process CPU time at the start of the last control step
         self.dt = float(getattr(getattr(getattr(controller, "settings", None), "nmpc", None), "dt", 0.05))
+        self.ticks = ControlTicks(0.75 * self.dt)
+        self.waiting_since: tuple[int, float] | None = None  # (tick, wall time) waiting for its inputs
         self.token = None
         fast = dict(express=True)
         keys = self.keys
@@ -204,8 +211,10 @@ class AgentNode:
         if t < self.clock - self.settings.restart_jump_s:
             log.info("clock went back from %.2f to %.2f s: a new world, starting over", self.clock, t)
             self.pairer.forget()
+            self.ticks.forget()
             self.last_barrier_t = -math.inf
         self.clock = t
+        self.ticks.add(stamp_key(stamp))
 
     def _unpaired(self, scan_key: int, odom_key: int) -> None:
         self.warn(
@@ -231,21 +240,65 @@ class AgentNode:
         self.token = self.session.liveliness().declare_token(self.keys.agent_token)
 
     def _work(self) -> None:
+        next_timer = time.monotonic()
         while not self.stop.is_set():
-            observation = self.pairer.wait_newest(0.1)
-            if observation is None or self.stop.is_set():
+            timeout = 0.1
+            if self.clock == -math.inf:  # no clock (a real robot): tick every Ts of wall time
+                next_timer, timeout = self._timer_tick(next_timer)
+            tick = self.ticks.wait(timeout)
+            if tick is None or self.stop.is_set():
                 continue
-            key, scan, pose = observation
-            if key * 1e-9 < self.clock - self.settings.stale_after_s:
+            inputs = self.pairer.newest()
+            if inputs is None:  # no scan paired yet: the tick stays due
+                self.pairer.wait_pair(0.05)
+                continue
+            if not self._inputs_in(tick):
+                continue
+            if tick * 1e-9 < self.clock - self.settings.stale_after_s:
+                self.ticks.answer(tick)
                 self.warn(
-                    "stale",
-                    "observation %.3f s went stale (clock %.3f s) before its step: skipped",
-                    key * 1e-9,
-                    self.clock,
+                    "stale", "tick %.3f s went stale (clock %.3f s) before its step: skipped", tick * 1e-9, self.clock
                 )
                 continue
             self._apply_pending_goal()
-            self.control_step(key, scan, pose)
+            scan, scan_pose, _, pose = inputs
+            self.control_step(tick, scan, pose, scan_pose)
+            self.ticks.answer(tick)
+
+    def _inputs_in(self, tick: int) -> bool:
+        """Are the inputs stamped up to this tick in? Zenoh does not keep the order of messages on
+        different keys, so a tick can arrive before its odometry or scan: wait for those the streams'
+        own periods say are due (robot_agent.pairing.ObservationPairer.expects), up to
+        input_wait_s of wall time after the tick was first seen. That keeps lockstep runs exact."""
+        if self.pairer.expects(tick) is None:
+            self.waiting_since = None
+            return True
+        now = time.monotonic()
+        if self.waiting_since is None or self.waiting_since[0] != tick:
+            self.waiting_since = (tick, now)
+        if now - self.waiting_since[1] >= self.settings.input_wait_s:
+            self.warn(
+                "late_input",
+                "tick %.3f s: %s not in after %.2f s: going on without it",
+                tick * 1e-9,
+                self.pairer.expects(tick),
+                self.settings.input_wait_s,
+            )
+            self.waiting_since = None
+            return True
+        self.pairer.wait_input(0.005)
+        return False
+
+    def _timer_tick(self, next_timer: float) -> tuple[float, float]:
+        """Without a clock: at every Ts of wall time, a tick stamped with the newest odometry (if
+        it is new). Returns the next tick's time and how long to wait for it."""
+        now = time.monotonic()
+        if now >= next_timer:
+            newest = self.pairer.newest()
+            if newest is not None:
+                self.ticks.add(newest[2], min_gap_s=0.0)
+            next_timer = max(next_timer + self.dt, now)
+        return next_timer, max(0.0, min(0.1, next_timer - now))
 
     def _apply_pending_goal(self) -> None:
         with self.goal_lock:
@@ -256,10 +309,11 @@ class AgentNode:
             except Exception as exc:  # noqa: BLE001
                 self.warn("goal", "goal %s rejected: %s", goal, exc)
 
-    def control_step(self, key: int, scan: Scan, pose: Pose) -> None:
+    def control_step(self, key: int, scan: Scan, pose: Pose, scan_pose: Pose | None = None) -> None:
+        """The step of the tick stamped `key`: the newest scan (taken at `scan_pose`) and odometry `pose`."""
         cpu_ms = self._cycle_cpu_ms()
         try:
-            result = self.controller.step(scan, pose)
+            result = self.controller.step(scan, pose, scan_pose=scan_pose, t=seconds_from_key(key))
         except Exception as exc:  # noqa: BLE001 - brake rather than die or stay silent
             self.warn("step", "control step at %.3f s failed, braking: %r", key * 1e-9, exc)
             self.publish_command(key, (0.0, 0.0))
@@ -299,7 +353,7 @@ class AgentNode:
         return 0.0 if last is None else 1000.0 * (now - last)
 
     def learn(self) -> None:
-        """Train on the scan just answered, now that its command is out (off the latency path)."""
+        """Train on a new scan, now that its command is out (off the latency path)."""
         learn = getattr(self.controller, "learn", None)
         if learn is None:
             return
@@ -320,6 +374,7 @@ class AgentNode:
         """Stop the worker, send (0, 0) answering the newest observation seen, drop the token."""
         self.stop.set()
         self.pairer.close()
+        self.ticks.close()
         self.worker.join(join_timeout)
         for sub in self.subs:
             sub.undeclare()

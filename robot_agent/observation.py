@@ -21,6 +21,7 @@ class Scan:
     range_min: float
     range_max: float
     stamp: float  # seconds (simulation time), the observation's header stamp
+    scan_time: float = 0.0  # s between two scans, as the LaserScan says (0: not given)
 
     @property
     def angles(self) -> np.ndarray:
@@ -35,6 +36,14 @@ class Pose:
     y: float
     theta: float
     stamp: float = 0.0
+
+
+def sensor_pose(pose: Pose, offset: float) -> Pose:
+    """The LiDAR's pose when the axle is at `pose` and the LiDAR sits `offset` m ahead of it."""
+    if not offset:
+        return pose
+    c, s = math.cos(pose.theta), math.sin(pose.theta)
+    return Pose(pose.x + offset * c, pose.y + offset * s, pose.theta, pose.stamp)
 
 
 def checked_goal(goal) -> tuple[float, ...] | None:

@@ -1,5 +1,6 @@
-"""The agent's bookkeeping of its inputs, transport-free: which observation to answer next
-(ObservationPairer) and how often to complain about bad ones (Throttled).
+"""The agent's bookkeeping of its inputs, transport-free: each scan with the odometry at its stamp
+(ObservationPairer), when to run a control step (ControlTicks) and how often to complain about
+bad inputs (Throttled).
 
 Both are thread-safe: Zenoh callbacks file scans and odometries, the control thread takes the
 newest pair.
@@ -69,6 +70,7 @@ class ObservationPairer:
         self.scans: dict[int, Scan] = {}  # waiting for their odometry
         self.odoms: list[tuple[int, Pose]] = []  # the recent odometries, ascending stamps
         self.ready: tuple[int, Scan, Pose] | None = None
+        self.latest: tuple[int, Scan, Pose] | None = None  # the newest pair, kept for every tick
         self.answered = -1  # stamp key of the newest observation handed out
         self.newest_seen = -1  # stamp key of the newest scan or odom received
         self.far = 0  # scans skipped: no odometry within the tolerance
@@ -84,6 +86,7 @@ class ObservationPairer:
             while len(self.scans) > self.slots:
                 del self.scans[min(self.scans)]
             self._pair()
+            self.cond.notify_all()
             return True
 
     def add_odom(self, key: int, pose: Pose) -> bool:
@@ -96,6 +99,7 @@ class ObservationPairer:
             self.odoms.insert(i, (key, pose))
             del self.odoms[: -self.odom_slots]
             self._pair()
+            self.cond.notify_all()
             return True
 
     def _done(self, key: int) -> bool:
@@ -126,7 +130,7 @@ class ObservationPairer:
                 if self.on_far is not None:
                     self.on_far(key, odom[0])
                 return
-            self.ready = (key, scan, odom[1])
+            self.ready = self.latest = (key, scan, odom[1])
             self.cond.notify_all()
             return
 
@@ -140,14 +144,110 @@ class ObservationPairer:
                 self.answered = ready[0]
             return ready
 
+    def newest(self) -> tuple[Scan, Pose, int, Pose] | None:
+        """What a control tick uses: the newest paired scan, the pose at its stamp, and the
+        newest odometry's stamp key and pose; None before the first pair."""
+        with self.cond:
+            if self.latest is None or not self.odoms:
+                return None
+            odom_key, pose = self.odoms[-1]
+            return self.latest[1], self.latest[2], odom_key, pose
+
+    def expects(self, tick: int, tolerance: int = 1_000_000) -> str | None:
+        """What is due by a tick at `tick` (ns) and not in yet, from each stream's own period:
+        "odometry" when the newest odometry plus the last interval between two is not after the
+        tick, "scan" when the newest scan plus its scan_time is not; None when nothing is due."""
+        with self.cond:
+            if not self.odoms:
+                return "odometry"
+            newest = self.odoms[-1][0]
+            if len(self.odoms) >= 2:
+                due = newest + (newest - self.odoms[-2][0])
+            else:
+                due = newest if newest >= tick else tick
+            if newest < tick - tolerance and due <= tick + tolerance:
+                return "odometry"
+            scan_key = max([*self.scans, self.latest[0] if self.latest else -1])
+            if scan_key < 0:
+                return "scan"
+            scan = self.scans.get(scan_key) or self.latest[1]
+            period = round(scan.scan_time * 1e9)
+            if period > 0 and scan_key < tick - tolerance and scan_key + period <= tick + tolerance:
+                return "scan"
+            if scan_key in self.scans:  # in, but its odometry is not yet
+                return "odometry"
+            return None
+
+    def wait_input(self, timeout: float) -> None:
+        """Wait up to `timeout` s for the next scan or odometry (or close)."""
+        with self.cond:
+            if not self.closed:
+                self.cond.wait(timeout)
+
+    def wait_pair(self, timeout: float) -> None:
+        """Wait up to `timeout` s for a new pair (or close)."""
+        with self.cond:
+            if self.ready is None and not self.closed:
+                self.cond.wait(timeout)
+
     def forget(self) -> None:
         """A new world (its clock went back): answer its observations from scratch."""
         with self.cond:
             self.scans.clear()
             self.odoms.clear()
-            self.ready = None
+            self.ready = self.latest = None
             self.answered = -1
             self.newest_seen = -1
+
+    def close(self) -> None:
+        with self.cond:
+            self.closed = True
+            self.cond.notify_all()
+
+
+class ControlTicks:
+    """When the agent runs a control step: at each `clock` tick at least `min_gap_s` after the
+    last one answered (the world's clock ticks every Ts), so the control rate is Ts whatever the
+    scan rate. A tick stays due until it is answered (its inputs may still be on their way, or the
+    world re-publishes it while it waits). Thread-safe; stamp keys in ns as elsewhere.
+    """
+
+    def __init__(self, min_gap_s: float):
+        self.min_gap = round(min_gap_s * 1e9)
+        self.cond = threading.Condition()
+        self.due: int | None = None
+        self.answered = -1
+        self.closed = False
+
+    def add(self, key: int, min_gap_s: float | None = None) -> bool:
+        """A tick at `key`; False when it is too soon after the last one answered (`min_gap_s`
+        instead of the default; 0: any later key)."""
+        gap = self.min_gap if min_gap_s is None else max(1, round(min_gap_s * 1e9))
+        with self.cond:
+            if self.answered >= 0 and key < self.answered + gap:
+                return False
+            if self.due is None or key > self.due:
+                self.due = key
+                self.cond.notify_all()
+            return True
+
+    def wait(self, timeout: float) -> int | None:
+        """The due tick (not taken: call answer once done), waiting up to `timeout` s; None if none."""
+        with self.cond:
+            if self.due is None and not self.closed:
+                self.cond.wait(timeout)
+            return self.due
+
+    def answer(self, key: int) -> None:
+        with self.cond:
+            self.answered = max(self.answered, key)
+            if self.due is not None and self.due <= key:
+                self.due = None
+
+    def forget(self) -> None:
+        with self.cond:
+            self.due = None
+            self.answered = -1
 
     def close(self) -> None:
         with self.cond:

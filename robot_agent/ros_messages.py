@@ -100,6 +100,7 @@ def scan_from_msg(msg) -> Scan:
         range_min=float(msg.range_min),
         range_max=float(msg.range_max),
         stamp=seconds_from_stamp(msg.header.stamp),
+        scan_time=float(msg.scan_time) if math.isfinite(msg.scan_time) and msg.scan_time > 0 else 0.0,
     )
 
 

@@ -97,6 +97,15 @@ def free_length(points: np.ndarray, v: float, w: float, length: float, keep: flo
     return float(lengths[int(np.argmax(blocked))])  # the last sample before the first blocked one
 
 
+def returns_seen_from(scan: Scan, scan_pose: Pose, pose: Pose) -> np.ndarray:
+    """(n, 2) returns of a scan taken from `scan_pose` (the LiDAR's), in the frame of the axle at
+    `pose`: the robot has moved since the scan (a 5 Hz LiDAR's scan is up to 0.2 s old)."""
+    world, _ = scan_returns(scan, scan_pose)
+    c, s = math.cos(pose.theta), math.sin(pose.theta)
+    dx, dy = world[:, 0] - pose.x, world[:, 1] - pose.y
+    return np.column_stack([c * dx + s * dy, -s * dx + c * dy])
+
+
 class SafetyMonitor:
     """Slows or stops commands whose stopping path would bring the body within the margin of a return."""
 
@@ -127,18 +136,26 @@ class SafetyMonitor:
         room = max(0.0, length - committed)
         return a * (math.sqrt(hold * hold + 2.0 * room / a) - hold)
 
-    def check(self, scan: Scan, command: tuple[float, float]) -> MonitorVerdict:
-        """The command to publish for this scan, and what was done to it."""
+    def check(
+        self, scan: Scan, command: tuple[float, float], scan_pose: Pose | None = None, pose: Pose | None = None
+    ) -> MonitorVerdict:
+        """The command to publish for this scan, and what was done to it. `scan_pose` is the
+        LiDAR's pose when the scan was taken and `pose` the axle's now (both in the odometry
+        frame); without them the scan is taken at the axle, now."""
         t0 = time.perf_counter()
-        verdict = self._verdict(scan, float(command[0]), float(command[1]))
+        verdict = self._verdict(scan, float(command[0]), float(command[1]), scan_pose, pose)
         self.previous_v = verdict.command[0]
         self.last_ms = 1000.0 * (time.perf_counter() - t0)
         return verdict
 
-    def _verdict(self, scan: Scan, v: float, w: float) -> MonitorVerdict:
+    def _verdict(self, scan: Scan, v: float, w: float, scan_pose: Pose | None, pose: Pose | None) -> MonitorVerdict:
         if not self.settings.safety_monitor:
             return MonitorVerdict((v, w), ACTION_NONE, 1.0, 0.0)
-        points, ranges = scan_returns(scan, Pose(0.0, 0.0, 0.0))
+        if scan_pose is None or pose is None or scan_pose == pose:
+            points, ranges = scan_returns(scan, Pose(0.0, 0.0, 0.0))
+        else:
+            points = returns_seen_from(scan, scan_pose, pose)
+            ranges = np.hypot(points[:, 0], points[:, 1])
         clearance = float(ranges.min()) if len(ranges) else float(scan.range_max)
         clearance -= self.radius
         if v == 0.0:  # turning in place: the circular footprint does not move

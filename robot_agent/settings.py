@@ -84,6 +84,9 @@ class ControllerSettings:
     track, it backs up stall_backup_distance and plans afresh."""
     stall_backup_distance: float = 0.3
     """How far the stall recovery backs up, m (it ends after 2 s in any case)."""
+    lidar_offset: float = 0.0
+    """x of the LiDAR in the robot's base frame, m, where its rays start (TurtleBot3 Burger: -0.032).
+    The ideal world's LiDAR is at the axle; the launcher passes the world's realism offset."""
     train_before_solve: bool = False
     """The paper's order: sample and train on the new scan, then solve (latency = update + solve).
     False solves with the previous scan's barrier (age Ts) and trains after the command is out
@@ -92,6 +95,8 @@ class ControllerSettings:
     def __post_init__(self) -> None:
         if not (self.goal_align_weight >= 0 and self.goal_align_radius >= 0):
             raise SettingsError("goal_align_weight and goal_align_radius must be >= 0")
+        if not abs(self.lidar_offset) <= 0.1:
+            raise SettingsError(f"lidar_offset must be within the robot (|x| <= 0.1 m), got {self.lidar_offset}")
         if self.barrier_source not in ("learned", "scan", "none"):
             raise SettingsError(f"barrier_source must be 'learned', 'scan' or 'none', got {self.barrier_source!r}")
         if self.barrier_source == "none" and self.nmpc.barrier_condition:

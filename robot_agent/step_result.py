@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robot_agent.observation import Scan
+from robot_agent.observation import Pose, Scan
 from robot_agent.safety_monitor import SafetyMonitor
 from robot_agent.tracker import Track
 
@@ -88,10 +88,13 @@ class StepResult:
     tracks: tuple[Track, ...] = ()  # the moving obstacles the NMPC kept clear of in this step
 
 
-def monitored(result: StepResult, monitor: SafetyMonitor, scan: Scan) -> StepResult:
+def monitored(
+    result: StepResult, monitor: SafetyMonitor, scan: Scan, scan_pose: Pose | None = None, pose: Pose | None = None
+) -> StepResult:
     """The step's result with its command checked by the safety monitor, and what it did in the
-    diagnostics (the plan stays the one the controller chose)."""
-    verdict = monitor.check(scan, result.command)
+    diagnostics (the plan stays the one the controller chose). `scan_pose` (the LiDAR's when the
+    scan was taken) and `pose` (the axle's now) place an older scan's returns around the robot."""
+    verdict = monitor.check(scan, result.command, scan_pose, pose)
     diagnostics = dataclasses.replace(
         result.diagnostics,
         monitor_action=verdict.action,

@@ -183,7 +183,7 @@ class StandInController:
         self.threads.add(threading.current_thread().name)
         self.learned.append(self.steps[-1])
 
-    def step(self, scan, pose):
+    def step(self, scan, pose, scan_pose=None, t=None):
         self.threads.add(threading.current_thread().name)
         self.steps.append(scan.stamp)
         v = math.nan if self.goal[0] == 99 else self.goal[0]
@@ -399,17 +399,17 @@ def test_pairer_takes_the_nearest_odometry_once_a_later_one_is_in_and_skips_a_fa
 class PoseRecordingController(StandInController):
     def __init__(self):
         super().__init__()
-        self.poses = []
+        self.poses = []  # (scan stamp, the pose stamp paired with the scan, the odometry stamp solved from)
 
-    def step(self, scan, pose):
-        self.poses.append(pose.stamp)
+    def step(self, scan, pose, scan_pose=None, t=None):
+        self.poses.append((scan.stamp, scan_pose.stamp, pose.stamp))
         return super().step(scan, pose)
 
 
 @pytest.mark.integration
-def test_node_pairs_each_scan_with_the_nearest_odometry_of_a_faster_offset_stream(router, caplog):
+def test_node_without_a_clock_controls_every_ts_from_the_newest_odometry_and_pairs_scans_by_stamp(router, caplog):
     """A real robot through zenoh-bridge-ros2dds: odometry at 30 Hz stamped 7 ms off the scan's 5 Hz
-    grid, each scan arriving 60 ms after its stamp (after two newer odometries)."""
+    grid, each scan arriving 60 ms after its stamp (after two newer odometries), no `clock`."""
     keys = RobotKeys("tb3_7")
     controller = PoseRecordingController()
     odom_stamps = [0.007 + i / 30 for i in range(46)]  # 0.007 .. 1.507 s
@@ -429,16 +429,24 @@ def test_node_pairs_each_scan_with_the_nearest_odometry_of_a_faster_offset_strea
                 robot.put(keys.odom, encode(synthetic.odometry(t, t, 0.0, 0.0), ODOM))
             else:
                 robot.put(keys.scan, encode(synthetic.laser_scan(t, np.full(360, 2.0)), SCAN))
-        answered = [stamp_key(inbox.get(keys.cmd_vel, TWIST).header.stamp) for _ in scan_stamps]
-        assert answered == [stamp_key(header(t).stamp) for t in scan_stamps], "each scan answered, by its stamp"
-        for scan_t, pose_t in zip(controller.steps, controller.poses):
+        time.sleep(0.2)
+        answered = []
+        while not inbox.queues[keys.cmd_vel].empty():
+            answered.append(stamp_key(inbox.get(keys.cmd_vel, TWIST).header.stamp))
+        odom_keys = {stamp_key(header(t).stamp) for t in odom_stamps}
+        assert set(answered) <= odom_keys and answered == sorted(set(answered)), "each tick once, by its odometry"
+        assert len(answered) >= 15, f"control at Ts, not at the 5 Hz scan rate: {len(answered)} steps in 1.3 s"
+        assert {round(scan, 3) for scan, _, _ in controller.poses} >= {round(t, 3) for t in scan_stamps[:-1]}
+        for scan_t, pair_t, pose_t in controller.poses:
             nearest = min(odom_stamps, key=lambda t: abs(t - scan_t))
-            assert pose_t == pytest.approx(nearest, abs=1e-6), f"scan {scan_t}: pose {pose_t}, nearest {nearest}"
+            assert pair_t == pytest.approx(nearest, abs=1e-6), f"scan {scan_t}: paired with {pair_t}, nearest {nearest}"
+            assert pose_t >= pair_t - 1e-9, "the solve starts from the newest odometry"
 
-        # the odometry stops for 0.5 s: the scan in the gap is skipped with a warning, not answered
+        # the odometry stops for 0.5 s: the scan in the gap is skipped with a warning, never used
         with caplog.at_level("WARNING", logger="agent"):
             robot.put(keys.scan, encode(synthetic.laser_scan(1.8, np.full(360, 2.0)), SCAN))
             robot.put(keys.odom, encode(synthetic.odometry(2.1, 2.1, 0.0, 0.0), ODOM))
-            assert inbox.empty(keys.cmd_vel, wait=0.5)
+            time.sleep(0.5)
         assert agent.pairer.far == 1 and "pair-tolerance" in caplog.text
+        assert all(round(scan, 3) != 1.8 for scan, _, _ in controller.poses)
         agent.shutdown()

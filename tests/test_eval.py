@@ -171,20 +171,18 @@ def test_tiny_suite_end_to_end(tiny_suite, tmp_path):
 
 
 @pytest.mark.integration
-def test_in_process_episode_equals_the_real_runtime(tmp_path):
-    """Same scenario, same method: the in-process loop and `nmpc-lbf run` give the same trajectories."""
+@pytest.mark.parametrize("realism", ["ideal", "tb3_burger"])
+def test_in_process_episode_equals_the_real_runtime(tmp_path, realism):
+    """Same scenario, same method: the in-process loop and `nmpc-lbf run` give the same trajectories,
+    in the ideal world and at tb3_burger's mixed rates (a 5 Hz scan, 30 Hz odometry, 20 Hz control)."""
     scenario_path = REPO / "tests" / "data" / "two_robots.toml"
-    scenario = load_scenario(scenario_path)
+    scenario = load_scenario(scenario_path, realism)
     in_process = run_episode(scenario, "nmpc_lbf")
     out = tmp_path / "run"
-    code = subprocess.run(
-        [sys.executable, "-m", "nmpc_lbf.cli", "run", str(scenario_path), "--out", str(out), "--quiet"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=REPO,
-    ).returncode
-    assert code == 0
+    command = [sys.executable, "-m", "nmpc_lbf.cli", "run", str(scenario_path), "--out", str(out), "--quiet"]
+    run = subprocess.run([*command, "--realism", realism], capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert json.loads((out / "summary.json").read_text())["realism"] == realism
     suite_path = tmp_path / "one.toml"
     suite_path.write_text(f'[suite]\nname = "one"\n\n[[family]]\nkind = "file"\npaths = ["{scenario_path}"]\n')
     episode = load_suite(suite_path).episodes()[0]

@@ -9,7 +9,7 @@ import numpy as np
 from nmpc_lbf.wire.codec import default_msg, header, msg_class, stamp_from_seconds
 from world_server.geometry import Scene
 from world_server.scenario import ROBOT_RADIUS, LidarSettings, Scenario
-from world_server.sim import Event, Observation
+from world_server.sim import Event, Observation, OdomSample
 
 LASER_SCAN = "sensor_msgs/msg/LaserScan"
 ODOMETRY = "nav_msgs/msg/Odometry"
@@ -33,7 +33,8 @@ def _pose(x: float, y: float, yaw: float, z: float = 0.0):
     return msg_class("geometry_msgs/msg/Pose")(position=_point(x, y, z), orientation=quaternion_from_yaw(yaw))
 
 
-def laser_scan(robot: str, obs: Observation, lidar: LidarSettings, dt: float):
+def laser_scan(robot: str, obs: Observation, lidar: LidarSettings, scan_time: float):
+    """The scan of `obs` (which must have one); scan_time is the period between two scans, s."""
     inc = 2 * math.pi / lidar.rays
     return default_msg(
         LASER_SCAN,
@@ -41,15 +42,16 @@ def laser_scan(robot: str, obs: Observation, lidar: LidarSettings, dt: float):
         angle_min=0.0,
         angle_max=2 * math.pi - inc,
         angle_increment=inc,
-        scan_time=dt,
+        scan_time=scan_time,
         range_min=lidar.range_min,
         range_max=lidar.range_max,
         ranges=np.asarray(obs.ranges, np.float32),
     )
 
 
-def odometry(robot: str, obs: Observation, frame_id: str):
-    """Odometry of the axle centre: frame `<robot>/odom` for the agent, `map` for ground truth."""
+def odometry(robot: str, obs: Observation | OdomSample, frame_id: str):
+    """Odometry of the axle centre: frame `<robot>/odom` for the agent (from an OdomSample), `map`
+    for ground truth (from the Observation's true pose)."""
     x, y, yaw = obs.pose
     v, w = obs.twist
     pose = default_msg("geometry_msgs/msg/PoseWithCovariance", pose=_pose(x, y, yaw))
@@ -69,9 +71,10 @@ def clock(t: float):
     return msg_class(CLOCK_TYPE)(clock=stamp_from_seconds(t))
 
 
-def tf_message(t: float, observations: dict[str, Observation]):
-    """REP 105 frames with each robot's prefix: map -> <robot>/odom (identity: the odometry is
-    perfect) -> <robot>/base_footprint (the pose) -> <robot>/base_scan (the LiDAR on the axle)."""
+def tf_message(t: float, observations: dict[str, Observation], lidar_offset: float = 0.0):
+    """REP 105 frames with each robot's prefix: map -> <robot>/odom (the odometry's drift; identity
+    when it is perfect) -> <robot>/base_footprint (the newest odometry pose) -> <robot>/base_scan
+    (the LiDAR, `lidar_offset` m ahead of the axle)."""
     vec = msg_class("geometry_msgs/msg/Vector3")
     transform = msg_class("geometry_msgs/msg/TransformStamped")
 
@@ -87,12 +90,22 @@ def tf_message(t: float, observations: dict[str, Observation]):
 
     transforms = []
     for name, obs in observations.items():
+        odom = obs.odometry[-1].pose if obs.odometry else obs.pose
         transforms += [
-            edge("map", f"{name}/odom"),
-            edge(f"{name}/odom", f"{name}/base_footprint", *obs.pose),
-            edge(f"{name}/base_footprint", f"{name}/base_scan"),
+            edge("map", f"{name}/odom", *odom_correction(obs.pose, odom)),
+            edge(f"{name}/odom", f"{name}/base_footprint", *odom),
+            edge(f"{name}/base_footprint", f"{name}/base_scan", lidar_offset),
         ]
     return msg_class(TF_MESSAGE)(transforms=transforms)
+
+
+def odom_correction(true: tuple, odom: tuple) -> tuple[float, float, float]:
+    """The map -> odom transform (x, y, yaw) that takes the odometry pose onto the true one."""
+    if tuple(true) == tuple(odom):
+        return 0.0, 0.0, 0.0
+    yaw = true[2] - odom[2]
+    c, s = math.cos(yaw), math.sin(yaw)
+    return true[0] - (c * odom[0] - s * odom[1]), true[1] - (s * odom[0] + c * odom[1]), yaw
 
 
 def world_event(event: Event):

@@ -13,6 +13,9 @@ from pathlib import Path
 from typing import Any
 
 from nmpc_lbf.wire.keys import ROBOT_NAME
+from world_server.realism import FIELDS as REALISM_FIELDS
+from world_server.realism import PROFILES as REALISM_PROFILES
+from world_server.realism import RealismSettings, realism_problems, realism_profile
 
 # TurtleBot3 Burger
 ROBOT_RADIUS = 0.105  # m, footprint circle around the axle centre
@@ -104,6 +107,7 @@ class Scenario:
     obstacles: tuple[Obstacle, ...]
     robots: tuple[RobotSpec, ...]
     source: str = "<scenario>"
+    realism: RealismSettings = RealismSettings()  # [world] realism and [realism] (world_server.realism)
 
     @property
     def goal_tolerance(self) -> float:
@@ -126,9 +130,14 @@ def read_toml(path: Path, error: type[ScenarioError] = ScenarioError) -> dict:
         raise error(str(path), "<file>", f"is not valid TOML ({exc})") from exc
 
 
-def load_scenario(path: str | Path) -> Scenario:
+def load_scenario(path: str | Path, realism: str | None = None) -> Scenario:
+    """The scenario of a file; `realism` (a profile name) replaces its [world] realism, keeping
+    its [realism] table's fields on top."""
     path = Path(path)
-    return parse_scenario(read_toml(path), str(path))
+    data = read_toml(path)
+    if realism is not None and isinstance(data.get("world"), dict):
+        data["world"]["realism"] = realism
+    return parse_scenario(data, str(path))
 
 
 def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
@@ -197,15 +206,16 @@ class _Parser:
 
     # -- sections -------------------------------------------------------------------------
     def scenario(self, data: dict) -> Scenario:
-        self.table(data, "", ("world", "lidar", "agent", "obstacles", "robots"))
+        self.table(data, "", ("world", "lidar", "agent", "obstacles", "robots", "realism"))
         if "world" not in data:
             self.fail("world", "missing table [world]")
         world = self.world(data["world"])
         lidar = self.lidar(data.get("lidar", {}))
         agent = self.agent(data.get("agent", {}))
+        realism = self.realism(data["world"].get("realism", "ideal"), data.get("realism", {}), world.dt)
         obstacles = tuple(self.obstacle(o, i) for i, o in enumerate(self.array(data, "obstacles", 0)))
         robots = tuple(self.robot(r, i) for i, r in enumerate(self.array(data, "robots", 1)))
-        scenario = Scenario(world, lidar, agent, obstacles, robots, self.source)
+        scenario = Scenario(world, lidar, agent, obstacles, robots, self.source, realism)
         self.check_placement(scenario)
         return scenario
 
@@ -218,7 +228,7 @@ class _Parser:
         return value
 
     def world(self, data: Any) -> WorldSettings:
-        keys = ("name", "bounds", "dt", "duration", "seed", "mode", "walls")
+        keys = ("name", "bounds", "dt", "duration", "seed", "mode", "walls", "realism")
         self.table(data, "world", keys)
         if "bounds" not in data:
             self.fail("world.bounds", "missing: expected [xmin, ymin, xmax, ymax]")
@@ -256,6 +266,18 @@ class _Parser:
         if lidar.noise_std > lidar.range_max:
             self.fail("lidar.noise_std", f"expected at most range_max = {lidar.range_max} m, got {lidar.noise_std}")
         return lidar
+
+    def realism(self, profile: Any, data: Any, dt: float) -> RealismSettings:
+        """[world] realism (a profile name) with the [realism] table's fields on top."""
+        name = self.string(profile, "world.realism", tuple(REALISM_PROFILES))
+        self.table(data, "realism", REALISM_FIELDS)
+        overrides = {
+            key: self.number(value, f"realism.{key}", nonnegative=key != "lidar_offset") for key, value in data.items()
+        }
+        realism = realism_profile(name, overrides)
+        for key, message in realism_problems(realism, dt):
+            self.fail(f"realism.{key}", message)
+        return realism
 
     def agent(self, data: Any) -> dict:
         if not isinstance(data, dict):

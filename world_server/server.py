@@ -43,6 +43,7 @@ from nmpc_lbf.wire.keys import GlobalKeys, add_key_prefix_argument
 from nmpc_lbf.wire.limits import SizeLimit, SizeLimitError, add_size_limit_argument, parse_size_limits
 from nmpc_lbf.wire.session import DEFAULT_ENDPOINT, add_config_argument, declare_publisher, endpoint_of, open_session
 from world_server import messages as msgs
+from world_server.realism import PROFILES as REALISM_PROFILES
 from world_server.scenario import Scenario, ScenarioError, load_scenario
 from world_server.sim import RUN_FINISHED, Event, World
 
@@ -190,20 +191,25 @@ class WorldServer:
 
     # -- publishing -----------------------------------------------------------------------
     def publish_sensors(self) -> None:
-        """scan and odom of the current step (also what is re-published while waiting)."""
-        lidar, dt = self.scenario.lidar, self.world.dt
+        """odom and scan of the current step, then `clock` (also what is re-published while waiting).
+
+        The clock goes last: an agent ticks on it, and Zenoh keeps the order of one session's
+        messages on a link, so by then the tick's odometry and scan are in."""
+        lidar, scan_time = self.scenario.lidar, self.world.scan_period
         for name, obs in self.world.observe().items():
-            self.pub[name, "scan"].put(encode(msgs.laser_scan(name, obs, lidar, dt), msgs.LASER_SCAN))
-            self.pub[name, "odom"].put(encode(msgs.odometry(name, obs, f"{name}/odom"), msgs.ODOMETRY))
+            for sample in obs.odometry:
+                self.pub[name, "odom"].put(encode(msgs.odometry(name, sample, f"{name}/odom"), msgs.ODOMETRY))
+            if obs.ranges is not None:
+                self.pub[name, "scan"].put(encode(msgs.laser_scan(name, obs, lidar, scan_time), msgs.LASER_SCAN))
+        self.clock_pub.put(encode(msgs.clock(self.world.t), msgs.CLOCK_TYPE))
 
     def publish_step(self) -> None:
         world = self.world
         t = world.t
-        self.clock_pub.put(encode(msgs.clock(t), msgs.CLOCK_TYPE))
         observations = world.observe()
         for name, obs in observations.items():
             self.pub[name, "ground_truth"].put(encode(msgs.odometry(name, obs, "map"), msgs.ODOMETRY))
-        self.tf_pub.put(encode(msgs.tf_message(t, observations), msgs.TF_MESSAGE))
+        self.tf_pub.put(encode(msgs.tf_message(t, observations, world.realism.lidar_offset), msgs.TF_MESSAGE))
         if world.step_index % self.marker_every == 0:
             self.markers_pub.put(encode(msgs.markers(t, self.scenario, world.scene), msgs.MARKER_ARRAY))
         self.publish_sensors()
@@ -219,15 +225,17 @@ class WorldServer:
     # -- the loop -------------------------------------------------------------------------
     def run(self) -> int:
         world = self.world
-        self.publish_events([Event("world_started", detail=f"{self.scenario.world.name} {self.settings.mode}")])
+        detail = f"{self.scenario.world.name} {self.settings.mode} realism={world.realism.describe()}"
+        self.publish_events([Event("world_started", detail=detail)])
         print("world ready", flush=True)
         log.info(
-            "scenario %s: %d robots, dt %.3f s, duration %.1f s, mode %s",
+            "scenario %s: %d robots, dt %.3f s, duration %.1f s, mode %s, realism %s",
             self.scenario.world.name,
             len(world.names),
             world.dt,
             self.scenario.world.duration,
             self.settings.mode,
+            world.realism.describe(),
         )
         next_tick = time.monotonic()
         while not world.finished and not self.stop.is_set():
@@ -405,6 +413,12 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         help="seed of the LiDAR noise (default: the scenario's world.seed)",
     )
     parser.add_argument(
+        "--realism",
+        choices=sorted(REALISM_PROFILES),
+        default=None,
+        help="realism profile, e.g. tb3_burger (default: the scenario's world.realism, itself ideal by default)",
+    )
+    parser.add_argument(
         "--cmd-vel-type",
         choices=sorted(CMD_VEL_TYPES),
         default=d.cmd_vel_type,
@@ -421,7 +435,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 
 def scenario_with_overrides(args: argparse.Namespace) -> Scenario:
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, args.realism)
     changes = {}
     if args.duration is not None:
         if not args.duration > 0:

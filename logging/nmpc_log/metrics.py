@@ -263,6 +263,7 @@ def summarize(run: RunData, settings: MetricSettings = MetricSettings()) -> dict
     return {
         "scenario": str(info.get("scenario") or info.get("name") or "unknown"),
         "mode": str(info.get("mode") or "unknown"),
+        "realism": str(info.get("realism") or "ideal"),  # every world before the profiles was ideal
         "sim_time_s": round(float(sim), 4),
         "wall_time_s": round(float(wall), 4),
         "success": bool(all_reached and total_collisions == 0),

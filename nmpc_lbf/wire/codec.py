@@ -91,6 +91,12 @@ def stamp_key(stamp) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
+def seconds_from_key(key: int) -> float:
+    """The seconds of a stamp key, exactly as seconds_from_stamp gives them for its stamp."""
+    sec, nanosec = divmod(key, 1_000_000_000)
+    return sec + nanosec * 1e-9
+
+
 def header(t: float, frame_id: str = ""):
     return msg_class("std_msgs/msg/Header")(stamp=stamp_from_seconds(t), frame_id=frame_id)
 
