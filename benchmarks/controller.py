@@ -81,8 +81,11 @@ def _ray_cast(x: float, y: float, theta: float, circles: np.ndarray) -> np.ndarr
     return ranges.astype(np.float32)
 
 
-def generate_sequence(steps: int, seed: int = 0) -> Sequence:
-    """Scans and poses of a robot weaving through seeded circles; obstacles 0.3-0.7 m off its path."""
+def generate_sequence(steps: int, seed: int = 0, scan_period: float = DT) -> Sequence:
+    """Scans and poses of a robot weaving through seeded circles; obstacles 0.3-0.7 m off its path.
+    A pose every DT; a new scan every `scan_period` (a multiple of DT: 0.2 is a 5 Hz LiDAR), the
+    newest one repeated in between, as the agent sees them under the tb3_burger profile."""
+    every = max(1, round(scan_period / DT))
     rng = np.random.default_rng(seed)
     path = np.array([_path_pose(k, steps) for k in range(steps)])
     circles = []
@@ -96,7 +99,12 @@ def generate_sequence(steps: int, seed: int = 0) -> Sequence:
     scans, poses = [], []
     for k, (x, y, theta) in enumerate(path):
         stamp = round(k * DT, 6)
-        scans.append(Scan(_ray_cast(x, y, theta, circles), 0.0, 2 * math.pi / RAYS, RANGE_MIN, RANGE_MAX, stamp))
+        if k % every == 0:
+            ranges = _ray_cast(x, y, theta, circles)
+            scan_time = 0.0 if every == 1 else every * DT
+            scans.append(Scan(ranges, 0.0, 2 * math.pi / RAYS, RANGE_MIN, RANGE_MAX, stamp, scan_time))
+        else:
+            scans.append(scans[-1])
         poses.append(Pose(float(x), float(y), float(theta), stamp))
     x_end, y_end, _ = _path_pose(steps + 40, steps)
     return Sequence(scans, poses, (x_end, y_end))
@@ -131,7 +139,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
         for scan, pose in zip(sequence.scans, sequence.poses):
             updates = controller.updates
             p0, c0, t0 = time.process_time(), time.thread_time(), time.perf_counter()
-            result = controller.step(scan, pose)
+            result = controller.step(scan, pose, t=pose.stamp)
             c1, t1 = time.thread_time(), time.perf_counter()
             controller.learn()
             c2, t2, p2 = time.thread_time(), time.perf_counter(), time.process_time()
@@ -368,6 +376,14 @@ def main(argv: list[str]) -> int:
         "--scene-seed", type=int, default=0, help="seed of the generated obstacle field (default: %(default)s)"
     )
     parser.add_argument(
+        "--scan-period",
+        type=float,
+        default=DT,
+        metavar="S",
+        help="a new scan every S s, a multiple of the 0.05 s step (0.2: the 5 Hz LiDAR of tb3_burger) "
+        "(default: %(default)s)",
+    )
+    parser.add_argument(
         "--compare-paper",
         action="store_true",
         help="also run the paper's configuration (full batch, 20 epochs, train then solve) and print ratios",
@@ -420,9 +436,12 @@ def main(argv: list[str]) -> int:
     import torch
 
     torch.set_num_threads(1)
-    sequence = generate_sequence(args.steps, args.scene_seed)
+    if not (args.scan_period >= DT - 1e-9 and abs(args.scan_period / DT - round(args.scan_period / DT)) < 1e-6):
+        parser.error(f"--scan-period must be a multiple of {DT} s")
+    sequence = generate_sequence(args.steps, args.scene_seed, args.scan_period)
     print(
-        f"bench controller: {args.steps} steps, {RAYS} rays, Np={settings.nmpc.horizon}, solver=ipopt, one thread",
+        f"bench controller: {args.steps} steps, {RAYS} rays, a scan every {args.scan_period:g} s, "
+        f"Np={settings.nmpc.horizon}, solver=ipopt, one thread",
         flush=True,
     )
     configs = {"default": settings}

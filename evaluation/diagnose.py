@@ -120,10 +120,13 @@ def _lookahead(poses: np.ndarray, a: float) -> np.ndarray:
 def _visible_gap(world: World, observation, i: int) -> float:
     """Scan's minimum within +-5 degrees of the nearest other robot's bearing minus the true distance
     from the axle to that robot's surface: about 0 when it is seen, > 0 when something hides it
-    (never < 0 by more than the ray spacing: a nearer return would be a nearer surface)."""
+    (never < 0 by more than the ray spacing: a nearer return would be a nearer surface); NaN at a
+    step without a scan."""
     p = world.poses
     if len(p) < 2:
         return 0.0
+    if observation.ranges is None:  # no scan at this step (a realism profile's slower LiDAR)
+        return math.nan
     d = np.hypot(*(p[:, :2] - p[i, :2]).T)
     d[i] = np.inf
     j = int(np.argmin(d))
@@ -447,7 +450,7 @@ def _robot_motion(trace: Trace, r: int, q: int, step: int, window: float) -> dic
         "min_pred_h": float(trace.min_pred_h[k, r]),
         "age": float(trace.age[k, r]),
         "detour": float(trace.detour[k, r]),
-        "visible_gap": float(np.max(trace.visible_gap[late, r], initial=0.0)),
+        "visible_gap": float(np.nanmax(trace.visible_gap[late, r], initial=0.0)),
         # how far q came toward r during the barrier's age, and during the last step
         "other_moved_lag": float(np.dot(centres[k, q] - centres[ks, q], _toward(centres, q, r, ks))),
         "other_moved_step": float(np.dot(centres[step, q] - centres[k, q], _toward(centres, q, r, k))),

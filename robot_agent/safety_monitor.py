@@ -4,8 +4,10 @@ Independent of the NMPC and of the learned barrier, as Nav2's collision_monitor 
 the robot's footprint (a circle of the robot's radius plus a margin around the axle) is swept
 along the command's arc for as far as the base goes before it stands still: the previous command
 runs on for the latency, then this one for one control period, then the base brakes at its
-acceleration limit. If a return of the current scan is in the way, the command is scaled (v and w
-together, so the arc stays the same) to the largest fraction whose stopping path is clear; below
+acceleration limit (from the faster of the two: a base slowing down to the new command cannot
+brake faster than that limit either). If a return of the current scan is in the way, the command
+is scaled (v and w together, so the arc stays the same) to the largest fraction whose stopping
+path is clear; below
 a crawl its v is stopped and its w kept (turning in place moves no part of a circular footprint).
 It never adds motion of its own.
 
@@ -125,16 +127,22 @@ class SafetyMonitor:
         along = self.previous_v * math.copysign(1.0, v)  # negative: it was moving the other way
         return max(0.0, along) * self.settings.monitor_latency_s
 
-    def stopping_length(self, speed: float, committed: float = 0.0) -> float:
+    def stopping_length(self, speed: float, committed: float = 0.0, previous: float = 0.0) -> float:
         """Path length the axle covers before it stands still: `committed`, then `speed` m/s held
-        for one control period, then braking."""
-        return committed + speed * self.dt + speed * speed / (2.0 * self.settings.monitor_decel)
+        for one control period, then braking; from `previous` m/s (the base's speed now along this
+        direction) it cannot brake faster than the limit, whatever the new command says."""
+        top = max(speed, previous)
+        return committed + speed * self.dt + top * top / (2.0 * self.settings.monitor_decel)
 
-    def allowed_speed(self, length: float, committed: float = 0.0) -> float:
-        """The largest speed whose stopping length is `length` m (0 if `committed` alone exceeds it)."""
+    def allowed_speed(self, length: float, committed: float = 0.0, previous: float = 0.0) -> float:
+        """The largest speed whose stopping length is `length` m (0 if `committed` and braking from
+        `previous` alone exceed it)."""
         a, hold = self.settings.monitor_decel, self.dt
         room = max(0.0, length - committed)
-        return a * (math.sqrt(hold * hold + 2.0 * room / a) - hold)
+        fast = a * (math.sqrt(hold * hold + 2.0 * room / a) - hold)
+        if fast >= previous:
+            return fast
+        return max(0.0, min(previous, (room - previous * previous / (2.0 * a)) / hold))
 
     def check(
         self, scan: Scan, command: tuple[float, float], scan_pose: Pose | None = None, pose: Pose | None = None
@@ -161,12 +169,13 @@ class SafetyMonitor:
         if v == 0.0:  # turning in place: the circular footprint does not move
             return MonitorVerdict((v, w), ACTION_NONE, 1.0, clearance)
         committed = self.committed_length(v)
-        length = self.stopping_length(abs(v), committed)
+        previous = max(0.0, self.previous_v * math.copysign(1.0, v))
+        length = self.stopping_length(abs(v), committed, previous)
         free = free_length(points, v, w, length, self.keep)
         if free >= length:
             return MonitorVerdict((v, w), ACTION_NONE, 1.0, clearance)
         self.interventions += 1
-        speed = self.allowed_speed(free, committed)
+        speed = self.allowed_speed(free, committed, previous)
         if speed < _CRAWL:
             return MonitorVerdict((0.0, w), ACTION_STOP, 0.0, clearance)
         scale = speed / abs(v)

@@ -138,3 +138,27 @@ def test_resume_refuses_rows_made_with_another_number_of_perturbations(tmp_path)
     with pytest.raises(ValueError, match="2 perturbations, this sweep has 3"):
         resumable(tmp_path, 3)
     resumable(tmp_path / "fresh", 3)  # nothing there yet
+
+
+def test_a_suite_realism_applies_where_an_episode_sets_none_and_a_bad_one_is_an_error(tmp_path):
+    suite = load_suite(suite_file(tmp_path, 'realism = "tb3_burger"'))
+    assert {e.scenario["world"]["realism"] for e in suite.episodes()} == {"tb3_burger"}
+    assert {e.scenario["world"]["realism"] for e in suite.episodes(realism="ideal")} == {"ideal"}
+    with pytest.raises(SuiteError, match="suite.realism"):
+        load_suite(suite_file(tmp_path, 'realism = "tb3_waffle"'))
+
+
+def test_eval_realism_runs_the_perturbed_episodes_under_the_profile_end_to_end(tmp_path):
+    out = tmp_path / "out"
+    done = subprocess.run(
+        [sys.executable, "-m", "nmpc_lbf.cli", "eval", str(suite_file(tmp_path)), "--out", str(out)]
+        + ["--perturb", "2", "--realism", "tb3_burger", "--quiet", "--rerun-failures", "0", "--workers", "1"],
+        capture_output=True, text=True, timeout=600, cwd=REPO,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr
+    rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert len(rows) == 4 and {r["realism"] for r in rows} == {"tb3_burger"}
+    assert json.loads((out / "eval.json").read_text())["realism"] == "tb3_burger"
+    for row in rows:
+        if row["outcome"] != "success":  # its scenario file runs under the same profile
+            assert load_scenario(out / "failures" / row["episode"] / "scenario.toml").realism.profile == "tb3_burger"

@@ -25,6 +25,7 @@ from nmpc_log.synthetic import (
 TOP_KEYS = [
     "scenario",
     "mode",
+    "realism",
     "sim_time_s",
     "wall_time_s",
     "success",
@@ -254,6 +255,8 @@ def test_world_started_detail_forms():
     assert parse_detail("scenario2_four_robots lockstep") == {"scenario": "scenario2_four_robots", "mode": "lockstep"}
     assert parse_detail("s1 realtime e_ref=0.15") == {"scenario": "s1", "mode": "realtime", "e_ref": "0.15"}
     assert parse_detail('{"scenario": "a", "mode": "lockstep"}') == {"scenario": "a", "mode": "lockstep"}
+    detail = parse_detail("doorway lockstep realism=tb3_burger scan_period=0.2 cmd_latency=0.05")
+    assert (detail["scenario"], detail["mode"], detail["realism"]) == ("doorway", "lockstep", "tb3_burger")
     assert parse_detail("") == {}
 
 

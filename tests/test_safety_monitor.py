@@ -218,3 +218,16 @@ def test_the_dwa_controller_runs_it_and_its_window_follows_the_command_sent():
     assert d.monitor_clearance_m == pytest.approx(0.2 - ROBOT_RADIUS, abs=1e-6)
     assert d.monitor_action in (ACTION_SLOW, ACTION_STOP) and d.monitor_interventions_total == 1
     assert controller._twist == result.command
+
+
+@pytest.mark.parametrize("previous", [0.0, 0.1, 0.22])
+def test_a_base_slowing_down_brakes_from_its_speed_now_and_allowed_speed_inverts_the_stopping_length(previous):
+    mon = SafetyMonitor(SafetyMonitorSettings(), 0.05)
+    a = mon.settings.monitor_decel
+    assert mon.stopping_length(0.05, 0.0, 0.22) == pytest.approx(0.05 * 0.05 + 0.22**2 / (2 * a))
+    for length in (0.005, 0.02, 0.03, 0.05, 0.1):
+        speed = mon.allowed_speed(length, 0.0, previous)
+        if speed > 0:
+            assert mon.stopping_length(speed, 0.0, previous) == pytest.approx(length, abs=1e-12)
+        else:
+            assert mon.stopping_length(0.0, 0.0, previous) >= length - 1e-12, "not even braking now fits"
