@@ -312,16 +312,29 @@ def suite_perturbations(suite, args: argparse.Namespace) -> int:
     return suite.perturbations if args.perturb is None else args.perturb
 
 
-def resumable(out: Path, perturbations: int) -> None:
-    """ValueError if out/'s rows were made with another number of perturbations (--resume would mix them)."""
+def resumable(out: Path, perturbations: int, realism: str = "ideal") -> None:
+    """ValueError if out/'s rows were made with another number of perturbations or another realism
+    profile (--resume would mix them)."""
     manifest = out / "eval.json"
     if manifest.exists():
-        before = json.loads(manifest.read_text()).get("perturbations", 0)
+        info = json.loads(manifest.read_text())
+        before = info.get("perturbations", 0)
         if before != perturbations:
             raise ValueError(
                 f"{out} was run with {before} perturbations, this sweep has {perturbations}: "
                 "resume with the same --perturb, or use another --out"
             )
+        profile = info.get("realism", "ideal")
+        if profile != realism:
+            raise ValueError(
+                f"{out} was run under realism {profile}, this sweep is {realism}: "
+                "resume with the same --realism, or use another --out"
+            )
+
+
+def sweep_realism(suite, args: argparse.Namespace) -> str:
+    """The realism profile of this sweep: --realism, else the suite's, else ideal."""
+    return args.realism or suite.realism or "ideal"
 
 
 def write_manifest(out: Path, args: argparse.Namespace, suite, methods, families, tasks: int) -> None:
@@ -334,7 +347,7 @@ def write_manifest(out: Path, args: argparse.Namespace, suite, methods, families
         "families": list(families),
         "tasks": tasks,
         "perturbations": suite_perturbations(suite, args),
-        "realism": args.realism or suite.realism or "ideal",
+        "realism": sweep_realism(suite, args),
         "transport": args.transport,
         "workers": args.workers,
         "dask": args.dask,
@@ -359,7 +372,7 @@ def run_suite(args: argparse.Namespace) -> int:
     out = args.out
     if args.resume:
         try:
-            resumable(out, suite_perturbations(suite, args))
+            resumable(out, suite_perturbations(suite, args), sweep_realism(suite, args))
         except ValueError as exc:
             print(f"nmpc-lbf eval: {exc}", file=sys.stderr)
             return EXIT_USAGE

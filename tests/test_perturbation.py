@@ -138,6 +138,8 @@ def test_resume_refuses_rows_made_with_another_number_of_perturbations(tmp_path)
     with pytest.raises(ValueError, match="2 perturbations, this sweep has 3"):
         resumable(tmp_path, 3)
     resumable(tmp_path / "fresh", 3)  # nothing there yet
+    with pytest.raises(ValueError, match="realism ideal, this sweep is tb3_burger"):
+        resumable(tmp_path, 2, "tb3_burger")
 
 
 def test_a_suite_realism_applies_where_an_episode_sets_none_and_a_bad_one_is_an_error(tmp_path):
