@@ -248,11 +248,11 @@ class AgentNode:
             tick = self.ticks.wait(timeout)
             if tick is None or self.stop.is_set():
                 continue
-            inputs = self.pairer.newest()
+            if self.clock != -math.inf and not self._inputs_in(tick):
+                continue  # a simulated clock's tick: its odometry or scan is still on its way
+            inputs = self.pairer.newest()  # after the wait: what came meanwhile counts
             if inputs is None:  # no scan paired yet: the tick stays due
                 self.pairer.wait_pair(0.05)
-                continue
-            if not self._inputs_in(tick):
                 continue
             if tick * 1e-9 < self.clock - self.settings.stale_after_s:
                 self.ticks.answer(tick)
@@ -269,7 +269,8 @@ class AgentNode:
         """Are the inputs stamped up to this tick in? Zenoh does not keep the order of messages on
         different keys, so a tick can arrive before its odometry or scan: wait for those the streams'
         own periods say are due (robot_agent.pairing.ObservationPairer.expects), up to
-        input_wait_s of wall time after the tick was first seen. That keeps lockstep runs exact."""
+        input_wait_s of wall time after the tick was first seen. That keeps lockstep runs exact.
+        Only for `clock` ticks: without a clock (a real robot) a tick goes with what is in."""
         if self.pairer.expects(tick) is None:
             self.waiting_since = None
             return True
