@@ -164,3 +164,14 @@ def test_eval_realism_runs_the_perturbed_episodes_under_the_profile_end_to_end(t
     for row in rows:
         if row["outcome"] != "success":  # its scenario file runs under the same profile
             assert load_scenario(out / "failures" / row["episode"] / "scenario.toml").realism.profile == "tb3_burger"
+    # two sweeps' rows side by side, the profile in the method's name (scripts/merge_sweeps.py)
+    ideal = tmp_path / "ideal"
+    ideal.mkdir()
+    (ideal / "results.jsonl").write_text("".join(json.dumps({**r, "realism": "ideal"}) + "\n" for r in rows))
+    merged = subprocess.run(
+        [sys.executable, "scripts/merge_sweeps.py", "--out", str(tmp_path / "both"), str(ideal), str(out)],
+        capture_output=True, text=True, timeout=300, cwd=REPO,
+    )  # fmt: skip
+    assert merged.returncode == 0, merged.stderr
+    summary = json.loads((tmp_path / "both" / "summary.json").read_text())
+    assert summary["methods"] == ["no_barrier:safety_monitor=true", "no_barrier:safety_monitor=true @tb3_burger"]
