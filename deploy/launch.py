@@ -131,7 +131,7 @@ def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf", re
     `realism` replaces the scenario's profile (the agents get its LiDAR offset, as a robot's TF would)."""
     from robot_agent.methods import method_settings
     from robot_agent.settings_error import SettingsError
-    from world_server.scenario import ScenarioError, load_scenario
+    from world_server.scenario import ScenarioError, agent_realism, load_scenario
 
     if not scenario_path.is_file():
         raise LaunchError(f"scenario file {scenario_path} does not exist")
@@ -149,8 +149,7 @@ def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf", re
         if not abs(agent_dt - world_dt) <= 1e-12:  # NaN too
             raise LaunchError(f"{scenario_path}: [agent] dt = {overrides['dt']} must equal [world] dt = {world_dt}")
     overrides.setdefault("dt", world_dt)
-    if scenario.realism.lidar_offset:
-        overrides.setdefault("lidar_offset", scenario.realism.lidar_offset)
+    overrides = {**agent_realism(scenario), **overrides}
     try:
         method_settings(method, overrides)
     except (SettingsError, ValueError) as exc:

@@ -33,7 +33,7 @@ from nmpc_lbf.wire.codec import decode, encode, header, seconds_from_key, stamp_
 from robot_agent.pairing import ObservationPairer
 from robot_agent.ros_messages import pose_from_odom, safe_command, scan_from_msg
 from world_server import messages
-from world_server.scenario import Scenario
+from world_server.scenario import Scenario, agent_realism
 from world_server.sim import COLLISION, GOAL_REACHED, World
 
 
@@ -172,9 +172,7 @@ def controller_overrides(scenario: Scenario) -> dict:
     """The scenario's [agent] table with dt set to the world's, as the launcher passes it."""
     overrides = dict(scenario.agent)
     overrides.setdefault("dt", scenario.world.dt)
-    if scenario.realism.lidar_offset:
-        overrides.setdefault("lidar_offset", scenario.realism.lidar_offset)
-    return overrides
+    return {**agent_realism(scenario), **overrides}  # the scenario's [agent] table wins
 
 
 def parse_method(spec: str) -> tuple[str, dict[str, str]]:

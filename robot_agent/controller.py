@@ -48,6 +48,13 @@ from robot_agent.step_result import (
 from robot_agent.tracker import Track, Tracker
 
 
+def _unicycle(x: float, y: float, theta: float, v: float, w: float, h: float) -> tuple[float, float, float]:
+    """The axle pose after h s of (v, w), exactly (the chord of the arc; the line as w -> 0)."""
+    half = 0.5 * w * h
+    chord = v * h * np.sinc(half / math.pi)
+    return x + chord * math.cos(theta + half), y + chord * math.sin(theta + half), theta + 2 * half
+
+
 def _finite(value: float) -> float:
     value = float(value)
     return value if math.isfinite(value) else 0.0
@@ -81,6 +88,7 @@ class Controller:
         self._theta: float | None = None
         self.stale_brakes = 0
         self._scan_stamp: float | None = None  # the stamp of the newest scan seen
+        self._sent: list[tuple[float, float, float]] = []  # (t, v, w) of the last commands let out
         self._pending: tuple[Scan, Pose] | None = None  # the scan `learn` trains on
         self.plan_ms = 0.0  # wall time of the last local planner call, ms
         self.plan_cpu_ms = 0.0  # and its thread CPU time
@@ -157,9 +165,9 @@ class Controller:
             self._pending = (scan, scan_pose)
             self.learn()
         theta = self._unwrap(pose.theta)
-        axle = np.array([pose.x, pose.y, theta])
+        axle = self._predicted(np.array([pose.x, pose.y, theta]), pose.stamp, t)
         barrier = self.barrier.read(t, scan, scan_pose)
-        state = lookahead_state(pose.x, pose.y, theta, self.settings.nmpc.lookahead)
+        state = lookahead_state(axle[0], axle[1], axle[2], self.settings.nmpc.lookahead)
         goal_distance = self._goal_distance(axle)
         phase = self._goal_latch.phase(self.goal is not None, goal_distance, barrier.ready)
         if new_scan:
@@ -171,7 +179,28 @@ class Controller:
         diagnostics = self._diagnostics(phase, stale, barrier, solve, state, goal_distance, t_start)
         self._step += 1
         result = self._result((_finite(command[0]), _finite(command[1])), plan, diagnostics)
-        return monitored(result, self.monitor, scan, scan_pose, pose)
+        result = monitored(result, self.monitor, scan, scan_pose, pose)
+        self._sent = [*self._sent[-7:], (t, *result.command)]
+        return result
+
+    def _predicted(self, axle: np.ndarray, stamp: float, t: float) -> np.ndarray:
+        """The axle pose (x, y, theta) of odometry stamped `stamp`, moved on to when this step's
+        command takes effect (t + command_latency) with the commands already sent, each acting
+        command_latency after it left. Nothing to do with fresh odometry and no latency."""
+        end = t + self.settings.command_latency
+        if end - stamp <= 1e-9 or not self._sent:
+            return axle
+        latency = self.settings.command_latency
+        x, y, theta = axle
+        now = stamp
+        for i, (sent, v, w) in enumerate(self._sent):
+            start = max(now, sent + latency)
+            stop = min(end, self._sent[i + 1][0] + latency) if i + 1 < len(self._sent) else end
+            if stop <= start:
+                continue
+            x, y, theta = _unicycle(x, y, theta, v, w, stop - start)
+            now = stop
+        return np.array([x, y, theta])
 
     def _max_barrier_age(self, scan: Scan) -> float:
         """A barrier older than one scan period plus Ts is not used (2 Ts when the scan comes

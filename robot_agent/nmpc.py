@@ -40,7 +40,11 @@ a failed or unusable solve resets the warm start and falls back to the shifted p
 it still satisfies the condition under the current barrier, else brakes; a solve that kept its
 condition only with more than slack_tolerance of slack brakes (fallback "slack_brake"), unless a
 tracked obstacle, as predicted, would reach the robot standing still within the horizon (then the
-solve's evading plan is applied: braking in a disc's path was hit, standard moving/000).
+solve's evading plan is applied: braking in a disc's path was hit, standard moving/000). A failed
+solve whose brake a tracked obstacle would hit evades instead (fallback "evade"): of a few
+constant commands, the one whose rollout keeps farthest from every track, preferring those that
+keep the learned barrier's condition (a third robot boxed in at a crossing stood 1.5 s in a 0.15 m/s
+disc's path and was hit, robust diagonal_movers p4).
 """
 
 from __future__ import annotations
@@ -70,6 +74,7 @@ from robot_agent.nmpc_problem import build_problem
 
 FALLBACK_NONE, FALLBACK_SHIFTED, FALLBACK_BRAKE = "", "shifted_plan", "brake"
 FALLBACK_SLACK = "slack_brake"  # converged, but only by giving up the barrier condition (slack_tolerance)
+FALLBACK_EVADE = "evade"  # failed, and braking would be hit by a tracked obstacle: a constant evading command
 _UNUSABLE = 1e3  # any state or input larger than this (m, rad, m/s) is a diverged iterate
 _CBC_TOLERANCE = 1e-4  # a plan "satisfies the condition" up to this, in barrier units
 
@@ -87,7 +92,7 @@ class NmpcResult:
     solve_ms: float
     max_slack: float
     min_predicted_h: float  # min of h_hat over the plan's states (nan without a barrier)
-    fallback: str  # "", "shifted_plan", "brake" or "slack_brake"
+    fallback: str  # "", "shifted_plan", "brake", "slack_brake" or "evade"
 
 
 class Nmpc:
@@ -329,9 +334,30 @@ class Nmpc:
                 return self._fallback_result(
                     states, inputs, barrier_params, FALLBACK_SHIFTED, status, iterations, solve_ms
                 )
+        if tracks is not None and self._standing_is_hit(state, tracks):
+            inputs, states = self._evasion(state, barrier_params, tracks)
+            return self._fallback_result(states, inputs, barrier_params, FALLBACK_EVADE, status, iterations, solve_ms)
         inputs = np.zeros((s.horizon, NU))
         states = rollout(state, inputs, s.dt, s.lookahead)
         return self._fallback_result(states, inputs, barrier_params, FALLBACK_BRAKE, status, iterations, solve_ms)
+
+    def _evasion(self, state: np.ndarray, barrier_params, tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(inputs, states) of the constant command, from full speed either way by five turn rates,
+        whose rollout over the horizon keeps the largest least distance to the tracks; those that
+        keep the learned barrier's condition first, then those that escape every track."""
+        s = self.settings
+        times = np.arange(s.horizon + 1) * s.dt
+        speeds = (s.v_max, 0.5 * s.v_max) + ((-s.v_max, -0.5 * s.v_max) if s.allow_reverse else ())
+        best, best_key = None, None
+        for v in speeds:
+            for w in np.linspace(-s.w_max, s.w_max, 5):
+                inputs = np.tile([v, w], (s.horizon, 1))
+                states = rollout(state, inputs, s.dt, s.lookahead)
+                clearance = float(track_distances(states[:, :2], times, tracks).min())
+                key = (self._plan_satisfies_condition(states, barrier_params), clearance >= 0.0, clearance)
+                if best_key is None or key > best_key:
+                    best, best_key = (inputs, states), key
+        return best
 
     def _fallback_result(self, states, inputs, barrier_params, kind, status, iterations, solve_ms) -> NmpcResult:
         h = (

@@ -87,6 +87,9 @@ class ControllerSettings:
     lidar_offset: float = 0.0
     """x of the LiDAR in the robot's base frame, m, where its rays start (TurtleBot3 Burger: -0.032).
     The ideal world's LiDAR is at the axle; the launcher passes the world's realism offset."""
+    command_latency: float = 0.0
+    """s from a command leaving to the base acting on it (tb3_burger: 0.05). The solve starts from
+    the odometry pose predicted to then with the commands already sent (0 and fresh odometry: none)."""
     train_before_solve: bool = False
     """The paper's order: sample and train on the new scan, then solve (latency = update + solve).
     False solves with the previous scan's barrier (age Ts) and trains after the command is out
@@ -95,6 +98,8 @@ class ControllerSettings:
     def __post_init__(self) -> None:
         if not (self.goal_align_weight >= 0 and self.goal_align_radius >= 0):
             raise SettingsError("goal_align_weight and goal_align_radius must be >= 0")
+        if not 0.0 <= self.command_latency <= 1.0:
+            raise SettingsError(f"command_latency must be within 0..1 s, got {self.command_latency}")
         if not abs(self.lidar_offset) <= 0.1:
             raise SettingsError(f"lidar_offset must be within the robot (|x| <= 0.1 m), got {self.lidar_offset}")
         if self.barrier_source not in ("learned", "scan", "none"):

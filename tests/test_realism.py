@@ -206,3 +206,26 @@ def test_ideal_profile_keeps_the_world_as_it_was():
         plain.step({"tb3_1": (0.2, 0.1)})
         explicit.step({"tb3_1": (0.2, 0.1)})
     assert plain.twists[0].tolist() == [0.2, 0.1], "commands act at once"
+
+
+def test_the_solve_starts_where_the_robot_will_be_when_its_command_acts():
+    from robot_agent.controller import Controller
+    from robot_agent.settings import ControllerSettings
+
+    controller = Controller(ControllerSettings(command_latency=0.05), goal=(2.0, 0.0))
+    try:
+        axle = np.array([0.0, 0.0, 0.0])
+        assert controller._predicted(axle, 0.0, 0.0) is axle, "nothing sent yet"
+        controller._sent = [(0.0, 0.2, 0.0), (0.05, 0.1, 1.0)]
+        # odometry of t = 0.02; this step's command (t = 0.1) acts at 0.15: 0.2 m/s acts 0.05..0.1,
+        # then 0.1 m/s and 1 rad/s 0.1..0.15
+        x, y, theta = controller._predicted(axle, 0.02, 0.1)
+        assert theta == pytest.approx(0.05)
+        assert x == pytest.approx(0.2 * 0.05 + 0.1 * 0.05 * math.cos(0.025), abs=1e-6)  # the arc's chord
+        assert y == pytest.approx(0.1 * 0.05 * math.sin(0.025), abs=1e-5)
+        ideal = Controller(ControllerSettings(), goal=(2.0, 0.0))
+        ideal._sent = [(0.0, 0.2, 0.0)]
+        assert ideal._predicted(axle, 0.05, 0.05) is axle, "fresh odometry and no latency: as measured"
+        ideal.close()
+    finally:
+        controller.close()

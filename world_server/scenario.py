@@ -120,6 +120,13 @@ class Scenario:
         raise KeyError(name)
 
 
+def agent_realism(scenario: Scenario) -> dict:
+    """What the agents are told of the world's realism, as a robot's TF and its base's datasheet
+    would tell them: the LiDAR's offset and the command latency (agent settings; none when ideal)."""
+    told = {"lidar_offset": scenario.realism.lidar_offset, "command_latency": scenario.realism.cmd_latency}
+    return {key: value for key, value in told.items() if value}
+
+
 def read_toml(path: Path, error: type[ScenarioError] = ScenarioError) -> dict:
     """The parsed TOML file, or `error` naming the file when it cannot be read or parsed."""
     try:
