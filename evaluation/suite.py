@@ -213,7 +213,7 @@ class _Reader:
         seed = self.integer(head.get("seed", 0), "suite.seed", 0)
         perturbations = self.integer(head.get("perturbations", 0), "suite.perturbations", 0)
         realism = head.get("realism", "")
-        if realism and realism not in REALISM_PROFILES:
+        if not isinstance(realism, str) or (realism and realism not in REALISM_PROFILES):
             self.fail("suite.realism", f"expected one of {', '.join(REALISM_PROFILES)}, got {value_kind(realism)}")
         methods = self.methods(head.get("methods", list(DEFAULT_METHODS)), "suite.methods")
         tables = data.get("family")

@@ -11,13 +11,15 @@ Ts old; `train_before_solve` gives the paper's order (learn, then solve).
 
 Decisions the paper leaves open:
 - Start-up: the robot is held still (phase "learning") until the learner says its barrier is
-  trustworthy; a barrier older than 2 Ts is not used: the robot brakes (fallback "brake").
+  trustworthy; a barrier older than one scan period plus Ts (2 Ts when a scan comes every Ts) is
+  not used: the robot brakes (fallback "brake").
 - Goal: the world judges the AXLE centre within e_ref; within reached_radius the robot stops and
   holds (phase "reached") until it is pushed out beyond e_ref.
 - Heading: theta is unwrapped across steps so warm starts never jump by 2 pi.
 - Failures never reach the robot: the command is always finite and within bounds (see Nmpc).
 
-The plan returned is the predicted AXLE trajectory (x, y, theta), Np + 1 rows, first row now.
+The plan returned is the predicted AXLE trajectory (x, y, theta), Np + 1 rows, first row now (with
+command_latency: where the robot will be when this command acts).
 """
 
 from __future__ import annotations
@@ -89,6 +91,8 @@ class Controller:
         self.stale_brakes = 0
         self._scan_stamp: float | None = None  # the stamp of the newest scan seen
         self._sent: list[tuple[float, float, float]] = []  # (t, v, w) of the last commands let out
+        #: enough of them to cover the latency and odometry up to 0.5 s old
+        self._sent_slots = max(8, math.ceil((self.settings.command_latency + 0.5) / self.settings.nmpc.dt) + 2)
         self._pending: tuple[Scan, Pose] | None = None  # the scan `learn` trains on
         self.plan_ms = 0.0  # wall time of the last local planner call, ms
         self.plan_cpu_ms = 0.0  # and its thread CPU time
@@ -180,7 +184,7 @@ class Controller:
         self._step += 1
         result = self._result((_finite(command[0]), _finite(command[1])), plan, diagnostics)
         result = monitored(result, self.monitor, scan, scan_pose, pose)
-        self._sent = [*self._sent[-7:], (t, *result.command)]
+        self._sent = [*self._sent[1 - self._sent_slots :], (t, *result.command)]
         return result
 
     def _predicted(self, axle: np.ndarray, stamp: float, t: float) -> np.ndarray:

@@ -43,7 +43,8 @@ class Throttled:
 
 
 class ObservationPairer:
-    """Pairs each scan with the odometry nearest in stamp; hands out only the newest unanswered pair.
+    """Pairs each scan with the odometry nearest in stamp; `newest()` gives a control tick the newest
+    pair and the newest odometry, `expects(tick)` what is still due by a tick.
 
     Simulation stamps a step's scan and odometry equally, and a scan waits for the odometry of its
     own stamp (lockstep behaves exactly as with pairing by equal stamps). A real robot stamps them
@@ -52,7 +53,8 @@ class ObservationPairer:
     that nearest is more than `tolerance_s` away, the scan is skipped and `on_far(scan_key,
     odom_key)` told. The pair's pose keeps its own stamp; the pair's key is the scan's.
 
-    Thread-safe: Zenoh callbacks call add_scan/add_odom, the worker calls wait_newest.
+    Thread-safe: Zenoh callbacks call add_scan/add_odom, the worker calls newest and expects
+    (wait_newest, which hands each pair out once, is the older scan-driven interface).
     """
 
     def __init__(

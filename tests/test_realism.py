@@ -57,6 +57,7 @@ def test_the_profile_is_the_makers_model_and_ideal_is_the_default():
         ({"cmd_latency": -0.1}, "tb3_burger", "realism.cmd_latency"),
         ({"lidar_offset": 0.5}, None, "realism.lidar_offset"),
         ({"odom_period": 0.2}, None, "realism.odom_period"),
+        ({"scan_period": 0.15}, "tb3_burger", "realism.scan_period"),  # not on the 30 Hz odometry's stamps
     ],
 )
 def test_bad_realism_is_an_error_naming_the_key(realism, profile, key):
@@ -229,3 +230,13 @@ def test_the_solve_starts_where_the_robot_will_be_when_its_command_acts():
         ideal.close()
     finally:
         controller.close()
+
+
+def test_slip_alone_makes_the_odometry_drift_in_an_otherwise_ideal_world():
+    world = world_of(wall_scenario({"odom_slip": 0.05}, distance=2.9))
+    for _ in range(50):
+        world.observe()
+        world.step({"tb3_1": (0.2, 0.3)})
+    odometry = world.observe()["tb3_1"].odometry
+    assert len(odometry) == 1 and odometry[0].stamp == pytest.approx(2.5)
+    assert odometry[0].pose != world.pose("tb3_1")

@@ -86,6 +86,16 @@ def realism_problems(realism: RealismSettings, dt: float) -> list[tuple[str, str
         ratio = realism.scan_period / dt
         if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6:
             problems.append(("scan_period", f"expected a multiple of world.dt = {dt} s, got {realism.scan_period}"))
+    if realism.scan_period > 0 and realism.odom_period > 0:
+        ratio = realism.scan_period / realism.odom_period
+        if abs(ratio - round(ratio)) > 1e-6:
+            problems.append(
+                (
+                    "scan_period",
+                    f"expected a multiple of odom_period = {realism.odom_period:g} s (a scan is "
+                    f"stamped with an odometry's time), got {realism.scan_period}",
+                )
+            )
     if realism.odom_period > dt + 1e-12:
         problems.append(("odom_period", f"expected at most world.dt = {dt} s, got {realism.odom_period}"))
     if realism.cmd_latency > 1.0:

@@ -193,8 +193,9 @@ class WorldServer:
     def publish_sensors(self) -> None:
         """odom and scan of the current step, then `clock` (also what is re-published while waiting).
 
-        The clock goes last: an agent ticks on it, and Zenoh keeps the order of one session's
-        messages on a link, so by then the tick's odometry and scan are in."""
+        The clock goes last: an agent ticks on it. Zenoh does not keep the order of messages on
+        different keys, so the agent still waits for the inputs a tick makes due
+        (robot_agent.pairing.ObservationPairer.expects)."""
         lidar, scan_time = self.scenario.lidar, self.world.scan_period
         for name, obs in self.world.observe().items():
             for sample in obs.odometry:

@@ -101,10 +101,11 @@ class World:
         self.twists = np.zeros((len(self.names), 2))
         self.realism = scenario.realism
         self.scan_every = max(1, round(self.realism.scan_period / self.dt)) if self.realism.scan_period > 0 else 1
-        self.ideal_base = not (self.realism.odom_period or self.realism.cmd_latency or self.realism.accel_limit)
+        r = self.realism
+        self.ideal_base = not (r.odom_period or r.odom_slip or r.cmd_latency or r.accel_limit)
         self.odom_poses = self.poses.copy()  # what each robot's odometry says (drifts with odom_slip)
         self.odom_twists = np.zeros((len(self.names), 2))
-        self.odom_samples: list[list[OdomSample]] = [[] for _ in self.names]  # since the last observation
+        self.odom_samples: list[list[OdomSample]] = [[] for _ in self.names]  # stamped during the last step
         self.odom_index = 0  # odometry messages stamped so far (realism odom_period)
         self.odom_error = np.zeros((len(self.names), 2))  # relative wheel-speed error of this odometry period
         self.queued: list[tuple[float, np.ndarray, np.ndarray]] = []  # (effective time, v, w) of commands
