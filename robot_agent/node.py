@@ -525,8 +525,9 @@ def main(argv: list[str]) -> int:
         with open_session(settings.connect, file=settings.config) as session:
             node = AgentNode(session, controller, settings)
             node.start()
-            print("agent ready", flush=True)
+            # the session line first: a reader of the log who saw "agent ready" finds it there
             log.info("%s: session %s connected to %s", args.robot, session.zid(), settings.connect)
+            print("agent ready", flush=True)
             try:
                 while not stop.wait(5.0):
                     pass

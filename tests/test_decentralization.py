@@ -57,7 +57,7 @@ def router_sessions(session: zenoh.Session) -> set[str] | None:
     return ids if answered else None
 
 
-def answered_sessions(session: zenoh.Session, attempts: int = 6) -> set[str]:
+def answered_sessions(session: zenoh.Session, attempts: int = 15) -> set[str]:
     """The router's client sessions, asking again until it answers."""
     for _ in range(attempts):
         ids = router_sessions(session)
