@@ -343,8 +343,10 @@ class Nmpc:
 
     def _evasion(self, state: np.ndarray, barrier_params, tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(inputs, states) of the constant command, from full speed either way by five turn rates,
-        whose rollout over the horizon keeps the largest least distance to the tracks; those that
-        keep the learned barrier's condition first, then those that escape every track."""
+        whose rollout over the horizon keeps the largest least distance to the tracks. Ranked: first
+        those that never enter the learned barrier's unsafe set (h >= 0), then those that escape
+        every track, then those that keep its condition (a reversal that keeps the condition can
+        still drive into the disc), then the distance."""
         s = self.settings
         times = np.arange(s.horizon + 1) * s.dt
         speeds = (s.v_max, 0.5 * s.v_max) + ((-s.v_max, -0.5 * s.v_max) if s.allow_reverse else ())
@@ -354,7 +356,11 @@ class Nmpc:
                 inputs = np.tile([v, w], (s.horizon, 1))
                 states = rollout(state, inputs, s.dt, s.lookahead)
                 clearance = float(track_distances(states[:, :2], times, tracks).min())
-                key = (self._plan_satisfies_condition(states, barrier_params), clearance >= 0.0, clearance)
+                outside = not (s.barrier_condition and barrier_params is not None) or bool(
+                    np.min(self.barrier_along(states, barrier_params)) >= 0.0
+                )
+                condition = self._plan_satisfies_condition(states, barrier_params)
+                key = (outside, clearance >= 0.0, condition, clearance)
                 if best_key is None or key > best_key:
                     best, best_key = (inputs, states), key
         return best

@@ -238,3 +238,18 @@ def test_no_slack_brake_where_standing_still_is_hit_by_a_tracked_obstacle(wall_b
     assert Nmpc(NmpcSettings(), SIZES).solve(state, goal, unsafe).fallback == FALLBACK_SLACK
     evading = Nmpc(NmpcSettings(), SIZES).solve(state, goal, unsafe, tracks=oncoming)
     assert evading.fallback == "" and evading.success and abs(evading.command[0]) > 0.01
+
+
+def test_a_failed_solve_in_a_discs_path_evades_without_entering_the_wall_or_the_disc(wall_barrier):
+    """A failed solve with a disc coming from behind: braking would be hit, so the robot evades
+    (fallback "evade") with a constant command that keeps h >= 0 (the wall 0.6 m ahead) and the
+    disc's predicted path clear; with nothing coming it brakes."""
+    state = lookahead_state(0.0, 0.0, 0.0, 0.05)
+    behind = np.array([[-0.5, 0.0, 0.3, 0.0, 0.35]])  # reaches the standing robot in about 0.7 s
+    nmpc = Nmpc(NmpcSettings(), SIZES)
+    assert nmpc._fall_back(state, wall_barrier, "test", 0, 0.0, None).fallback == "brake"
+    result = nmpc._fall_back(state, wall_barrier, "test", 0, 0.0, behind)
+    assert result.fallback == "evade" and result.command != (0.0, 0.0)
+    assert nmpc.barrier_along(result.states, wall_barrier).min() >= 0.0
+    times = np.arange(len(result.states)) * nmpc.settings.dt
+    assert track_distances(result.states[:, :2], times, behind).min() >= 0.0
