@@ -220,6 +220,8 @@ class ControlTicks:
         self.due: int | None = None
         self.answered = -1
         self.closed = False
+        self.generation = 0  # forget() starts a new one: an answer to an older world's tick is dropped
+        self._handed: tuple[int, int] | None = None  # (tick, generation) the last wait() gave out
 
     def add(self, key: int, min_gap_s: float | None = None) -> bool:
         """A tick at `key`; False when it is too soon after the last one answered (`min_gap_s`
@@ -238,10 +240,15 @@ class ControlTicks:
         with self.cond:
             if self.due is None and not self.closed:
                 self.cond.wait(timeout)
+            if self.due is not None:
+                self._handed = (self.due, self.generation)
             return self.due
 
     def answer(self, key: int) -> None:
+        """The tick `key` that wait() gave out is answered (ignored if the world restarted since)."""
         with self.cond:
+            if self._handed != (key, self.generation):
+                return
             self.answered = max(self.answered, key)
             if self.due is not None and self.due <= key:
                 self.due = None
@@ -250,6 +257,7 @@ class ControlTicks:
         with self.cond:
             self.due = None
             self.answered = -1
+            self.generation += 1
 
     def close(self) -> None:
         with self.cond:

@@ -135,8 +135,11 @@ def test_ticks_wait_for_their_gap_and_stay_due_until_answered():
     assert ticks.add(50_000_000) and ticks.wait(0) == 50_000_000
     assert ticks.add(100_000_000) and ticks.wait(0) == 100_000_000, "a newer tick overtakes"
     ticks.answer(100_000_000)
-    ticks.forget()
+    assert ticks.add(150_000_000) and ticks.wait(0) == 150_000_000
+    ticks.forget()  # a new world while the worker was still on that tick: its answer must not count
     assert ticks.add(0)
+    ticks.answer(150_000_000)
+    assert ticks.wait(0) == 0, "the new world's first tick is still due"
 
 
 def _scan(t: float, scan_time: float) -> Scan:
