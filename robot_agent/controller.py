@@ -31,6 +31,7 @@ import numpy as np
 
 from robot_agent import barrier_export
 from robot_agent.barrier_source import BarrierReading, barrier_source
+from robot_agent.dwa import unicycle_arcs
 from robot_agent.local_planner import LocalPlanner
 from robot_agent.nmpc import Nmpc, NmpcResult
 from robot_agent.nmpc_model import lookahead_state
@@ -48,13 +49,6 @@ from robot_agent.step_result import (
     monitored,
 )
 from robot_agent.tracker import Track, Tracker
-
-
-def _unicycle(x: float, y: float, theta: float, v: float, w: float, h: float) -> tuple[float, float, float]:
-    """The axle pose after h s of (v, w), exactly (the chord of the arc; the line as w -> 0)."""
-    half = 0.5 * w * h
-    chord = v * h * np.sinc(half / math.pi)
-    return x + chord * math.cos(theta + half), y + chord * math.sin(theta + half), theta + 2 * half
 
 
 def _finite(value: float) -> float:
@@ -202,7 +196,8 @@ class Controller:
             stop = min(end, self._sent[i + 1][0] + latency) if i + 1 < len(self._sent) else end
             if stop <= start:
                 continue
-            x, y, theta = _unicycle(x, y, theta, v, w, stop - start)
+            dx, dy, theta = unicycle_arcs(np.array([v]), np.array([w]), theta, np.array([stop - start]))[0, 0]
+            x, y = x + dx, y + dy
             now = stop
         return np.array([x, y, theta])
 
