@@ -389,7 +389,7 @@ class LocalPlanner:
     def _kept_path(self, robot, goal, cost, clearance) -> tuple[np.ndarray, float] | None:
         """The previous path from the point nearest the robot on, and its cost now; None if blocked."""
         path = self._path
-        if path is None or len(path) < 2:
+        if path is None or len(path) < 2 or not self._ends_at_target(path[-1], goal):
             return None
         nearest = int(np.argmin(np.hypot(*(path - robot).T)))
         if math.dist(path[nearest], robot) > 0.5:
@@ -407,6 +407,16 @@ class LocalPlanner:
         lengths = np.hypot(*np.diff(rest, axis=0).T)
         total = float(np.sum(lengths * multipliers)) + math.dist(rest[-1], goal)
         return rest, total
+
+    def _ends_at_target(self, end: np.ndarray, goal: np.ndarray) -> bool:
+        """Whether a path's end is still where a search may end: the goal (inside the window), or a
+        border cell (goal outside). The window moves with the robot, and a kept path whose end had
+        become an inside cell was priced as if straight on from there were free: one robot stood
+        on that end for 40 s (robust random_field_dense/001 under tb3_burger)."""
+        if _goal_in(self.grid, goal):
+            return math.dist(end, goal) < 1e-9
+        cell = self.grid.cell_of(end[None])[0]
+        return bool(self.grid.inside(cell) and (min(cell) == 0 or max(cell) == self.grid.n - 1))
 
     def _subgoal(self, robot: np.ndarray, path: np.ndarray, clearance: np.ndarray) -> np.ndarray:
         """The farthest path point within planner_lookahead (along the path) in line of sight with

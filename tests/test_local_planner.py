@@ -224,3 +224,23 @@ def test_an_absurd_goal_or_pose_allocates_nothing_big_and_gives_a_finite_subgoal
     finally:
         tracemalloc.stop()
     assert peak < 32 * 2**20, f"{peak / 2**20:.0f} MB for goal ({gx}, {gy}), pose ({px}, {py})"
+
+
+def test_a_kept_path_whose_end_the_moving_window_left_inside_is_planned_afresh():
+    """Goal beyond the window: a path ends on the window's border. Once the window has moved on
+    with the robot, that end is an inside cell, and keeping the path (priced as straight on from
+    its end) held a robot on it for 40 s; the plan must end on the current border again."""
+    planner = LocalPlanner(LocalPlannerSettings(planner_right_bias=0.0))
+    goal = np.array([20.0, 0.0])
+    integrate(planner, Pose(-1.2, 0.0, 0.0), BLOCK)
+    first = planner.plan(np.array([-1.2, 0.0]), goal)
+    grid = planner.grid
+    assert max(grid.cell_of(first.path[-1:])[0]) == grid.n - 1  # on the right-hand border
+    robot = first.path[np.argmin(np.abs(first.path[:, 0] - 0.0))]  # on the path, the wall still ahead
+    integrate(planner, Pose(float(robot[0]), float(robot[1]), 0.0), BLOCK, t0=1.0)
+    old_end = grid.cell_of(first.path[-1:])[0]
+    assert grid.inside(old_end) and max(old_end) < grid.n - 1  # the window moved on: the end is inside
+    second = planner.plan(robot, goal)
+    assert not second.direct
+    assert max(grid.cell_of(second.path[-1:])[0]) == grid.n - 1
+    assert math.dist(second.path[-1], first.path[-1]) > 0.5
