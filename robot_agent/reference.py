@@ -27,6 +27,7 @@ BACKUP_MAX_S = 2.0  # a back-up ends after this long at the latest
 STILL_M = 0.03  # an axle that stayed within this of where it was counts as standing still
 PRESSED_H = 0.05  # a barrier below this at the robot: pressed against an obstacle
 BACKED_UP_M = 0.05  # a back-up ends once the axle is this near the back-up's reference
+GRADIENT_STEP_M = 0.02  # half the step of the barrier slope a back-up follows (central differences)
 
 
 class ReferenceShaper:
@@ -124,12 +125,25 @@ class ReferenceShaper:
             return None
         if float(self.model.evaluate(params, state[None, :2])[0]) > PRESSED_H:
             return None
-        theta = float(axle[2])
-        back = axle[:2] - s.stall_backup_distance * np.array([math.cos(theta), math.sin(theta)])
+        back = axle[:2] + s.stall_backup_distance * self._away(axle, state, params)
         reference, _ = self.reference(axle, goal, (float(back[0]), float(back[1])))  # heading kept
         self._backup = (t + BACKUP_MAX_S, reference)
         self.backups += 1
         return reference
+
+    def _away(self, axle, state, params) -> np.ndarray:
+        """The unit direction a back-up goes: up the barrier's slope at the look-ahead point (away
+        from what it is pressed against), or straight back where the barrier is flat. Straight back
+        was blocked by the door post behind a robot stuck at its corner (doorway/001/p0)."""
+        e = GRADIENT_STEP_M
+        probes = state[:2] + np.array([[e, 0.0], [-e, 0.0], [0.0, e], [0.0, -e]])
+        h = np.asarray(self.model.evaluate(params, probes))
+        slope = np.array([h[0] - h[1], h[2] - h[3]]) / (2 * e)
+        norm = float(np.hypot(*slope))
+        if norm > 1e-3:
+            return slope / norm
+        theta = float(axle[2])
+        return -np.array([math.cos(theta), math.sin(theta)])
 
     def _backing_up(self, t: float, axle) -> np.ndarray | None:
         """The back-up's reference until it ends; then the robot plans afresh (detour and planner reset)."""

@@ -204,3 +204,28 @@ def test_a_robot_standing_against_a_wall_backs_up_after_stall_backup_s_and_not_b
         else:
             assert controller.backups == 0
         controller.close()
+
+
+class _SlopedBarrier:
+    """A stand-in barrier h = 0.3 x - 0.4 y + c (slope (0.3, -0.4), unit (0.6, -0.8)); flat if zero."""
+
+    def __init__(self, slope):
+        self.slope = np.asarray(slope, dtype=float)
+
+    def evaluate(self, params, points):
+        return np.asarray(points) @ self.slope + 0.01
+
+
+def test_a_back_up_goes_up_the_barrier_slope_and_straight_back_where_it_is_flat():
+    """Straight back was blocked by the door post behind a robot stuck at its corner
+    (doorway/001/p0): a back-up heads away from what the robot is pressed against."""
+    controller = Controller(goal=(2.0, 0.0))
+    try:
+        shaper = controller.shaper
+        axle, state = np.array([1.0, 1.0, 0.5]), np.array([1.05, 1.0, 0.5])
+        shaper.model = _SlopedBarrier((0.3, -0.4))
+        np.testing.assert_allclose(shaper._away(axle, state, None), [0.6, -0.8], atol=1e-9)
+        shaper.model = _SlopedBarrier((0.0, 0.0))
+        np.testing.assert_allclose(shaper._away(axle, state, None), [-math.cos(0.5), -math.sin(0.5)], atol=1e-12)
+    finally:
+        controller.close()
