@@ -231,7 +231,7 @@ class Controller:
             t, axle, state, params, self.goal, self.subgoal, goal_distance, self.tracks
         )
         scale = position_scale(self.settings, goal_distance)
-        solve = self.nmpc.solve(state, reference, params, heading_weight, scale, self._track_rows())
+        solve = self.nmpc.solve(state, reference, params, heading_weight, scale, self._track_rows(t))
         return solve.command, self._axle_plan(solve.states), solve
 
     def _diagnostics(
@@ -303,13 +303,16 @@ class Controller:
         self.tracks = self.tracker.moving(pose.x, pose.y, self.nmpc.n_tracks)
         self.track_ms = 1000 * (time.perf_counter() - t0)
 
-    def _track_rows(self) -> np.ndarray | None:
-        """The NMPC's rows (cx, cy, vx, vy, R) of the tracks: R = the track's radius + delta, the
-        clearance the learned barrier keeps from a static return."""
+    def _track_rows(self, t: float) -> np.ndarray | None:
+        """The NMPC's rows (cx, cy, vx, vy, R) of the tracks: each centre moved on at its velocity
+        from the scan it was seen in to when this step's command acts (t + command_latency: the
+        plan's first state; up to 0.25 s, 5 cm, under tb3_burger), and R = the track's radius +
+        delta, the clearance the learned barrier keeps from a static return."""
         if not self.tracks:
             return None
         delta = self.settings.sampling.delta
-        return np.array([[*tr.position, *tr.velocity, tr.radius + delta] for tr in self.tracks])
+        now = t + self.settings.command_latency
+        return np.array([[*tr.predicted(now - tr.t), *tr.velocity, tr.radius + delta] for tr in self.tracks])
 
     def _unwrap(self, theta: float) -> float:
         if self._theta is None:

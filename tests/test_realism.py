@@ -235,6 +235,31 @@ def test_the_solve_starts_where_the_robot_will_be_when_its_command_acts():
         controller.close()
 
 
+def test_tracks_are_moved_on_from_their_scan_to_when_the_command_acts():
+    """A track seen in the scan of t = 1.0, moving at 0.5 m/s in x: at the step of t = 1.15 with a
+    0.05 s command latency the NMPC gets it 0.2 s on, 0.1 m further; in the ideal world (scan of
+    this very step, no latency) as the tracker has it."""
+    from robot_agent.controller import Controller
+    from robot_agent.settings import ControllerSettings
+    from robot_agent.tracker import Track
+
+    def track_at(t):
+        return Track(7, np.array([1.0, 2.0, 0.5, 0.0]), np.eye(4), 0.1, t, t)
+
+    controller = Controller(ControllerSettings(command_latency=0.05), goal=(2.0, 0.0))
+    ideal = Controller(ControllerSettings(), goal=(2.0, 0.0))
+    try:
+        controller.tracks = [track_at(1.0)]
+        row = controller._track_rows(1.15)[0]
+        delta = controller.settings.sampling.delta
+        np.testing.assert_allclose(row, [1.1, 2.0, 0.5, 0.0, 0.1 + delta])
+        ideal.tracks = [track_at(1.0)]
+        assert ideal._track_rows(1.0)[0].tolist() == [1.0, 2.0, 0.5, 0.0, 0.1 + delta]
+    finally:
+        controller.close()
+        ideal.close()
+
+
 def test_slip_alone_makes_the_odometry_drift_in_an_otherwise_ideal_world():
     world = world_of(wall_scenario({"odom_slip": 0.05}, distance=2.9))
     for _ in range(50):
