@@ -5,12 +5,14 @@ lanes 0.8 m apart, each driving 3 m along its lane, so every agent solves a full
 time and no robot meets another), runs it with the launcher's machinery in realtime mode
 (Ts = 0.05 s) for a few seconds, and measures from the recording:
 
-- missed deadline: the world steps at the publication of scan k+1; the step from k is on time if
-  the command answering scan k (cmd_vel header.stamp == scan k's stamp) was received before
-  scan k+1 was, i.e. the command in force is not older than Ts. An unanswered scan (the agent
-  skips to the newest one when it falls behind) is a miss too.
-- end-to-end latency: command received - scan published, both as the recorder (a third session
-  on the same router) saw them, p50 / p95 / max.
+- missed deadline: an agent steps at every control tick (the world's `clock`, every Ts, whatever
+  the scan rate: under `--realism tb3_burger` a new scan comes every 4th tick). The step of tick k
+  is on time if the command answering it (cmd_vel header.stamp == tick k's stamp) was received
+  before tick k+1 was, i.e. the command in force is not older than Ts. An unanswered tick (the
+  agent skips to the newest one when it falls behind) is a miss too.
+- end-to-end latency: command received - tick published, both as the recorder (a third session
+  on the same router) saw them, p50 / p95 / max. (Until 2026-12-21 both were counted per scan,
+  which at one scan per tick is the same to within the microseconds between scan and clock.)
 - the agents' own step time (diagnostics step_ms) p95, and each agent process's RSS and PSS.
 - agent CPU per step: the agent processes' CPU time (user + system) per wall second and agent,
   divided by the steps it answered per wall second: the mean cost of a control step, everything
@@ -26,6 +28,7 @@ are not counted. The machine is shared: compare runs made side by side, not acro
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -40,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from nmpc_lbf.processes import stop_event_on_signals
+from world_server.realism import PROFILES
 
 log = logging.getLogger("bench.fleet")
 
@@ -54,6 +58,7 @@ class FleetBenchSettings:
     lane_spacing_m: float = 0.8
     lane_length_m: float = 3.0
     agent: tuple[tuple[str, str], ...] = ()  # controller overrides (TOML values) for every agent
+    realism: str = "ideal"  # the world's realism profile (world_server.realism.PROFILES)
 
 
 @dataclass(frozen=True)
@@ -90,6 +95,7 @@ def open_scenario(n: int, settings: FleetBenchSettings) -> str:
         f"duration = {settings.duration_s}",
         "seed = 0",
         'mode = "realtime"',
+        f'realism = "{settings.realism}"',
         "",
     ]
     if settings.agent:
@@ -115,21 +121,21 @@ def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
 
     from nmpc_lbf.wire.codec import decode_recorded
 
-    scans: dict[str, dict[int, int]] = {r: {} for r in robots}  # stamp -> first receive time (ns)
+    ticks: dict[int, int] = {}  # clock stamp -> first receive time (ns)
     cmds: dict[str, dict[int, int]] = {r: {} for r in robots}
     step_ms: list[float] = []
     cpu_ms: list[float] = []  # the agents' own process CPU time per control cycle (diagnostics cpu_ms)
     start: dict[str, tuple[float, float]] = {}
     last: dict[str, tuple[float, float]] = {}
-    keys = [f"{r}/{k}" for r in robots for k in ("scan", "cmd_vel", "nmpc/diagnostics", "ground_truth")]
+    keys = ["clock"] + [f"{r}/{k}" for r in robots for k in ("cmd_vel", "nmpc/diagnostics", "ground_truth")]
     warmup_ns = int(warmup_s * 1e9)
     for m in iter_messages(mcap, log_time_order=False, keys=keys):
         robot, _, kind = m.key.partition("/")
         stamp = header_stamp_ns(m.data, m.typename)
         if stamp is None:
             continue
-        if kind == "scan":
-            scans[robot].setdefault(stamp, m.log_time)
+        if m.key == "clock":
+            ticks.setdefault(stamp, m.log_time)
         elif kind == "cmd_vel":
             cmds[robot].setdefault(stamp, m.log_time)
         elif kind == "nmpc/diagnostics" and stamp >= warmup_ns:
@@ -143,17 +149,17 @@ def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
             last[robot] = (p.x, p.y)
     steps = missed = answered_steps = 0
     latency_ms: list[float] = []
+    stamps = sorted(ticks)
     for robot in robots:
-        stamps = sorted(scans[robot])
         for k, stamp in enumerate(stamps[:-1]):
             if stamp < warmup_ns:
                 continue
             steps += 1
             answered = cmds[robot].get(stamp)
-            if answered is None or answered > scans[robot][stamps[k + 1]]:
+            if answered is None or answered > ticks[stamps[k + 1]]:
                 missed += 1
             if answered is not None:
-                latency_ms.append((answered - scans[robot][stamp]) * 1e-6)
+                latency_ms.append((answered - ticks[stamp]) * 1e-6)
                 answered_steps += 1
     moving = sum(1 for r in robots if r in start and np.hypot(*np.subtract(last[r], start[r])) > 0.2)
     return dict(
@@ -323,7 +329,7 @@ def table(results: list[FleetResult]) -> str:
 HELP_DESCRIPTION = """\
 How many agents this machine runs in realtime with no missed deadline: for each
 fleet size, robots in parallel lanes through the launcher's machinery, measured
-from the recording (missed deadlines, scan-to-command latency, the agents' CPU
+from the recording (missed deadlines, tick-to-command latency, the agents' CPU
 per step, RSS and PSS). Prints a table; --json writes it, --keep keeps the runs.
 Exit codes: 0 measured, 1 no fleet size ran, 2 bad arguments or a launch error."""
 
@@ -354,6 +360,12 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         default=None,
         metavar="KEY=VALUE",
         help="also run every fleet size with these settings on top of --set, side by side, e.g. fit_check=false",
+    )
+    parser.add_argument(
+        "--realism",
+        choices=sorted(PROFILES),
+        default=d.realism,
+        help="the world's realism profile, e.g. tb3_burger (5 Hz scans, 30 Hz odometry) (default: %(default)s)",
     )
     parser.add_argument(
         "--keep", type=Path, default=None, help="keep the runs (MCAP, logs) in this folder (default: a temporary one)"
@@ -390,20 +402,19 @@ def main(argv: list[str]) -> int:
     from nmpc_lbf_deploy.launch import LaunchError
 
     args = parse_args(argv)
-    settings = FleetBenchSettings(counts=fleet_sizes(args), duration_s=args.duration, agent=args.agent)
+    settings = FleetBenchSettings(
+        counts=fleet_sizes(args), duration_s=args.duration, agent=args.agent, realism=args.realism
+    )
     configs = [settings]
     if args.compare_agent is not None:
-        configs.append(
-            FleetBenchSettings(
-                counts=settings.counts, duration_s=settings.duration_s, agent=tuple(args.compare_agent.items())
-            )
-        )
+        configs.append(dataclasses.replace(settings, agent=tuple(args.compare_agent.items())))
     interrupted = stop_event_on_signals()
     info = machine()
     print(f"machine: {info['platform']}, {info['cpu']}, {info['cpu_count']} cpus, load {info['load_average_at_start']}")
     print(
         f"fleet sizes {settings.counts}, realtime Ts = {TS} s, {settings.duration_s} s each "
-        f"(first {settings.warmup_s} s not counted), agent settings {dict(settings.agent) or 'defaults'}",
+        f"(first {settings.warmup_s} s not counted), realism {settings.realism}, "
+        f"agent settings {dict(settings.agent) or 'defaults'}",
         flush=True,
     )
     results: list[FleetResult] = []

@@ -27,3 +27,15 @@ def test_bench_fleet_reports_the_agents_cpu_per_step_side_by_side(tmp_path, caps
         assert r["agents"] == 1 and r["steps"] > 20 and r["robots_moving"] == 1
         p50, p95 = r["cpu_ms_per_step_p50"], r["cpu_ms_per_step_p95"]
         assert math.isfinite(p50) and 0 < p50 <= p95, r
+
+
+def test_bench_fleet_under_tb3_burger_counts_every_control_tick_not_every_scan(tmp_path):
+    """A 5 Hz scan and a 20 Hz control tick: deadlines are per tick, so 3 counted seconds hold
+    about 60 steps (per scan they would be 15), and the agent answers them."""
+    out = tmp_path / "fleet.json"
+    assert fleet.main(["--counts", "1", "--duration", "5", "--realism", "tb3_burger", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["settings"]["realism"] == "tb3_burger"
+    (result,) = report["results"]
+    assert 50 <= result["steps"] <= 62, result
+    assert result["robots_moving"] == 1 and result["missed"] < result["steps"] / 2, result
