@@ -71,6 +71,7 @@ from robot_agent.nmpc_model import (
     track_distances,
 )
 from robot_agent.nmpc_problem import build_problem
+from robot_agent.rti import RtiSolver
 
 FALLBACK_NONE, FALLBACK_SHIFTED, FALLBACK_BRAKE = "", "shifted_plan", "brake"
 FALLBACK_SLACK = "slack_brake"  # converged, but only by giving up the barrier condition (slack_tolerance)
@@ -121,6 +122,7 @@ class Nmpc:
         # does not pay for unused slots (measured: control CPU p50 8.7 vs 6.7 ms with 4 idle slots).
         self._problems = {k: build_problem(settings, barrier, k) for k in sorted({0, self.n_tracks})}
         self._problem = self._problems[0]
+        self._rti = RtiSolver(settings, barrier, self.n_tracks) if settings.solver == "rti" else None
         plain = self._problem  # every problem has the same variables
         self.ns, self._stage, self._nw = plain.ns, plain.stage, plain.nw
         self._lbx, self._ubx = plain.lbx, plain.ubx
@@ -225,7 +227,14 @@ class Nmpc:
             args.update(lam_x0=self._lam_x, lam_g0=self._lam_g)
 
         t0 = time.perf_counter()
-        out, converged, status, iterations, w = self._run(problem.solver, args)
+        if self._rti is None:
+            out, converged, status, iterations, w = self._run(problem.solver, args)
+        else:
+            rti = self._rti.solve(
+                state, reference, barrier_params, heading_weight, position_weight_scale, tracks, guess_inputs
+            )
+            out, converged, status, iterations = None, rti.success, rti.status, rti.iterations
+            w = self._pack(rti.states, rti.inputs, rti.slack)
         solve_ms = 1000.0 * (time.perf_counter() - t0)
 
         states, inputs, slack = self._unpack(w)

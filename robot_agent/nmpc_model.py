@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol, Sequence, runtime_checkable
+from typing import Literal, Protocol, Sequence, runtime_checkable
 
 import casadi
 import numpy as np
@@ -78,6 +78,12 @@ class NmpcSettings:
     """Decay rate of the tracked obstacles' barrier condition, in (0, 1].
     The condition is g(k+1) - g(k) + track_gamma g(k) >= 0, g the look-ahead point's distance to the
     obstacle's predicted disc inflated by delta."""
+    solver: Literal["ipopt", "rti"] = "ipopt"
+    """"ipopt": the NLP solved to convergence (warm-started IPOPT). "rti": real-time iteration,
+    a few SQP steps on the condensed QP (robot_agent.rti), stopping once the plan keeps the true
+    barrier condition; experimental (docs/decisions.md, "Real-time iteration")."""
+    rti_iterations: int = 3
+    """Most SQP steps per control step with solver rti (>= 1)."""
     max_iterations: int = 50
     """Iteration cap per solve; an unfinished solve is a failure and falls back."""
     tolerance: float = 1e-4
@@ -98,6 +104,9 @@ class NmpcSettings:
             (self.side_bias >= 0 and self.side_bias_h_width > 0, "side_bias >= 0, side_bias_h_width > 0"),
             (self.track_slots >= 0 and 0 < self.track_gamma <= 1, "track_slots >= 0, 0 < track_gamma <= 1"),
             (self.max_iterations >= 1 and self.tolerance > 0, "max_iterations >= 1, tolerance > 0"),
+            (self.solver in ("ipopt", "rti"), 'solver must be "ipopt" or "rti"'),
+            (self.rti_iterations >= 1, "rti_iterations must be >= 1"),
+            (self.solver == "ipopt" or self.state_bounds is None, "solver rti does not take state_bounds"),
             (self.state_bounds is None or len(self.state_bounds) == 4, "state_bounds: 4 values or None"),
         ]
         for ok, message in checks:

@@ -1,0 +1,73 @@
+"""solver = "rti": the condensed sensitivities are the rollout's derivatives, repeated steps reach
+IPOPT's optimum in the open, and toward a wall the plan keeps the learned barrier's condition."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from test_nmpc import SIZES, learned_wall_barrier
+
+from robot_agent import barrier_export
+from robot_agent.nmpc import Nmpc
+from robot_agent.nmpc_model import NetworkBarrier, NmpcSettings, barrier_condition_values, lookahead_state, rollout
+from robot_agent.rti import RtiSolver
+
+RTI = NmpcSettings(solver="rti")
+
+
+@pytest.fixture(scope="module")
+def wall_barrier() -> np.ndarray:
+    return learned_wall_barrier(0.6)
+
+
+def test_the_sensitivities_are_the_rollouts_derivatives():
+    rng = np.random.default_rng(5)
+    solver = RtiSolver(RTI, NetworkBarrier(SIZES), 0)
+    state = np.array([0.3, -0.2, 0.7])
+    inputs = np.column_stack([rng.uniform(-0.2, 0.2, RTI.horizon), rng.uniform(-2.0, 2.0, RTI.horizon)])
+    g = solver._sensitivities(rollout(state, inputs, RTI.dt, RTI.lookahead), inputs)
+    e = 1e-6
+    for j in range(2 * RTI.horizon):
+        bumped = inputs.copy().ravel()
+        bumped[j] += e
+        plus = rollout(state, bumped.reshape(-1, 2), RTI.dt, RTI.lookahead)
+        bumped[j] -= 2 * e
+        minus = rollout(state, bumped.reshape(-1, 2), RTI.dt, RTI.lookahead)
+        np.testing.assert_allclose(g[:, :, j], (plus - minus) / (2 * e), atol=1e-7)
+
+
+def test_repeated_steps_from_one_state_reach_ipopts_optimum_in_the_open(wall_barrier):
+    """Far from the wall (h large, the side bias off) the real-time iteration's fixed point is the
+    NLP's solution: solving again and again from the same state converges to IPOPT's plan."""
+    ipopt, rti = Nmpc(NmpcSettings(), SIZES), Nmpc(dataclasses.replace(RTI, rti_iterations=1), SIZES)
+    state = lookahead_state(-1.0, 0.0, 0.3, RTI.lookahead)
+    reference = np.array([-0.5, 0.2, 0.0])
+    exact = ipopt.solve(state, reference, wall_barrier)
+    assert exact.success
+    for _ in range(15):
+        result = rti.solve(state, reference, wall_barrier)
+        assert result.success and result.fallback == ""
+    np.testing.assert_allclose(result.inputs, exact.inputs, atol=2e-3)
+
+
+def test_toward_a_wall_every_plan_keeps_the_barrier_condition(wall_barrier):
+    """Driving at the wall behind which the goal is: each applied plan keeps the learned barrier's
+    condition (as IPOPT's does), and the robot stops short of the wall."""
+    nmpc = Nmpc(RTI, SIZES)
+    state = lookahead_state(0.0, 0.0, 0.0, RTI.lookahead)
+    goal_behind_wall = np.array([2.0, 0.0, 0.0])
+    for _ in range(60):
+        result = nmpc.solve(state, goal_behind_wall, wall_barrier)
+        assert result.success and result.fallback == ""
+        h = barrier_export.evaluate_parameters(SIZES, wall_barrier, result.states[:, :2])
+        assert np.all(barrier_condition_values(h, RTI.gamma) >= -1e-6)
+        state = result.states[1]
+    h_now = barrier_export.evaluate_parameters(SIZES, wall_barrier, state[None, :2])[0]
+    assert h_now >= -1e-3 and state[0] < 0.6
+
+
+def test_rti_refuses_state_bounds():
+    with pytest.raises(ValueError, match="state_bounds"):
+        NmpcSettings(solver="rti", state_bounds=(-1.0, -1.0, 1.0, 1.0))
