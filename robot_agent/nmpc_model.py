@@ -79,9 +79,9 @@ class NmpcSettings:
     The condition is g(k+1) - g(k) + track_gamma g(k) >= 0, g the look-ahead point's distance to the
     obstacle's predicted disc inflated by delta."""
     solver: Literal["ipopt", "rti"] = "ipopt"
-    """"ipopt": the NLP solved to convergence (warm-started IPOPT). "rti": real-time iteration,
-    a few SQP steps on the condensed QP (robot_agent.rti), stopping once the plan keeps the true
-    barrier condition; experimental (docs/decisions.md, "Real-time iteration")."""
+    """The solver: "ipopt" (the NLP to convergence) or "rti" (real-time iteration, experimental).
+    "rti" takes a few SQP steps on the condensed QP (robot_agent.rti), stopping once the plan keeps
+    the true barrier condition (docs/decisions.md, "Real-time iteration")."""
     rti_iterations: int = 3
     """Most SQP steps per control step with solver rti (>= 1)."""
     max_iterations: int = 50
