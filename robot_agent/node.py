@@ -458,6 +458,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="skip a scan whose nearest odometry is more than S s away in stamp (default: %(default)s)",
     )
+    parser.add_argument(
+        "--input-wait",
+        type=positive,
+        default=d.input_wait_s,
+        metavar="S",
+        help="wall time a tick waits for the odometry and scan its streams' periods make due, s "
+        "(Zenoh does not keep the order across keys) (default: %(default)s)",
+    )
     add_key_prefix_argument(parser)
     add_size_limit_argument(parser)
     add_settings_arguments(parser)
@@ -492,6 +500,7 @@ def node_settings_from_args(parser: argparse.ArgumentParser, args: argparse.Name
         stale_after_s=args.stale_after,
         cmd_vel_type=args.cmd_vel_type,
         pair_tolerance_s=args.pair_tolerance,
+        input_wait_s=args.input_wait,
         key_prefix=args.key_prefix,
         size_limits=size_limits,
     )

@@ -450,3 +450,16 @@ def test_node_without_a_clock_controls_every_ts_from_the_newest_odometry_and_pai
         assert agent.pairer.far == 1 and "pair-tolerance" in caplog.text
         assert all(round(scan, 3) != 1.8 for scan, _, _ in controller.poses)
         agent.shutdown()
+
+
+def test_input_wait_is_a_flag_and_must_be_positive(capsys):
+    from robot_agent.node import build_parser, node_settings_from_args
+
+    parser = build_parser()
+    settings, _ = node_settings_from_args(parser, parser.parse_args(["--robot", "tb3_1", "--input-wait", "0.2"]))
+    assert settings.input_wait_s == 0.2
+    default, _ = node_settings_from_args(parser, parser.parse_args(["--robot", "tb3_1"]))
+    assert default.input_wait_s == NodeSettings(robot="tb3_1").input_wait_s
+    with pytest.raises(SystemExit) as exc:
+        parser.parse_args(["--robot", "tb3_1", "--input-wait", "0"])
+    assert exc.value.code == 2 and "--input-wait" in capsys.readouterr().err
