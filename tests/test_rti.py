@@ -71,3 +71,14 @@ def test_toward_a_wall_every_plan_keeps_the_barrier_condition(wall_barrier):
 def test_rti_refuses_state_bounds():
     with pytest.raises(ValueError, match="state_bounds"):
         NmpcSettings(solver="rti", state_bounds=(-1.0, -1.0, 1.0, 1.0))
+
+
+def test_a_closed_loop_in_the_papers_scenario_with_rti_reaches_the_goal_without_collision():
+    from conftest import SCENARIOS
+
+    from evaluation.episode import run_episode
+    from world_server.scenario import load_scenario
+
+    outcome = run_episode(load_scenario(SCENARIOS / "scenario1_static.toml"), "nmpc_lbf", overrides={"solver": "rti"})
+    robot = outcome.tracks["tb3_1"]
+    assert robot.reached and not robot.collided and robot.min_clearance_obstacle > 0.0, outcome.table()
