@@ -37,6 +37,7 @@ import sys
 import tempfile
 import threading
 import time
+import tomllib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -99,7 +100,7 @@ def open_scenario(n: int, settings: FleetBenchSettings) -> str:
         "",
     ]
     if settings.agent:
-        lines += ["[agent]", *(f"{key} = {value}" for key, value in settings.agent), ""]
+        lines += ["[agent]", *(f"{key} = {toml_value(value)}" for key, value in settings.agent), ""]
     for i, y in enumerate(ys, start=1):
         lines += [
             "[[robots]]",
@@ -109,6 +110,16 @@ def open_scenario(n: int, settings: FleetBenchSettings) -> str:
             "",
         ]
     return "\n".join(lines)
+
+
+def toml_value(text: str) -> str:
+    """A --set / --compare value as TOML: as given if it is a TOML value (false, 10, [1, 2], "x"),
+    else a quoted string (solver=rti means "rti")."""
+    try:
+        tomllib.loads(f"v = {text}")
+        return text
+    except tomllib.TOMLDecodeError:
+        return json.dumps(text)
 
 
 def percentile(values, q: float) -> float:
