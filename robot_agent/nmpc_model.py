@@ -144,6 +144,17 @@ def barrier_condition_values(h: np.ndarray, gamma: float) -> np.ndarray:
     return h[1:] - (1.0 - gamma) * h[:-1]
 
 
+def value_and_gradient(
+    model: BarrierModel, params: np.ndarray, points: np.ndarray, step: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """h at points (N, 2) and its gradient (N, 2) by central differences of `step` m, in one
+    batched evaluation of the model (any BarrierModel)."""
+    offsets = np.array([[0.0, 0.0], [step, 0.0], [-step, 0.0], [0.0, step], [0.0, -step]])
+    batch = (np.asarray(points)[None, :, :] + offsets[:, None, :]).reshape(-1, 2)
+    h = np.asarray(model.evaluate(params, batch)).reshape(len(offsets), -1)
+    return h[0], np.stack([h[1] - h[2], h[3] - h[4]], axis=1) / (2 * step)
+
+
 #: A tracked obstacle's row in the NMPC's parameters: centre x, y (now), velocity vx, vy, radius R
 #: (the obstacle's plus delta). An unused slot is a disc of radius 0 far away (INACTIVE_TRACK_OFFSET).
 TRACK_FIELDS = 5

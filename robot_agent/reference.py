@@ -20,7 +20,7 @@ from collections import deque
 import numpy as np
 
 from robot_agent.local_planner import LocalPlanner
-from robot_agent.nmpc_model import BarrierModel
+from robot_agent.nmpc_model import BarrierModel, value_and_gradient
 from robot_agent.settings import ControllerSettings
 
 BACKUP_MAX_S = 2.0  # a back-up ends after this long at the latest
@@ -135,10 +135,7 @@ class ReferenceShaper:
         """The unit direction a back-up goes: up the barrier's slope at the look-ahead point (away
         from what it is pressed against), or straight back where the barrier is flat. Straight back
         was blocked by the door post behind a robot stuck at its corner (doorway/001/p0)."""
-        e = GRADIENT_STEP_M
-        probes = state[:2] + np.array([[e, 0.0], [-e, 0.0], [0.0, e], [0.0, -e]])
-        h = np.asarray(self.model.evaluate(params, probes))
-        slope = np.array([h[0] - h[1], h[2] - h[3]]) / (2 * e)
+        slope = value_and_gradient(self.model, params, state[None, :2], GRADIENT_STEP_M)[1][0]
         norm = float(np.hypot(*slope))
         if norm > 1e-3:
             return slope / norm

@@ -27,7 +27,16 @@ from dataclasses import dataclass
 import casadi
 import numpy as np
 
-from robot_agent.nmpc_model import NU, NX, BarrierModel, NmpcSettings, rollout, track_distances
+from robot_agent.nmpc_model import (
+    NU,
+    NX,
+    BarrierModel,
+    NmpcSettings,
+    barrier_condition_values,
+    rollout,
+    track_distances,
+    value_and_gradient,
+)
 
 GRADIENT_STEP = 1e-5  # m, central differences of the barrier
 SLACK_REGULARIZATION = 1e-9  # on the slacks' diagonal (their cost is linear)
@@ -63,9 +72,7 @@ class RtiSolver:
     """Solves NMPC-LBF by real-time iteration; one per Nmpc, QPs built once per track count."""
 
     def __init__(self, settings: NmpcSettings, barrier: BarrierModel, n_tracks: int):
-        if settings.state_bounds is not None:
-            raise ValueError("solver rti does not take state_bounds")
-        self.s = settings
+        self.s = settings  # NmpcSettings refuses state_bounds with solver rti
         self.barrier = barrier
         self._qps = {k: self._qp(k) for k in sorted({0, n_tracks})}
 
@@ -91,21 +98,20 @@ class RtiSolver:
         """From `inputs` (the warm start, (Np, 2)), up to rti_iterations SQP steps."""
         s = self.s
         inputs = np.array(inputs, dtype=float)
-        status, iterations, solved = "", 0, True
-        while iterations < s.rti_iterations:
+        states = rollout(state, inputs, s.dt, s.lookahead)
+        status, iterations, solved, slack = "", 0, True, None
+        while iterations < s.rti_iterations and (slack is None or slack.max() > 1e-6):
             iterations += 1
-            states = rollout(state, inputs, s.dt, s.lookahead)
-            step, status, ok = self._step(
+            step, status, solved = self._step(
                 states, inputs, reference, barrier_params, heading_weight, position_weight_scale, tracks
             )
-            if not ok:
-                solved = False
+            if not solved:
                 break
             inputs = inputs + step
-            if self._shortfall(rollout(state, inputs, s.dt, s.lookahead), barrier_params, tracks).max() <= 1e-6:
-                break
-        states = rollout(state, inputs, s.dt, s.lookahead)
-        slack = self._shortfall(states, barrier_params, tracks)
+            states = rollout(state, inputs, s.dt, s.lookahead)
+            slack = self._shortfall(states, barrier_params, tracks)
+        if slack is None:  # the first QP failed: the warm start's own shortfall
+            slack = self._shortfall(states, barrier_params, tracks)
         return RtiSolution(inputs, states, slack, solved, iterations, status)
 
     # ---- one SQP step ----------------------------------------------------------------------------
@@ -171,35 +177,26 @@ class RtiSolver:
         slack = np.eye(n)
         blocks, lowers = [], []
         if s.barrier_condition:
-            h, grad = self._barrier_and_gradient(params, states[:, :2])
-            blocks.append(self._condition_rows(h, grad, gp, s.gamma, slack))
-            lowers.append(-(h[1:] - (1.0 - s.gamma) * h[:-1]))
+            h, grad = value_and_gradient(self.barrier, params, states[:, :2], GRADIENT_STEP)
+            blocks.append(self._condition_rows(grad, gp, s.gamma, slack))
+            lowers.append(-barrier_condition_values(h, s.gamma))
         times = np.arange(n + 1) * s.dt
         for track in tracks:
             g = track_distances(states[:, :2], times, track[None])[0]
             centres = track[:2] + np.outer(times, track[2:4])
             offset = states[:, :2] - centres
             grad = offset / np.maximum(np.hypot(offset[:, 0], offset[:, 1]), 1e-9)[:, None]
-            blocks.append(self._condition_rows(g, grad, gp, s.track_gamma, slack))
-            lowers.append(-(g[1:] - (1.0 - s.track_gamma) * g[:-1]))
+            blocks.append(self._condition_rows(grad, gp, s.track_gamma, slack))
+            lowers.append(-barrier_condition_values(g, s.track_gamma))
         if not blocks:
             return np.zeros((0, 3 * n)), np.zeros(0)
         return np.vstack(blocks), np.concatenate(lowers)
 
     @staticmethod
-    def _condition_rows(values, gradients, gp, gamma, slack) -> np.ndarray:
+    def _condition_rows(gradients, gp, gamma, slack) -> np.ndarray:
         """d/dz of c(k) = f(k+1) - (1 - gamma) f(k) + s(k), f's gradient at each point given."""
         df = np.einsum("ki,kia->ka", gradients, gp)  # (Np + 1, 2 Np)
-        return np.hstack([df[1:] - (1.0 - gamma) * df[:-1], slack])
-
-    def _barrier_and_gradient(self, params, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """h at the points and its gradient by central differences, in one batched evaluation."""
-        e = GRADIENT_STEP
-        offsets = np.array([[0.0, 0.0], [e, 0.0], [-e, 0.0], [0.0, e], [0.0, -e]])
-        batch = (points[None, :, :] + offsets[:, None, :]).reshape(-1, 2)
-        h = np.asarray(self.barrier.evaluate(params, batch)).reshape(len(offsets), len(points))
-        gradient = np.stack([h[1] - h[2], h[3] - h[4]], axis=1) / (2 * e)
-        return h[0], gradient
+        return np.hstack([barrier_condition_values(df, gamma), slack])
 
     def _shortfall(self, states: np.ndarray, params, tracks: np.ndarray) -> np.ndarray:
         """max(0, -condition) per stage along the plan, over the barrier's and every track's."""
@@ -207,8 +204,8 @@ class RtiSolver:
         short = np.zeros(n)
         if s.barrier_condition:
             h = np.asarray(self.barrier.evaluate(params, states[:, :2]))
-            short = np.maximum(short, -(h[1:] - (1.0 - s.gamma) * h[:-1]))
+            short = np.maximum(short, -barrier_condition_values(h, s.gamma))
         if len(tracks):
             g = track_distances(states[:, :2], np.arange(n + 1) * s.dt, tracks)
-            short = np.maximum(short, np.max(-(g[:, 1:] - (1.0 - s.track_gamma) * g[:, :-1]), axis=0))
+            short = np.maximum(short, np.max(-barrier_condition_values(g.T, s.track_gamma), axis=1))
         return np.maximum(short, 0.0)
