@@ -53,7 +53,7 @@ from pathlib import Path
 from nmpc_lbf_deploy.progress import RunMonitor, progress_line
 
 from nmpc_lbf.arguments import port, positive
-from nmpc_lbf.processes import endpoint, free_port, kill_group, nmpc_lbf_command, spawn, stop_all
+from nmpc_lbf.processes import endpoint, free_port, kill_group, nmpc_lbf_command, spawn, stop_all, stop_event_on_signals
 from nmpc_lbf.secure import RunSecrets, identities, write_run_secrets
 from nmpc_lbf.shipped import SCENARIOS, argument_type
 from nmpc_lbf.wire.keys import add_key_prefix_argument
@@ -549,8 +549,8 @@ def main(argv: list[str]) -> int:
         except ValueError as exc:
             print(f"nmpc-lbf run: {settings.scenario}: {exc}", file=sys.stderr)
             return EXIT_USAGE
-    interrupted = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: interrupted.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    interrupted = stop_event_on_signals(tuple(previous))
     launch = Launch(plan, settings, interrupted)
     try:
         launch.prepare_out()
