@@ -324,21 +324,26 @@ def _checkout(ref: str, into: Path) -> str:
     return commit
 
 
-def _run_tree(root: Path, steps: int, scene_seed: int, out: Path) -> dict:
-    """`nmpc-lbf bench controller` of the source tree at `root` (its packages first on the path),
-    in a fresh process; its JSON results."""
+def _run_tree(root: Path, arguments: list[str], out: Path) -> dict:
+    """`nmpc-lbf bench controller ARGUMENTS` of the source tree at `root` (its packages first on
+    the path), in a fresh process; its JSON results."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), str(root / "logging")]))
-    command = [sys.executable, "-m", "nmpc_lbf.cli", "bench", "controller", "--steps", str(steps)]
-    command += ["--scene-seed", str(scene_seed), "--json", str(out)]
+    command = [sys.executable, "-m", "nmpc_lbf.cli", "bench", "controller", *arguments, "--json", str(out)]
     done = subprocess.run(command, cwd=root, env=env, capture_output=True, text=True)
     if done.returncode != 0 or not out.exists():
         raise BaselineError(f"the benchmark of {root} failed (exit {done.returncode}): {done.stderr.strip()[-600:]}")
     return json.loads(out.read_text())
 
 
-def compare_with_baseline(ref: str, steps: int, scene_seed: int, rounds: int, json_path: str | None) -> int:
+def compare_with_baseline(
+    ref: str, steps: int, scene_seed: int, rounds: int, json_path: str | None, this_tree_arguments: list[str]
+) -> int:
     """This tree's and commit REF's benchmark, each in its own process, alternating for `rounds`;
-    the round with the lowest cpu_ms_per_step p50 counts for each. Prints the table with ratios."""
+    the round with the lowest cpu_ms_per_step p50 counts for each. Prints the table with ratios.
+
+    REF runs with its own defaults; this tree's run also gets `this_tree_arguments` (settings
+    flags and --scan-period), so a ratio can be taken against a configuration that is not the
+    default here (`--solver rti`)."""
     import tempfile
 
     this_tree = Path(__file__).resolve().parents[1]
@@ -346,12 +351,14 @@ def compare_with_baseline(ref: str, steps: int, scene_seed: int, rounds: int, js
         base_tree = Path(tmp) / "tree"
         base_tree.mkdir()
         commit = _checkout(ref, base_tree)
-        names = {f"baseline {commit[:7]}": base_tree, "this tree": this_tree}
+        common = ["--steps", str(steps), "--scene-seed", str(scene_seed)]
+        this_name = " ".join(["this tree", *this_tree_arguments])
+        runs = {f"baseline {commit[:7]}": (base_tree, common), this_name: (this_tree, common + this_tree_arguments)}
         results: dict[str, dict] = {}
         for round_index in range(rounds):
-            for name, root in names.items():
+            for name, (root, arguments) in runs.items():
                 print(f"round {round_index + 1}/{rounds}: {name} ...", flush=True)
-                result = _run_tree(root, steps, scene_seed, Path(tmp) / f"{round_index}-{len(results)}.json")
+                result = _run_tree(root, arguments, Path(tmp) / f"{round_index}-{len(results)}.json")
                 if name not in results or result["cpu_ms_per_step"]["p50"] < results[name]["cpu_ms_per_step"]["p50"]:
                     results[name] = result
     print(_table(results))
@@ -361,6 +368,24 @@ def compare_with_baseline(ref: str, steps: int, scene_seed: int, rounds: int, js
         with open(json_path, "w") as f:
             json.dump({"baseline": commit, "rounds": rounds, "machine": info, **results}, f, indent=2)
     return 0
+
+
+#: Options of the comparison itself, not passed on to this tree's run by --baseline.
+_BASELINE_OWN_OPTIONS = ("--baseline", "--rounds", "--json", "--steps", "--scene-seed")
+
+
+def _this_tree_arguments(argv: list[str]) -> list[str]:
+    """argv without the comparison's own options and their values: the settings flags (and
+    --scan-period) that --baseline applies to this tree's run only."""
+    kept, skip = [], False
+    for item in argv:
+        if skip:
+            skip = False
+        elif item in _BASELINE_OWN_OPTIONS:
+            skip = True
+        elif not item.startswith(tuple(f"{option}=" for option in _BASELINE_OWN_OPTIONS)):
+            kept.append(item)
+    return kept
 
 
 def main(argv: list[str]) -> int:
@@ -399,7 +424,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument(
         "--baseline",
         metavar="REF",
-        help="also run commit REF's own benchmark (its defaults), alternating with this tree's, and print ratios",
+        help="also run commit REF's own benchmark (its defaults), alternating with this tree's, and print ratios; "
+        "settings flags and --scan-period apply to this tree's run only",
     )
     parser.add_argument(
         "--rounds",
@@ -420,7 +446,9 @@ def main(argv: list[str]) -> int:
         if compares or args.compare_paper:
             parser.error("--baseline compares the two trees' defaults: it takes no --compare or --compare-paper")
         try:
-            return compare_with_baseline(args.baseline, args.steps, args.scene_seed, max(args.rounds, 1), args.json)
+            return compare_with_baseline(
+                args.baseline, args.steps, args.scene_seed, max(args.rounds, 1), args.json, _this_tree_arguments(argv)
+            )
         except BaselineError as exc:
             print(f"nmpc-lbf bench controller: {exc}", file=sys.stderr)
             return 2
@@ -441,7 +469,7 @@ def main(argv: list[str]) -> int:
     sequence = generate_sequence(args.steps, args.scene_seed, args.scan_period)
     print(
         f"bench controller: {args.steps} steps, {RAYS} rays, a scan every {args.scan_period:g} s, "
-        f"Np={settings.nmpc.horizon}, solver=ipopt, one thread",
+        f"Np={settings.nmpc.horizon}, solver={settings.nmpc.solver}, one thread",
         flush=True,
     )
     configs = {"default": settings}

@@ -33,16 +33,24 @@ def test_the_safety_monitor_has_its_own_rows(tmp_path, capsys):
     assert results["monitor_ms"]["mean"] > 0 and results["monitor_interventions"] >= 0
 
 
+def test_this_tree_arguments_drop_the_comparisons_own_options():
+    argv = ["--baseline", "dcbfd53", "--rounds=3", "--solver", "rti", "--json", "x.json", "--scan-period", "0.2"]
+    assert bench._this_tree_arguments(argv) == ["--solver", "rti", "--scan-period", "0.2"]
+
+
 def test_baseline_runs_another_commits_benchmark_beside_this_trees(tmp_path, capsys):
     import subprocess
 
     head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
     out = tmp_path / "both.json"
-    assert bench.main(["--baseline", "HEAD", "--steps", "20", "--json", str(out)]) == 0
+    assert bench.main(["--baseline", "HEAD", "--steps", "20", "--json", str(out), "--solver", "rti"]) == 0
     assert "ratio 1" in capsys.readouterr().out
     results = json.loads(out.read_text())
     assert results["baseline"] == head
-    for name in (f"baseline {head[:7]}", "this tree"):
-        assert results[name]["steps"] == 20 and results[name]["cpu_ms_per_step"]["p50"] > 0
+    baseline, this_tree = results[f"baseline {head[:7]}"], results["this tree --solver rti"]
+    for run in (baseline, this_tree):
+        assert run["steps"] == 20 and run["cpu_ms_per_step"]["p50"] > 0
+    # the settings flags go to this tree's run only: the baseline keeps its own defaults
+    assert this_tree["config"]["solver"] == "rti" and baseline["config"]["solver"] == "ipopt"
     assert bench.main(["--baseline", "no-such-ref", "--steps", "20"]) == 2
     assert "no-such-ref" in capsys.readouterr().err
