@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from nmpc_lbf.processes import stop_event_on_signals
+from world_server.realism import FIELDS as REALISM_FIELDS
 from world_server.realism import PROFILES
 
 log = logging.getLogger("bench.fleet")
@@ -60,6 +61,7 @@ class FleetBenchSettings:
     lane_length_m: float = 3.0
     agent: tuple[tuple[str, str], ...] = ()  # controller overrides (TOML values) for every agent
     realism: str = "ideal"  # the world's realism profile (world_server.realism.PROFILES)
+    realism_fields: tuple[tuple[str, str], ...] = ()  # fields over the profile (TOML values), as in [realism]
 
 
 @dataclass(frozen=True)
@@ -99,6 +101,8 @@ def open_scenario(n: int, settings: FleetBenchSettings) -> str:
         f'realism = "{settings.realism}"',
         "",
     ]
+    if settings.realism_fields:
+        lines += ["[realism]", *(f"{key} = {toml_value(value)}" for key, value in settings.realism_fields), ""]
     if settings.agent:
         lines += ["[agent]", *(f"{key} = {toml_value(value)}" for key, value in settings.agent), ""]
     for i, y in enumerate(ys, start=1):
@@ -379,14 +383,25 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         help="the world's realism profile, e.g. tb3_burger (5 Hz scans, 30 Hz odometry) (default: %(default)s)",
     )
     parser.add_argument(
+        "--realism-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a field of the realism profile, a TOML value as in [realism], e.g. scan_stagger=true; repeatable",
+    )
+    parser.add_argument(
         "--keep", type=Path, default=None, help="keep the runs (MCAP, logs) in this folder (default: a temporary one)"
     )
     args = parser.parse_args(argv)
     if args.max_agents < 1 or args.duration <= d.warmup_s + 1:
         parser.error(f"--max-agents must be >= 1 and --duration > {d.warmup_s + 1}")
-    if any("=" not in item for item in args.set):
-        parser.error("--set takes KEY=VALUE")
+    if any("=" not in item for item in args.set + args.realism_set):
+        parser.error("--set and --realism-set take KEY=VALUE")
     args.agent = tuple(tuple(part.strip() for part in item.split("=", 1)) for item in args.set)
+    args.realism_fields = tuple(tuple(part.strip() for part in item.split("=", 1)) for item in args.realism_set)
+    unknown = sorted({key for key, _ in args.realism_fields} - set(REALISM_FIELDS))
+    if unknown:
+        parser.error(f"--realism-set: unknown realism field {unknown[0]!r} (known: {', '.join(REALISM_FIELDS)})")
     if args.compare is not None and any("=" not in item for item in args.compare):
         parser.error("--compare takes KEY=VALUE ...")
     args.compare_agent = (
@@ -414,7 +429,11 @@ def main(argv: list[str]) -> int:
 
     args = parse_args(argv)
     settings = FleetBenchSettings(
-        counts=fleet_sizes(args), duration_s=args.duration, agent=args.agent, realism=args.realism
+        counts=fleet_sizes(args),
+        duration_s=args.duration,
+        agent=args.agent,
+        realism=args.realism,
+        realism_fields=args.realism_fields,
     )
     configs = [settings]
     if args.compare_agent is not None:
@@ -424,7 +443,7 @@ def main(argv: list[str]) -> int:
     print(f"machine: {info['platform']}, {info['cpu']}, {info['cpu_count']} cpus, load {info['load_average_at_start']}")
     print(
         f"fleet sizes {settings.counts}, realtime Ts = {TS} s, {settings.duration_s} s each "
-        f"(first {settings.warmup_s} s not counted), realism {settings.realism}, "
+        f"(first {settings.warmup_s} s not counted), realism {settings.realism} {dict(settings.realism_fields) or ''}, "
         f"agent settings {dict(settings.agent) or 'defaults'}",
         flush=True,
     )

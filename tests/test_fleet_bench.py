@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
 
 import pytest
 
@@ -42,8 +43,18 @@ def test_bench_fleet_under_tb3_burger_counts_every_control_tick_not_every_scan(t
 
 
 def test_a_bare_word_setting_is_a_toml_string_in_the_fleets_scenario():
-    import tomllib
 
     settings = fleet.FleetBenchSettings(agent=(("solver", "rti"), ("epochs", "10"), ("fit_check", "false")))
     agent = tomllib.loads(fleet.open_scenario(2, settings))["agent"]
     assert agent == {"solver": "rti", "epochs": 10, "fit_check": False}
+
+
+def test_realism_fields_reach_the_fleets_world(capsys):
+    from world_server.scenario import parse_scenario
+
+    settings = fleet.FleetBenchSettings(realism="tb3_burger", realism_fields=(("scan_stagger", "true"),))
+    realism = parse_scenario(tomllib.loads(fleet.open_scenario(4, settings))).realism
+    assert realism.scan_stagger and realism.scan_period == 0.2
+    with pytest.raises(SystemExit):
+        fleet.parse_args(["--realism-set", "scan_rate=5"])
+    assert "unknown realism field 'scan_rate'" in capsys.readouterr().err

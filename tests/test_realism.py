@@ -12,7 +12,7 @@ import pytest
 from robot_agent.observation import Pose, Scan
 from robot_agent.pairing import ControlTicks, ObservationPairer
 from robot_agent.safety_monitor import SafetyMonitor, SafetyMonitorSettings, returns_seen_from
-from world_server.realism import PROFILES, RealismSettings, realism_profile
+from world_server.realism import PROFILES, RealismSettings, realism_profile, scan_phases
 from world_server.scenario import ScenarioError, parse_scenario
 from world_server.sim import World
 
@@ -58,6 +58,7 @@ def test_the_profile_is_the_makers_model_and_ideal_is_the_default():
         ({"lidar_offset": 0.5}, None, "realism.lidar_offset"),
         ({"odom_period": 0.2}, None, "realism.odom_period"),
         ({"scan_period": 0.15}, "tb3_burger", "realism.scan_period"),  # not on the 30 Hz odometry's stamps
+        ({"scan_stagger": 1.0}, "tb3_burger", "realism.scan_stagger"),
     ],
 )
 def test_bad_realism_is_an_error_naming_the_key(realism, profile, key):
@@ -268,3 +269,46 @@ def test_slip_alone_makes_the_odometry_drift_in_an_otherwise_ideal_world():
     odometry = world.observe()["tb3_1"].odometry
     assert len(odometry) == 1 and odometry[0].stamp == pytest.approx(2.5)
     assert odometry[0].pose != world.pose("tb3_1")
+
+
+def four_robot_scenario(realism: dict) -> dict:
+    data = wall_scenario(realism, "tb3_burger", distance=2.5)
+    data["robots"] = [
+        {"name": f"tb3_{i + 1}", "start": [0.0, -1.5 + i, 0.0], "goal": [-2.0, -1.5 + i]} for i in range(4)
+    ]
+    return data
+
+
+def scan_steps(world: World, steps: int) -> dict[str, list[int]]:
+    seen: dict[str, list[int]] = {name: [] for name in world.names}
+    for k in range(steps):
+        for name, observation in world.observe().items():
+            if observation.ranges is not None:
+                seen[name].append(k)
+        world.step({})
+    return seen
+
+
+def test_staggered_lidars_scan_at_their_own_phase_on_odometry_stamps():
+    aligned = scan_steps(world_of(four_robot_scenario({})), 13)
+    assert all(steps == [0, 4, 8, 12] for steps in aligned.values())
+    staggered = scan_steps(world_of(four_robot_scenario({"scan_stagger": True})), 13)
+    # 5 Hz scans and 30 Hz odometry at dt 0.05: steps 0 and 2 are on odometry stamps; all at step 0
+    assert staggered == {"tb3_1": [0, 4, 8, 12], "tb3_2": [0, 2, 6, 10], "tb3_3": [0, 4, 8, 12], "tb3_4": [0, 2, 6, 10]}
+    assert scan_phases(RealismSettings(scan_period=0.2, scan_stagger=True), 0.05, 5) == [0, 1, 2, 3, 0]
+    assert scan_phases(TB3, 0.05, 3) == [0, 0, 0], "the profile itself keeps every LiDAR in step"
+
+
+def test_a_staggered_scan_is_the_one_the_robot_would_take_alone():
+    world = world_of(four_robot_scenario({"scan_stagger": True}))
+    for _ in range(2):
+        world.step({})
+    observed = world.observe()  # step 2: only tb3_2 and tb3_4 scan
+    assert [name for name, o in observed.items() if o.ranges is not None] == ["tb3_2", "tb3_4"]
+    every = world.scan_ranges()
+    assert np.array_equal(world.scan_ranges(np.array([1, 3])).shape, (2, every.shape[1]))
+    noiseless = world_of(four_robot_scenario({"scan_stagger": True, "range_noise": 0.0, "range_resolution": 0.0}))
+    for _ in range(2):
+        noiseless.step({})
+    alone = noiseless.scan_ranges(np.array([3]))[0]
+    assert np.array_equal(alone, noiseless.scan_ranges()[3]), "the other robots' bodies are still seen, its own is not"

@@ -36,6 +36,9 @@ class RealismSettings:
     """s from a command's arrival to the base acting on it."""
     accel_limit: float = 0.0
     """The base's largest linear acceleration, m/s^2 (0: none)."""
+    scan_stagger: bool = False
+    """Robots' LiDARs out of step, as unsynchronized real ones are (scan_phases); False: every
+    robot scans at the same steps."""
 
     @property
     def ideal(self) -> bool:
@@ -101,6 +104,23 @@ def realism_problems(realism: RealismSettings, dt: float) -> list[tuple[str, str
     if realism.cmd_latency > 1.0:
         problems.append(("cmd_latency", f"expected at most 1 s, got {realism.cmd_latency}"))
     return problems
+
+
+def scan_phases(realism: RealismSettings, dt: float, robots: int) -> list[int]:
+    """The step of each robot's scans within a scan period: robot i scans at steps k with
+    (k - phase_i) mod (scan_period / dt) == 0, and every robot at step 0 (its first scan).
+
+    Aligned (all 0) unless scan_stagger. Staggered, the phases go round the steps of a period at
+    which an odometry is stamped (a scan is stamped with an odometry's time): with tb3_burger's
+    5 Hz scan and 30 Hz odometry at dt 0.05 s those are steps 0 and 2, so half of the robots scan
+    on one tick and half two ticks later, and their learning steps no longer all coincide.
+    """
+    every = max(1, round(realism.scan_period / dt)) if realism.scan_period > 0 else 1
+    if not realism.scan_stagger or every == 1:
+        return [0] * robots
+    period = realism.odom_period
+    stamped = [p for p in range(every) if period <= 0 or abs(p * dt / period - round(p * dt / period)) < 1e-6]
+    return [stamped[i % len(stamped)] for i in range(robots)]
 
 
 def realism_profile(name: str, overrides: dict | None = None) -> RealismSettings:

@@ -279,7 +279,10 @@ class _Parser:
         name = self.string(profile, "world.realism", tuple(REALISM_PROFILES))
         self.table(data, "realism", REALISM_FIELDS)
         overrides = {
-            key: self.number(value, f"realism.{key}", nonnegative=key != "lidar_offset") for key, value in data.items()
+            key: self.boolean(value, f"realism.{key}")
+            if key == "scan_stagger"
+            else self.number(value, f"realism.{key}", nonnegative=key != "lidar_offset")
+            for key, value in data.items()
         }
         realism = realism_profile(name, overrides)
         for key, message in realism_problems(realism, dt):

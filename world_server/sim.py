@@ -31,6 +31,7 @@ import numpy as np
 from world_server.geometry import Scene
 from world_server.kinematics import clip_commands, unicycle_step, wrap_angle
 from world_server.raycast import cast_rays
+from world_server.realism import scan_phases
 from world_server.scenario import ROBOT_RADIUS, Scenario
 
 COLLISION = "collision"
@@ -101,6 +102,7 @@ class World:
         self.twists = np.zeros((len(self.names), 2))
         self.realism = scenario.realism
         self.scan_every = max(1, round(self.realism.scan_period / self.dt)) if self.realism.scan_period > 0 else 1
+        self.scan_phases = np.array(scan_phases(self.realism, self.dt, len(self.names)), dtype=int)
         r = self.realism
         self.ideal_base = not (r.odom_period or r.odom_slip or r.cmd_latency or r.accel_limit)
         self.odom_poses = self.poses.copy()  # what each robot's odometry says (drifts with odom_slip)
@@ -132,12 +134,14 @@ class World:
         """Every robot's scan, pose and twist at the current step (cached per step)."""
         if self._observed is not None and self._observed[0] == self.step_index:
             return self._observed[1]
-        ranges = self.scan_ranges() if self.scan_due else None
+        due = self.scans_due()
+        ranges = self.scan_ranges(np.flatnonzero(due)) if due.any() else None
+        row = np.cumsum(due) - 1  # robot i's row in ranges, where it is due
         t = self.t
         observations = {
             name: Observation(
                 stamp=t,
-                ranges=None if ranges is None else ranges[i],
+                ranges=ranges[row[i]] if due[i] else None,
                 pose=(float(self.poses[i, 0]), float(self.poses[i, 1]), float(self.poses[i, 2])),
                 twist=(float(self.twists[i, 0]), float(self.twists[i, 1])),
                 odometry=self._odometry_of(i, t),
@@ -152,10 +156,12 @@ class World:
         """s between two scans (the LaserScan's scan_time)."""
         return self.scan_every * self.dt
 
-    @property
-    def scan_due(self) -> bool:
-        """Is a scan taken at this step (every step in the ideal world)?"""
-        return self.step_index % self.scan_every == 0
+    def scans_due(self) -> np.ndarray:
+        """(robots,) bool: whose scan is taken at this step (everyone's every step in the ideal
+        world; with realism.scan_stagger each robot at its own phase, and everyone at step 0)."""
+        if self.step_index == 0:
+            return np.ones(len(self.names), bool)
+        return (self.step_index - self.scan_phases) % self.scan_every == 0
 
     def _odometry_of(self, i: int, t: float) -> tuple[OdomSample, ...]:
         if self.ideal_base:  # perfect odometry, one per step
@@ -163,22 +169,23 @@ class World:
             return (OdomSample(t, pose, (float(self.twists[i, 0]), float(self.twists[i, 1]))),)
         return tuple(self.odom_samples[i])
 
-    def scan_ranges(self) -> np.ndarray:
-        """(N, rays) float32 LiDAR ranges of every robot, with noise and REP-117 limits applied."""
+    def scan_ranges(self, robots: np.ndarray | None = None) -> np.ndarray:
+        """(len(robots), rays) float32 LiDAR ranges of those robots (default: all), with noise
+        and REP-117 limits applied."""
+        robots = np.arange(len(self.names)) if robots is None else np.asarray(robots, dtype=int)
         lidar = self.scenario.lidar
         shapes = self.scene.shapes(self.t)
         n_obstacle_circles = len(shapes.circles)
         bodies = np.column_stack([self.poses[:, :2], np.full(len(self.names), ROBOT_RADIUS)])
         circles = np.vstack([shapes.circles, bodies])
-        own = n_obstacle_circles + np.arange(len(self.names))
+        own = n_obstacle_circles + robots
         realism = self.realism
-        origins = self.poses[:, :2]
+        poses = self.poses[robots]
+        origins = poses[:, :2]
         if realism.lidar_offset:
-            heading = np.column_stack([np.cos(self.poses[:, 2]), np.sin(self.poses[:, 2])])
+            heading = np.column_stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])])
             origins = origins + realism.lidar_offset * heading
-        ranges = cast_rays(
-            origins, self.poses[:, 2], lidar.rays, lidar.range_max, circles, shapes.edges, exclude_circle=own
-        )
+        ranges = cast_rays(origins, poses[:, 2], lidar.rays, lidar.range_max, circles, shapes.edges, exclude_circle=own)
         noise_std = lidar.noise_std if realism.range_noise is None else realism.range_noise
         if noise_std > 0:
             rng = np.random.default_rng([self.scenario.world.seed, self.step_index])
