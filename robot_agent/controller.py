@@ -129,13 +129,18 @@ class Controller:
         return self.barrier.snapshot
 
     def learn(self) -> None:
-        """Train on the scan of the last `step` (no-op if already done). Call it after publishing
-        that step's command."""
+        """Train on the scan of the last `step`, or (spread_training) take the open update's next
+        steps when that step had no new scan. Call it after publishing that step's command."""
         if self._pending is None:
-            return
-        scan, pose = self._pending
-        self._pending = None
-        self.barrier.learn(scan, pose)
+            self.barrier.advance()
+        else:
+            self._learn_pending()
+
+    def _learn_pending(self) -> None:
+        if self._pending is not None:
+            scan, pose = self._pending
+            self._pending = None
+            self.barrier.learn(scan, pose)
 
     def close(self) -> None:
         """Release the barrier's resources (a background thread, if any)."""
@@ -158,10 +163,10 @@ class Controller:
         t = scan.stamp if t is None else t
         new_scan = scan.stamp != self._scan_stamp
         self._scan_stamp = scan.stamp
-        self.learn()
+        self._learn_pending()
         if self.settings.train_before_solve and new_scan:
             self._pending = (scan, scan_pose)
-            self.learn()
+            self._learn_pending()
         theta = self._unwrap(pose.theta)
         axle = self._predicted(np.array([pose.x, pose.y, theta]), pose.stamp, t)
         barrier = self.barrier.read(t, scan, scan_pose)
@@ -203,9 +208,12 @@ class Controller:
 
     def _max_barrier_age(self, scan: Scan) -> float:
         """A barrier older than one scan period plus Ts is not used (2 Ts when the scan comes
-        every period): the robot brakes instead."""
+        every period): the robot brakes instead. Spread training comes into use up to one scan
+        period less Ts later."""
         dt = self.settings.nmpc.dt
-        return max(scan.scan_time, dt) + dt + 1e-9
+        period = max(scan.scan_time, dt)
+        spread = period - dt if self.settings.barrier.spread_training else 0.0
+        return period + dt + spread + 1e-9
 
     # ---- one step's parts ----------------------------------------------------------------------
 

@@ -277,3 +277,80 @@ def test_the_gradient_by_hand_is_autograd_s():
     loss = ((learner.net(x) - labels) ** 2).mean()
     expected = torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, params)])
     np.testing.assert_allclose(by_hand.numpy(), expected.numpy(), rtol=1e-4, atol=1e-7)
+
+
+# -- an update in parts (BarrierSettings.spread_training) ------------------------------------------
+
+
+def test_an_update_taken_in_parts_ends_where_the_whole_update_does():
+    whole, samples = ready_learner(fit_check=False)
+    parts, _ = ready_learner(fit_check=False)
+    moved = Pose(POSE.x, POSE.y, POSE.theta, stamp=POSE.stamp + 0.2)
+    fresh = sample_scan(circle_scan(moved, center=np.array([0.5, 1.05]), radius=0.2), moved, SamplingSettings())
+    expected = whole.update(fresh, stamp=moved.stamp)
+    before = parts.snapshot().weights
+    assert parts.begin(fresh, stamp=moved.stamp) is None and parts.epochs_left == parts.settings.epochs
+    results = [parts.advance(5) for _ in range(4)]
+    assert results[:3] == [None, None, None] and parts.epochs_left == 0
+    np.testing.assert_array_equal(parts.snapshot().weights, whole.snapshot().weights)
+    assert not np.array_equal(before, parts.snapshot().weights)
+    stats = results[3]
+    assert (stats.loss, stats.trusted, stats.epochs) == (expected.loss, expected.trusted, expected.epochs)
+    assert parts.advance(5) is None, "nothing open: nothing to do"
+
+
+def spread_run(scan_period: float, spread: bool, steps: int = 120):
+    """The bench's scan sequence through a Controller: each step's command, the barrier weights it
+    used, its age, its phase and the Adam steps taken after it."""
+    from benchmarks.controller import generate_sequence
+    from robot_agent.controller import Controller
+    from robot_agent.settings_cli import settings_from_overrides
+
+    sequence = generate_sequence(steps, 0, scan_period)
+    controller = Controller(settings_from_overrides({"spread_training": spread}), sequence.goal)
+    optimizer, adam_steps = controller.learner._optimizer, []
+    adam_step = optimizer.step
+    optimizer.step = lambda: (adam_steps.append(1), adam_step())[1]  # counts the Adam steps
+    rows = []
+    for scan, pose in zip(sequence.scans, sequence.poses):
+        result = controller.step(scan, pose, t=pose.stamp)
+        weights, before = controller.barrier.params, len(adam_steps)
+        controller.learn()
+        d = result.diagnostics
+        rows.append((result.command, weights, d.barrier_age_s, d.phase, len(adam_steps) - before))
+    stale = controller.stale_brakes
+    controller.close()
+    return rows, stale
+
+
+def distinct(weights: list[np.ndarray]) -> list[np.ndarray]:
+    return [w for k, w in enumerate(weights) if k == 0 or w is not weights[k - 1]]
+
+
+def test_spread_training_changes_nothing_with_a_scan_every_tick():
+    assert [r[0] for r in spread_run(0.05, True)[0]] == [r[0] for r in spread_run(0.05, False)[0]]
+
+
+def test_spread_training_takes_a_quarter_of_an_update_per_tick_with_a_5_hz_scan():
+    rows, stale = spread_run(0.2, True)
+    whole, _ = spread_run(0.2, False)
+    epochs = BarrierSettings().epochs
+    navigating = [r for r in rows if r[3] == "navigating"]
+    assert navigating and stale == 0
+    assert max(r[4] for r in rows) == epochs // 4, "no tick takes more than its share of an update"
+    assert sum(r[4] for r in rows) == sum(r[4] for r in whole)
+    changes = [k for k in range(1, len(rows)) if rows[k][1] is not rows[k - 1][1]]
+    assert all(k % 4 == 0 for k in changes), "new weights come into use on a scan's tick, 3 ticks after it"
+    assert max(r[2] for r in navigating) == pytest.approx(0.35), "age: one scan period plus the 3 ticks of the update"
+    # the same updates, only later: the barriers in use one after the other are the whole updates'
+    spread_weights, whole_weights = distinct([r[1] for r in rows]), distinct([r[1] for r in whole])
+    assert len(spread_weights) == len(whole_weights) - 1, "the last update comes into use after the sequence's end"
+    assert all(np.array_equal(a, b) for a, b in zip(spread_weights, whole_weights))
+
+
+def test_spread_training_is_refused_with_the_papers_order():
+    from robot_agent.settings_cli import settings_from_overrides
+    from robot_agent.settings_error import SettingsError
+
+    with pytest.raises(SettingsError, match="spread_training needs train_before_solve false"):
+        settings_from_overrides({"spread_training": True, "train_before_solve": True})
