@@ -225,7 +225,9 @@ class BarrierLearner:
     def begin(self, samples: Samples, stamp: float | None = None) -> TrainStats | None:
         """The first part of `update`: label and remember the scan, then skip it (its stats) or
         draw every batch of its training and return None; `advance` then takes the Adam steps,
-        all at once or a few per control tick. An update still open is finished first."""
+        all at once or a few per control tick. An update still open is finished first (its stats
+        are dropped: LearnedBarrier finishes it itself). Between begin and the last advance the
+        weights are part-trained: take a snapshot only once the update has ended."""
         if len(samples) == 0:
             raise ValueError("no samples to learn from (a scan without one valid ray)")
         if self._training is not None:
