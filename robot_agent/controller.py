@@ -88,6 +88,7 @@ class Controller:
         #: enough of them to cover the latency and odometry up to 0.5 s old
         self._sent_slots = max(8, math.ceil((self.settings.command_latency + 0.5) / self.settings.nmpc.dt) + 2)
         self._pending: tuple[Scan, Pose] | None = None  # the scan `learn` trains on
+        self._plan_pending: tuple[Scan, Pose] | None = None  # the scan `learn` plans on (planner_after_command)
         self.plan_ms = 0.0  # wall time of the last local planner call, ms
         self.plan_cpu_ms = 0.0  # and its thread CPU time
         self.track_ms = 0.0  # wall time of the last tracker update, ms
@@ -130,11 +131,19 @@ class Controller:
 
     def learn(self) -> None:
         """Train on the scan of the last `step`, or (spread_training) take the open update's next
-        steps when that step had no new scan. Call it after publishing that step's command."""
+        steps when that step had no new scan; with planner_after_command, plan on that scan first.
+        Call it after publishing that step's command."""
+        self._plan_after_command()
         if self._pending is None:
             self.barrier.advance()
         else:
             self._learn_pending()
+
+    def _plan_after_command(self) -> None:
+        if self._plan_pending is not None:
+            scan, pose = self._plan_pending
+            self._plan_pending = None
+            self._plan(scan, pose)
 
     def _learn_pending(self) -> None:
         if self._pending is not None:
@@ -163,6 +172,7 @@ class Controller:
         t = scan.stamp if t is None else t
         new_scan = scan.stamp != self._scan_stamp
         self._scan_stamp = scan.stamp
+        self._plan_after_command()  # what `learn` was to do after the previous command, if it was not called
         self._learn_pending()
         if self.settings.train_before_solve and new_scan:
             self._pending = (scan, scan_pose)
@@ -218,10 +228,14 @@ class Controller:
     # ---- one step's parts ----------------------------------------------------------------------
 
     def _perceive(self, scan: Scan, pose: Pose) -> None:
-        """Tracks of moving obstacles, then the local planner's subgoal, from this scan."""
+        """Tracks of moving obstacles, then the local planner's subgoal, from this scan (the
+        subgoal after the command with planner_after_command)."""
         self._track(scan, pose)
         if self.planner is not None and self.goal is not None:
-            self._plan(scan, pose)
+            if self.settings.local_planner.planner_after_command:
+                self._plan_pending = (scan, pose)
+            else:
+                self._plan(scan, pose)
 
     def _act(self, phase: str, stale: bool, t: float, axle, state, params, goal_distance: float) -> tuple:
         """(command, axle plan, NMPC result or None) for this phase: the solve only when navigating

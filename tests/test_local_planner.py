@@ -244,3 +244,35 @@ def test_a_kept_path_whose_end_the_moving_window_left_inside_is_planned_afresh()
     assert not second.direct
     assert max(grid.cell_of(second.path[-1:])[0]) == grid.n - 1
     assert math.dist(second.path[-1], first.path[-1]) > 0.5
+
+
+def test_planner_after_command_plans_in_learn_and_the_next_step_steers_by_it():
+    from benchmarks.controller import generate_sequence
+    from robot_agent.controller import Controller
+    from robot_agent.settings_cli import settings_from_overrides
+
+    sequence = generate_sequence(80)
+    controller = Controller(settings_from_overrides({"planner_after_command": True}), sequence.goal)
+    calls = {"step": 0, "learn": 0}
+    where = ["step"]
+    planner_step = controller.planner.step
+
+    def counted(*args, **kwargs):
+        calls[where[0]] += 1
+        return planner_step(*args, **kwargs)
+
+    controller.planner.step = counted
+    planned_before = None
+    steered = 0
+    for scan, pose in zip(sequence.scans, sequence.poses):
+        where[0] = "step"
+        result = controller.step(scan, pose, t=pose.stamp)
+        expected = planned_before if planned_before is not None else tuple(sequence.goal[:2])  # nothing planned yet
+        assert result.subgoal == expected, "a step steers by what was planned after the last command"
+        steered += planned_before is not None
+        where[0] = "learn"
+        controller.learn()
+        planned_before = controller.subgoal
+    controller.close()
+    assert calls["step"] == 0 and calls["learn"] == len(sequence.scans), calls
+    assert steered > 0
