@@ -424,8 +424,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument(
         "--baseline",
         metavar="REF",
-        help="also run commit REF's own benchmark (its defaults), alternating with this tree's, and print ratios; "
-        "settings flags and --scan-period apply to this tree's run only",
+        help="also run commit REF's own benchmark (its defaults) alternating with this tree's, print ratios; "
+        "settings flags and --scan-period go to this tree's run",
     )
     parser.add_argument(
         "--rounds",

@@ -93,8 +93,8 @@ class BarrierSettings:
     """Most skipped updates in a row; then the scan is trained on whatever the check says.
     So the weights never lag the scans by more than this many."""
     spread_training: bool = False
-    """Spread an update's Adam steps over the control ticks until the next scan (epochs / ticks a
-    tick) instead of taking them all on the tick the scan came: with a 5 Hz scan at Ts = 0.05 s
+    """Spread an update's Adam steps over the ticks until the next scan (false: all at once).
+    epochs / ticks a tick instead of all on the tick the scan came: with a 5 Hz scan at Ts = 0.05 s
     no tick then carries a whole update. The barrier is then in use up to scan_period - Ts later
     (the age limit grows by as much). With a scan every tick nothing changes."""
     seed: int = 0

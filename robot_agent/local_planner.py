@@ -87,9 +87,9 @@ class LocalPlannerSettings:
     planner_hysteresis: float = 0.15
     """Relative cost margin by which a new path must beat the kept one (plus 0.3 m)."""
     planner_after_command: bool = False
-    """Run the planner's update on a new scan after the command is out, as learning is, instead
-    of before the solve: its search is then off the control latency, and a step steers by the
-    subgoal planned on the scan before (a tick later in the ideal world)."""
+    """Run the planner's update on a new scan after the command is out (false: before the solve).
+    As learning is: its search is then off the control latency, and a step steers by the subgoal
+    planned on the scan before (a tick later in the ideal world)."""
 
     def __post_init__(self) -> None:
         if self.planner not in ("grid", "none"):
