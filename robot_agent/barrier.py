@@ -92,11 +92,6 @@ class BarrierSettings:
     max_skipped_updates: int = 3
     """Most skipped updates in a row; then the scan is trained on whatever the check says.
     So the weights never lag the scans by more than this many."""
-    spread_training: bool = False
-    """Spread an update's Adam steps over the ticks until the next scan (false: all at once).
-    epochs / ticks a tick instead of all on the tick the scan came: with a 5 Hz scan at Ts = 0.05 s
-    no tick then carries a whole update. The barrier is then in use up to scan_period - Ts later
-    (the age limit grows by as much). With a scan every tick nothing changes."""
     seed: int = 0
     """Seed of the initial weights and the mini-batch draws (a run is reproducible)."""
 
@@ -206,7 +201,6 @@ class BarrierLearner:
         self.epochs_to_ready: int | None = None
         self.last_stats: TrainStats | None = None
         self._exported: tuple[tuple, np.ndarray, np.ndarray] | None = None  # see snapshot()
-        self._training: _Training | None = None  # the update begun and not yet advanced to its end
 
     # -- public API ---------------------------------------------------------------------------
 
@@ -219,19 +213,8 @@ class BarrierLearner:
         buffer, and the snapshot's stamp advances to it: the barrier in use was checked against
         this scan, so its age is measured from it (`trained_stamp` keeps the newest trained one).
         """
-        stats = self.begin(samples, stamp)
-        return stats if stats is not None else self.advance(self.epochs_left)
-
-    def begin(self, samples: Samples, stamp: float | None = None) -> TrainStats | None:
-        """The first part of `update`: label and remember the scan, then skip it (its stats) or
-        draw every batch of its training and return None; `advance` then takes the Adam steps,
-        all at once or a few per control tick. An update still open is finished first (its stats
-        are dropped: LearnedBarrier finishes it itself). Between begin and the last advance the
-        weights are part-trained: take a snapshot only once the update has ended."""
         if len(samples) == 0:
             raise ValueError("no samples to learn from (a scan without one valid ray)")
-        if self._training is not None:
-            self.advance(self.epochs_left)
         start = time.perf_counter()
         s = self.settings
         self._stamp = float(samples.stamp if stamp is None else stamp)
@@ -241,47 +224,15 @@ class BarrierLearner:
         if stats is not None:
             self._skipped_streak += 1
             self.skipped_total += 1
-            return self._conclude(stats, start)
-        if s.center_inputs:  # only before training: a skip keeps the weights as exported
-            self._recenter(samples.origin)
-        self._skipped_streak = 0
-        epochs = s.epochs if self.ready else s.startup_epochs_per_call
-        inputs, batches = self._draw(epochs)
-        self._training = _Training(samples, epochs, inputs, batches, 1e3 * (time.perf_counter() - start))
-        return None
-
-    @property
-    def epochs_left(self) -> int:
-        """Adam steps the open update still has to take (0: none open)."""
-        return 0 if self._training is None else self._training.epochs - self._training.done
-
-    def advance(self, epochs: int) -> TrainStats | None:
-        """Take up to `epochs` more Adam steps of the open update; when it has taken them all, judge
-        the network on the update's scan and return the stats (None while steps are left)."""
-        training = self._training
-        if training is None:
-            return None
-        start = time.perf_counter()
-        self._exported = None
-        stop = min(training.epochs, training.done + max(epochs, 0))
-        with torch.no_grad():
-            for epoch in range(training.done, stop):
-                _mse_gradient(self._layers, training.inputs[epoch], training.batches[epoch][:, 2])
-                self._optimizer.step()
-        training.done = stop
-        training.ms += 1e3 * (time.perf_counter() - start)
-        if training.done < training.epochs:
-            return None
-        start = time.perf_counter()
-        self._training = None
-        self.epochs_total += training.epochs
-        self.trained_stamp = self._stamp
-        stats = self._judge(training.samples, training.epochs)
-        return self._conclude(stats, start - training.ms * 1e-3)
-
-    def _conclude(self, stats: TrainStats, start: float) -> TrainStats:
-        """Trust and readiness from an update's stats; the stats with the update's time since `start`."""
-        s = self.settings
+        else:
+            if s.center_inputs:  # only before training: a skip keeps the weights as exported
+                self._recenter(samples.origin)
+            self._skipped_streak = 0
+            epochs = s.epochs if self.ready else s.startup_epochs_per_call
+            self._train(epochs)
+            self.epochs_total += epochs
+            self.trained_stamp = self._stamp
+            stats = self._judge(samples, epochs)
         self.trusted = stats.trusted
         self._trusted_streak = self._trusted_streak + 1 if stats.trusted else 0
         if not self.ready and self._trusted_streak >= s.ready_after:
@@ -402,17 +353,22 @@ class BarrierLearner:
             first.bias += self.settings.input_scale * (first.weight.double() @ torch.as_tensor(shift)).float()
         self._offset = np.asarray(origin, dtype=np.float64).copy()
 
-    def _draw(self, epochs: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Every batch of an update's epochs, drawn at once: the network's inputs and the rows."""
+    def _train(self, epochs: int) -> None:
         s = self.settings
+        self._exported = None
         if s.batching == "minibatch":
             n = sum(len(entry) for entry in self._replay)
             draws = torch.randint(n, (epochs, min(s.batch_size, n)), generator=self._generator)
             batches = self._batches(draws)
-            return self._inputs(batches[..., :2]), batches
-        table = self._replay[0]
-        batches = table[None].expand(epochs, *table.shape)
-        return self._inputs(table[:, :2])[None].expand(epochs, len(table), 2), batches
+            inputs = self._inputs(batches[..., :2])
+        else:
+            table = self._replay[0]
+            batches = table[None].expand(epochs, *table.shape)
+            inputs = self._inputs(table[:, :2])[None].expand(epochs, len(table), 2)
+        with torch.no_grad():
+            for epoch in range(epochs):
+                _mse_gradient(self._layers, inputs[epoch], batches[epoch][:, 2])
+                self._optimizer.step()
 
     def _judge(self, samples: Samples, epochs: int) -> TrainStats:
         s = self.settings
@@ -475,18 +431,6 @@ def _flatten_parameters(net: BarrierNet) -> tuple[torch.nn.Parameter, torch.Tens
         weight, bias = lin.weight.detach(), lin.bias.detach()
         layers.append(_Layer(weight, bias, weight.t(), views["weight"], views["bias"]))
     return flat, flat.grad, layers
-
-
-@dataclass
-class _Training:
-    """An update between `begin` and its last `advance`: its scan, its batches, how far it got."""
-
-    samples: Samples
-    epochs: int
-    inputs: torch.Tensor
-    batches: torch.Tensor
-    ms: float  # time spent on it so far (labelling and drawing included)
-    done: int = 0
 
 
 @dataclass(frozen=True)

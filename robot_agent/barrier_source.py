@@ -1,9 +1,8 @@
 """Where a controller's barrier comes from, behind one interface: learned, from the scan, or none.
 
 `read(t, scan, scan_pose)` gives the barrier the NMPC solves with at time t (the newest scan and
-the LiDAR's pose when it was taken); `learn(scan, pose)` runs after the command is out (the
-learned source trains there, off the latency path; the others do nothing), and `advance()` after
-the command of a tick without a new scan (where spread_training takes the next Adam steps).
+the LiDAR's pose when it was taken); `learn(scan, pose)` runs after
+the command is out (the learned source trains there, off the latency path; the others do nothing).
 - "learned" (nmpc_lbf, paper): the tanh network trained online on this robot's scans. Until the
   learner first trusts it the barrier is not ready and the robot is held still.
 - "scan" (scan_cbf): h computed from this very scan's returns; age 0, nothing to wait for.
@@ -52,10 +51,6 @@ class LearnedBarrier:
         self.snapshot = self.learner.snapshot()
         self.params = barrier_export.barrier_parameters(self.snapshot)
         self.updates = 0  # updates run (trained, or skipped by the fit check)
-        self.dt = settings.nmpc.dt
-        self.spread = settings.barrier.spread_training
-        self.epochs_per_tick = 0  # of the open update
-        self.sample_ms = self.train_ms = 0.0  # of the update begun last
         #: (stats, sample ms, train ms) of the last update; read() reports it once
         self.last_update: tuple[object, float, float] = (None, 0.0, 0.0)
 
@@ -69,42 +64,17 @@ class LearnedBarrier:
         return BarrierReading(self.params if ready else None, trusted, ready, age, stats, sample_ms, train_ms)
 
     def learn(self, scan: Scan, pose: Pose) -> None:
-        """Sample this scan and train on it (with spread_training: begin to); the new weights are
-        exported for the next solve once the update has taken all its steps."""
-        if self.learner.epochs_left:  # the previous scan's update is still open (ticks were skipped)
-            self._conclude(self.learner.advance(self.learner.epochs_left))
+        """Sample this scan and train on it; the new weights are exported for the next solve."""
         t0 = time.perf_counter()
         samples = sample_scan(scan, pose, self.sampling)  # labelled as far as the learner asks
         t1 = time.perf_counter()
-        if not len(samples):  # a scan without one valid ray teaches nothing: the barrier ages
-            self.last_update = (None, 1000 * (t1 - t0), 0.0)
-            return
-        stats = self.learner.begin(samples, scan.stamp)
-        if stats is None:
-            ticks = max(1, round(scan.scan_time / self.dt)) if self.spread else 1
-            self.epochs_per_tick = math.ceil(self.learner.epochs_left / ticks)
-            stats = self.learner.advance(self.epochs_per_tick)
-        label_ms = samples.label_ms  # labelling happens inside begin: count it as sampling
-        self.sample_ms = 1000 * (t1 - t0) + label_ms
-        self.train_ms = 1000 * (time.perf_counter() - t1) - label_ms
-        if stats is not None:
-            self._conclude(stats)
-
-    def advance(self) -> None:
-        """A tick without a new scan: the open update's next Adam steps (spread_training)."""
-        if not self.learner.epochs_left:
-            return
-        t0 = time.perf_counter()
-        stats = self.learner.advance(self.epochs_per_tick)
-        self.train_ms += 1000 * (time.perf_counter() - t0)
-        if stats is not None:
-            self._conclude(stats)
-
-    def _conclude(self, stats: object) -> None:
-        """An update has ended: report it once and export its weights (off the latency path)."""
-        self.updates += 1
-        self.last_update = (stats, self.sample_ms, self.train_ms)
-        snapshot = self.learner.snapshot()
+        # A scan without one valid ray teaches nothing: keep the previous barrier (it ages).
+        stats = self.learner.update(samples, scan.stamp) if len(samples) else None
+        self.updates += stats is not None
+        t2 = time.perf_counter()
+        label_ms = samples.label_ms  # labelling happens inside update: count it as sampling
+        self.last_update = (stats, 1000 * (t1 - t0) + label_ms, 1000 * (t2 - t1) - label_ms)
+        snapshot = self.learner.snapshot()  # exported here, off the latency path
         if snapshot.weights is not self.snapshot.weights:
             self.params = barrier_export.barrier_parameters(snapshot)  # a skip keeps the weights
         self.snapshot = snapshot
@@ -124,9 +94,6 @@ class _NothingToLearn:
     last_update = (None, 0.0, 0.0)
 
     def learn(self, scan: Scan, pose: Pose) -> None:
-        pass
-
-    def advance(self) -> None:
         pass
 
     def close(self) -> None:

@@ -130,14 +130,10 @@ class Controller:
         return self.barrier.snapshot
 
     def learn(self) -> None:
-        """Train on the scan of the last `step`, or (spread_training) take the open update's next
-        steps when that step had no new scan; with planner_after_command, plan on that scan first.
-        Call it after publishing that step's command."""
+        """Train on the scan of the last `step` (no-op if already done); with planner_after_command,
+        plan on that scan first. Call it after publishing that step's command."""
         self._plan_after_command()
-        if self._pending is None:
-            self.barrier.advance()
-        else:
-            self._learn_pending()
+        self._learn_pending()
 
     def _plan_after_command(self) -> None:
         if self._plan_pending is not None:
@@ -218,12 +214,9 @@ class Controller:
 
     def _max_barrier_age(self, scan: Scan) -> float:
         """A barrier older than one scan period plus Ts is not used (2 Ts when the scan comes
-        every period): the robot brakes instead. Spread training comes into use up to one scan
-        period less Ts later."""
+        every period): the robot brakes instead."""
         dt = self.settings.nmpc.dt
-        period = max(scan.scan_time, dt)
-        spread = period - dt if self.settings.barrier.spread_training else 0.0
-        return period + dt + spread + 1e-9
+        return max(scan.scan_time, dt) + dt + 1e-9
 
     # ---- one step's parts ----------------------------------------------------------------------
 

@@ -104,10 +104,6 @@ class ControllerSettings:
             raise SettingsError(f"lidar_offset must be within the robot (|x| <= 0.1 m), got {self.lidar_offset}")
         if self.barrier_source not in ("learned", "scan", "none"):
             raise SettingsError(f"barrier_source must be 'learned', 'scan' or 'none', got {self.barrier_source!r}")
-        if self.barrier.spread_training and self.train_before_solve:
-            raise SettingsError(
-                "spread_training needs train_before_solve false (the paper's order trains before the solve)"
-            )
         if self.barrier_source == "none" and self.nmpc.barrier_condition:
             raise SettingsError("barrier_source 'none' needs barrier_condition false (there is no barrier to keep)")
 
