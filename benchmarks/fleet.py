@@ -349,6 +349,11 @@ per step, RSS and PSS). Prints a table; --json writes it, --keep keeps the runs.
 Exit codes: 0 measured, 1 no fleet size ran, 2 bad arguments or a launch error."""
 
 
+def key_values(items: list[str]) -> tuple[tuple[str, str], ...]:
+    """("KEY=VALUE", ...) as ((key, value), ...), both stripped."""
+    return tuple(tuple(part.strip() for part in item.split("=", 1)) for item in items)
+
+
 def parse_args(argv: list[str]) -> argparse.Namespace:
     d = FleetBenchSettings()
     parser = argparse.ArgumentParser(
@@ -397,18 +402,14 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         parser.error(f"--max-agents must be >= 1 and --duration > {d.warmup_s + 1}")
     if any("=" not in item for item in args.set + args.realism_set):
         parser.error("--set and --realism-set take KEY=VALUE")
-    args.agent = tuple(tuple(part.strip() for part in item.split("=", 1)) for item in args.set)
-    args.realism_fields = tuple(tuple(part.strip() for part in item.split("=", 1)) for item in args.realism_set)
+    args.agent = key_values(args.set)
+    args.realism_fields = key_values(args.realism_set)
     unknown = sorted({key for key, _ in args.realism_fields} - set(REALISM_FIELDS))
     if unknown:
         parser.error(f"--realism-set: unknown realism field {unknown[0]!r} (known: {', '.join(REALISM_FIELDS)})")
     if args.compare is not None and any("=" not in item for item in args.compare):
         parser.error("--compare takes KEY=VALUE ...")
-    args.compare_agent = (
-        None
-        if args.compare is None
-        else dict(args.agent) | dict(tuple(part.strip() for part in item.split("=", 1)) for item in args.compare)
-    )
+    args.compare_agent = None if args.compare is None else dict(args.agent) | dict(key_values(args.compare))
     return args
 
 

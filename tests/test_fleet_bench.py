@@ -43,7 +43,6 @@ def test_bench_fleet_under_tb3_burger_counts_every_control_tick_not_every_scan(t
 
 
 def test_a_bare_word_setting_is_a_toml_string_in_the_fleets_scenario():
-
     settings = fleet.FleetBenchSettings(agent=(("solver", "rti"), ("epochs", "10"), ("fit_check", "false")))
     agent = tomllib.loads(fleet.open_scenario(2, settings))["agent"]
     assert agent == {"solver": "rti", "epochs": 10, "fit_check": False}

@@ -72,6 +72,17 @@ PROFILES: dict[str, RealismSettings] = {
 FIELDS = tuple(f.name for f in dataclasses.fields(RealismSettings) if f.name != "profile")
 
 
+def is_multiple(value: float, period: float) -> bool:
+    """value is a whole multiple of period (to 1e-6 of a period): a step or stamp on its grid."""
+    ratio = value / period
+    return abs(ratio - round(ratio)) <= 1e-6
+
+
+def ticks_per_scan(realism: RealismSettings, dt: float) -> int:
+    """Control steps from one scan to the next (1: every step)."""
+    return max(1, round(realism.scan_period / dt)) if realism.scan_period > 0 else 1
+
+
 def realism_problems(realism: RealismSettings, dt: float) -> list[tuple[str, str]]:
     """(field, what was expected) for every value `realism` cannot run with at control period `dt`."""
     problems = []
@@ -86,12 +97,10 @@ def realism_problems(realism: RealismSettings, dt: float) -> list[tuple[str, str
             ("lidar_offset", f"expected a number within the robot (|x| <= 0.1 m), got {realism.lidar_offset}")
         )
     if realism.scan_period > 0:
-        ratio = realism.scan_period / dt
-        if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6:
+        if round(realism.scan_period / dt) < 1 or not is_multiple(realism.scan_period, dt):
             problems.append(("scan_period", f"expected a multiple of world.dt = {dt} s, got {realism.scan_period}"))
     if realism.scan_period > 0 and realism.odom_period > 0:
-        ratio = realism.scan_period / realism.odom_period
-        if abs(ratio - round(ratio)) > 1e-6:
+        if not is_multiple(realism.scan_period, realism.odom_period):
             problems.append(
                 (
                     "scan_period",
@@ -115,11 +124,11 @@ def scan_phases(realism: RealismSettings, dt: float, robots: int) -> list[int]:
     5 Hz scan and 30 Hz odometry at dt 0.05 s those are steps 0 and 2, so half of the robots scan
     on one tick and half two ticks later, and their learning steps no longer all coincide.
     """
-    every = max(1, round(realism.scan_period / dt)) if realism.scan_period > 0 else 1
+    every = ticks_per_scan(realism, dt)
     if not realism.scan_stagger or every == 1:
         return [0] * robots
     period = realism.odom_period
-    stamped = [p for p in range(every) if period <= 0 or abs(p * dt / period - round(p * dt / period)) < 1e-6]
+    stamped = [p for p in range(every) if period <= 0 or is_multiple(p * dt, period)]
     return [stamped[i % len(stamped)] for i in range(robots)]
 
 

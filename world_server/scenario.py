@@ -280,7 +280,7 @@ class _Parser:
         self.table(data, "realism", REALISM_FIELDS)
         overrides = {
             key: self.boolean(value, f"realism.{key}")
-            if key == "scan_stagger"
+            if isinstance(getattr(RealismSettings(), key), bool)
             else self.number(value, f"realism.{key}", nonnegative=key != "lidar_offset")
             for key, value in data.items()
         }

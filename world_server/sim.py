@@ -31,7 +31,7 @@ import numpy as np
 from world_server.geometry import Scene
 from world_server.kinematics import clip_commands, unicycle_step, wrap_angle
 from world_server.raycast import cast_rays
-from world_server.realism import scan_phases
+from world_server.realism import is_multiple, scan_phases, ticks_per_scan
 from world_server.scenario import ROBOT_RADIUS, Scenario
 
 COLLISION = "collision"
@@ -101,7 +101,7 @@ class World:
         self.goals = np.array([r.goal[:2] for r in scenario.robots], float)
         self.twists = np.zeros((len(self.names), 2))
         self.realism = scenario.realism
-        self.scan_every = max(1, round(self.realism.scan_period / self.dt)) if self.realism.scan_period > 0 else 1
+        self.scan_every = ticks_per_scan(self.realism, self.dt)
         self.scan_phases = np.array(scan_phases(self.realism, self.dt, len(self.names)), dtype=int)
         r = self.realism
         self.ideal_base = not (r.odom_period or r.odom_slip or r.cmd_latency or r.accel_limit)
@@ -261,7 +261,7 @@ class World:
         period = self.realism.odom_period
         if period <= 0:  # one odometry per step, at its end
             return abs(t - self.time_of(self.step_index + 1)) < 1e-9
-        return abs(t / period - round(t / period)) < 1e-6
+        return is_multiple(t, period)
 
     def _apply_due_commands(self, t: float) -> None:
         while self.queued and self.queued[0][0] <= t + 1e-9:
