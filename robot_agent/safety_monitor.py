@@ -49,6 +49,8 @@ _TRACK_SLACK = 0.05
 #: Longest age of a scan or odometry the monitor counts, s: the agent skips older observations
 #: (robot_agent.node's stale_after_s), so a longer one is a missing stamp, not half a second of motion.
 _MAX_AGE_S = 0.5
+_ANSWER_MEMORY_S = 1.0
+"""How far back the gaps between the agent's answers count toward the hold (SafetyMonitor.hold)."""
 #: Bisection steps for the largest clear scale when returns move (1/4096 of the command).
 _SCALE_STEPS = 12
 
@@ -234,6 +236,9 @@ class SafetyMonitor:
         self.interventions = 0
         self.previous_v = 0.0  # the last v let out: it runs on for the latency
         self._sent: list[tuple[float, float]] = []  # (t, v) let out, for the base's speed while it brakes
+        self._answers: list[float] = []  # stamps of the steps checked within _ANSWER_MEMORY_S
+        #: how long this command is taken to stay in force before the next one (see _hold_for)
+        self.hold = dt
         self.last_ms = 0.0  # wall time of the last check, ms (for the benchmark)
 
     def committed_length(self, v: float, odometry_age: float = 0.0) -> float:
@@ -258,12 +263,12 @@ class SafetyMonitor:
         for one control period, then braking; from `previous` m/s (the base's speed now along this
         direction) it cannot brake faster than the limit, whatever the new command says."""
         top = max(speed, previous)
-        return committed + speed * self.dt + top * top / (2.0 * self.settings.monitor_decel)
+        return committed + speed * self.hold + top * top / (2.0 * self.settings.monitor_decel)
 
     def allowed_speed(self, length: float, committed: float = 0.0, previous: float = 0.0) -> float:
         """The largest speed whose stopping length is `length` m (0 if `committed` and braking from
         `previous` alone exceed it)."""
-        a, hold = self.settings.monitor_decel, self.dt
+        a, hold = self.settings.monitor_decel, self.hold
         room = max(0.0, length - committed)
         fast = a * (math.sqrt(hold * hold + 2.0 * room / a) - hold)
         if fast >= previous:
@@ -288,6 +293,7 @@ class SafetyMonitor:
         (robot_agent.tracker): their returns move at their velocity, every other return may close
         head-on at monitor_closing_speed."""
         t0 = time.perf_counter()
+        self.hold = self._hold_for(t)
         verdict = self._verdict(scan, float(command[0]), float(command[1]), scan_pose, pose, t, tracks)
         self.previous_v = verdict.command[0]
         if t is not None:
@@ -295,9 +301,19 @@ class SafetyMonitor:
         self.last_ms = 1000.0 * (time.perf_counter() - t0)
         return verdict
 
+    def _hold_for(self, t: float | None) -> float:
+        """One control period, or the longest gap between this step and the agent's recent answers
+        if longer: an agent that falls behind (realtime, an overloaded computer) answers every few
+        ticks, and the base runs each command until the next one. In lockstep the gap is dt."""
+        if t is None:
+            return self.dt
+        self._answers = [s for s in self._answers if 0.0 <= t - s <= _ANSWER_MEMORY_S] + [t]
+        longest = float(np.diff(self._answers).max()) if len(self._answers) > 1 else 0.0
+        return min(_MAX_AGE_S, longest) if longest > self.dt + 1e-6 else self.dt  # a tick's rounding: dt
+
     def _memory_s(self) -> float:
         """How long a command let out can still bound the base's speed (braking from the top speed)."""
-        return self.dt + 1.0 / self.settings.monitor_decel
+        return self.hold + 1.0 / self.settings.monitor_decel
 
     def returns(self, scan: Scan, scan_pose: Pose | None, pose: Pose | None, tracks: Sequence[Track]) -> Returns:
         """The scan's returns around the axle at `pose`, each with how it may move (Returns)."""
@@ -343,7 +359,7 @@ class SafetyMonitor:
     def _sweep(self, speed: float, previous: float, odometry_age: float) -> Sweep:
         committed_s = odometry_age + self.latency
         top = max(speed, previous)
-        return Sweep(previous * committed_s, committed_s, speed, self.dt, top, self.settings.monitor_decel)
+        return Sweep(previous * committed_s, committed_s, speed, self.hold, top, self.settings.monitor_decel)
 
     def _largest_clear_scale(self, returns: Returns, v: float, w: float, previous: float, age: float) -> float:
         """The largest fraction of (v, w), at most 1, whose stopping path is clear of the returns:

@@ -234,3 +234,25 @@ def test_a_missing_odometry_stamp_counts_as_half_a_second_not_as_the_whole_clock
     late = unstamped.check(scan, (0.1, 0.0), Pose(0, 0, 0), Pose(0, 0, 0), t=10.0)
     limit = stale.check(scan, (0.1, 0.0), Pose(0, 0, 0, 9.5), Pose(0, 0, 0, 9.5), t=10.0)
     assert late == limit and late.action == ACTION_NONE
+
+
+def test_an_agent_that_answers_late_is_slowed_for_the_time_its_command_runs_on():
+    """In realtime an overloaded agent answers every few ticks and the base keeps each command until
+    the next: the monitor holds a command for the longest recent gap between answers, not for dt."""
+    scan = wall(KEEP + 0.06, stamp=0.0)  # 0.22 m/s stops in 0.046 m held for dt, 0.079 m for 4 dt
+    prompt, late = monitor(**STILL), monitor(**STILL)
+    for k in range(5):  # answered every tick, and every fourth tick
+        prompt.check(scan, (0.0, 0.0), t=DT * k)
+        late.check(scan, (0.0, 0.0), t=4 * DT * k)
+    assert prompt.hold == pytest.approx(DT) and late.hold == pytest.approx(4 * DT)
+    on_time = prompt.check(scan, (0.22, 0.0), t=DT * 5).command[0]
+    behind = late.check(scan, (0.22, 0.0), t=4 * DT * 5).command[0]
+    assert on_time == 0.22 and 0.0 < behind < on_time
+    # what it lets out stops clear of the wall when held for the 0.2 s gap, then braking (the
+    # latency runs at the previous command's 0)
+    a = late.settings.monitor_decel
+    assert behind * 4 * DT + behind**2 / (2 * a) <= 0.06 + 1e-9
+    # a gap older than a second no longer counts
+    for k in range(1, 23):
+        late.check(scan, (0.0, 0.0), t=4 * DT * 5 + DT * k)
+    assert late.hold == pytest.approx(DT)
