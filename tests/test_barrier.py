@@ -277,3 +277,44 @@ def test_the_gradient_by_hand_is_autograd_s():
     loss = ((learner.net(x) - labels) ** 2).mean()
     expected = torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, params)])
     np.testing.assert_allclose(by_hand.numpy(), expected.numpy(), rtol=1e-4, atol=1e-7)
+
+
+def test_ridge_toward_is_the_regularised_least_squares_solution():
+    from robot_agent.barrier import ridge_toward
+
+    rng = np.random.default_rng(3)
+    features, current = np.tanh(rng.normal(size=(400, 8))), rng.normal(size=9)
+    targets = features @ rng.normal(size=8) + 0.3 + 0.01 * rng.normal(size=400)
+    design = np.hstack([features, np.ones((400, 1))])
+    np.testing.assert_allclose(ridge_toward(features, targets, current, 0.0), np.linalg.lstsq(design, targets)[0])
+    # the same problem stacked: rows sqrt(ridge n) I w = sqrt(ridge n) current
+    pull = np.sqrt(0.05 * 400)
+    stacked = np.vstack([design, pull * np.eye(9)]), np.concatenate([targets, pull * current])
+    np.testing.assert_allclose(ridge_toward(features, targets, current, 0.05), np.linalg.lstsq(*stacked)[0])
+
+
+def test_a_refit_moves_only_the_output_layer_and_keeps_the_export_equal_to_torch():
+    learner, _ = ready_learner(refit_output=True, fit_check=False)
+    before = learner.snapshot().weights.copy()
+    moved = Pose(POSE.x + 0.02, POSE.y, POSE.theta, stamp=POSE.stamp + 0.2)
+    samples = sample_scan(circle_scan(moved, center=CENTER + [0.02, 0.0]), moved, SamplingSettings())
+    stats = learner.update(samples, stamp=moved.stamp)
+    assert stats.refitted and stats.trusted and stats.epochs == 0 and learner.trained_stamp == moved.stamp
+    after = learner.snapshot().weights
+    n_out = learner.settings.layer_sizes[-2] + 1  # the output layer's weights and bias, last in the export
+    assert not np.array_equal(after[-n_out:], before[-n_out:])
+    # only the first bias moves otherwise: the re-centring to the new scan's origin absorbs the shift
+    first = learner.settings.layer_sizes[0] * learner.settings.layer_sizes[1]
+    np.testing.assert_array_equal(after[:first], before[:first])
+    np.testing.assert_array_equal(after[first + 32 : -n_out], before[first + 32 : -n_out])
+    points = samples.points[:: max(len(samples) // 300, 1)]
+    np.testing.assert_allclose(evaluate_snapshot(learner.snapshot(), points), learner.value(points), atol=1e-5)
+
+
+def test_an_untrusted_refit_falls_back_to_adam_steps():
+    learner, _ = ready_learner(refit_output=True, fit_check=False)
+    moved = Pose(POSE.x, POSE.y, POSE.theta, stamp=POSE.stamp + 0.05)
+    # a new obstacle where the network learned free space: the features cannot place it
+    scan = circle_scan(moved, center=np.array([0.5, 1.05]), radius=0.2)
+    stats = learner.update(sample_scan(scan, moved, SamplingSettings()), stamp=moved.stamp)
+    assert not stats.refitted and stats.epochs == learner.settings.epochs
