@@ -138,7 +138,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
     freeze_heap()
     control, update, sample, solve, iterations, planner, tracker, monitor = [], [], [], [], [], [], [], []
     train = []  # the update's training share (training, checking and judging), wall ms
-    control_cpu, update_cpu, step_cpu, false_safe, skipped, refitted, untrusted = [], [], [], [], 0, 0, 0
+    control_cpu, update_cpu, step_cpu, false_safe, skipped, untrusted = [], [], [], [], 0, 0
     fallbacks = failures = navigating = tracked = learned = 0
     try:
         for scan, pose in zip(sequence.scans, sequence.poses):
@@ -169,7 +169,6 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
                 stats = getattr(controller.learner, "last_stats", None)
                 ran = controller.updates > updates  # an update on this step's scan
                 skipped += ran and bool(getattr(stats, "skipped", False))
-                refitted += ran and bool(getattr(stats, "refitted", False))
                 learned += ran
                 untrusted += not d.barrier_trusted
                 false_safe.append(d.false_safe_rate)
@@ -191,7 +190,6 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
         # process CPU time (every thread) of step + learn, the agent's whole controller cost per step
         "cpu_ms_per_step": _stats(step_cpu),
         "skipped_updates": skipped,
-        "refitted_updates": refitted,  # output layer refitted in closed form, no Adam step
         "updates": learned,  # barrier updates run on navigating steps (trained or skipped)
         # how well the barrier in use fits (over the navigating steps): a speed-up must not lose it
         "untrusted_steps": untrusted,
@@ -274,7 +272,6 @@ def _table(results: dict[str, dict]) -> str:
         ("iterations p50", lambda r: r["iterations"]["p50"]),
         ("barrier updates", lambda r: r["updates"]),
         ("skipped updates", lambda r: r["skipped_updates"]),
-        ("refitted updates", lambda r: r.get("refitted_updates", 0)),
         ("untrusted steps", lambda r: r["untrusted_steps"]),
         ("false-safe rate p50 %", lambda r: 100 * r["false_safe_rate"]["p50"]),
         ("false-safe rate p95 %", lambda r: 100 * r["false_safe_rate"]["p95"]),

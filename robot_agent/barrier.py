@@ -103,11 +103,6 @@ class BarrierSettings:
     """Most updates skipped in a row by the fit check.
     Then the scan is trained on whatever the check says.
     So the weights never lag the scans by more than this many."""
-    refit_output: bool = False
-    """Refit the output layer in closed form first; Adam only if that is untrusted.
-    Once ready, "minibatch" only: ridge regression of the labels on the last hidden layer's
-    features over a draw from the replay (toward the current weights), judged like a training
-    update; a trusted refit counts as trained, so the fit check's skips may resume after it."""
     seed: int = 0
     """Seed of the initial weights and the mini-batches.
     A run is reproducible."""
@@ -154,8 +149,6 @@ class TrainStats:
     """Wall time of this update (training and judging), milliseconds."""
     trusted: bool
     """Whether the barrier met the trust thresholds after this update."""
-    refitted: bool = False
-    """Only the output layer was refitted, in closed form (BarrierSettings.refit_output)."""
     skipped: bool = False
     """The network already fitted the scan (BarrierSettings.fit_check): not trained, and the figures
     above are estimates from the check's samples (loss and accuracy from its random share)."""
@@ -246,13 +239,11 @@ class BarrierLearner:
         else:
             self._recenter(samples.origin)  # only before training: a skip keeps the weights as exported
             self._skipped_streak = 0
-            stats = self._refit(samples) if self._may_refit() else None
-            if stats is None:
-                epochs = s.epochs if self.ready else s.startup_epochs_per_call
-                self._train(epochs)
-                self.epochs_total += epochs
-                stats = self._judge(samples, epochs)
+            epochs = s.epochs if self.ready else s.startup_epochs_per_call
+            self._train(epochs)
+            self.epochs_total += epochs
             self.trained_stamp = self._stamp
+            stats = self._judge(samples, epochs)
         self.trusted = stats.trusted
         self._trusted_streak = self._trusted_streak + 1 if stats.trusted else 0
         if not self.ready and self._trusted_streak >= s.ready_after:
@@ -300,35 +291,6 @@ class BarrierLearner:
             and self.trusted
             and self._skipped_streak < s.max_skipped_updates
         )
-
-    def _may_refit(self) -> bool:
-        s = self.settings
-        return s.refit_output and s.batching == "minibatch" and self.ready
-
-    def _refit(self, samples: Samples) -> TrainStats | None:
-        """The output layer refitted on a replay draw; its stats if then trusted on the newest scan,
-        else None (the refit is kept: Adam starts from it)."""
-        s = self.settings
-        n = sum(len(entry) for entry in self._replay)
-        draws = torch.randint(n, (min(_REFIT_BATCHES * s.batch_size, n),), generator=self._generator)
-        batch = self._batches(draws)
-        with torch.no_grad():
-            features = self._inputs(batch[:, :2])
-            for layer in self._layers[:-1]:
-                features = torch.addmm(layer.bias, features, layer.weight_t).tanh_()
-        last = self._layers[-1]
-        weights = ridge_toward(
-            features.double().numpy(),
-            batch[:, 2].double().numpy(),
-            np.concatenate([last.weight.double().numpy().ravel(), last.bias.double().numpy()]),
-            _REFIT_RIDGE,
-        )
-        self._exported = None
-        with torch.no_grad():
-            last.weight.copy_(torch.as_tensor(weights[:-1]).view_as(last.weight))
-            last.bias.copy_(torch.as_tensor(weights[-1:]))
-        stats = self._judge(samples, 0)
-        return TrainStats(**{**stats.__dict__, "refitted": True}) if stats.trusted else None
 
     def _check_fit(self, samples: Samples) -> TrainStats | None:
         """The network judged on a random subset of samples; the stats of a skip if it fits, else None.
@@ -460,25 +422,6 @@ class BarrierLearner:
         idx = np.concatenate([np.flatnonzero(unsafe), chosen])
         share = np.concatenate([np.ones(int(unsafe.sum())), np.full(len(chosen), len(safe) / max(len(chosen), 1))])
         return idx, share
-
-
-_REFIT_BATCHES = 4
-"""A refit's draw from the replay, in batch_size units: 2048 samples by default, the cost of
-about one Adam step, for 9 unknowns."""
-_REFIT_RIDGE = 1e-3
-"""The refit's pull toward the current output weights, per sample: keeps a poorly conditioned
-fit (features nearly constant over the draw) where it was."""
-
-
-def ridge_toward(features: np.ndarray, targets: np.ndarray, current: np.ndarray, ridge: float) -> np.ndarray:
-    """Output weights and bias w minimising |[F 1] w - y|^2 + ridge n |w - current|^2 (n rows).
-
-    The closed form (A^T A + ridge n I) w = A^T y + ridge n current, with A = [F 1]; float64.
-    """
-    design = np.hstack([features, np.ones((len(features), 1))])
-    pull = ridge * len(design)
-    normal = design.T @ design + pull * np.eye(design.shape[1])
-    return np.linalg.solve(normal, design.T @ targets + pull * current)
 
 
 def _flatten_parameters(net: BarrierNet) -> tuple[torch.nn.Parameter, torch.Tensor, list[_Layer]]:
