@@ -16,6 +16,7 @@ import concurrent.futures as futures
 import gc
 import json
 import multiprocessing
+import signal
 import subprocess
 import sys
 import time
@@ -31,6 +32,7 @@ from evaluation.episode import EpisodeSettings, parse_method
 from evaluation.outcomes import COLLIDED, ERROR, SUCCESS, TIMEOUT
 from evaluation.suite_episode import Episode
 from nmpc_lbf.process_tuning import single_threaded
+from nmpc_lbf.processes import spawn, stop
 
 TRANSPORTS = ("inprocess", "zenoh")
 MODES = ("lockstep", "realtime")  # the world's clock (in-process episodes are always lockstep)
@@ -180,11 +182,17 @@ def launcher_run(
         *(["--real-time-factor", repr(float(real_time_factor))] if real_time_factor != 1.0 else []),
     ]
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "launcher.log", "w") as log:
-        try:
-            return subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, timeout=timeout_s).returncode
-        except subprocess.TimeoutExpired:
-            return -1  # the launcher stops its own children when killed by subprocess.run
+    (out / "launcher.log").unlink(missing_ok=True)
+    launcher = spawn(command, out / "launcher.log")
+    try:
+        return launcher.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return -1
+    finally:
+        # a timeout, or this process interrupted: SIGINT lets the launcher stop the world and the
+        # agents it started; its process group is killed only if it does not within 30 s
+        if launcher.poll() is None:
+            stop(launcher, timeout=30.0, sig=signal.SIGINT)
 
 
 def _run_through_launcher(task: Task, options: RunOptions) -> tuple[dict, dict]:
@@ -322,7 +330,20 @@ class ResultsFile:
 def _initialize_worker() -> None:
     single_threaded()  # a Dask worker's: the local pool's inherit the command's
     _die_with_parent()
+    _exit_on_sigterm()
     _one_thread()
+
+
+def _exit_on_sigterm() -> None:
+    """SIGTERM (the sweep stopping its workers) raises SystemExit, so that `finally` blocks run: a
+    realtime episode's launcher_run then stops its launcher, which stops its world and agents
+    (by default a terminated worker died at once and left the launcher running its episode)."""
+    import signal
+
+    def leave(signum: int, frame: object) -> None:
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, leave)
 
 
 def _die_with_parent() -> None:

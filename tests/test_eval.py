@@ -409,3 +409,92 @@ def test_realtime_eval_runs_episodes_through_real_processes_at_the_factor(tiny_s
             except psutil.Error:
                 pass
         sweep.wait(10)
+
+
+def test_a_launcher_run_past_its_timeout_stops_the_launcher_and_every_process_it_started(tmp_path):
+    """evaluation.runner.launcher_run with a timeout: the launcher gets SIGINT and stops its world,
+    agents, router and recorder (a SIGKILL would have left them running), and the call returns -1."""
+    import threading
+
+    import psutil
+
+    from evaluation.runner import launcher_run
+
+    scenario = tmp_path / "walled.toml"  # a wall across the way: the run lasts its 40 s, past the timeout
+    scenario.write_text(
+        (REPO / "tests/data/two_robots.toml").read_text()
+        + '\n[[obstacles]]\nshape = "box"\ncenter = [0.3, 0.0]\nsize = [0.1, 2.6]\n'
+    )
+    out = tmp_path / "run"
+    result: list[int] = []
+    call = threading.Thread(target=lambda: result.append(launcher_run(scenario, out, "nmpc_lbf", 15.0, "realtime")))
+    started: list[psutil.Process] = []
+
+    def agents_up() -> bool:  # the launcher and, among its children, two agents
+        launchers = [p for p in psutil.Process().children() if str(out) in " ".join(p.cmdline())]
+        started[:] = [*launchers, *(c for p in launchers for c in p.children(recursive=True))]
+        return sum(" agent " in f" {' '.join(p.cmdline())} " for p in started) >= 2
+
+    call.start()
+    try:
+        wait_until(agents_up, timeout=14, what="the launcher to start its two agents", period=0.2)
+        assert len(started) >= 4, [p.cmdline() for p in started]  # the launcher, a world, two agents, ...
+        call.join(60)
+        assert result == [-1]
+        _, alive = psutil.wait_procs(started, timeout=10)
+        assert not alive, f"left running: {[p.cmdline() for p in alive]}"
+    finally:
+        for process in started:
+            try:
+                process.kill()
+            except psutil.NoSuchProcess:
+                pass
+        call.join(60)
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("workers", [1, 2])  # 1: the episode runs in the sweep's own process
+def test_a_killed_realtime_sweep_leaves_no_launcher_world_or_agent_running(tmp_path, workers):
+    """`kill PID` of a realtime sweep whose episodes run through `nmpc-lbf run`: every process
+    below the sweep (workers, launchers, worlds, agents, their learners, routers, recorders) is
+    gone within seconds, long before the episodes (6 m swaps, 30 s or more) could have ended. The
+    launcher used to be SIGKILLed, which left its agents, router and recorder running."""
+    import signal
+
+    import psutil
+
+    suite = tmp_path / "long_realtime.toml"
+    suite.write_text(LONG_SUITE.replace("robots = 4", "robots = 2").replace("radius = 1.8", "radius = 3.0"))
+    out = tmp_path / "eval"
+    argv = [sys.executable, "-m", "nmpc_lbf.cli", "eval", str(suite), "--out", str(out), "--mode", "realtime"]
+    sweep = subprocess.Popen(
+        [*argv, "--workers", str(workers)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
+    below: list[psutil.Process] = []
+
+    def agents_up() -> bool:  # two agents in each episode running
+        for child in psutil.Process(sweep.pid).children(recursive=True):
+            if child not in below:
+                below.append(child)
+        running = [p for p in below if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+        return sum(" agent " in f" {' '.join(p.cmdline())} " for p in running) >= 2 * workers
+
+    try:
+        wait_until(agents_up, timeout=180, what="the sweep's episodes to start their agents", period=0.5)
+        sweep.send_signal(signal.SIGTERM)
+        sweep.communicate(timeout=60)
+        assert sweep.returncode == 130
+        _, alive = psutil.wait_procs(below, timeout=8)
+        assert not alive, f"left running: {[' '.join(p.cmdline())[:120] for p in alive]}"
+    finally:
+        for process in list(below):  # what a launcher started after the last look, too
+            try:
+                below.extend(c for c in process.children(recursive=True) if c not in below)
+            except psutil.NoSuchProcess:
+                pass
+        for process in [psutil.Process(sweep.pid), *below] if sweep.poll() is None else below:
+            try:
+                process.kill()
+            except psutil.NoSuchProcess:
+                pass
+        sweep.wait(10)
