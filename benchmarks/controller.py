@@ -127,17 +127,20 @@ def _stats(values: list[float]) -> dict[str, float]:
     }
 
 
-def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
-    """Feed the sequence through a fresh Controller; timings in ms over the navigating steps."""
+def run_config(settings: ControllerSettings, sequence: Sequence, learner_process: bool = False) -> dict:
+    """Feed the sequence through a fresh Controller; timings in ms over the navigating steps.
+    With `learner_process` the barrier learns in a process of its own (as the agent's does), and
+    its CPU time counts in cpu_ms_per_step."""
     import psutil
 
     from nmpc_lbf.process_tuning import freeze_heap
     from robot_agent.controller import Controller
 
-    controller = Controller(settings, sequence.goal)
+    controller = Controller(settings, sequence.goal, learner_process)
     freeze_heap()
     control, update, sample, solve, iterations, planner, tracker, monitor = [], [], [], [], [], [], [], []
     train = []  # the update's training share (training, checking and judging), wall ms
+    cycle = []  # step + learn, wall ms: what a control tick waits for
     control_cpu, update_cpu, step_cpu, false_safe, skipped, untrusted = [], [], [], [], 0, 0
     fallbacks = failures = navigating = tracked = learned = 0
     try:
@@ -165,7 +168,8 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
                 monitor.append(controller.monitor.last_ms)
                 tracked += bool(result.tracks)  # the scene is static: every moving track is a false one
                 iterations.append(d.solver_iterations)
-                step_cpu.append(1000 * (p2 - p0))
+                step_cpu.append(1000 * (p2 - p0) + controller.barrier_source.take_process_cpu_ms())
+                cycle.append(1000 * (t2 - t0))
                 stats = getattr(controller.learner, "last_stats", None)
                 ran = controller.updates > updates  # an update on this step's scan
                 skipped += ran and bool(getattr(stats, "skipped", False))
@@ -189,6 +193,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence) -> dict:
         "update_cpu_ms": _stats(update_cpu),
         # process CPU time (every thread) of step + learn, the agent's whole controller cost per step
         "cpu_ms_per_step": _stats(step_cpu),
+        "cycle_ms": _stats(cycle),
         "skipped_updates": skipped,
         "updates": learned,  # barrier updates run on navigating steps (trained or skipped)
         # how well the barrier in use fits (over the navigating steps): a speed-up must not lose it
@@ -270,6 +275,8 @@ def _table(results: dict[str, dict]) -> str:
         ("monitor interventions", lambda r: r.get("monitor_interventions", 0)),
         ("steps with moving tracks", lambda r: r.get("moving_track_steps", 0)),
         ("iterations p50", lambda r: r["iterations"]["p50"]),
+        ("cycle (step + learn) p50 ms", lambda r: r.get("cycle_ms", {}).get("p50", 0.0)),
+        ("cycle (step + learn) p95 ms", lambda r: r.get("cycle_ms", {}).get("p95", 0.0)),
         ("barrier updates", lambda r: r["updates"]),
         ("skipped updates", lambda r: r["skipped_updates"]),
         ("untrusted steps", lambda r: r["untrusted_steps"]),
@@ -419,6 +426,12 @@ def main(argv: list[str]) -> int:
         help="also run the paper's configuration (full batch, 20 epochs, train then solve) and print ratios",
     )
     parser.add_argument(
+        "--learner-process",
+        action="store_true",
+        help="learn in a process of its own, as the agent does (its CPU counts in cpu_ms_per_step); "
+        "with --baseline REF, e.g. HEAD, beside the in-line learner",
+    )
+    parser.add_argument(
         "--compare",
         nargs="+",
         action="append",
@@ -474,7 +487,8 @@ def main(argv: list[str]) -> int:
     sequence = generate_sequence(args.steps, args.scene_seed, args.scan_period)
     print(
         f"bench controller: {args.steps} steps, {RAYS} rays, a scan every {args.scan_period:g} s, "
-        f"Np={settings.nmpc.horizon}, solver={settings.nmpc.solver}, one thread",
+        f"Np={settings.nmpc.horizon}, solver={settings.nmpc.solver}, one thread"
+        + (", learning in a process of its own" if args.learner_process else ""),
         flush=True,
     )
     configs = {"default": settings}
@@ -484,7 +498,7 @@ def main(argv: list[str]) -> int:
     results: dict[str, dict] = {}
     for _ in range(max(args.rounds, 1)):
         for name, config in configs.items():
-            result = run_config(config, sequence)
+            result = run_config(config, sequence, args.learner_process)
             if name not in results or result["cpu_ms_per_step"]["p50"] < results[name]["cpu_ms_per_step"]["p50"]:
                 results[name] = result
     info = machine()

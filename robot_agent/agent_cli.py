@@ -166,7 +166,8 @@ def main(argv: list[str]) -> int:
     except RuntimeError:  # already fixed by an earlier parallel call: harmless
         pass
     t0 = time.perf_counter()
-    controller = build_controller(args.method, overrides, goal=goal)
+    # the barrier learns in a process of its own, beside the solve (robot_agent.learner_process)
+    controller = build_controller(args.method, overrides, goal=goal, learner_process=True)
     freeze_heap()
     log.info("%s: %s controller built in %.2f s (goal %s)", args.robot, args.method, time.perf_counter() - t0, goal)
     if stop.is_set():

@@ -1,8 +1,10 @@
 """Where a controller's barrier comes from, behind one interface: learned, from the scan, or none.
 
 `read(t, scan, scan_pose)` gives the barrier the NMPC solves with at time t (the newest scan and
-the LiDAR's pose when it was taken); `learn(scan, pose)` runs after
-the command is out (the learned source trains there, off the latency path; the others do nothing);
+the LiDAR's pose when it was taken); `begin(scan, pose)` hands a new scan to a learner process as
+its step starts; `learn(scan, pose)` runs after
+the command is out (the learned source trains there, off the latency path, or collects the
+process's update; the others do nothing);
 `current_params(scan, scan_pose)` is the parameter vector as it stands, for diagnostics.
 - "learned" (nmpc_lbf, paper): the tanh network trained online on this robot's scans. Until the
   learner first trusts it the barrier is not ready and the robot is held still.
@@ -20,9 +22,9 @@ import numpy as np
 
 from robot_agent import barrier_export
 from robot_agent.barrier import BarrierLearner
+from robot_agent.learner_process import LearnerProcess, LearnOutcome, learn_scan
 from robot_agent.nmpc_model import BarrierModel, NetworkBarrier
 from robot_agent.observation import Pose, Scan
-from robot_agent.sampling import sample_scan
 from robot_agent.scan_barrier import ScanBarrier
 from robot_agent.settings import ControllerSettings
 
@@ -41,53 +43,74 @@ class BarrierReading:
 
 
 class LearnedBarrier:
-    """The paper's barrier: a network trained online on this robot's scans (robot_agent.barrier)."""
+    """The paper's barrier: a network trained online on this robot's scans (robot_agent.barrier),
+    in line, or in a process of its own (robot_agent.learner_process) with the same updates."""
 
     kind = "learned"
 
-    def __init__(self, settings: ControllerSettings):
+    def __init__(self, settings: ControllerSettings, learner_process: bool = False):
         self.sampling = settings.sampling
-        self.learner = BarrierLearner(settings.barrier)
+        #: the in-line learner; None when it runs in `process`
+        self.learner = None if learner_process else BarrierLearner(settings.barrier)
+        self.process = LearnerProcess(settings.barrier, settings.sampling) if learner_process else None
         self.model: BarrierModel = NetworkBarrier(tuple(settings.barrier.layer_sizes))
-        self.snapshot = self.learner.snapshot()
+        self.snapshot = self.process.snapshot if self.process else self.learner.snapshot()
         self.params = barrier_export.barrier_parameters(self.snapshot)
+        self.trusted = self.ready = False  # the last update's verdict; ready: start-up is over
         self.updates = 0  # updates run (trained, or skipped by the fit check)
         #: (stats, sample ms, train ms) of the last update; read() reports it once
         self.last_update: tuple[object, float, float] = (None, 0.0, 0.0)
+        self.process_cpu_ms = 0.0  # the learner process's CPU time not yet taken (take_process_cpu_ms)
 
     def read(self, t: float, scan: Scan, scan_pose: Pose) -> BarrierReading:
         stats, sample_ms, train_ms = self.last_update
         self.last_update = (stats, 0.0, 0.0)  # each update's times are reported once
-        trusted = bool(self.learner.trusted)
-        ready = bool(getattr(self.learner, "ready", trusted))  # trusted once: start-up is over
         stamp = self.snapshot.stamp
         age = t - stamp if math.isfinite(stamp) else math.inf
-        return BarrierReading(self.params if ready else None, trusted, ready, age, stats, sample_ms, train_ms)
+        return BarrierReading(
+            self.params if self.ready else None, self.trusted, self.ready, age, stats, sample_ms, train_ms
+        )
 
     def current_params(self, scan: Scan, scan_pose: Pose) -> np.ndarray:
         """The last exported weights, trusted or not (before learn(): those the last step solved with)."""
         return self.params
 
+    def begin(self, scan: Scan, pose: Pose) -> None:
+        """With a learner process: start the update on this new scan now, beside the solve."""
+        if self.process is not None and not self.process.in_flight:
+            self.process.submit(scan, pose)
+
     def learn(self, scan: Scan, pose: Pose) -> None:
-        """Sample this scan and train on it; the new weights are exported for the next solve."""
-        t0 = time.perf_counter()
-        samples = sample_scan(scan, pose, self.sampling)  # labelled as far as the learner asks
-        t1 = time.perf_counter()
-        # A scan without one valid ray teaches nothing: keep the previous barrier (it ages).
-        stats = self.learner.update(samples, scan.stamp) if len(samples) else None
-        self.updates += stats is not None
-        t2 = time.perf_counter()
-        label_ms = samples.label_ms  # labelling happens inside update: count it as sampling
-        self.last_update = (stats, 1000 * (t1 - t0) + label_ms, 1000 * (t2 - t1) - label_ms)
-        snapshot = self.learner.snapshot()  # exported here, off the latency path
-        if snapshot.weights is not self.snapshot.weights:
+        """Sample this scan and train on it (or collect the process's update of it, begun or not);
+        the new weights are exported for the next solve."""
+        if self.process is None:
+            outcome = learn_scan(self.learner, self.sampling, scan, pose)
+        else:
+            self.begin(scan, pose)
+            outcome = self.process.result()
+            self.process_cpu_ms += outcome.cpu_ms
+        self._take(outcome)
+
+    def take_process_cpu_ms(self) -> float:
+        """The learner process's CPU time since the last call, ms (0 in line: the caller's own)."""
+        taken, self.process_cpu_ms = self.process_cpu_ms, 0.0
+        return taken
+
+    def _take(self, outcome: LearnOutcome) -> None:
+        self.updates += outcome.stats is not None
+        self.last_update = (outcome.stats, outcome.sample_ms, outcome.train_ms)
+        self.trusted, self.ready = outcome.trusted, outcome.ready
+        snapshot = outcome.snapshot  # exported by the learner, off the latency path
+        if not (
+            np.array_equal(snapshot.weights, self.snapshot.weights)
+            and np.array_equal(snapshot.input_offset, self.snapshot.input_offset)
+        ):
             self.params = barrier_export.barrier_parameters(snapshot)  # a skip keeps the weights
         self.snapshot = snapshot
 
     def close(self) -> None:
-        close = getattr(self.learner, "close", None)
-        if close is not None:
-            close()
+        if self.process is not None:
+            self.process.close()
 
 
 class _NothingToLearn:
@@ -98,8 +121,14 @@ class _NothingToLearn:
     updates = 0
     last_update = (None, 0.0, 0.0)
 
+    def begin(self, scan: Scan, pose: Pose) -> None:
+        pass
+
     def learn(self, scan: Scan, pose: Pose) -> None:
         pass
+
+    def take_process_cpu_ms(self) -> float:
+        return 0.0
 
     def close(self) -> None:
         pass
@@ -143,6 +172,11 @@ class NoBarrier(_NothingToLearn):
 SOURCES = {"learned": LearnedBarrier, "scan": ScanBarrierSource, "none": NoBarrier}
 
 
-def barrier_source(settings: ControllerSettings) -> LearnedBarrier | ScanBarrierSource | NoBarrier:
-    """The source ControllerSettings.barrier_source names."""
+def barrier_source(
+    settings: ControllerSettings, learner_process: bool = False
+) -> LearnedBarrier | ScanBarrierSource | NoBarrier:
+    """The source ControllerSettings.barrier_source names; a learned one learns in a process of
+    its own with `learner_process`."""
+    if settings.barrier_source == "learned":
+        return LearnedBarrier(settings, learner_process)
     return SOURCES[settings.barrier_source](settings)

@@ -55,10 +55,16 @@ def _finite(value: float) -> float:
 class Controller:
     """The NMPC-LBF controller of one robot. Build once per process (the solver is built here)."""
 
-    def __init__(self, settings: ControllerSettings | None = None, goal: tuple[float, ...] | None = None):
+    def __init__(
+        self,
+        settings: ControllerSettings | None = None,
+        goal: tuple[float, ...] | None = None,
+        learner_process: bool = False,
+    ):
         self.settings = settings or ControllerSettings()
-        #: where the barrier comes from (robot_agent.barrier_source): learned, from the scan, or none
-        self.barrier_source = barrier_source(self.settings)
+        #: where the barrier comes from (robot_agent.barrier_source): learned, from the scan, or none;
+        #: learned in a process of its own with `learner_process` (robot_agent.learner_process)
+        self.barrier_source = barrier_source(self.settings, learner_process)
         self.barrier_kind = self.barrier_source.kind  # "learned", "scan" or "none"
         self.learner = self.barrier_source.learner  # the online learner, None unless the barrier is learned
         self.barrier_model = self.barrier_source.model  # the barrier's h(params, p), for the NMPC
@@ -186,6 +192,9 @@ class Controller:
         if self.settings.train_before_solve and new_scan:
             self._pending = (scan, scan_pose)
             self._learn_pending()
+        elif new_scan:  # learned after the command; a learner process starts on it now
+            self._pending = (scan, scan_pose)
+            self.barrier_source.begin(scan, scan_pose)
         theta = self._unwrap(pose.theta)
         axle = self._predicted(np.array([pose.x, pose.y, theta]), pose.stamp, t)
         barrier = self.barrier_source.read(t, scan, scan_pose)
@@ -196,8 +205,6 @@ class Controller:
             self._perceive(scan, scan_pose)
         stale = barrier.age_s > self._max_barrier_age(scan)
         command, plan, solve = self._act(phase, stale, t, axle, state, barrier.params, goal_distance)
-        if new_scan and not self.settings.train_before_solve:
-            self._pending = (scan, scan_pose)
         diagnostics = self._diagnostics(phase, stale, barrier, solve, state, goal_distance, t_start)
         self._step += 1
         result = self._result((_finite(command[0]), _finite(command[1])), plan, diagnostics)

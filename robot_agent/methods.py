@@ -100,9 +100,13 @@ def method_settings(method: str, overrides: Mapping[str, Any] | None = None) -> 
 
 
 def build_controller(
-    method: str, overrides: Mapping[str, Any] | None = None, goal: tuple[float, ...] | None = None
+    method: str,
+    overrides: Mapping[str, Any] | None = None,
+    goal: tuple[float, ...] | None = None,
+    learner_process: bool = False,
 ) -> ControllerProtocol:
-    """A controller for the method (Controller, or DwaController for dwa), built once per robot."""
+    """A controller for the method (Controller, or DwaController for dwa), built once per robot;
+    a learned barrier learns in a process of its own with `learner_process` (the agent's way)."""
     settings = method_settings(method, overrides)
     if method == "dwa":
         from robot_agent.dwa_controller import DwaController
@@ -110,4 +114,4 @@ def build_controller(
         return DwaController(settings, goal)
     from robot_agent.controller import Controller
 
-    return Controller(settings, goal)
+    return Controller(settings, goal, learner_process)

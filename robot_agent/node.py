@@ -338,10 +338,13 @@ class AgentNode:
 
     def _cycle_cpu_ms(self) -> float:
         """Process CPU time (all threads) since the previous control step started, ms; 0 at first.
-        It covers that step, its learning and telemetry, and the Zenoh threads' work meanwhile."""
+        It covers that step, its learning and telemetry, and the Zenoh threads' work meanwhile, and
+        the learner process's update collected in it (robot_agent.learner_process)."""
         now = time.process_time()
         last, self.cycle_cpu_start = self.cycle_cpu_start, now
-        return 0.0 if last is None else 1000.0 * (now - last)
+        source = getattr(self.controller, "barrier_source", None)
+        learner_ms = source.take_process_cpu_ms() if source is not None else 0.0
+        return 0.0 if last is None else 1000.0 * (now - last) + learner_ms
 
     def learn(self) -> None:
         """Train on a new scan, now that its command is out (off the latency path)."""

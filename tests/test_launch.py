@@ -144,7 +144,7 @@ class Launcher:
 
         wait_until(world_ready, timeout, "the world to become ready", period=0.1)
         time.sleep(1.0)  # a few steps
-        assert len(self.children()) == 5  # router, recorder, 2 agents, world
+        assert len(self.children()) == 7  # router, recorder, 2 agents and their learners, world
 
     def finish(self, timeout: float) -> tuple[int, str]:
         """Wait for the launcher to end (collecting its children's PIDs meanwhile, so the fixture can

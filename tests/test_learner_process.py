@@ -1,0 +1,107 @@
+"""The barrier learner in a process of its own (robot_agent.learner_process): the same barrier at
+every step as the in-line learner, bit for bit; errors come back; the child never outlives the agent."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import psutil
+import pytest
+import torch
+from polling import wait_until
+
+from benchmarks.controller import generate_sequence
+from robot_agent.barrier import BarrierSettings
+from robot_agent.controller import Controller
+from robot_agent.learner_process import LearnerProcess
+from robot_agent.observation import Pose, Scan
+from robot_agent.sampling import SamplingSettings
+from robot_agent.settings import ControllerSettings
+
+torch.set_num_threads(1)
+
+
+@pytest.mark.parametrize(("scan_period", "steps"), [(0.05, 90), (0.2, 200)])  # start-up is longer at 5 Hz
+def test_every_step_solves_with_the_in_line_learners_barrier_and_sends_its_command(scan_period, steps):
+    sequence = generate_sequence(steps, scan_period=scan_period)
+    in_line = Controller(ControllerSettings(), sequence.goal)
+    apart = Controller(ControllerSettings(), sequence.goal, learner_process=True)
+    try:
+        assert apart.learner is None and apart.barrier_source.process is not None
+        moved = 0
+        for scan, pose in zip(sequence.scans, sequence.poses):
+            results = [c.step(scan, pose, t=pose.stamp) for c in (in_line, apart)]
+            assert results[0].command == results[1].command
+            a, b = results[0].diagnostics, results[1].diagnostics
+            assert (a.phase, a.barrier_trusted, a.barrier_age_s, a.false_safe_rate) == (
+                b.phase,
+                b.barrier_trusted,
+                b.barrier_age_s,
+                b.false_safe_rate,
+            )
+            for c in (in_line, apart):
+                c.learn()
+            np.testing.assert_array_equal(apart.barrier_source.params, in_line.barrier_source.params)
+            assert apart.barrier_snapshot().stamp == in_line.barrier_snapshot().stamp
+            moved += results[0].command != (0.0, 0.0)
+            assert apart.barrier_source.take_process_cpu_ms() >= 0.0
+        assert in_line.updates == apart.updates > 10
+        assert moved > 20, "the sequence never left start-up: nothing compared but holds"
+    finally:
+        in_line.close()
+        apart.close()
+
+
+def test_a_failed_update_comes_back_as_an_error_and_the_process_serves_on():
+    learner = LearnerProcess(BarrierSettings(), SamplingSettings())
+    try:
+        learner.submit("not a scan", Pose(0.0, 0.0, 0.0))
+        with pytest.raises(RuntimeError, match="failed"):
+            learner.result()
+        rays = 360
+        scan = Scan(np.full(rays, 1.0), -np.pi, 2 * np.pi / rays, 0.12, 3.5, stamp=1.0)
+        learner.submit(scan, Pose(0.0, 0.0, 0.0, 1.0))
+        outcome = learner.result()
+        assert outcome.stats is not None and outcome.snapshot.stamp == 1.0 and outcome.cpu_ms > 0.0
+        with pytest.raises(RuntimeError, match="not collected"):
+            learner.submit(scan, Pose(0.0, 0.0, 0.0, 1.0))
+            learner.submit(scan, Pose(0.0, 0.0, 0.0, 1.0))
+    finally:
+        learner.close()
+    assert learner._process.poll() is not None
+
+
+def test_the_learner_process_ends_when_the_agent_is_killed():
+    script = textwrap.dedent(
+        """
+        import sys, time
+        from robot_agent.barrier import BarrierSettings
+        from robot_agent.learner_process import LearnerProcess
+        from robot_agent.sampling import SamplingSettings
+        learner = LearnerProcess(BarrierSettings(), SamplingSettings())
+        print(learner.pid, flush=True)
+        time.sleep(600)
+        """
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, cwd=os.getcwd())
+    child = None
+    try:
+        child = psutil.Process(int(parent.stdout.readline()))
+        assert child.is_running()
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+        wait_until(
+            lambda: not child.is_running() or child.status() == psutil.STATUS_ZOMBIE,
+            timeout=10,
+            what="the learner to end",
+        )
+    finally:
+        parent.kill()
+        parent.wait(10)
+        if child is not None and child.is_running():
+            child.kill()
