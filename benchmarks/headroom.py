@@ -63,6 +63,7 @@ class HeadroomSettings:
     repeats: int = 2  # trials per factor; it passes only if every one misses no tick
     realism: str = "tb3_burger"
     scene: str = SCENE
+    agent: tuple[tuple[str, str], ...] = ()  # controller settings (TOML values) for the agent, as in [agent]
 
 
 @dataclass(frozen=True)
@@ -140,10 +141,13 @@ def largest_passing(passes: Callable[[float], bool], low: float, high: float, to
 
 def scene_toml(settings: HeadroomSettings) -> str:
     """The shipped scene as a realtime scenario of `duration_s` under `realism`."""
+    from benchmarks.fleet import toml_value
     from nmpc_lbf.shipped import SCENARIOS, resolve
 
     scenario = tomllib.loads(resolve(settings.scene, SCENARIOS).read_text())
     scenario["world"].update(mode="realtime", duration=settings.duration_s, realism=settings.realism)
+    agent = {key: tomllib.loads(f"v = {toml_value(value)}")["v"] for key, value in settings.agent}
+    scenario["agent"] = {**scenario.get("agent", {}), **agent}
     return tomli_w.dumps(scenario)
 
 
@@ -276,9 +280,18 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     )
     parser.add_argument("--repeats", type=int, default=d.repeats, help="trials per factor (default: %(default)s)")
     parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="controller setting of the agent, a TOML value as in [agent], e.g. solver=rti; repeatable",
+    )
+    parser.add_argument(
         "--keep", type=Path, default=None, help="keep the runs (MCAP, logs) in this folder (default: a temporary one)"
     )
     args = parser.parse_args(argv)
+    if any("=" not in item for item in args.set):
+        parser.error("--set takes KEY=VALUE")
     if not (0 < args.low <= args.high) or not args.tolerance > 0:
         parser.error("need 0 < --low <= --high and --tolerance > 0")
     if not (d.warmup_s + 1 < args.duration <= MAX_DURATION_S):
@@ -293,7 +306,12 @@ def main(argv: list[str]) -> int:
 
     args = parse_args(argv)
     settings = HeadroomSettings(
-        low=args.low, high=args.high, tolerance=args.tolerance, duration_s=args.duration, repeats=args.repeats
+        low=args.low,
+        high=args.high,
+        tolerance=args.tolerance,
+        duration_s=args.duration,
+        repeats=args.repeats,
+        agent=tuple(tuple(item.split("=", 1)) for item in args.set),
     )
     interrupted = stop_event_on_signals()
     info = machine()
@@ -301,7 +319,8 @@ def main(argv: list[str]) -> int:
     print(
         f"scene {settings.scene}, realism {settings.realism}, one agent, Ts = {TS} s, {settings.duration_s:g} s "
         f"of simulation per trial (first {settings.warmup_s:g} s not counted), F in [{settings.low:g}, "
-        f"{settings.high:g}] to {settings.tolerance:g}, {settings.repeats} run(s) per factor",
+        f"{settings.high:g}] to {settings.tolerance:g}, {settings.repeats} run(s) per factor"
+        + "".join(f", {key}={value}" for key, value in settings.agent),
         flush=True,
     )
     trials: list[Trial] = []
