@@ -151,6 +151,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence, learner_process
             c1, t1 = time.thread_time(), time.perf_counter()
             controller.learn()
             c2, t2, p2 = time.thread_time(), time.perf_counter(), time.process_time()
+            learner_cpu_ms = controller.barrier_source.take_process_cpu_ms()  # this step's update, in a process
             d = result.diagnostics
             if not all(map(math.isfinite, result.command)):
                 raise RuntimeError(f"non-finite command {result.command}")
@@ -168,9 +169,9 @@ def run_config(settings: ControllerSettings, sequence: Sequence, learner_process
                 monitor.append(controller.monitor.last_ms)
                 tracked += bool(result.tracks)  # the scene is static: every moving track is a false one
                 iterations.append(d.solver_iterations)
-                step_cpu.append(1000 * (p2 - p0) + controller.barrier_source.take_process_cpu_ms())
+                step_cpu.append(1000 * (p2 - p0) + learner_cpu_ms)
                 cycle.append(1000 * (t2 - t0))
-                stats = getattr(controller.learner, "last_stats", None)
+                stats = controller.barrier_source.last_update[0]  # in line or from the learner process
                 ran = controller.updates > updates  # an update on this step's scan
                 skipped += ran and bool(getattr(stats, "skipped", False))
                 learned += ran
@@ -182,6 +183,8 @@ def run_config(settings: ControllerSettings, sequence: Sequence, learner_process
             train.append(train_ms)
             fallbacks, failures = d.fallbacks_total, d.solver_failures_total
         memory = psutil.Process().memory_full_info()
+        process = getattr(controller.barrier_source, "process", None)
+        learner_memory = psutil.Process(process.pid).memory_full_info() if process is not None else None
     finally:
         controller.close()
     return {
@@ -210,6 +213,9 @@ def run_config(settings: ControllerSettings, sequence: Sequence, learner_process
         "iterations": _stats(iterations),
         "rss_mb": memory.rss / 2**20,
         "pss_mb": getattr(memory, "pss", memory.rss) / 2**20,
+        # the learner process's own (0 in line): the agent's memory is both
+        "learner_rss_mb": learner_memory.rss / 2**20 if learner_memory else 0.0,
+        "learner_pss_mb": getattr(learner_memory, "pss", 0.0) / 2**20 if learner_memory else 0.0,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "fallbacks": int(fallbacks),
         "solver_failures": int(failures),
@@ -286,6 +292,8 @@ def _table(results: dict[str, dict]) -> str:
         ("navigating steps", lambda r: r["navigating_steps"]),
         ("rss MB", lambda r: r["rss_mb"]),
         ("pss MB", lambda r: r["pss_mb"]),
+        ("learner process rss MB", lambda r: r.get("learner_rss_mb", 0.0)),
+        ("learner process pss MB", lambda r: r.get("learner_pss_mb", 0.0)),
     ]
     width = max([14, *(len(n) + 2 for n in names)])
     header = f"{'':<26}" + "".join(f"{n:>{width}}" for n in names)

@@ -10,13 +10,14 @@ the barrier each step solves with, and its age, are the in-line learner's to the
 (tests/test_learner_process.py). In-process evaluation and `bench controller` learn in line.
 
 The child is `python -m robot_agent.learner_process FD`: started afresh (no fork of a process
-holding Zenoh's and CasADi's threads), on one thread (it inherits the agent's thread variables),
+holding Zenoh's and CasADi's threads), on one thread (the BLAS and OpenMP pools' variables set to 1 for it),
 talking over a socket pair, and it ends when the socket closes: when the agent closes it, exits or
 dies.
 """
 
 from __future__ import annotations
 
+import os
 import signal
 import socket
 import subprocess
@@ -25,6 +26,7 @@ import time
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
+from nmpc_lbf.process_tuning import THREAD_VARIABLES
 from robot_agent.barrier import BarrierLearner, BarrierSettings, BarrierSnapshot, TrainStats
 from robot_agent.observation import Pose, Scan
 from robot_agent.sampling import SamplingSettings, sample_scan
@@ -80,7 +82,8 @@ class LearnerProcess:
         command = [sys.executable, "-m", "robot_agent.learner_process", str(theirs.fileno())]
         # the child's only tie to this process is the socket: no multiprocessing machinery (a
         # spawned Process re-imports the agent's __main__ and adds a resource tracker process)
-        self._process = subprocess.Popen(command, pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
+        one_thread = dict(os.environ, **{variable: "1" for variable in THREAD_VARIABLES})  # before numpy loads
+        self._process = subprocess.Popen(command, pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=one_thread)
         theirs.close()
         self._pipe = Connection(ours.detach())
         self._pipe.send((barrier, sampling))

@@ -101,3 +101,13 @@ def test_the_answer_line_names_the_answer_and_what_bounds_it():
     assert line.startswith("headroom: F = 0.5 (") and "2 run(s), missed ticks at F = 0.75;" in line
     assert "the top of the range 16" in headroom.answer_line(headroom.SearchResult(16.0, ((16.0, True),)), settings)
     assert "headroom: none" in headroom.answer_line(headroom.SearchResult(None, ((1.0, False),)), settings)
+
+
+def test_set_puts_the_agent_settings_into_the_trial_scene():
+    import tomllib
+
+    from benchmarks.headroom import HeadroomSettings, scene_toml
+
+    scene = tomllib.loads(scene_toml(HeadroomSettings(agent=(("solver", "rti"), ("planner_after_command", "true")))))
+    assert scene["agent"]["solver"] == "rti" and scene["agent"]["planner_after_command"] is True
+    assert scene["world"]["mode"] == "realtime" and scene["world"]["realism"] == "tb3_burger"
