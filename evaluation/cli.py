@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from evaluation.episode import EpisodeSettings
+from evaluation.episode import INTERRUPTED, EpisodeSettings
 from evaluation.outcomes import ERROR, SUCCESS
 from evaluation.runner import (
     MODES,
@@ -469,7 +469,12 @@ def run_suite(args: argparse.Namespace) -> int:
         results.append(row)
         progress.update(row)
 
+    INTERRUPTED.clear()
     previous = signal.signal(signal.SIGTERM, _interrupt)  # kill PID: stop as Ctrl-C does
+    ctrl_c = signal.getsignal(signal.SIGINT)
+    take_ctrl_c = ctrl_c is signal.default_int_handler  # not when ignored (a background job)
+    if take_ctrl_c:
+        signal.signal(signal.SIGINT, _interrupt)
     try:
         execute(todo, options, args.workers, args.dask, on_row)
     except KeyboardInterrupt:
@@ -479,6 +484,8 @@ def run_suite(args: argparse.Namespace) -> int:
         return EXIT_INTERRUPTED
     finally:
         signal.signal(signal.SIGTERM, previous)
+        if take_ctrl_c:
+            signal.signal(signal.SIGINT, ctrl_c)
     progress.close()
     results.close()
     sweep_s = time.monotonic() - started
@@ -501,6 +508,7 @@ def run_suite(args: argparse.Namespace) -> int:
 
 
 def _interrupt(signum, frame) -> None:
+    INTERRUPTED.set()  # in case the KeyboardInterrupt lands inside a solve, which swallows it
     raise KeyboardInterrupt
 
 

@@ -22,6 +22,7 @@ diagnostics all run it, adding what they need through EpisodeHooks rather than a
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -189,6 +190,12 @@ def parse_method(spec: str) -> tuple[str, dict[str, str]]:
     return name.strip(), overrides
 
 
+#: Set by a sweep's SIGTERM/SIGINT handler (evaluation.cli). The KeyboardInterrupt the handler
+#: raises is swallowed when it lands inside an IPOPT solve (CasADi turns it into a failed solve),
+#: so the episode loop also stops on this flag, at its next step.
+INTERRUPTED = threading.Event()
+
+
 def run_episode(
     scenario: Scenario,
     method: str,
@@ -219,6 +226,8 @@ def run_episode(
     wall0 = time.perf_counter()
     try:
         while not world.finished and (until is None or world.t < until - 1e-9):
+            if INTERRUPTED.is_set():
+                raise KeyboardInterrupt
             commands = _control_step(world, controllers, pairers, tracks, hooks)
             events = world.step(commands)
             _record_step(world, events, tracks, incidents)

@@ -28,7 +28,7 @@ from typing import Callable, Iterable
 import numpy as np
 import tomli_w
 
-from evaluation.episode import EpisodeSettings, parse_method
+from evaluation.episode import INTERRUPTED, EpisodeSettings, parse_method
 from evaluation.outcomes import COLLIDED, ERROR, SUCCESS, TIMEOUT
 from evaluation.suite_episode import Episode
 from nmpc_lbf.process_tuning import single_threaded
@@ -341,6 +341,7 @@ def _exit_on_sigterm() -> None:
     import signal
 
     def leave(signum: int, frame: object) -> None:
+        INTERRUPTED.set()  # an in-process episode stops at its next step even if a solve swallows this
         raise SystemExit(128 + signum)
 
     signal.signal(signal.SIGTERM, leave)

@@ -336,6 +336,37 @@ def test_a_killed_sweep_stops_its_workers_at_once_and_keeps_its_rows(tmp_path):
         sweep.wait(10)
 
 
+@pytest.mark.parametrize("signal_name", ["SIGTERM", "SIGINT"])
+def test_a_killed_one_worker_sweep_stops_mid_episode_though_a_solve_swallows_the_interrupt(tmp_path, signal_name):
+    """With one worker the episodes run in the sweep's own process, mostly inside IPOPT, and CasADi
+    turns a KeyboardInterrupt raised there into a failed solve. The handler also sets a flag that the
+    episode loop checks every step: the sweep stops within seconds, mid-episode, and exits 130."""
+    import signal
+
+    suite = tmp_path / "long.toml"
+    suite.write_text(LONG_SUITE.replace("radius = 1.8", "radius = 3.0"))  # 6 m swaps: 30 s or more
+    out = tmp_path / "eval"
+    argv = [sys.executable, "-m", "nmpc_lbf.cli", "eval", str(suite), "--out", str(out), "--workers", "1"]
+    # a new session, so the sweep's SIGINT is its own default (not ignored as a background job's)
+    sweep = subprocess.Popen(
+        argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        time.sleep(12.0)  # imports, the controllers built, some seconds into the first swap
+        assert sweep.poll() is None, sweep.communicate()[1]
+        sweep.send_signal(getattr(signal, signal_name))
+        signalled = time.monotonic()
+        _, stderr = sweep.communicate(timeout=60)
+        assert time.monotonic() - signalled < 15.0, "it ran on after the signal"
+        assert sweep.returncode == 130, stderr
+        assert "interrupted" in stderr
+        assert not (out / "results.jsonl").exists() or not (out / "results.jsonl").read_text().strip()
+    finally:
+        if sweep.poll() is None:
+            sweep.kill()
+            sweep.wait(10)
+
+
 def test_realtime_eval_flags_pick_zenoh_and_bounded_workers_and_refuse_what_cannot_be():
     import os
 
