@@ -347,9 +347,16 @@ def test_a_killed_one_worker_sweep_stops_mid_episode_though_a_solve_swallows_the
     suite.write_text(LONG_SUITE.replace("radius = 1.8", "radius = 3.0"))  # 6 m swaps: 30 s or more
     out = tmp_path / "eval"
     argv = [sys.executable, "-m", "nmpc_lbf.cli", "eval", str(suite), "--out", str(out), "--workers", "1"]
-    # a new session, so the sweep's SIGINT is its own default (not ignored as a background job's)
+    # SIGINT back to its default in the sweep: a CI started in the background ignores it, and an
+    # ignored SIGINT is inherited (and then rightly left alone by the sweep)
     sweep = subprocess.Popen(
-        argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+        argv,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         time.sleep(12.0)  # imports, the controllers built, some seconds into the first swap
