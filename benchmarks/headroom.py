@@ -44,7 +44,7 @@ from pathlib import Path
 
 import tomli_w
 
-from benchmarks.fleet import machine, percentile, run_realtime
+from benchmarks.fleet import key_values, machine, percentile, run_realtime
 from nmpc_lbf.stop_signals import stop_event_on_signals
 
 SCENE = "scenario1_static"
@@ -140,7 +140,8 @@ def largest_passing(passes: Callable[[float], bool], low: float, high: float, to
 
 
 def scene_toml(settings: HeadroomSettings) -> str:
-    """The shipped scene as a realtime scenario of `duration_s` under `realism`."""
+    """The shipped scene as a realtime scenario of `duration_s` under `realism`, with the agent
+    settings (bench fleet's TOML values) in [agent]."""
     from benchmarks.fleet import toml_value
     from nmpc_lbf.shipped import SCENARIOS, resolve
 
@@ -311,7 +312,7 @@ def main(argv: list[str]) -> int:
         tolerance=args.tolerance,
         duration_s=args.duration,
         repeats=args.repeats,
-        agent=tuple(tuple(item.split("=", 1)) for item in args.set),
+        agent=key_values(args.set),
     )
     interrupted = stop_event_on_signals()
     info = machine()

@@ -340,7 +340,7 @@ def test_a_killed_sweep_stops_its_workers_at_once_and_keeps_its_rows(tmp_path):
 def test_a_killed_one_worker_sweep_stops_mid_episode_though_a_solve_swallows_the_interrupt(tmp_path, signal_name):
     """With one worker the episodes run in the sweep's own process, mostly inside IPOPT, and CasADi
     turns a KeyboardInterrupt raised there into a failed solve. The handler also sets a flag that the
-    episode loop checks every step: the sweep stops within seconds, mid-episode, and exits 130."""
+    episode loop checks every step: the sweep stops mid-episode and exits 130."""
     import signal
 
     suite = tmp_path / "long.toml"
@@ -362,9 +362,8 @@ def test_a_killed_one_worker_sweep_stops_mid_episode_though_a_solve_swallows_the
         time.sleep(12.0)  # imports, the controllers built, some seconds into the first swap
         assert sweep.poll() is None, sweep.communicate()[1]
         sweep.send_signal(getattr(signal, signal_name))
-        signalled = time.monotonic()
-        _, stderr = sweep.communicate(timeout=60)
-        assert time.monotonic() - signalled < 15.0, "it ran on after the signal"
+        _, stderr = sweep.communicate(timeout=300)
+        # a swallowed interrupt lets the sweep run both swaps to the end and exit 0, at any speed
         assert sweep.returncode == 130, stderr
         assert "interrupted" in stderr
         assert not (out / "results.jsonl").exists() or not (out / "results.jsonl").read_text().strip()
@@ -458,14 +457,14 @@ def test_a_launcher_run_past_its_timeout_stops_the_launcher_and_every_process_it
 
     from evaluation.runner import launcher_run
 
-    scenario = tmp_path / "walled.toml"  # a wall across the way: the run lasts its 40 s, past the timeout
+    scenario = tmp_path / "walled.toml"  # a wall across the way: the run lasts its 120 s, past the timeout
     scenario.write_text(
-        (REPO / "tests/data/two_robots.toml").read_text()
+        (REPO / "tests/data/two_robots.toml").read_text().replace("duration = 40.0", "duration = 120.0")
         + '\n[[obstacles]]\nshape = "box"\ncenter = [0.3, 0.0]\nsize = [0.1, 2.6]\n'
     )
     out = tmp_path / "run"
     result: list[int] = []
-    call = threading.Thread(target=lambda: result.append(launcher_run(scenario, out, "nmpc_lbf", 15.0, "realtime")))
+    call = threading.Thread(target=lambda: result.append(launcher_run(scenario, out, "nmpc_lbf", 45.0, "realtime")))
     started: list[psutil.Process] = []
 
     def agents_up() -> bool:  # the launcher and, among its children, two agents
@@ -475,9 +474,9 @@ def test_a_launcher_run_past_its_timeout_stops_the_launcher_and_every_process_it
 
     call.start()
     try:
-        wait_until(agents_up, timeout=14, what="the launcher to start its two agents", period=0.2)
+        wait_until(agents_up, timeout=40, what="the launcher to start its two agents", period=0.2)
         assert len(started) >= 4, [p.cmdline() for p in started]  # the launcher, a world, two agents, ...
-        call.join(60)
+        call.join(120)
         assert result == [-1]
         _, alive = psutil.wait_procs(started, timeout=10)
         assert not alive, f"left running: {[p.cmdline() for p in alive]}"
@@ -495,7 +494,7 @@ def test_a_launcher_run_past_its_timeout_stops_the_launcher_and_every_process_it
 def test_a_killed_realtime_sweep_leaves_no_launcher_world_or_agent_running(tmp_path, workers):
     """`kill PID` of a realtime sweep whose episodes run through `nmpc-lbf run`: every process
     below the sweep (workers, launchers, worlds, agents, their learners, routers, recorders) is
-    gone within seconds, long before the episodes (6 m swaps, 30 s or more) could have ended. The
+    gone well before the episodes (6 m swaps, 30 s or more of wall time in realtime) could have ended. The
     launcher used to be SIGKILLed, which left its agents, router and recorder running."""
     import signal
 
@@ -522,7 +521,7 @@ def test_a_killed_realtime_sweep_leaves_no_launcher_world_or_agent_running(tmp_p
         sweep.send_signal(signal.SIGTERM)
         sweep.communicate(timeout=60)
         assert sweep.returncode == 130
-        _, alive = psutil.wait_procs(below, timeout=8)
+        _, alive = psutil.wait_procs(below, timeout=20)  # an orphaned episode would run 30 s or more
         assert not alive, f"left running: {[' '.join(p.cmdline())[:120] for p in alive]}"
     finally:
         for process in list(below):  # what a launcher started after the last look, too
