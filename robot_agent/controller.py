@@ -78,7 +78,10 @@ class Controller:
         self.shaper = ReferenceShaper(self.settings, self.barrier_model, self.planner)
         #: the last check of every command, on the raw scan (robot_agent.safety_monitor)
         self.monitor = SafetyMonitor(
-            self.settings.monitor, self.settings.nmpc.dt, command_latency=self.settings.command_latency
+            self.settings.monitor,
+            self.settings.nmpc.dt,
+            command_latency=self.settings.command_latency,
+            objects=self.settings.tracker,
         )
         #: what a holding robot does about what closes on it (robot_agent.hold_escape), None when off
         self.hold_escape = (

@@ -38,7 +38,10 @@ class DwaController:
         self._twist = (0.0, 0.0)
         self.fallbacks = 0
         self.monitor = SafetyMonitor(
-            self.settings.monitor, self.settings.nmpc.dt, command_latency=self.settings.command_latency
+            self.settings.monitor,
+            self.settings.nmpc.dt,
+            command_latency=self.settings.command_latency,
+            objects=self.settings.tracker,
         )
         if goal is not None:
             self.set_goal(goal)

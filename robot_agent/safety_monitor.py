@@ -13,8 +13,11 @@ part of a circular footprint). It never adds motion of its own.
 Time is counted (docs/safety_monitor.md): the returns are placed around the robot as it is now (the
 odometry pose against the pose at the scan's stamp: a 5 Hz scan is up to 0.2 s old), and they
 close on it while it stops, from the scan's stamp on: a return of a tracked moving obstacle at the
-track's velocity, any other at `monitor_closing_speed` head-on against the path (the top speed of
-a robot of the fleet: the other robot in a corridor is untracked without the tracker).
+track's velocity, any other at `monitor_closing_speed` (the top speed of a robot of the fleet: the
+other robot in a corridor is untracked without the tracker). A return of an object-sized cluster
+(object_returns: a robot, a disc, a pillar) may close from any direction, straight at where the
+footprint is by then; a wall's return only head-on against the path (a wall does not move, and a
+robot beside one is a cluster of its own).
 
 "In the way" for a return at distance d from the axle: the swept footprint comes closer to it
 than min(radius + margin, d), d taken where the return has moved to by then. A return already
@@ -37,7 +40,7 @@ from nmpc_lbf.turtlebot3 import ROBOT_RADIUS
 from robot_agent.observation import Pose, Scan
 from robot_agent.scan_barrier import scan_returns
 from robot_agent.settings_error import SettingsError
-from robot_agent.tracker import Track
+from robot_agent.tracker import Track, TrackerSettings, cluster_parts
 
 #: Path samples along the swept arc are at most this far apart, m (the distance between two of
 #: them dips below its value at the samples by under 0.1 mm).
@@ -96,13 +99,15 @@ class Returns:
     """A scan's returns around the robot as it is now, and how they move.
 
     points: (n, 2) in the axle's frame at the odometry pose; velocity: (n, 2) m/s in that frame
-    (a track's, 0 for the rest); closing: (n,) m/s head-on against the path (untracked returns);
-    age_s: how long they have moved when the sweep starts (odometry stamp - scan stamp)."""
+    (a track's, 0 for the rest); closing: (n,) m/s of an untracked return, head-on against the
+    path, or where `anywhere` is set (an object's return) straight at the footprint; age_s: how
+    long they have moved when the sweep starts (odometry stamp - scan stamp)."""
 
     points: np.ndarray
     velocity: np.ndarray
     closing: np.ndarray
     age_s: float
+    anywhere: np.ndarray | None = None
 
     @property
     def still(self) -> bool:
@@ -182,11 +187,15 @@ def free_length_moving(returns: Returns, v: float, w: float, sweep: Sweep, keep:
     lengths = np.linspace(0.0, length, steps + 1)[1:]
     path = arc_points(v, w, lengths)
     moved = returns.age_s + sweep.times(lengths)  # (k,) seconds each return has moved by then
+    closing = returns.closing[near]
+    anywhere = returns.anywhere[near] if returns.anywhere is not None else np.zeros(len(closing), bool)
     where = points[None, near, :] + moved[:, None, None] * returns.velocity[None, near, :]
-    head_on = returns.closing[near][None, :, None] * arc_tangents(v, w, lengths)[:, None, :]
+    head_on = np.where(anywhere, 0.0, closing)[None, :, None] * arc_tangents(v, w, lengths)[:, None, :]
     where = where - moved[:, None, None] * head_on
-    threshold = np.minimum(keep, np.linalg.norm(where, axis=2)) - 1e-9
-    blocked = np.any(np.linalg.norm(path[:, None, :] - where, axis=2) < threshold, axis=1)
+    # an object's return closes straight at the footprint: every distance to it shrinks by its reach
+    shrink = moved[:, None] * np.where(anywhere, closing, 0.0)[None, :]
+    threshold = np.minimum(keep, np.linalg.norm(where, axis=2) - shrink) - 1e-9
+    blocked = np.any(np.linalg.norm(path[:, None, :] - where, axis=2) - shrink < threshold, axis=1)
     if not np.any(blocked):
         return length
     first = int(np.argmax(blocked))
@@ -207,6 +216,25 @@ def to_frame(world: np.ndarray, pose: Pose) -> np.ndarray:
     return np.column_stack([c * dx + s * dy, -s * dx + c * dy])
 
 
+def object_returns(world: np.ndarray, settings: TrackerSettings) -> np.ndarray:
+    """(n,) whether each return (odometry frame, in ray order) belongs to an object rather than a
+    wall: its cluster (split where consecutive returns are over track_cluster_gap apart, as the
+    tracker's) reaches at most track_max_radius from its centroid."""
+    objects = np.ones(len(world), dtype=bool)
+    for part in cluster_parts(world, settings.track_cluster_gap):
+        cluster = world[part]
+        objects[part] = np.max(np.hypot(*(cluster - cluster.mean(axis=0)).T)) <= settings.track_max_radius
+    return objects
+    gaps = np.hypot(*np.diff(world, axis=0).T) > settings.track_cluster_gap
+    parts = np.split(np.arange(len(world)), np.nonzero(gaps)[0] + 1)
+    if len(parts) > 1 and math.dist(world[0], world[-1]) <= settings.track_cluster_gap:  # wraps around
+        parts[0] = np.concatenate([parts.pop(), parts[0]])
+    for part in parts:
+        cluster = world[part]
+        objects[part] = np.max(np.hypot(*(cluster - cluster.mean(axis=0)).T)) <= settings.track_max_radius
+    return objects
+
+
 def track_velocities(world: np.ndarray, tracks: Sequence[Track], stamp: float) -> np.ndarray:
     """(n, 2) odometry-frame velocity of each return: the track's it lies on at `stamp` (within
     the track's radius plus _TRACK_SLACK of its predicted centre), NaN where none."""
@@ -222,7 +250,12 @@ class SafetyMonitor:
     """Slows or stops commands whose stopping path would bring the body within the margin of a return."""
 
     def __init__(
-        self, settings: SafetyMonitorSettings, dt: float, radius: float = ROBOT_RADIUS, command_latency: float = 0.0
+        self,
+        settings: SafetyMonitorSettings,
+        dt: float,
+        radius: float = ROBOT_RADIUS,
+        command_latency: float = 0.0,
+        objects: TrackerSettings = TrackerSettings(),
     ):
         if not dt > 0:
             raise ValueError(f"dt must be > 0, got {dt}")
@@ -230,6 +263,7 @@ class SafetyMonitor:
         self.dt = dt
         self.keep = radius + settings.monitor_margin
         self.radius = radius
+        self.objects = objects  # what makes a cluster of returns an object, not a wall (object_returns)
         #: the base acts on a command this long after it leaves: the agent's command_latency, and at
         #: least one control period (a base taken to act at once, as the ideal world's, is not trusted)
         self.latency = max(command_latency, dt)
@@ -326,7 +360,7 @@ class SafetyMonitor:
         closing = np.where(tracked, 0.0, self.settings.monitor_closing_speed)
         velocity = np.where(tracked[:, None], velocity, 0.0)
         age = min(_MAX_AGE_S, max(0.0, pose.stamp - scan.stamp))
-        return Returns(points, velocity, closing, age)
+        return Returns(points, velocity, closing, age, object_returns(world, self.objects))
 
     def _verdict(
         self,

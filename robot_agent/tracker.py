@@ -103,16 +103,22 @@ class Track:
         return self.state[:2] + dt * self.state[2:]
 
 
-def cluster_indices(points: np.ndarray, settings: TrackerSettings) -> list[np.ndarray]:
-    """Indices of the returns (in ray order) of each cluster: split where consecutive returns are
-    farther apart than track_cluster_gap; fewer than track_min_points is noise."""
+def cluster_parts(points: np.ndarray, gap: float) -> list[np.ndarray]:
+    """Indices of the returns (in ray order) split where consecutive returns are farther apart than
+    `gap`, the last part joined to the first when the scan wraps around between them."""
     if len(points) == 0:
         return []
-    gaps = np.hypot(*np.diff(points, axis=0).T) > settings.track_cluster_gap
+    gaps = np.hypot(*np.diff(points, axis=0).T) > gap
     parts = np.split(np.arange(len(points)), np.nonzero(gaps)[0] + 1)
-    if len(parts) > 1 and math.dist(points[0], points[-1]) <= settings.track_cluster_gap:  # wraps around
+    if len(parts) > 1 and math.dist(points[0], points[-1]) <= gap:  # wraps around
         parts[0] = np.concatenate([parts.pop(), parts[0]])
-    return [p for p in parts if len(p) >= settings.track_min_points]
+    return parts
+
+
+def cluster_indices(points: np.ndarray, settings: TrackerSettings) -> list[np.ndarray]:
+    """Indices of the returns (in ray order) of each cluster (cluster_parts at track_cluster_gap);
+    fewer than track_min_points is noise."""
+    return [p for p in cluster_parts(points, settings.track_cluster_gap) if len(p) >= settings.track_min_points]
 
 
 def occluded(ranges: np.ndarray, rays: np.ndarray, first: int, last: int, margin: float = 0.1) -> bool:

@@ -23,8 +23,10 @@ from robot_agent.safety_monitor import (
     ROBOT_RADIUS,
     SafetyMonitor,
     SafetyMonitorSettings,
+    object_returns,
 )
-from robot_agent.tracker import Track
+from robot_agent.scan_barrier import scan_returns
+from robot_agent.tracker import Track, TrackerSettings
 from world_server.scenario import parse_scenario
 
 torch.set_num_threads(1)
@@ -147,6 +149,41 @@ def test_a_return_beside_the_path_is_not_taken_to_close_on_it():
         assert verdict.action == ACTION_NONE and verdict.command == (0.22, 0.0)
 
 
+def disc(x: float, y: float, radius: float = ROBOT_RADIUS, stamp: float = 0.0) -> Scan:
+    """The returns of a disc (another robot) centred at (x, y) in the sensor's frame."""
+    centre = np.array([x, y])
+    along = np.column_stack([np.cos(ANGLES), np.sin(ANGLES)]) @ centre
+    chord = along**2 - centre @ centre + radius**2
+    ranges = np.where((chord >= 0) & (along > 0), along - np.sqrt(np.maximum(chord, 0.0)), np.inf)
+    return scan_of(ranges, stamp)
+
+
+def test_another_robot_beside_the_path_may_close_from_the_side_a_wall_only_head_on():
+    """Two robots crossing at an angle each see the other beside their path, not in it: an object's
+    returns may close from any direction; a wall's at the same distance from the path do not."""
+    lateral = KEEP + 0.03  # the surface 3 cm beyond the margin from the path's line
+    beside = disc(0.15, lateral + ROBOT_RADIUS)
+    assert object_returns(scan_returns(beside, Pose(0.0, 0.0, 0.0))[0], TrackerSettings()).all()
+    crossing = monitor().check(beside, (0.22, 0.0))
+    assert crossing.action != ACTION_NONE and crossing.command[0] < 0.22
+    assert monitor(**STILL).check(beside, (0.22, 0.0)).action == ACTION_NONE, "still, it is out of the way"
+    as_wall = SafetyMonitor(SafetyMonitorSettings(), DT, objects=TrackerSettings(track_max_radius=1e-3))
+    assert as_wall.check(beside, (0.22, 0.0)).action == ACTION_NONE, "head-on only, it stays beside the path"
+    assert monitor().check(wall(lateral, math.pi / 2), (0.22, 0.0)).action == ACTION_NONE
+    assert monitor().check(disc(-0.15, lateral + ROBOT_RADIUS), (-0.22, 0.0)).action != ACTION_NONE
+    assert monitor().check(beside, (-0.22, 0.0)).action == ACTION_NONE, "backing away from it is clear"
+
+
+def test_object_returns_tells_a_wall_from_a_robot_beside_it():
+    xs = np.linspace(-2.0, 2.0, 200)
+    wall_points = np.column_stack([xs, np.full_like(xs, 0.5)])
+    robot = 0.105 * np.column_stack([np.cos(np.linspace(3.5, 5.9, 12)), np.sin(np.linspace(3.5, 5.9, 12))])
+    robot = robot + [0.5, -0.6]
+    objects = object_returns(np.vstack([wall_points, robot]), TrackerSettings())
+    assert not objects[:200].any() and objects[200:].all()
+    assert object_returns(np.zeros((0, 2)), TrackerSettings()).shape == (0,)
+
+
 #: Farthest a return can matter to a command of the Burger: its stopping path at 0.22 m/s after
 #: the previous command at 0.22 (0.046 m + 0.011 m), the closing over 0.2 s of scan age and the
 #: 0.37 s of the sweep (0.126 m), and the footprint.
@@ -224,6 +261,34 @@ def test_two_robots_head_on_with_the_monitor_and_no_barrier_do_not_touch_under_t
     assert run.metrics["monitor_interventions"] > 0, "it was the monitor that held them apart"
     without = run_episode(scenario, "no_barrier:safety_monitor=true", overrides=STILL, until=9.0)
     assert without.metrics["collisions"] == 1, "returns taken as still: the robots touch"
+
+
+CROSSING = (
+    CORRIDOR.replace('name = "corridor_head_on"', 'name = "crossing_45"').split("[[obstacles]]")[0]
+    + """
+[[robots]]
+name = "tb3_1"
+start = [-1.5, 0.0, 0.0]
+goal = [1.5, 0.0]
+
+[[robots]]
+name = "tb3_2"
+start = [-1.0607, -1.0607, 0.7854]
+goal = [1.0607, 1.0607]
+"""
+)
+
+
+def test_two_robots_crossing_at_45_degrees_with_the_monitor_and_no_barrier_do_not_touch():
+    """Each sees the other beside its path until they meet (swap32's contact, docs/safety_monitor.md):
+    taken as a wall that only closes head-on, the other robot is let through to contact."""
+    import tomllib
+
+    scenario = parse_scenario(tomllib.loads(CROSSING.replace("duration = 9.0", "duration = 14.0")))
+    run = run_episode(scenario, "no_barrier:safety_monitor=true", EpisodeSettings(stall_s=2.0))
+    assert run.metrics["collisions"] == 0 and run.metrics["min_clearance_robot_m"] > 0.0, run.metrics
+    walls = run_episode(scenario, "no_barrier:safety_monitor=true", overrides={"track_max_radius": 1e-3})
+    assert walls.metrics["collisions"] == 1, walls.metrics
 
 
 def test_a_missing_odometry_stamp_counts_as_half_a_second_not_as_the_whole_clock():
