@@ -125,7 +125,8 @@ def agent_flags(overrides: dict) -> list[str]:
 def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf", realism: str | None = None) -> Plan:
     """Validate everything that can be checked before starting a process; LaunchError if bad.
     `method` (robot_agent.methods) is passed to every agent, the [agent] overrides on top of it;
-    `realism` replaces the scenario's profile (the agents get its LiDAR offset, as a robot's TF would)."""
+    `realism` replaces the scenario's profile (the agents get its LiDAR offset, as a robot's TF would);
+    in realtime the agents do not wait for their learner (learner_waits false, unless [agent] says)."""
     from robot_agent.methods import method_settings
     from robot_agent.settings_error import SettingsError
     from world_server.scenario import ScenarioError, agent_realism, load_scenario
@@ -146,6 +147,9 @@ def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf", re
         if not abs(agent_dt - world_dt) <= 1e-12:  # NaN too
             raise LaunchError(f"{scenario_path}: [agent] dt = {overrides['dt']} must equal [world] dt = {world_dt}")
     overrides.setdefault("dt", world_dt)
+    mode = mode or scenario.world.mode
+    if mode == "realtime":  # no tick waits for a late barrier update (lockstep does, to stay exact)
+        overrides.setdefault("learner_waits", False)
     overrides = {**agent_realism(scenario), **overrides}
     try:
         method_settings(method, overrides)
@@ -155,7 +159,7 @@ def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf", re
     agent_args = {}
     for robot in scenario.robots:
         agent_args[robot.name] = ["--robot", robot.name, "--goal", *(repr(float(g)) for g in robot.goal), *flags]
-    return Plan(scenario=scenario, mode=mode or scenario.world.mode, agent_args=agent_args)
+    return Plan(scenario=scenario, mode=mode, agent_args=agent_args)
 
 
 @dataclass

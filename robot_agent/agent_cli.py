@@ -45,10 +45,7 @@ def parse_goal(values: list[str]) -> tuple[float, ...]:
 
 #: `nmpc-lbf agent --help`'s description (docs/architecture.md has the details).
 #: Each line is one paragraph, filled to the terminal's width (settings_cli.SettingsHelpFormatter).
-HELP_DESCRIPTION = (
-    "One robot's decentralized controller over Zenoh: reads ROBOT/scan, odom, goal_pose and clock; "
-    'sends ROBOT/cmd_vel, ROBOT/nmpc/*; says "agent ready" once built. Exit 0: stopped, 2: bad usage.'
-)
+HELP_DESCRIPTION = "One robot's controller: ROBOT/scan, odom, goal_pose, clock -> cmd_vel, nmpc/*. Exit 0, 2: usage."
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -61,6 +61,7 @@ class LearnedBarrier:
         #: (stats, sample ms, train ms) of the last update; read() reports it once
         self.last_update: tuple[object, float, float] = (None, 0.0, 0.0)
         self.process_cpu_ms = 0.0  # the learner process's CPU time not yet taken (take_process_cpu_ms)
+        self._submitted = math.nan  # the stamp of the scan in the learner process
 
     def read(self, t: float, scan: Scan, scan_pose: Pose) -> BarrierReading:
         stats, sample_ms, train_ms = self.last_update
@@ -79,17 +80,25 @@ class LearnedBarrier:
         """With a learner process: start the update on this new scan now, beside the solve."""
         if self.process is not None and not self.process.in_flight:
             self.process.submit(scan, pose)
+            self._submitted = scan.stamp
 
-    def learn(self, scan: Scan, pose: Pose) -> None:
+    def learn(self, scan: Scan, pose: Pose, wait: bool = True) -> bool:
         """Sample this scan and train on it (or collect the process's update of it, begun or not);
-        the new weights are exported for the next solve."""
+        the new weights are exported for the next solve. Without `wait` a learner process's update
+        not yet in is left for a later call: False until this scan's update has been taken."""
         if self.process is None:
-            outcome = learn_scan(self.learner, self.sampling, scan, pose)
-        else:
+            self._take(learn_scan(self.learner, self.sampling, scan, pose))
+            return True
+        while True:
             self.begin(scan, pose)
+            if not (wait or self.process.done()):
+                return False
+            submitted = self._submitted
             outcome = self.process.result()
             self.process_cpu_ms += outcome.cpu_ms
-        self._take(outcome)
+            self._take(outcome)
+            if submitted == scan.stamp:
+                return True  # else it was an older scan's, still running when this one came
 
     def take_process_cpu_ms(self) -> float:
         """The learner process's CPU time since the last call, ms (0 in line: the caller's own)."""
@@ -124,8 +133,8 @@ class _NothingToLearn:
     def begin(self, scan: Scan, pose: Pose) -> None:
         pass
 
-    def learn(self, scan: Scan, pose: Pose) -> None:
-        pass
+    def learn(self, scan: Scan, pose: Pose, wait: bool = True) -> bool:
+        return True
 
     def take_process_cpu_ms(self) -> float:
         return 0.0

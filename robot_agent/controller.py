@@ -164,10 +164,12 @@ class Controller:
             self._plan(scan, pose)
 
     def _learn_pending(self) -> None:
+        """Learn the pending scan; with learner_waits off, a learner process's late update stays
+        pending (the step solves with the barrier it has), and a newer scan replaces it."""
         if self._pending is not None:
             scan, pose = self._pending
-            self._pending = None
-            self.barrier_source.learn(scan, pose)
+            if self.barrier_source.learn(scan, pose, wait=self.settings.learner_waits):
+                self._pending = None
 
     def close(self) -> None:
         """Release the barrier's resources (a background thread, if any)."""

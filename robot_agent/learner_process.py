@@ -105,6 +105,10 @@ class LearnerProcess:
         self._pipe.send((scan, pose))
         self.in_flight = True
 
+    def done(self) -> bool:
+        """Whether the submitted update's outcome is in (result() then returns at once)."""
+        return self.in_flight and self._pipe.poll(0)
+
     def result(self) -> LearnOutcome:
         """The submitted update's outcome, waiting for it."""
         if not self.in_flight:

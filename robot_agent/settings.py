@@ -115,6 +115,11 @@ class ControllerSettings:
     False solves with the previous scan's barrier (age Ts) and trains after the command is out
     (Controller.learn), so the latency is the solve alone."""
 
+    learner_waits: bool = True
+    """Wait for the learner process's update after each command.
+    Off (the launcher's realtime runs): a step solves with the barrier it has and takes a late update
+    at a later step, so the learner's wall time does not delay a tick. Lockstep needs it on to be exact."""
+
     def __post_init__(self) -> None:
         if not (self.goal_align_weight >= 0 and self.goal_align_radius >= 0):
             raise SettingsError("goal_align_weight and goal_align_radius must be >= 0")

@@ -17,6 +17,7 @@ from polling import wait_until
 
 from benchmarks.controller import generate_sequence
 from robot_agent.barrier import BarrierSettings
+from robot_agent.barrier_source import LearnedBarrier
 from robot_agent.controller import Controller
 from robot_agent.learner_process import LearnerProcess
 from robot_agent.observation import Pose, Scan
@@ -57,6 +58,30 @@ def test_every_step_solves_with_the_in_line_learners_barrier_and_sends_its_comma
         apart.close()
 
 
+def test_without_waiting_a_late_update_is_taken_at_a_later_call_and_a_newer_scan_is_learned_after_it():
+    """learner_waits off (realtime): learn() does not block on the learner; the barrier is the one of
+    every update taken, in order, as the in-line learner's after the same scans."""
+    sequence = generate_sequence(40, scan_period=0.2)
+    scans = [(scan, pose) for scan, pose in zip(sequence.scans, sequence.poses)][::4][:3]
+    settings = ControllerSettings()
+    in_line, apart = LearnedBarrier(settings), LearnedBarrier(settings, learner_process=True)
+    try:
+        (s1, p1), (s2, p2), (s3, p3) = scans
+        assert not apart.learn(s1, p1, wait=False), "an update of tens of ms was in at once"
+        wait_until(apart.process.done, timeout=30.0)
+        assert apart.learn(s1, p1, wait=False)
+        in_line.learn(s1, p1)
+        np.testing.assert_array_equal(apart.params, in_line.params)
+        apart.begin(s2, p2)  # s2 still in the learner when s3 comes: s3 waits for it, then runs
+        assert apart.learn(s3, p3, wait=True)
+        for scan, pose in ((s2, p2), (s3, p3)):
+            in_line.learn(scan, pose)
+        np.testing.assert_array_equal(apart.params, in_line.params)
+        assert apart.snapshot.stamp == s3.stamp and apart.updates == in_line.updates == 3
+    finally:
+        apart.close()
+
+
 def test_a_failed_update_comes_back_as_an_error_and_the_process_serves_on():
     learner = LearnerProcess(BarrierSettings(), SamplingSettings())
     try:
@@ -81,6 +106,7 @@ def test_the_learner_process_ends_when_the_agent_is_killed():
         """
         import sys, time
         from robot_agent.barrier import BarrierSettings
+from robot_agent.barrier_source import LearnedBarrier
         from robot_agent.learner_process import LearnerProcess
         from robot_agent.sampling import SamplingSettings
         learner = LearnerProcess(BarrierSettings(), SamplingSettings())
