@@ -83,6 +83,8 @@ class FleetResult:
     cpu_ms_per_step_p50: float = float("nan")
     cpu_ms_per_step_p95: float = float("nan")
     config: str = "default"  # the controller overrides this row ran with
+    stale_brakes: int = 0  # steps braking on a barrier over its age bar (its update came too late)
+    barrier_age_ms_p95: float = float("nan")
 
 
 def open_scenario(n: int, settings: FleetBenchSettings) -> str:
@@ -140,6 +142,8 @@ def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
     cmds: dict[str, dict[int, int]] = {r: {} for r in robots}
     step_ms: list[float] = []
     cpu_ms: list[float] = []  # the agents' own process CPU time per control cycle (diagnostics cpu_ms)
+    barrier_age_ms: list[float] = []  # age of the barrier each navigating step solved with
+    stale = 0  # steps braking on a barrier older than its bar (a learner update that came too late)
     start: dict[str, tuple[float, float]] = {}
     last: dict[str, tuple[float, float]] = {}
     keys = ["clock"] + [f"{r}/{k}" for r in robots for k in ("cmd_vel", "nmpc/diagnostics", "ground_truth")]
@@ -156,6 +160,9 @@ def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
         elif kind == "nmpc/diagnostics" and stamp >= warmup_ns:
             diagnostics = decode_recorded(m.data, m.typename, m.schema)
             step_ms.append(diagnostics.step_ms)
+            stale += diagnostics.fallback == "brake"
+            if diagnostics.phase == "navigating":
+                barrier_age_ms.append(1000.0 * diagnostics.barrier_age_s)
             if diagnostics.cpu_ms > 0 and diagnostics.phase == "navigating":  # 0: the agent's first step
                 cpu_ms.append(diagnostics.cpu_ms)  # the cycle before this navigating step
         elif kind == "ground_truth":
@@ -184,6 +191,8 @@ def analyse(mcap: Path, robots: list[str], warmup_s: float) -> dict:
         latency_ms=latency_ms,
         step_ms=step_ms,
         cpu_ms=cpu_ms,
+        barrier_age_ms=barrier_age_ms,
+        stale=stale,
         moving=moving,
     )
 
@@ -342,6 +351,8 @@ def run_fleet(n: int, settings: FleetBenchSettings, workdir: Path, interrupted: 
         cpu_ms_per_step_p50=round(percentile(a["cpu_ms"], 50), 2),
         cpu_ms_per_step_p95=round(percentile(a["cpu_ms"], 95), 2),
         config=" ".join(f"{k}={v}" for k, v in settings.agent) or "default",
+        stale_brakes=a["stale"],
+        barrier_age_ms_p95=round(percentile(a["barrier_age_ms"], 95), 1),
     )
 
 
@@ -364,7 +375,7 @@ def table(results: list[FleetResult]) -> str:
     lines = [
         f"{'agents':>6} {'steps':>6} {'missed':>6} {'missed %':>8} {'lat p50 ms':>10} {'lat p95 ms':>10} "
         f"{'lat max ms':>10} {'step p95 ms':>11} {'cpu ms/st':>9} {'cpu p50':>7} {'cpu p95':>7} {'RSS MB':>7} "
-        f"{'PSS MB':>7} {'moving':>6}  cores used"
+        f"{'PSS MB':>7} {'moving':>6} {'stale':>5} {'age p95':>7}  cores used"
     ]
     for r in results:
         pss = "-" if r.pss_mb_per_agent is None else f"{r.pss_mb_per_agent:.0f}"
@@ -372,7 +383,8 @@ def table(results: list[FleetResult]) -> str:
             f"{r.agents:>6} {r.steps:>6} {r.missed:>6} {100 * r.missed_fraction:>8.2f} {r.latency_ms_p50:>10.1f} "
             f"{r.latency_ms_p95:>10.1f} {r.latency_ms_max:>10.1f} {r.agent_step_ms_p95:>11.1f} "
             f"{r.agent_cpu_ms_per_step:>9.1f} {r.cpu_ms_per_step_p50:>7.1f} {r.cpu_ms_per_step_p95:>7.1f} "
-            f"{r.rss_mb_per_agent:>7.0f} {pss:>7} {r.robots_moving:>6}  "
+            f"{r.rss_mb_per_agent:>7.0f} {pss:>7} {r.robots_moving:>6} {r.stale_brakes:>5} "
+            f"{r.barrier_age_ms_p95:>7.0f}  "
             + " ".join(f"{role} {c:.2f}" for role, c in sorted(r.cpu_cores.items()))
             + f"  [{r.config}]"
         )

@@ -15,8 +15,10 @@ solves a full NMPC among obstacles at every counted tick. Longer trials are refu
 
 A trial is `bench fleet`'s run of one agent (benchmarks.fleet.run_realtime: the launcher's
 machinery, measured from the recording): a missed tick is a tick whose command was received after
-the next tick (or never). A factor passes when every one of its repeats misses no tick (it stops at
-the first that misses). The search (`largest_passing`) tries `low`, doubles up to `high`, then
+the next tick (or never), and a stale brake a step that brakes because its barrier is older than
+one scan period plus Ts (a learner update that came too late: the agent does not wait for it in
+realtime, learner_waits). A factor passes when every one of its repeats has neither (it stops at
+the first that has). The search (`largest_passing`) tries `low`, doubles up to `high`, then
 bisects between the last factor that passed and the first that failed until they are within
 `tolerance`. It assumes that a slower computer (a larger F) never does better; on a noisy machine
 that is not quite so, and the answer is then a factor that passed with one that failed within
@@ -80,6 +82,8 @@ class Trial:
     latency_ms_p95: float  # tick published -> command received, as the recorder saw them
     robots_moving: int
     cpu_cores: dict  # role -> CPU seconds per wall second; "machine": every process's
+    stale_brakes: int  # steps braking on a barrier older than its bar: the learner's deadline missed
+    barrier_age_ms_p95: float  # the barrier's age at the navigating steps (one scan period + Ts at most)
     wall_s: float  # how long the trial took, start-up and analysis included
     cpu_ms: list[float] = field(default_factory=list, repr=False)  # the samples, for a factor's pooled figures
 
@@ -98,6 +102,8 @@ class FactorRow:
     cpu_ms_per_step_p95: float
     latency_ms_p95: float
     passed: bool
+    stale_brakes: int = 0
+    barrier_age_ms_p95: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -180,14 +186,18 @@ def run_trial(
         latency_ms_p95=round(percentile(a["latency_ms"], 95), 2),
         robots_moving=a["moving"],
         cpu_cores=run.cores,
+        stale_brakes=a["stale"],
+        barrier_age_ms_p95=round(percentile(a["barrier_age_ms"], 95), 1),
         wall_s=round(time.monotonic() - t0, 1),
         cpu_ms=list(a["cpu_ms"]),
     )
 
 
 def trial_passed(trial: Trial) -> bool:
-    """No missed tick, and ticks were counted (an empty trial proves nothing)."""
-    return trial.steps > 0 and trial.missed == 0
+    """No missed tick and no brake on a stale barrier (the learner's deadline: an agent that does not
+    wait for its learner, learner_waits off, could otherwise pass while its barrier ages), and ticks
+    were counted (an empty trial proves nothing)."""
+    return trial.steps > 0 and trial.missed == 0 and trial.stale_brakes == 0
 
 
 def factor_row(factor: float, trials: list[Trial]) -> FactorRow:
@@ -206,6 +216,8 @@ def factor_row(factor: float, trials: list[Trial]) -> FactorRow:
         cpu_ms_per_step_p95=round(percentile(cpu, 95), 2),
         latency_ms_p95=max((t.latency_ms_p95 for t in trials), default=float("nan")),
         passed=all(trial_passed(t) for t in trials),
+        stale_brakes=sum(t.stale_brakes for t in trials),
+        barrier_age_ms_p95=max((t.barrier_age_ms_p95 for t in trials), default=float("nan")),
     )
 
 
@@ -213,7 +225,8 @@ def table(rows: list[FactorRow], trials: list[Trial]) -> str:
     """Each factor tried, in increasing order, with its verdict."""
     lines = [
         f"{'F':>6} {'tick ms':>7} {'runs':>4} {'steps':>6} {'missed':>6} {'missed %':>8} {'cpu p50 ms':>10} "
-        f"{'cpu p95 ms':>10} {'lat p95 ms':>10} {'moving':>6}  {'result':<6}  cores used (last run)"
+        f"{'cpu p95 ms':>10} {'lat p95 ms':>10} {'stale':>5} {'age p95':>7} {'moving':>6}  {'result':<6}  "
+        "cores used (last run)"
     ]
     for r in sorted(rows, key=lambda r: r.factor):
         last = [t for t in trials if t.factor == r.factor][-1]
@@ -221,7 +234,8 @@ def table(rows: list[FactorRow], trials: list[Trial]) -> str:
         lines.append(
             f"{r.factor:>6.3g} {r.tick_ms:>7.2f} {r.trials:>4} {r.steps:>6} {r.missed:>6} "
             f"{100 * r.missed_fraction:>8.2f} {r.cpu_ms_per_step_p50:>10.1f} {r.cpu_ms_per_step_p95:>10.1f} "
-            f"{r.latency_ms_p95:>10.1f} {moving:>6}  {'pass' if r.passed else 'FAIL':<6}  "
+            f"{r.latency_ms_p95:>10.1f} {r.stale_brakes:>5} {r.barrier_age_ms_p95:>7.0f} {moving:>6}  "
+            f"{'pass' if r.passed else 'FAIL':<6}  "
             + " ".join(f"{role} {c:.2f}" for role, c in sorted(last.cpu_cores.items()))
         )
     return "\n".join(lines)
@@ -234,10 +248,11 @@ def answer_line(result: SearchResult, settings: HeadroomSettings) -> str:
             "a factor below 1 is a faster computer: --low 0.5)"
         )
     failed_above = [f for f, ok in result.tried if not ok and f > result.best]
-    bound = f"missed ticks at F = {min(failed_above):g}" if failed_above else f"the top of the range {settings.high:g}"
+    top = f"the top of the range {settings.high:g}"
+    bound = f"a miss or stale brake at F = {min(failed_above):g}" if failed_above else top
     return (
-        f"headroom: F = {result.best:g} (largest factor with no missed tick in {settings.repeats} run(s), {bound}; "
-        f"bar F >= 3)"
+        f"headroom: F = {result.best:g} (largest factor with no missed tick or stale brake in "
+        f"{settings.repeats} run(s), {bound}; bar F >= 3)"
     )
 
 
@@ -248,8 +263,9 @@ control tick: the world steps every Ts/F of wall time, as on a computer F times
 slower. Scene: the shipped scenario1_static (six obstacles; the robot learns and
 solves at every tick, never reaching its goal within a trial). Searches F by
 doubling from --low to --high, then bisection to --tolerance; each factor runs
---repeats times and passes only if none misses a tick. Prints progress lines, a
-table (each F: missed %, the agent's CPU per step p50/p95) and the answer;
+--repeats times and passes only if none misses a tick or brakes on a stale
+barrier. Prints progress lines, a table (each F: missed %, stale brakes, the
+barrier's age p95, the agent's CPU per step p50/p95) and the answer;
 --json writes it. F = 3 here is about a Pi 4 only if a Pi 4 core were 3x slower
 than this one: published single-thread figures say 6-10x (docs/decisions.md).
 Exit codes: 0 measured, 1 a trial did not complete, 2 bad arguments."""

@@ -6,6 +6,7 @@ returns. No missed-tick rate and no F is asserted (shared machines)."""
 from __future__ import annotations
 
 import json
+import math
 
 import psutil
 import pytest
@@ -25,6 +26,8 @@ FACTOR_FIELDS = {
     "cpu_ms_per_step_p95",
     "latency_ms_p95",
     "passed",
+    "stale_brakes",
+    "barrier_age_ms_p95",
 }
 
 
@@ -56,6 +59,8 @@ def test_bench_headroom_reports_every_factor_tried_and_stops_every_process(tmp_p
         assert set(row) == FACTOR_FIELDS, row
         assert row["trials"] == 1 and 30 <= row["steps"] <= 42, row  # 2 counted s at 20 Hz
         assert 0 <= row["missed_fraction"] <= 1 and 0 < row["cpu_ms_per_step_p50"] <= row["cpu_ms_per_step_p95"]
+        age = row["barrier_age_ms_p95"]  # NaN if it never navigated; over the bar only when it braked on it
+        assert row["stale_brakes"] >= 0 and (math.isnan(age) or age <= 250.0 or row["stale_brakes"] > 0), row
     passed = [row["factor"] for row in factors if row["passed"]]
     assert report["headroom"] == (max(passed) if passed else None)
     assert [t["factor"] for t in report["trials"]] == [row["factor"] for row in factors]

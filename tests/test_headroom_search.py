@@ -98,7 +98,7 @@ def test_the_answer_line_names_the_answer_and_what_bounds_it():
     line = headroom.answer_line(
         headroom.SearchResult(0.5, ((0.25, True), (0.5, True), (1.0, False), (0.75, False))), settings
     )
-    assert line.startswith("headroom: F = 0.5 (") and "2 run(s), missed ticks at F = 0.75;" in line
+    assert line.startswith("headroom: F = 0.5 (") and "2 run(s), a miss or stale brake at F = 0.75;" in line
     assert "the top of the range 16" in headroom.answer_line(headroom.SearchResult(16.0, ((16.0, True),)), settings)
     assert "headroom: none" in headroom.answer_line(headroom.SearchResult(None, ((1.0, False),)), settings)
 
