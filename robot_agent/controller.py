@@ -171,6 +171,18 @@ class Controller:
             if self.barrier_source.learn(scan, pose, wait=self.settings.learner_waits):
                 self._pending = None
 
+    def _take_late_update(self, t: float, scan: Scan) -> None:
+        """learner_waits off: wait for the pending update after all when the barrier in hand is too
+        old to use, so that a late update costs this tick's lateness rather than a brake (on a
+        loaded CPU an update can take longer than the bar, and every step would brake)."""
+        snapshot = self.barrier_source.snapshot
+        if self.settings.learner_waits or self._pending is None or snapshot is None:
+            return
+        if t - snapshot.stamp > self._max_barrier_age(scan):
+            pending_scan, pending_pose = self._pending
+            self.barrier_source.learn(pending_scan, pending_pose, wait=True)
+            self._pending = None
+
     def close(self) -> None:
         """Release the barrier's resources (a background thread, if any)."""
         self.barrier_source.close()
@@ -200,6 +212,7 @@ class Controller:
         elif new_scan:  # learned after the command; a learner process starts on it now
             self._pending = (scan, scan_pose)
             self.barrier_source.begin(scan, scan_pose)
+        self._take_late_update(t, scan)
         theta = self._unwrap(pose.theta)
         axle = self._predicted(np.array([pose.x, pose.y, theta]), pose.stamp, t)
         barrier = self.barrier_source.read(t, scan, scan_pose)

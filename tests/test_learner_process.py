@@ -3,6 +3,7 @@ every step as the in-line learner, bit for bit; errors come back; the child neve
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -82,6 +83,29 @@ def test_without_waiting_a_late_update_is_taken_at_a_later_call_and_a_newer_scan
         apart.close()
 
 
+def test_without_waiting_a_step_whose_barrier_would_be_too_old_waits_for_the_update_instead_of_braking():
+    """learner_waits off, steps back to back (the learner always late, as on a loaded CPU): a step
+    solves with the older barrier while it is young enough, and waits for the update once it is
+    not, so that no step brakes on a stale barrier."""
+    sequence = generate_sequence(200, scan_period=0.2)
+    settings = dataclasses.replace(ControllerSettings(), learner_waits=False)
+    controller = Controller(settings, sequence.goal, learner_process=True)
+    try:
+        ages, moved = [], 0
+        for scan, pose in zip(sequence.scans, sequence.poses):
+            result = controller.step(scan, pose, t=pose.stamp)
+            controller.learn()
+            if result.diagnostics.phase == "navigating":
+                ages.append(result.diagnostics.barrier_age_s)
+                moved += result.command != (0.0, 0.0)
+        assert moved > 20, "the sequence never left start-up"
+        assert controller.stale_brakes == 0
+        assert max(ages) <= 0.25 + 1e-6, "a barrier older than one scan period plus Ts was used"
+        assert any(age > 0.2 + 1e-6 for age in ages), "every update was waited for at once"
+    finally:
+        controller.close()
+
+
 def test_a_failed_update_comes_back_as_an_error_and_the_process_serves_on():
     learner = LearnerProcess(BarrierSettings(), SamplingSettings())
     try:
@@ -106,7 +130,6 @@ def test_the_learner_process_ends_when_the_agent_is_killed():
         """
         import sys, time
         from robot_agent.barrier import BarrierSettings
-from robot_agent.barrier_source import LearnedBarrier
         from robot_agent.learner_process import LearnerProcess
         from robot_agent.sampling import SamplingSettings
         learner = LearnerProcess(BarrierSettings(), SamplingSettings())
