@@ -98,6 +98,7 @@ class Controller:
         self._step = 0
         self._theta: float | None = None
         self.stale_brakes = 0
+        self._next_t = math.nan  # the step after the last: learn() waits if the barrier would be too old then
         self._scan_stamp: float | None = None  # the stamp of the newest scan seen
         self._sent: list[tuple[float, float, float]] = []  # (t, v, w) of the last commands let out
         #: enough of them to cover the latency and odometry up to 0.5 s old
@@ -155,7 +156,7 @@ class Controller:
         """Train on the scan of the last `step` (no-op if already done); with planner_after_command,
         plan on that scan first. Call it after publishing that step's command."""
         self._plan_after_command()
-        self._learn_pending()
+        self._learn_pending(wait_if_old_at=self._next_t)
 
     def _plan_after_command(self) -> None:
         if self._plan_pending is not None:
@@ -163,25 +164,22 @@ class Controller:
             self._plan_pending = None
             self._plan(scan, pose)
 
-    def _learn_pending(self) -> None:
-        """Learn the pending scan; with learner_waits off, a learner process's late update stays
-        pending (the step solves with the barrier it has), and a newer scan replaces it."""
+    def _learn_pending(self, wait_if_old_at: float = math.nan) -> None:
+        """Learn the pending scan. With learner_waits off a learner process's late update stays
+        pending (the next step solves with the barrier it has; a newer scan replaces it), unless
+        that barrier would be past the age bar at `wait_if_old_at`: then it is waited for here,
+        after the command is out, so that a late update delays the next tick (which reads fresh
+        odometry) rather than making it brake. Waiting before a solve instead sent commands
+        computed for a state 0.1-0.2 s gone (swap8 in realtime: contact)."""
         if self._pending is not None:
             scan, pose = self._pending
-            if self.barrier_source.learn(scan, pose, wait=self.settings.learner_waits):
+            wait = self.settings.learner_waits or self._too_old_at(wait_if_old_at, scan)
+            if self.barrier_source.learn(scan, pose, wait=wait):
                 self._pending = None
 
-    def _take_late_update(self, t: float, scan: Scan) -> None:
-        """learner_waits off: wait for the pending update after all when the barrier in hand is too
-        old to use, so that a late update costs this tick's lateness rather than a brake (on a
-        loaded CPU an update can take longer than the bar, and every step would brake)."""
+    def _too_old_at(self, t: float, scan: Scan) -> bool:
         snapshot = self.barrier_source.snapshot
-        if self.settings.learner_waits or self._pending is None or snapshot is None:
-            return
-        if t - snapshot.stamp > self._max_barrier_age(scan):
-            pending_scan, pending_pose = self._pending
-            self.barrier_source.learn(pending_scan, pending_pose, wait=True)
-            self._pending = None
+        return snapshot is not None and t - snapshot.stamp > self._max_barrier_age(scan)
 
     def close(self) -> None:
         """Release the barrier's resources (a background thread, if any)."""
@@ -202,6 +200,7 @@ class Controller:
         check_finite_pose(pose)
         scan_pose = sensor_pose(scan_pose or pose, self.settings.lidar_offset)
         t = scan.stamp if t is None else t
+        self._next_t = t + self.settings.nmpc.dt
         new_scan = scan.stamp != self._scan_stamp
         self._scan_stamp = scan.stamp
         self._plan_after_command()  # what `learn` was to do after the previous command, if it was not called
@@ -212,7 +211,6 @@ class Controller:
         elif new_scan:  # learned after the command; a learner process starts on it now
             self._pending = (scan, scan_pose)
             self.barrier_source.begin(scan, scan_pose)
-        self._take_late_update(t, scan)
         theta = self._unwrap(pose.theta)
         axle = self._predicted(np.array([pose.x, pose.y, theta]), pose.stamp, t)
         barrier = self.barrier_source.read(t, scan, scan_pose)

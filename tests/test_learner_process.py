@@ -85,8 +85,8 @@ def test_without_waiting_a_late_update_is_taken_at_a_later_call_and_a_newer_scan
 
 def test_without_waiting_a_step_whose_barrier_would_be_too_old_waits_for_the_update_instead_of_braking():
     """learner_waits off, steps back to back (the learner always late, as on a loaded CPU): a step
-    solves with the older barrier while it is young enough, and waits for the update once it is
-    not, so that no step brakes on a stale barrier."""
+    solves with the older barrier while it is young enough; learn() after a command waits for the
+    update when the next step's barrier would be too old, so that no step brakes on a stale one."""
     sequence = generate_sequence(200, scan_period=0.2)
     settings = dataclasses.replace(ControllerSettings(), learner_waits=False)
     controller = Controller(settings, sequence.goal, learner_process=True)
