@@ -16,8 +16,8 @@ solves a full NMPC among obstacles at every counted tick. Longer trials are refu
 A trial is `bench fleet`'s run of one agent (benchmarks.fleet.run_realtime: the launcher's
 machinery, measured from the recording): a missed tick is a tick whose command was received after
 the next tick (or never), and a stale brake a step that brakes because its barrier is older than
-one scan period plus Ts (a learner update that came too late: the agent does not wait for it in
-realtime, learner_waits). A factor passes when every one of its repeats has neither (it stops at
+one scan period plus Ts (a learner update that came too late: an agent with learner_waits off
+does not wait for it). A factor passes when every one of its repeats has neither (it stops at
 the first that has). The search (`largest_passing`) tries `low`, doubles up to `high`, then
 bisects between the last factor that passed and the first that failed until they are within
 `tolerance`. It assumes that a slower computer (a larger F) never does better; on a noisy machine

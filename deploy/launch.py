@@ -125,8 +125,7 @@ def agent_flags(overrides: dict) -> list[str]:
 def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf", realism: str | None = None) -> Plan:
     """Validate everything that can be checked before starting a process; LaunchError if bad.
     `method` (robot_agent.methods) is passed to every agent, the [agent] overrides on top of it;
-    `realism` replaces the scenario's profile (the agents get its LiDAR offset, as a robot's TF would);
-    in realtime the agents do not wait for their learner (learner_waits false, unless [agent] says)."""
+    `realism` replaces the scenario's profile (the agents get its LiDAR offset, as a robot's TF would)."""
     from robot_agent.methods import method_settings
     from robot_agent.settings_error import SettingsError
     from world_server.scenario import ScenarioError, agent_realism, load_scenario
@@ -148,8 +147,6 @@ def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf", re
             raise LaunchError(f"{scenario_path}: [agent] dt = {overrides['dt']} must equal [world] dt = {world_dt}")
     overrides.setdefault("dt", world_dt)
     mode = mode or scenario.world.mode
-    if mode == "realtime":  # no tick waits for a late barrier update (lockstep does, to stay exact)
-        overrides.setdefault("learner_waits", False)
     overrides = {**agent_realism(scenario), **overrides}
     try:
         method_settings(method, overrides)

@@ -113,11 +113,12 @@ def test_agent_overrides_become_flags_that_give_the_same_settings(tmp_path):
         settings.nmpc.gamma,
         settings.nmpc.dt,
     ) == (15, (5.0, 5.0, 0.1), False, 0.2, 0.05)
-    assert settings.learner_waits, "lockstep waits for each update: runs stay exact"
     realtime = plan_run(scenario_with(tmp_path, "[agent]\n" + table, "ok.toml"), "realtime")
-    assert not settings_from_args(build_parser().parse_args(realtime.agent_args["tb3_2"])).learner_waits
-    told = plan_run(scenario_with(tmp_path, "[agent]\nlearner_waits = true", "told.toml"), "realtime")
-    assert settings_from_args(build_parser().parse_args(told.agent_args["tb3_1"])).learner_waits
+    assert settings_from_args(build_parser().parse_args(realtime.agent_args["tb3_2"])).learner_waits, (
+        "realtime waits for each update too (on a loaded CPU not waiting braked or touched)"
+    )
+    told = plan_run(scenario_with(tmp_path, "[agent]\nlearner_waits = false", "told.toml"), "realtime")
+    assert not settings_from_args(build_parser().parse_args(told.agent_args["tb3_1"])).learner_waits
 
 
 class Launcher:
