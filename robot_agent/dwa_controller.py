@@ -41,7 +41,8 @@ class DwaController:
             self.settings.monitor,
             self.settings.nmpc.dt,
             command_latency=self.settings.command_latency,
-            objects=self.settings.tracker,
+            objects=None,  # every return closes head-on: with pillars closing from anywhere DWA,
+            # which does not know of it, deadlocked beside one in scenario1_static (2.11 m short for good)
         )
         if goal is not None:
             self.set_goal(goal)

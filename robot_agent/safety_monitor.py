@@ -255,7 +255,7 @@ class SafetyMonitor:
         dt: float,
         radius: float = ROBOT_RADIUS,
         command_latency: float = 0.0,
-        objects: TrackerSettings = TrackerSettings(),
+        objects: TrackerSettings | None = TrackerSettings(),
     ):
         if not dt > 0:
             raise ValueError(f"dt must be > 0, got {dt}")
@@ -263,7 +263,8 @@ class SafetyMonitor:
         self.dt = dt
         self.keep = radius + settings.monitor_margin
         self.radius = radius
-        self.objects = objects  # what makes a cluster of returns an object, not a wall (object_returns)
+        #: what makes a cluster of returns an object, not a wall (object_returns); None: all walls
+        self.objects = objects
         #: the base acts on a command this long after it leaves: the agent's command_latency, and at
         #: least one control period (a base taken to act at once, as the ideal world's, is not trusted)
         self.latency = max(command_latency, dt)
@@ -360,7 +361,8 @@ class SafetyMonitor:
         closing = np.where(tracked, 0.0, self.settings.monitor_closing_speed)
         velocity = np.where(tracked[:, None], velocity, 0.0)
         age = min(_MAX_AGE_S, max(0.0, pose.stamp - scan.stamp))
-        return Returns(points, velocity, closing, age, object_returns(world, self.objects))
+        objects = object_returns(world, self.objects) if self.objects is not None else None
+        return Returns(points, velocity, closing, age, objects)
 
     def _verdict(
         self,
