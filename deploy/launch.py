@@ -146,7 +146,6 @@ def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf", re
         if not abs(agent_dt - world_dt) <= 1e-12:  # NaN too
             raise LaunchError(f"{scenario_path}: [agent] dt = {overrides['dt']} must equal [world] dt = {world_dt}")
     overrides.setdefault("dt", world_dt)
-    mode = mode or scenario.world.mode
     overrides = {**agent_realism(scenario), **overrides}
     try:
         method_settings(method, overrides)
@@ -156,7 +155,7 @@ def plan_run(scenario_path: Path, mode: str | None, method: str = "nmpc_lbf", re
     agent_args = {}
     for robot in scenario.robots:
         agent_args[robot.name] = ["--robot", robot.name, "--goal", *(repr(float(g)) for g in robot.goal), *flags]
-    return Plan(scenario=scenario, mode=mode, agent_args=agent_args)
+    return Plan(scenario=scenario, mode=mode or scenario.world.mode, agent_args=agent_args)
 
 
 @dataclass

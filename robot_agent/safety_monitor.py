@@ -225,14 +225,6 @@ def object_returns(world: np.ndarray, settings: TrackerSettings) -> np.ndarray:
         cluster = world[part]
         objects[part] = np.max(np.hypot(*(cluster - cluster.mean(axis=0)).T)) <= settings.track_max_radius
     return objects
-    gaps = np.hypot(*np.diff(world, axis=0).T) > settings.track_cluster_gap
-    parts = np.split(np.arange(len(world)), np.nonzero(gaps)[0] + 1)
-    if len(parts) > 1 and math.dist(world[0], world[-1]) <= settings.track_cluster_gap:  # wraps around
-        parts[0] = np.concatenate([parts.pop(), parts[0]])
-    for part in parts:
-        cluster = world[part]
-        objects[part] = np.max(np.hypot(*(cluster - cluster.mean(axis=0)).T)) <= settings.track_max_radius
-    return objects
 
 
 def track_velocities(world: np.ndarray, tracks: Sequence[Track], stamp: float) -> np.ndarray:

@@ -117,8 +117,9 @@ class ControllerSettings:
 
     learner_waits: bool = True
     """Wait for the learner process's update after each command.
-    Off (the launcher's realtime runs): a step solves with the barrier it has and takes a late update
-    at a later step, so the learner's wall time does not delay a tick. Lockstep needs it on to be exact."""
+    Off: a step solves with the barrier it has and takes a late update at a later step, waiting after
+    a command only when the next step's barrier would be past the age bar. More headroom for one
+    agent with a core to spare, worse on a loaded CPU; lockstep needs it on to be exact."""
 
     def __post_init__(self) -> None:
         if not (self.goal_align_weight >= 0 and self.goal_align_radius >= 0):
