@@ -219,6 +219,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence, learner_process
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "fallbacks": int(fallbacks),
         "solver_failures": int(failures),
+        "rti_handovers": controller.nmpc.rti_handovers,  # solver rti's steps that IPOPT solved instead
         "steps": len(sequence.scans),
         "navigating_steps": navigating,
         "config": _config_dict(settings),
@@ -289,6 +290,7 @@ def _table(results: dict[str, dict]) -> str:
         ("false-safe rate p50 %", lambda r: 100 * r["false_safe_rate"]["p50"]),
         ("false-safe rate p95 %", lambda r: 100 * r["false_safe_rate"]["p95"]),
         ("fallbacks", lambda r: r["fallbacks"]),
+        ("rti steps solved by IPOPT", lambda r: r.get("rti_handovers", 0)),
         ("navigating steps", lambda r: r["navigating_steps"]),
         ("rss MB", lambda r: r["rss_mb"]),
         ("pss MB", lambda r: r["pss_mb"]),

@@ -74,6 +74,12 @@ from robot_agent.nmpc_problem import build_problem
 from robot_agent.rti import RtiSolver
 
 FALLBACK_NONE, FALLBACK_SHIFTED, FALLBACK_BRAKE = "", "shifted_plan", "brake"
+#: solver rti: a plan that brings the look-ahead point less than this much nearer the reference
+#: (farther than this), or that would fall back, is solved again by IPOPT from the same warm start,
+#: m. One SQP step from the previous plan stays in a local minimum where IPOPT's full solve finds
+#: the way (a robot facing away from a doorway reverses through it; docs/decisions.md, "rti hands a
+#: stalled step to IPOPT"). 0: never.
+RTI_STALL_PROGRESS = 0.02
 FALLBACK_SLACK = "slack_brake"  # converged, but only by giving up the barrier condition (slack_tolerance)
 FALLBACK_EVADE = "evade"  # failed, and braking would be hit by a tracked obstacle: a constant evading command
 _UNUSABLE = 1e3  # any state or input larger than this (m, rad, m/s) is a diverged iterate
@@ -116,6 +122,8 @@ class Nmpc:
         self.n_barrier_params = int(barrier.n_params)
         self.fallbacks = 0
         self.solver_failures = 0
+        #: steps of solver rti that IPOPT solved instead (RTI_STALL_PROGRESS)
+        self.rti_handovers = 0
         #: tracked moving obstacles the problem can take (track_slots; 0 without the barrier condition)
         self.n_tracks = settings.track_slots if settings.barrier_condition else 0
         # One problem without tracks and one with every slot: in open scenes (no track) the solve
@@ -235,6 +243,10 @@ class Nmpc:
             )
             out, converged, status, iterations = None, rti.success, rti.status, rti.iterations
             w = self._pack(rti.states, rti.inputs, rti.slack)
+            if self._rti_needs_ipopt(rti, reference):
+                self.rti_handovers += 1
+                out, converged, status, iterations, w = self._run(problem.solver, args)
+                status = f"ipopt after rti: {status}"
         solve_ms = 1000.0 * (time.perf_counter() - t0)
 
         states, inputs, slack = self._unpack(w)
@@ -260,6 +272,18 @@ class Nmpc:
                 fallback=FALLBACK_NONE,
             )
         return self._fall_back(state, barrier_params, status, iterations, solve_ms, tracks)
+
+    def _rti_needs_ipopt(self, rti, reference: np.ndarray) -> bool:
+        """Whether IPOPT should solve this step instead of rti's plan (RTI_STALL_PROGRESS): the plan
+        would fall back, or it leaves the look-ahead point about as far from the reference."""
+        s, least = self.settings, RTI_STALL_PROGRESS
+        if least <= 0:
+            return False
+        states, inputs = rti.states, rti.inputs
+        if not (rti.success and self._usable(states, inputs, rti.slack)) or np.max(rti.slack) > s.slack_tolerance:
+            return True
+        start, end = (float(np.hypot(*(states[i, :2] - reference[:2]))) for i in (0, -1))
+        return start > least and start - end < least
 
     def _checked(self, state, reference, barrier_params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The solve's inputs as float arrays; ValueError unless finite and of the right sizes."""

@@ -95,7 +95,8 @@ class NmpcSettings:
     """ipopt, or rti: a third of the solve time (experimental).
     "ipopt" solves the NLP to convergence; "rti" is real-time iteration, experimental.
     "rti" takes a few SQP steps on the condensed QP (robot_agent.rti), stopping once the plan keeps
-    the true barrier condition (docs/decisions.md, "Real-time iteration")."""
+    the true barrier condition (docs/decisions.md, "Real-time iteration"); a step whose plan would
+    fall back or stalls is solved by IPOPT instead (robot_agent.nmpc.RTI_STALL_PROGRESS)."""
     rti_iterations: int = 3
     """Most SQP steps per control step with solver rti (>= 1)."""
     max_iterations: int = 50

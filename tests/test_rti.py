@@ -10,11 +10,18 @@ import pytest
 from test_nmpc import SIZES, learned_wall_barrier
 
 from robot_agent import barrier_export
+from robot_agent import nmpc as nmpc_module
 from robot_agent.nmpc import Nmpc
 from robot_agent.nmpc_model import NetworkBarrier, NmpcSettings, barrier_condition_values, lookahead_state, rollout
 from robot_agent.rti import RtiSolver
 
 RTI = NmpcSettings(solver="rti")
+
+
+@pytest.fixture(autouse=True)
+def rti_alone(monkeypatch):
+    """rti's own plans: no step handed to IPOPT, unless a test sets RTI_STALL_PROGRESS again."""
+    monkeypatch.setattr(nmpc_module, "RTI_STALL_PROGRESS", 0.0)
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +73,27 @@ def test_toward_a_wall_every_plan_keeps_the_barrier_condition(wall_barrier):
         state = result.states[1]
     h_now = barrier_export.evaluate_parameters(SIZES, wall_barrier, state[None, :2])[0]
     assert h_now >= -1e-3 and state[0] < 0.6
+
+
+def test_a_stalled_rti_plan_is_solved_by_ipopt_instead(wall_barrier, monkeypatch):
+    """Stopped short of the wall that the goal is behind, rti's plan makes no progress: with
+    RTI_STALL_PROGRESS the step is IPOPT's, the same plan as solver ipopt's from the same warm
+    start; without it the plan stays rti's own, and no step is handed over."""
+    alone = Nmpc(RTI, SIZES)
+    state = lookahead_state(0.0, 0.0, 0.0, RTI.lookahead)
+    goal_behind_wall = np.array([2.0, 0.0, 0.0])
+    for _ in range(60):
+        own = alone.solve(state, goal_behind_wall, wall_barrier)
+        state = own.states[1]
+    assert alone.rti_handovers == 0 and not own.status.startswith("ipopt")
+    assert np.hypot(*(own.states[-1, :2] - own.states[0, :2])) < 0.02  # stalled at the wall
+    monkeypatch.setattr(nmpc_module, "RTI_STALL_PROGRESS", 0.02)
+    ipopt, handing = Nmpc(NmpcSettings(), SIZES), Nmpc(RTI, SIZES)
+    for nmpc in (ipopt, handing):
+        nmpc._prev_inputs = alone._prev_inputs  # the same warm start
+    exact, handed = (nmpc.solve(state, goal_behind_wall, wall_barrier) for nmpc in (ipopt, handing))
+    assert handing.rti_handovers == 1 and handed.status.startswith("ipopt after rti")
+    np.testing.assert_allclose(handed.inputs, exact.inputs, atol=1e-9)
 
 
 def test_rti_refuses_state_bounds():
