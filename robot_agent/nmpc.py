@@ -74,15 +74,15 @@ from robot_agent.nmpc_problem import build_problem
 from robot_agent.rti import RtiSolver
 
 FALLBACK_NONE, FALLBACK_SHIFTED, FALLBACK_BRAKE = "", "shifted_plan", "brake"
+FALLBACK_SLACK = "slack_brake"  # converged, but only by giving up the barrier condition (slack_tolerance)
+FALLBACK_EVADE = "evade"  # failed, and braking would be hit by a tracked obstacle: a constant evading command
+_UNUSABLE = 1e3  # any state or input larger than this (m, rad, m/s) is a diverged iterate
 #: solver rti: a plan that brings the look-ahead point less than this much nearer the reference
 #: (farther than this), or that would fall back, is solved again by IPOPT from the same warm start,
 #: m. One SQP step from the previous plan stays in a local minimum where IPOPT's full solve finds
 #: the way (a robot facing away from a doorway reverses through it; docs/decisions.md, "rti hands a
 #: stalled step to IPOPT"). 0: never.
 RTI_STALL_PROGRESS = 0.02
-FALLBACK_SLACK = "slack_brake"  # converged, but only by giving up the barrier condition (slack_tolerance)
-FALLBACK_EVADE = "evade"  # failed, and braking would be hit by a tracked obstacle: a constant evading command
-_UNUSABLE = 1e3  # any state or input larger than this (m, rad, m/s) is a diverged iterate
 _CBC_TOLERANCE = 1e-4  # a plan "satisfies the condition" up to this, in barrier units
 
 
