@@ -83,6 +83,11 @@ _UNUSABLE = 1e3  # any state or input larger than this (m, rad, m/s) is a diverg
 #: the way (a robot facing away from a doorway reverses through it; docs/decisions.md, "rti hands a
 #: stalled step to IPOPT"). 0: never.
 RTI_STALL_PROGRESS = 0.02
+#: solver rti: after a handover whose IPOPT plan stalls or would fall back as well, this many steps
+#: keep rti's own plans (a robot yielding in a crowd stalls with either solver, and each handover
+#: there cost 100-240 ms: 4-10 missed ticks at real-time factor 2; docs/decisions.md, "A futile
+#: handover pauses the next ones").
+RTI_HANDOVER_PAUSE_STEPS = 20
 _CBC_TOLERANCE = 1e-4  # a plan "satisfies the condition" up to this, in barrier units
 
 
@@ -124,6 +129,7 @@ class Nmpc:
         self.solver_failures = 0
         #: steps of solver rti that IPOPT solved instead (RTI_STALL_PROGRESS)
         self.rti_handovers = 0
+        self._handover_pause = 0  # steps left without a handover (RTI_HANDOVER_PAUSE_STEPS)
         #: tracked moving obstacles the problem can take (track_slots; 0 without the barrier condition)
         self.n_tracks = settings.track_slots if settings.barrier_condition else 0
         # One problem without tracks and one with every slot: in open scenes (no track) the solve
@@ -247,6 +253,8 @@ class Nmpc:
                 self.rti_handovers += 1
                 out, converged, status, iterations, w = self._run(problem.solver, args)
                 status = f"ipopt after rti: {status}"
+                if self._stalls_or_fails(converged, *self._unpack(w), reference):
+                    self._handover_pause = RTI_HANDOVER_PAUSE_STEPS
         solve_ms = 1000.0 * (time.perf_counter() - t0)
 
         states, inputs, slack = self._unpack(w)
@@ -275,12 +283,22 @@ class Nmpc:
 
     def _rti_needs_ipopt(self, rti, reference: np.ndarray) -> bool:
         """Whether IPOPT should solve this step instead of rti's plan (RTI_STALL_PROGRESS): the plan
-        would fall back, or it leaves the look-ahead point about as far from the reference."""
-        s, least = self.settings, RTI_STALL_PROGRESS
-        if least <= 0:
+        would fall back, or it leaves the look-ahead point about as far from the reference; never
+        while a futile handover's pause lasts (RTI_HANDOVER_PAUSE_STEPS)."""
+        if RTI_STALL_PROGRESS <= 0:
             return False
-        states, inputs = rti.states, rti.inputs
-        if not (rti.success and self._usable(states, inputs, rti.slack)) or np.max(rti.slack) > s.slack_tolerance:
+        if self._handover_pause > 0:
+            self._handover_pause -= 1
+            return False
+        return self._stalls_or_fails(rti.success, rti.states, rti.inputs, rti.slack, reference)
+
+    def _stalls_or_fails(
+        self, success: bool, states: np.ndarray, inputs: np.ndarray, slack: np.ndarray, reference: np.ndarray
+    ) -> bool:
+        """A plan that would fall back (failed, unusable, slack over slack_tolerance), or whose
+        look-ahead point ends less than RTI_STALL_PROGRESS nearer a reference farther than that."""
+        least = RTI_STALL_PROGRESS
+        if not (success and self._usable(states, inputs, slack)) or np.max(slack) > self.settings.slack_tolerance:
             return True
         start, end = (float(np.hypot(*(states[i, :2] - reference[:2]))) for i in (0, -1))
         return start > least and start - end < least

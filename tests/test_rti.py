@@ -94,6 +94,37 @@ def test_a_stalled_rti_plan_is_solved_by_ipopt_instead(wall_barrier, monkeypatch
     exact, handed = (nmpc.solve(state, goal_behind_wall, wall_barrier) for nmpc in (ipopt, handing))
     assert handing.rti_handovers == 1 and handed.status.startswith("ipopt after rti")
     np.testing.assert_allclose(handed.inputs, exact.inputs, atol=1e-9)
+    # IPOPT stalls at the wall too: a futile handover, so the next steps keep rti's plans a while
+    monkeypatch.setattr(nmpc_module, "RTI_HANDOVER_PAUSE_STEPS", 5)
+    handing._handover_pause = 0
+    statuses = []
+    for _ in range(12):
+        result = handing.solve(state, goal_behind_wall, wall_barrier)
+        statuses.append(result.status.startswith("ipopt after rti"))
+        state = result.states[1]
+    assert statuses == [True] + [False] * 5 + [True] + [False] * 5
+    assert handing.rti_handovers == 3
+
+
+def test_a_handover_that_helps_does_not_pause_the_next(wall_barrier, monkeypatch):
+    """rti made to stand still in the open: IPOPT's plan makes progress every time, so every step is
+    handed over; the pause is only for handovers that IPOPT could not improve on."""
+    monkeypatch.setattr(nmpc_module, "RTI_STALL_PROGRESS", 0.02)
+    nmpc = Nmpc(RTI, SIZES)
+    real = nmpc._rti.solve
+
+    def standing(*args):
+        plan = real(*args)
+        still = np.repeat(plan.states[:1], len(plan.states), axis=0)
+        return dataclasses.replace(plan, inputs=np.zeros_like(plan.inputs), states=still)
+
+    monkeypatch.setattr(nmpc._rti, "solve", standing)
+    state = lookahead_state(-1.0, 0.0, 0.0, RTI.lookahead)
+    for _ in range(5):
+        result = nmpc.solve(state, np.array([0.0, 0.0, 0.0]), wall_barrier)
+        assert result.status.startswith("ipopt after rti") and result.fallback == ""
+        state = result.states[1]
+    assert nmpc.rti_handovers == 5 and state[0] > -1.0 + 0.04
 
 
 def test_rti_refuses_state_bounds():
