@@ -85,8 +85,8 @@ _UNUSABLE = 1e3  # any state or input larger than this (m, rad, m/s) is a diverg
 RTI_STALL_PROGRESS = 0.02
 #: solver rti: after a handover whose IPOPT plan stalls or would fall back as well, this many steps
 #: keep rti's own plans (a robot yielding in a crowd stalls with either solver, and each handover
-#: there cost 100-240 ms: 4-10 missed ticks at real-time factor 2; docs/decisions.md, "A futile
-#: handover pauses the next ones").
+#: there cost 100-240 ms: 4-10 missed ticks at real-time factor 2; docs/decisions.md, "At F = 2
+#: the handovers cost the deadlines").
 RTI_HANDOVER_PAUSE_STEPS = 20
 _CBC_TOLERANCE = 1e-4  # a plan "satisfies the condition" up to this, in barrier units
 
@@ -241,6 +241,7 @@ class Nmpc:
             args.update(lam_x0=self._lam_x, lam_g0=self._lam_g)
 
         t0 = time.perf_counter()
+        handed_over = False
         if self._rti is None:
             out, converged, status, iterations, w = self._run(problem.solver, args)
         else:
@@ -250,14 +251,15 @@ class Nmpc:
             out, converged, status, iterations = None, rti.success, rti.status, rti.iterations
             w = self._pack(rti.states, rti.inputs, rti.slack)
             if self._rti_needs_ipopt(rti, reference):
+                handed_over = True
                 self.rti_handovers += 1
                 out, converged, status, iterations, w = self._run(problem.solver, args)
                 status = f"ipopt after rti: {status}"
-                if self._stalls_or_fails(converged, *self._unpack(w), reference):
-                    self._handover_pause = RTI_HANDOVER_PAUSE_STEPS
         solve_ms = 1000.0 * (time.perf_counter() - t0)
 
         states, inputs, slack = self._unpack(w)
+        if handed_over and self._stalls_or_fails(converged, states, inputs, slack, reference):
+            self._handover_pause = RTI_HANDOVER_PAUSE_STEPS  # IPOPT did no better: a futile handover
         if converged and self._usable(states, inputs, slack):
             self._prev_inputs = inputs
             if out is not None:
