@@ -365,7 +365,7 @@ def compare_with_baseline(
 
     REF runs with its own defaults; this tree's run also gets `this_tree_arguments` (settings
     flags and --scan-period), so a ratio can be taken against a configuration that is not the
-    default here (`--solver rti`)."""
+    default here (`--solver ipopt`)."""
     import tempfile
 
     this_tree = Path(__file__).resolve().parents[1]

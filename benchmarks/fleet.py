@@ -120,7 +120,7 @@ def open_scenario(n: int, settings: FleetBenchSettings) -> str:
 
 def toml_value(text: str) -> str:
     """A --set / --compare value as TOML: as given if it is a TOML value (false, 10, [1, 2], "x"),
-    else a quoted string (solver=rti means "rti")."""
+    else a quoted string (solver=ipopt means "ipopt")."""
     try:
         tomllib.loads(f"v = {text}")
         return text

@@ -301,7 +301,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="controller setting of the agent, a TOML value as in [agent], e.g. solver=rti; repeatable",
+        help="controller setting of the agent, a TOML value as in [agent], e.g. solver=ipopt; repeatable",
     )
     parser.add_argument(
         "--keep", type=Path, default=None, help="keep the runs (MCAP, logs) in this folder (default: a temporary one)"

@@ -9,7 +9,8 @@ period). A method is a base configuration; flat overrides (the scenario's [agent
 agent's --flags) go on top of it.
 
 - nmpc_lbf: the project's defaults, ControllerSettings().
-- paper: the paper's configuration, everything else as nmpc_lbf: its labeling
+- paper: the paper's configuration, everything else as nmpc_lbf: its NLP solved to convergence
+  (solver ipopt; nmpc_lbf solves by real-time iteration), its labeling
   |d_rs - d_lidar| - delta along each ray ("paper"), its training (20 full-batch Adam steps on
   the newest scan), its order (train on the scan, then solve: Algorithm 1) and its cost without
   the project's deadlock breaking (detour_angle 0, side_bias 0), without its local planner
@@ -27,7 +28,8 @@ agent's --flags) go on top of it.
   hold's escape (robot_agent.hold_escape: the paper's robot stands still until it moves), which
   the paper does not have.
 - scan_cbf: the same NMPC, detour and side bias as nmpc_lbf with the barrier computed from the
-  scan's returns (robot_agent.scan_barrier), nothing learned, moving from the first scan.
+  scan's returns (robot_agent.scan_barrier), nothing learned, moving from the first scan; solved by
+  IPOPT, as its rows were judged (so is no_barrier).
 - dwa: a dynamic window approach on the scan (robot_agent.dwa), Nav2 DWB's TurtleBot3 defaults.
 - no_barrier: the NMPC without the barrier condition and without a barrier (so no detour either)
   and without the local planner (which would steer round what the scans show): the plain NMPC,
@@ -54,6 +56,7 @@ DEFAULT_METHOD = "nmpc_lbf"
 _BASE: dict[str, dict[str, Any]] = {
     "nmpc_lbf": {},
     "paper": {
+        "solver": "ipopt",
         "labeling": "paper",
         "batching": "full",
         "fit_check": False,
@@ -68,9 +71,10 @@ _BASE: dict[str, dict[str, Any]] = {
         "safety_monitor": False,
         "hold_escape": False,
     },
-    "scan_cbf": {"barrier_source": "scan"},
+    "scan_cbf": {"barrier_source": "scan", "solver": "ipopt"},
     "dwa": {},
     "no_barrier": {
+        "solver": "ipopt",
         "barrier_source": "none",
         "barrier_condition": False,
         "detour_angle": 0.0,

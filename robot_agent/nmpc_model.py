@@ -91,9 +91,10 @@ class NmpcSettings:
     """Decay rate of the tracks' barrier condition, in (0, 1].
     The condition is g(k+1) - g(k) + track_gamma g(k) >= 0, g the look-ahead point's distance to the
     obstacle's predicted disc inflated by delta."""
-    solver: Literal["ipopt", "rti"] = "ipopt"
-    """ipopt, or rti: a third of the solve time (experimental).
-    "ipopt" solves the NLP to convergence; "rti" is real-time iteration, experimental.
+    solver: Literal["ipopt", "rti"] = "rti"
+    """rti (real-time iteration, the default), or ipopt.
+    "ipopt" solves the NLP to convergence, in about three times rti's time (the paper method's
+    solver); rti is the default since the suites judged it (docs/decisions.md, "rti by default").
     "rti" takes a few SQP steps on the condensed QP (robot_agent.rti), stopping once the plan keeps
     the true barrier condition (docs/decisions.md, "Real-time iteration"); a step whose plan would
     fall back or stalls is solved by IPOPT instead (robot_agent.nmpc.RTI_STALL_PROGRESS)."""
@@ -122,7 +123,10 @@ class NmpcSettings:
             (self.max_iterations >= 1 and self.tolerance > 0, "max_iterations >= 1, tolerance > 0"),
             (self.solver in ("ipopt", "rti"), 'solver must be "ipopt" or "rti"'),
             (self.rti_iterations >= 1, "rti_iterations must be >= 1"),
-            (self.solver == "ipopt" or self.state_bounds is None, "solver rti does not take state_bounds"),
+            (
+                self.solver == "ipopt" or self.state_bounds is None,
+                'solver rti does not take state_bounds: set solver = "ipopt" with them',
+            ),
             (self.state_bounds is None or len(self.state_bounds) == 4, "state_bounds: 4 values or None"),
         ]
         for ok, message in checks:

@@ -196,7 +196,7 @@ def test_settings_flags_parse_back_to_the_same_settings():
     parser = argparse.ArgumentParser()
     add_settings_arguments(parser)
     assert settings_from_args(parser.parse_args(flags)) == settings_from_overrides(overrides)
-    bounds = settings_flags({"state_bounds": [-2, -1.5, 2, 1.5]})
+    bounds = settings_flags({"solver": "ipopt", "state_bounds": [-2, -1.5, 2, 1.5]})
     assert settings_from_args(parser.parse_args(bounds)).nmpc.state_bounds == (-2.0, -1.5, 2.0, 1.5)
     with pytest.raises(SettingsError, match="horizn"):
         settings_flags({"horizn": 3})

@@ -43,14 +43,14 @@ def test_baseline_runs_another_commits_benchmark_beside_this_trees(tmp_path, cap
 
     head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
     out = tmp_path / "both.json"
-    assert bench.main(["--baseline", "HEAD", "--steps", "20", "--json", str(out), "--solver", "rti"]) == 0
+    assert bench.main(["--baseline", "HEAD", "--steps", "20", "--json", str(out), "--solver", "ipopt"]) == 0
     assert "ratio 1" in capsys.readouterr().out
     results = json.loads(out.read_text())
     assert results["baseline"] == head
-    baseline, this_tree = results[f"baseline {head[:7]}"], results["this tree --solver rti"]
+    baseline, this_tree = results[f"baseline {head[:7]}"], results["this tree --solver ipopt"]
     for run in (baseline, this_tree):
         assert run["steps"] == 20 and run["cpu_ms_per_step"]["p50"] > 0
     # the settings flags go to this tree's run only: the baseline keeps its own defaults
-    assert this_tree["config"]["solver"] == "rti" and baseline["config"]["solver"] == "ipopt"
+    assert this_tree["config"]["solver"] == "ipopt" and baseline["config"]["solver"] == "rti"
     assert bench.main(["--baseline", "no-such-ref", "--steps", "20"]) == 2
     assert "no-such-ref" in capsys.readouterr().err

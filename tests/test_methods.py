@@ -62,7 +62,9 @@ def test_paper_settings_are_the_papers_and_keep_the_rest():
         side_bias=default.nmpc.side_bias,
         track_slots=default.nmpc.track_slots,
         slack_tolerance=default.nmpc.slack_tolerance,
+        solver=default.nmpc.solver,
     )
+    assert paper.nmpc.solver == "ipopt" != default.nmpc.solver  # the NLP solved to convergence
     assert dataclasses.replace(paper.nmpc, **projects) == default.nmpc
     assert paper.goal_gain_radius == default.goal_gain_radius and paper.barrier.epochs == 20
     assert paper.goal_align_weight == 0.0 < default.goal_align_weight  # the paper's fixed Q

@@ -60,8 +60,9 @@ def test_batched_barrier_equals_exported_function():
     np.testing.assert_allclose(np.asarray(batched(points.T, params)).ravel(), expected, atol=1e-12)
 
 
-def test_barrier_condition_holds_along_plan_toward_a_wall(wall_barrier):
-    settings = NmpcSettings()
+@pytest.mark.parametrize("solver", ["rti", "ipopt"])
+def test_barrier_condition_holds_along_plan_toward_a_wall(wall_barrier, solver):
+    settings = NmpcSettings(solver=solver)
     nmpc = Nmpc(settings, SIZES)
     state = lookahead_state(0.0, 0.0, 0.0, settings.lookahead)
     goal_behind_wall = np.array([2.0, 0.0, 0.0])
@@ -98,7 +99,7 @@ def replace_solver(nmpc: Nmpc, solver) -> None:
 
 
 def test_failed_solve_falls_back_to_shifted_plan_then_brakes(wall_barrier):
-    settings = NmpcSettings()
+    settings = NmpcSettings(solver="ipopt")
     nmpc = Nmpc(settings, SIZES)
     state = lookahead_state(0.0, 0.0, 0.0, settings.lookahead)
     good = nmpc.solve(state, np.array([2.0, 0.0, 0.0]), wall_barrier)
@@ -122,7 +123,7 @@ def test_failed_solve_falls_back_to_shifted_plan_then_brakes(wall_barrier):
 
 
 def test_unusable_iterate_is_rejected(wall_barrier):
-    nmpc = Nmpc(NmpcSettings(), SIZES)
+    nmpc = Nmpc(NmpcSettings(solver="ipopt"), SIZES)
     real = nmpc._problem.solver
 
     class HugeIterate:

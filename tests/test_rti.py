@@ -15,7 +15,7 @@ from robot_agent.nmpc import Nmpc
 from robot_agent.nmpc_model import NetworkBarrier, NmpcSettings, barrier_condition_values, lookahead_state, rollout
 from robot_agent.rti import RtiSolver
 
-RTI = NmpcSettings(solver="rti")
+RTI = NmpcSettings(solver="rti")  # the default, named: these tests are about it
 
 
 @pytest.fixture(autouse=True)
@@ -48,7 +48,7 @@ def test_the_sensitivities_are_the_rollouts_derivatives():
 def test_repeated_steps_from_one_state_reach_ipopts_optimum_in_the_open(wall_barrier):
     """Far from the wall (h large, the side bias off) the real-time iteration's fixed point is the
     NLP's solution: solving again and again from the same state converges to IPOPT's plan."""
-    ipopt, rti = Nmpc(NmpcSettings(), SIZES), Nmpc(dataclasses.replace(RTI, rti_iterations=1), SIZES)
+    ipopt, rti = Nmpc(NmpcSettings(solver="ipopt"), SIZES), Nmpc(dataclasses.replace(RTI, rti_iterations=1), SIZES)
     state = lookahead_state(-1.0, 0.0, 0.3, RTI.lookahead)
     reference = np.array([-0.5, 0.2, 0.0])
     exact = ipopt.solve(state, reference, wall_barrier)
@@ -88,7 +88,7 @@ def test_a_stalled_rti_plan_is_solved_by_ipopt_instead(wall_barrier, monkeypatch
     assert alone.rti_handovers == 0 and not own.status.startswith("ipopt")
     assert np.hypot(*(own.states[-1, :2] - own.states[0, :2])) < 0.02  # stalled at the wall
     monkeypatch.setattr(nmpc_module, "RTI_STALL_PROGRESS", 0.02)
-    ipopt, handing = Nmpc(NmpcSettings(), SIZES), Nmpc(RTI, SIZES)
+    ipopt, handing = Nmpc(NmpcSettings(solver="ipopt"), SIZES), Nmpc(RTI, SIZES)
     for nmpc in (ipopt, handing):
         nmpc._prev_inputs = alone._prev_inputs  # the same warm start
     exact, handed = (nmpc.solve(state, goal_behind_wall, wall_barrier) for nmpc in (ipopt, handing))
