@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from evaluation.episode import INTERRUPTED, EpisodeSettings
+from evaluation.episode import INTERRUPTED, EpisodeSettings, parse_method
 from evaluation.outcomes import ERROR, SUCCESS
 from evaluation.runner import (
     MODES,
@@ -203,7 +203,6 @@ def load_tasks(args: argparse.Namespace):
 
 def check_method_spec(spec: str, known: tuple[str, ...]) -> None:
     """ValueError unless spec is a known method, optionally with valid settings (NAME:key=value...)."""
-    from evaluation.episode import parse_method
     from robot_agent.methods import method_settings
     from robot_agent.settings_error import SettingsError
 
@@ -294,11 +293,20 @@ def write_failures(rows: list[dict], episodes_by_id: dict, out: Path) -> list[di
         folder = out / "failures" / episode.family / episode.folder
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "scenario.toml").write_text(episode.to_toml())
-        (folder / "methods.txt").write_text(
-            "\n".join(lines) + f"\n\nreproduce: nmpc-lbf run {folder}/scenario.toml "
-            f"--out runs/{episode.id.replace('/', '_')} --method METHOD\n"
-        )
+        methods = [line.rsplit(": ", 1)[0] for line in lines]
+        reproduce = [reproduce_line(folder / "scenario.toml", episode.id, method) for method in methods]
+        (folder / "methods.txt").write_text("\n".join(lines) + "\n\n" + "\n".join(reproduce) + "\n")
     return [r for r in rows if r["episode"] in failed]
+
+
+def reproduce_line(scenario: Path, episode_id: str, method: str) -> str:
+    """The `nmpc-lbf run` command that runs `method` on a failed episode's scenario; a variant's
+    settings (NAME:key=value) go in the scenario's [agent] table, since run takes a method's name."""
+    name, variant = parse_method(method)
+    line = f"reproduce {method}: nmpc-lbf run {scenario} --out runs/{episode_id.replace('/', '_')} --method {name}"
+    if variant:
+        line += " (with " + ", ".join(f"{key} = {value}" for key, value in variant.items()) + " in its [agent] table)"
+    return line
 
 
 def rerun_default_failures(

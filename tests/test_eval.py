@@ -535,3 +535,25 @@ def test_a_killed_realtime_sweep_leaves_no_launcher_world_or_agent_running(tmp_p
             except psutil.NoSuchProcess:
                 pass
         sweep.wait(10)
+
+
+def test_failures_say_how_to_rerun_each_method(tmp_path):
+    """methods.txt gives a runnable `nmpc-lbf run` line per failed method: a variant's settings are
+    named for the scenario's [agent] table (run takes a method's name, not NAME:key=value)."""
+    from types import SimpleNamespace
+
+    from evaluation.cli import write_failures
+
+    episode = SimpleNamespace(id="door/000/p2", family="door", folder="000/p2", to_toml=lambda: "# scenario\n")
+    rows = [
+        {"episode": "door/000/p2", "method": "nmpc_lbf:planner_after_command=true", "outcome": "timeout"},
+        {"episode": "door/000/p2", "method": "no_barrier", "outcome": "collision"},
+        {"episode": "door/000/p2", "method": "nmpc_lbf", "outcome": "success"},
+    ]
+    kept = write_failures(rows, {"door/000/p2": episode}, tmp_path)
+    assert len(kept) == 3
+    text = (tmp_path / "failures" / "door" / "000" / "p2" / "methods.txt").read_text()
+    scenario = tmp_path / "failures" / "door" / "000" / "p2" / "scenario.toml"
+    assert "--method nmpc_lbf (with planner_after_command = true in its [agent] table)" in text
+    assert f"reproduce no_barrier: nmpc-lbf run {scenario} --out runs/door_000_p2 --method no_barrier\n" in text
+    assert "nmpc_lbf: success" not in text and "METHOD" not in text
