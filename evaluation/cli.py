@@ -287,14 +287,14 @@ def write_failures(rows: list[dict], episodes_by_id: dict, out: Path) -> list[di
     failed = {}
     for row in rows:
         if row["outcome"] != SUCCESS and row["episode"] in episodes_by_id:
-            failed.setdefault(row["episode"], []).append(f"{row['method']}: {row['outcome']}")
-    for episode_id, lines in failed.items():
+            failed.setdefault(row["episode"], []).append((row["method"], row["outcome"]))
+    for episode_id, outcomes in failed.items():
         episode = episodes_by_id[episode_id]
         folder = out / "failures" / episode.family / episode.folder
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "scenario.toml").write_text(episode.to_toml())
-        methods = [line.rsplit(": ", 1)[0] for line in lines]
-        reproduce = [reproduce_line(folder / "scenario.toml", episode.id, method) for method in methods]
+        lines = [f"{method}: {outcome}" for method, outcome in outcomes]
+        reproduce = [reproduce_line(folder / "scenario.toml", episode.id, method) for method, _ in outcomes]
         (folder / "methods.txt").write_text("\n".join(lines) + "\n\n" + "\n".join(reproduce) + "\n")
     return [r for r in rows if r["episode"] in failed]
 
