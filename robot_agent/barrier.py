@@ -29,11 +29,24 @@ import numpy as np
 import torch
 
 from robot_agent.barrier_export import PAPER_LAYER_SIZES, BarrierSnapshot, n_weights
+from robot_agent.barrier_lm import lm_step
 from robot_agent.sampling import Samples
 
 __all__ = ["BarrierLearner", "BarrierNet", "BarrierSettings", "BarrierSnapshot", "TrainStats"]
 
 Batching = Literal["minibatch", "full"]
+Optimizer = Literal["adam", "lm"]
+
+#: Levenberg-Marquardt's damping before its first step (it adapts from there).
+_INITIAL_DAMPING = 0.1
+#: Samples per Levenberg-Marquardt step: a step solves a system this size (its cost grows with
+#: the cube; 512 took a step 2-3x longer, 128 trusted fewer updates: docs/decisions.md).
+_LM_BATCH_SIZE = 256
+#: Levenberg-Marquardt steps per update once ready: 2 trusted fewer updates at a 5 Hz scan, and
+#: each step costs about what 5 Adam steps of 512 samples cost (docs/decisions.md).
+_LM_STEPS = 3
+#: Levenberg-Marquardt steps per start-up update (ready came after 7-8 updates on the bench).
+_LM_STARTUP_STEPS = 5
 
 
 @dataclass(frozen=True)
@@ -54,6 +67,10 @@ class BarrierSettings:
     "full" trains on the whole newest scan."""
     batch_size: int = 512
     """Samples per Adam step in "minibatch" mode."""
+    optimizer: Optimizer = "adam"
+    """Training steps: Adam, or Levenberg-Marquardt.
+    "adam": epochs steps of batch_size samples (the paper's optimizer); "lm": 3
+    Levenberg-Marquardt steps of 256 samples (5 in start-up; robot_agent.barrier_lm)."""
     replay_scans: int = 4
     """Newest scans minibatches are drawn from.
     "minibatch" samples come from this many of the newest scans (1: the newest only)."""
@@ -110,6 +127,8 @@ class BarrierSettings:
     def __post_init__(self) -> None:
         if self.batching not in ("minibatch", "full"):
             raise ValueError(f"batching must be 'minibatch' or 'full', got {self.batching!r}")
+        if self.optimizer not in ("adam", "lm"):
+            raise ValueError(f"optimizer must be 'adam' or 'lm', got {self.optimizer!r}")
         counts = (
             self.epochs,
             self.batch_size,
@@ -144,7 +163,7 @@ class TrainStats:
     deep_false_safe_rate_near: float
     """The same within near_radius of the robot."""
     epochs: int
-    """Adam steps taken in this update."""
+    """Optimizer steps taken in this update (Adam or Levenberg-Marquardt)."""
     train_ms: float
     """Wall time of this update (training and judging), milliseconds."""
     trusted: bool
@@ -197,6 +216,7 @@ class BarrierLearner:
         self._flat, self._grad, self._layers = _flatten_parameters(self.net)
         # Adam is elementwise: one fused step over the flat vector is the per-layer Adam, cheaper.
         self._optimizer = torch.optim.Adam([self._flat], lr=settings.learning_rate, fused=True)
+        self._damping = _INITIAL_DAMPING  # Levenberg-Marquardt's, carried from step to step
         self._offset = np.zeros(2)
         # per scan an (N, 3) table: global x, y, label
         self._replay: list[torch.Tensor] = []
@@ -239,7 +259,7 @@ class BarrierLearner:
         else:
             self._recenter(samples.origin)  # only before training: a skip keeps the weights as exported
             self._skipped_streak = 0
-            epochs = s.epochs if self.ready else s.startup_epochs_per_call
+            epochs = self._steps()
             self._train(epochs)
             self.epochs_total += epochs
             self.trained_stamp = self._stamp
@@ -281,6 +301,13 @@ class BarrierLearner:
             return self.net(self._inputs(torch.as_tensor(np.atleast_2d(points), dtype=torch.float32))).double().numpy()
 
     # -- internals ----------------------------------------------------------------------------
+
+    def _steps(self) -> int:
+        """Optimizer steps of the next training update: start-up's or a ready barrier's."""
+        s = self.settings
+        if s.optimizer == "lm":
+            return _LM_STEPS if self.ready else _LM_STARTUP_STEPS
+        return s.epochs if self.ready else s.startup_epochs_per_call
 
     def _may_skip(self) -> bool:
         s = self.settings
@@ -367,6 +394,9 @@ class BarrierLearner:
     def _train(self, epochs: int) -> None:
         s = self.settings
         self._exported = None
+        if s.optimizer == "lm":
+            self._train_lm(epochs)
+            return
         if s.batching == "minibatch":
             n = sum(len(entry) for entry in self._replay)
             draws = torch.randint(n, (epochs, min(s.batch_size, n)), generator=self._generator)
@@ -380,6 +410,16 @@ class BarrierLearner:
             for epoch in range(epochs):
                 _mse_gradient(self._layers, inputs[epoch], batches[epoch][:, 2])
                 self._optimizer.step()
+
+    def _train_lm(self, steps: int) -> None:
+        """steps Levenberg-Marquardt steps, each on its own draw of _LM_BATCH_SIZE replay rows."""
+        n = sum(len(entry) for entry in self._replay)
+        draws = torch.randint(n, (steps, min(_LM_BATCH_SIZE, n)), generator=self._generator)
+        batches = self._batches(draws)
+        inputs = self._inputs(batches[..., :2])
+        with torch.no_grad():
+            for step in range(steps):
+                self._damping = lm_step(self._layers, inputs[step], batches[step][:, 2], self._damping)
 
     def _judge(self, samples: Samples, epochs: int) -> TrainStats:
         s = self.settings

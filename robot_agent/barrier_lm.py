@@ -1,0 +1,105 @@
+"""Levenberg-Marquardt steps for the barrier network, in the kernel (batch x batch) form.
+
+The network has ~2,000 weights and a step sees a batch of a few hundred samples, so the
+Gauss-Newton system is solved on the batch side: with J the (B x P) Jacobian of the outputs and r
+the residuals, the damped step is  dw = -J^T (J J^T + lambda I)^-1 r.  For a fully connected net
+J J^T needs no Jacobian: it is the sum over layers of (D_l D_l^T) * (A_l A_l^T + 1), with A_l a
+layer's inputs and D_l d(output)/d(its pre-activations) per sample (elementwise product), and
+J^T c is, per layer, (D_l * c)^T A_l and sum(D_l * c).
+
+A step is tried and kept only if it lowers the batch's squared error; lambda falls after a kept
+step and rises after a rejected one (at most max_tries tries a step, so a step's cost is bounded).
+Measured against 20 Adam steps of 512 samples: docs/decisions.md, "Levenberg-Marquardt".
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, Sequence
+
+import torch
+
+__all__ = ["LmLayer", "lm_step"]
+
+#: Damping factors after a kept and after a rejected step, and the bounds of the damping.
+_DOWN, _UP = 2.0, 4.0
+_MIN_DAMPING, _MAX_DAMPING = 1e-6, 1e6
+
+
+class LmLayer(Protocol):
+    """One linear layer's tensors, updated in place: weight (out x in), bias, weight transposed."""
+
+    weight: torch.Tensor
+    bias: torch.Tensor
+    weight_t: torch.Tensor
+
+
+def lm_step(
+    layers: Sequence[LmLayer], x: torch.Tensor, labels: torch.Tensor, damping: float, max_tries: int = 4
+) -> float:
+    """One Levenberg-Marquardt step of the tanh network on a batch (x, labels), in place.
+
+    Returns the damping for the next step. When no try lowers the batch's error the weights are
+    left as they were. Call under torch.no_grad().
+    """
+    out, inputs = _forward(layers, x)
+    residual = (out - labels).double()
+    error = float(residual.square().sum())
+    sensitivities = _sensitivities(layers, inputs)
+    kernel = _kernel(inputs, sensitivities)
+    before = [(layer.weight.clone(), layer.bias.clone()) for layer in layers]
+    eye = torch.eye(len(labels), dtype=torch.float64)
+    for _ in range(max_tries):
+        factor, info = torch.linalg.cholesky_ex(kernel + damping * eye)
+        if int(info) == 0:
+            coefficients = torch.cholesky_solve(residual[:, None], factor)[:, 0].float()
+            _apply(layers, inputs, sensitivities, coefficients)
+            if float((_forward(layers, x)[0] - labels).double().square().sum()) < error:
+                return max(damping / _DOWN, _MIN_DAMPING)
+            _restore(layers, before)
+        damping = min(damping * _UP, _MAX_DAMPING)
+    return damping
+
+
+def _forward(layers: Sequence[LmLayer], x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """The network's outputs (B,) and every layer's input (x, then each hidden activation)."""
+    inputs = [x]
+    for layer in layers[:-1]:
+        x = torch.addmm(layer.bias, x, layer.weight_t).tanh_()
+        inputs.append(x)
+    last = layers[-1]
+    return torch.addmm(last.bias, x, last.weight_t)[:, 0], inputs
+
+
+def _sensitivities(layers: Sequence[LmLayer], inputs: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Per layer, d(output)/d(its pre-activation) for every sample, (B x out)."""
+    result: list[torch.Tensor] = [torch.empty(0)] * len(layers)
+    d = torch.ones(len(inputs[0]), 1)
+    for i in range(len(layers) - 1, -1, -1):
+        result[i] = d
+        if i:
+            d = torch.ops.aten.tanh_backward(torch.mm(d, layers[i].weight), inputs[i])  # * (1 - a^2)
+    return result
+
+
+def _kernel(inputs: list[torch.Tensor], sensitivities: list[torch.Tensor]) -> torch.Tensor:
+    """J J^T (B x B, float64): sum over layers of (D D^T) * (A A^T + 1)."""
+    kernel = torch.zeros(len(inputs[0]), len(inputs[0]))
+    for a, d in zip(inputs, sensitivities):
+        kernel.addcmul_(torch.mm(d, d.t()), torch.addmm(torch.ones(()), a, a.t()))
+    return kernel.double()
+
+
+def _apply(
+    layers: Sequence[LmLayer], inputs: list[torch.Tensor], sensitivities: list[torch.Tensor], c: torch.Tensor
+) -> None:
+    """w -= J^T c, layer by layer: (D * c)^T A for the weight, sum(D * c) for the bias."""
+    for layer, a, d in zip(layers, inputs, sensitivities):
+        dc = d * c[:, None]
+        layer.weight.sub_(torch.mm(dc.t(), a))
+        layer.bias.sub_(dc.sum(0))
+
+
+def _restore(layers: Sequence[LmLayer], weights: list[tuple[torch.Tensor, torch.Tensor]]) -> None:
+    for layer, (weight, bias) in zip(layers, weights):
+        layer.weight.copy_(weight)
+        layer.bias.copy_(bias)
