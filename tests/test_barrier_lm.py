@@ -1,0 +1,115 @@
+"""Levenberg-Marquardt steps of the barrier network (robot_agent.barrier_lm) and the learner with them."""
+
+import numpy as np
+import torch
+
+from robot_agent import barrier_lm
+from robot_agent.barrier import BarrierLearner, BarrierSettings
+from robot_agent.sampling import SamplingSettings, sample_scan
+from tests.test_barrier import CENTER, POSE, RADIUS, circle_scan
+
+
+def batch(learner, samples, size=256, seed=3):
+    idx = np.random.default_rng(seed).integers(len(samples), size=size)
+    x = learner._inputs(torch.as_tensor(samples.points[idx], dtype=torch.float32))
+    return x, torch.as_tensor(samples.labels[idx], dtype=torch.float32)
+
+
+def squared_error(learner, x, labels):
+    with torch.no_grad():
+        return float(((learner.net(x) - labels) ** 2).sum())
+
+
+def test_the_kernel_is_the_jacobian_times_its_transpose():
+    """J J^T from the layers' Gram matrices equals the one from autograd's Jacobian of the outputs."""
+    torch.manual_seed(0)
+    learner = BarrierLearner(BarrierSettings())
+    x = torch.rand(40, 2) * 2 - 1
+    with torch.no_grad():
+        _, inputs = barrier_lm._forward(learner._layers, x)
+        kernel = barrier_lm._kernel(inputs, barrier_lm._sensitivities(learner._layers, inputs))
+    params = list(learner.net.parameters())
+    out = learner.net(x)
+    rows = [
+        torch.cat([g.reshape(-1) for g in torch.autograd.grad(out[i], params, retain_graph=True)]) for i in range(40)
+    ]
+    jacobian = torch.stack(rows).double()
+    np.testing.assert_allclose(kernel.numpy(), (jacobian @ jacobian.T).numpy(), rtol=1e-4, atol=1e-5)
+
+
+def test_the_step_applies_minus_j_transpose_c():
+    """_apply moves the flat weights by -J^T c (autograd's Jacobian), the update of the solved system."""
+    learner = BarrierLearner(BarrierSettings())
+    x = torch.rand(30, 2) * 2 - 1
+    c = torch.randn(30) * 1e-3
+    params = list(learner.net.parameters())
+    out = learner.net(x)
+    rows = [
+        torch.cat([g.reshape(-1) for g in torch.autograd.grad(out[i], params, retain_graph=True)]) for i in range(30)
+    ]
+    expected = learner.net.flat_weights() - (torch.stack(rows).T.double() @ c.double()).numpy()
+    with torch.no_grad():
+        _, inputs = barrier_lm._forward(learner._layers, x)
+        barrier_lm._apply(learner._layers, inputs, barrier_lm._sensitivities(learner._layers, inputs), c)
+    np.testing.assert_allclose(learner.net.flat_weights(), expected, rtol=1e-5, atol=1e-6)
+
+
+def test_a_step_lowers_the_batch_error_and_eases_the_damping():
+    samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
+    learner = BarrierLearner(BarrierSettings())
+    learner._recenter(samples.origin)
+    x, labels = batch(learner, samples)
+    before = squared_error(learner, x, labels)
+    with torch.no_grad():
+        damping = barrier_lm.lm_step(learner._layers, x, labels, 0.1)
+        assert squared_error(learner, x, labels) < before and damping == 0.05
+        for _ in range(4):
+            damping = barrier_lm.lm_step(learner._layers, x, labels, damping)
+    assert squared_error(learner, x, labels) < 0.1 * before
+
+
+def test_a_step_that_cannot_lower_the_error_leaves_the_weights_and_raises_the_damping():
+    """Labels equal to the network's outputs: no step lowers a zero error, so every try is undone."""
+    learner = BarrierLearner(BarrierSettings())
+    x = torch.rand(64, 2) * 2 - 1
+    with torch.no_grad():
+        labels = learner.net(x).clone()
+    weights = learner.net.flat_weights()
+    with torch.no_grad():
+        damping = barrier_lm.lm_step(learner._layers, x, labels, 0.1, max_tries=3)
+    np.testing.assert_array_equal(learner.net.flat_weights(), weights)
+    assert damping == 0.1 * 4**3
+
+
+def test_the_lm_learner_ends_start_up_trusted_in_fewer_updates_than_adam():
+    samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
+    calls = {}
+    for optimizer in ("adam", "lm"):
+        learner = BarrierLearner(BarrierSettings(optimizer=optimizer))
+        calls[optimizer] = 0
+        while not learner.ready and calls[optimizer] < 100:
+            stats = learner.update(samples, stamp=POSE.stamp)
+            calls[optimizer] += 1
+        assert learner.ready and stats.trusted, optimizer
+    assert stats.epochs == 5 and learner.epochs_total == 5 * calls["lm"]
+    assert calls["lm"] < calls["adam"], calls
+    # the seen face of the obstacle is unsafe, the robot's place and free space safe
+    toward = (CENTER - [POSE.x, POSE.y]) / np.linalg.norm(CENTER - [POSE.x, POSE.y])
+    face = CENTER - RADIUS * toward
+    assert np.all(learner.value(np.array([face, face + 0.05 * toward])) < 0)
+    assert np.all(learner.value(np.array([[POSE.x, POSE.y], [0.0, 0.5], [0.5, 1.2]])) > 0)
+    # once ready an update takes 3 steps
+    moved = POSE.__class__(POSE.x + 0.05, POSE.y, POSE.theta, stamp=POSE.stamp + 0.2)
+    stats = BarrierLearner.update(learner, sample_scan(circle_scan(moved), moved, SamplingSettings()))
+    assert stats.epochs in (0, 3)
+
+
+def test_lm_updates_are_reproducible_with_a_seed():
+    samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
+    weights = []
+    for _ in range(2):
+        learner = BarrierLearner(BarrierSettings(optimizer="lm", seed=4))
+        for _ in range(3):
+            learner.update(samples, stamp=POSE.stamp)
+        weights.append(learner.net.flat_weights())
+    np.testing.assert_array_equal(weights[0], weights[1])
