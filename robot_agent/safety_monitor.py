@@ -219,11 +219,24 @@ def to_frame(world: np.ndarray, pose: Pose) -> np.ndarray:
 def object_returns(world: np.ndarray, settings: TrackerSettings) -> np.ndarray:
     """(n,) whether each return (odometry frame, in ray order) belongs to an object rather than a
     wall: its cluster (split where consecutive returns are over track_cluster_gap apart, as the
-    tracker's) reaches at most track_max_radius from its centroid."""
+    tracker's) reaches at most track_max_radius from its centroid.
+
+    All clusters at once (a loop over them cost a quarter of a millisecond a step): the returns
+    laid out cluster by cluster, each centroid summed by bincount, which adds in order from the
+    first return as a cluster's mean(axis=0) does, so every centroid has the same bits."""
     objects = np.ones(len(world), dtype=bool)
-    for part in cluster_parts(world, settings.track_cluster_gap):
-        cluster = world[part]
-        objects[part] = np.max(np.hypot(*(cluster - cluster.mean(axis=0)).T)) <= settings.track_max_radius
+    parts = cluster_parts(world, settings.track_cluster_gap)
+    if not parts:
+        return objects
+    order = np.concatenate(parts)
+    sizes = np.array([len(part) for part in parts])
+    label = np.repeat(np.arange(len(parts)), sizes)
+    points = world[order]
+    sums = np.stack([np.bincount(label, points[:, 0]), np.bincount(label, points[:, 1])], axis=1)
+    offset = points - (sums / sizes[:, None])[label]
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    reach = np.maximum.reduceat(np.hypot(offset[:, 0], offset[:, 1]), starts)
+    objects[order] = (reach <= settings.track_max_radius)[label]
     return objects
 
 

@@ -26,7 +26,7 @@ from robot_agent.safety_monitor import (
     object_returns,
 )
 from robot_agent.scan_barrier import scan_returns
-from robot_agent.tracker import Track, TrackerSettings
+from robot_agent.tracker import Track, TrackerSettings, cluster_parts
 from world_server.scenario import parse_scenario
 
 torch.set_num_threads(1)
@@ -182,6 +182,22 @@ def test_object_returns_tells_a_wall_from_a_robot_beside_it():
     objects = object_returns(np.vstack([wall_points, robot]), TrackerSettings())
     assert not objects[:200].any() and objects[200:].all()
     assert object_returns(np.zeros((0, 2)), TrackerSettings()).shape == (0,)
+
+
+def test_object_returns_is_the_per_cluster_definition():
+    """All clusters at once give each return the verdict of its own cluster's centroid and reach,
+    wrapped clusters (the last joined to the first) included."""
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        world = np.cumsum(rng.normal(size=(int(rng.integers(1, 300)), 2)) * rng.uniform(0.01, 0.3), axis=0)
+        if rng.random() < 0.5:  # the last return next to the first: the scan wraps around
+            world = np.vstack([world, world[:1] + 0.01])
+        settings = TrackerSettings(track_max_radius=float(rng.uniform(0.05, 1.0)))
+        expected = np.ones(len(world), dtype=bool)
+        for part in cluster_parts(world, settings.track_cluster_gap):
+            cluster = world[part]
+            expected[part] = np.max(np.hypot(*(cluster - cluster.mean(axis=0)).T)) <= settings.track_max_radius
+        assert np.array_equal(object_returns(world, settings), expected)
 
 
 #: Farthest a return can matter to a command of the Burger: its stopping path at 0.22 m/s after
