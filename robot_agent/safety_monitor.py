@@ -40,7 +40,7 @@ from nmpc_lbf.turtlebot3 import ROBOT_RADIUS
 from robot_agent.observation import Pose, Scan
 from robot_agent.scan_barrier import scan_returns
 from robot_agent.settings_error import SettingsError
-from robot_agent.tracker import Track, TrackerSettings, cluster_parts
+from robot_agent.tracker import Track, TrackerSettings, cluster_runs
 
 #: Path samples along the swept arc are at most this far apart, m (the distance between two of
 #: them dips below its value at the samples by under 0.1 mm).
@@ -225,12 +225,10 @@ def object_returns(world: np.ndarray, settings: TrackerSettings) -> np.ndarray:
     laid out cluster by cluster, each centroid summed by bincount, which adds in order from the
     first return as a cluster's mean(axis=0) does, so every centroid has the same bits."""
     objects = np.ones(len(world), dtype=bool)
-    parts = cluster_parts(world, settings.track_cluster_gap)
-    if not parts:
+    order, sizes = cluster_runs(world, settings.track_cluster_gap)
+    if not len(order):
         return objects
-    order = np.concatenate(parts)
-    sizes = np.array([len(part) for part in parts])
-    label = np.repeat(np.arange(len(parts)), sizes)
+    label = np.repeat(np.arange(len(sizes)), sizes)
     points = world[order]
     sums = np.stack([np.bincount(label, points[:, 0]), np.bincount(label, points[:, 1])], axis=1)
     offset = points - (sums / sizes[:, None])[label]
