@@ -33,6 +33,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -101,13 +102,25 @@ class Returns:
     points: (n, 2) in the axle's frame at the odometry pose; velocity: (n, 2) m/s in that frame
     (a track's, 0 for the rest); closing: (n,) m/s of an untracked return, head-on against the
     path, or where `anywhere` is set (an object's return) straight at the footprint; age_s: how
-    long they have moved when the sweep starts (odometry stamp - scan stamp)."""
+    long they have moved when the sweep starts (odometry stamp - scan stamp); world: the same
+    returns in the odometry frame and objects: what makes a cluster of them an object (None: all
+    are walls), for `anywhere`."""
 
     points: np.ndarray
     velocity: np.ndarray
     closing: np.ndarray
     age_s: float
-    anywhere: np.ndarray | None = None
+    world: np.ndarray | None = None
+    objects: TrackerSettings | None = None
+
+    @cached_property
+    def anywhere(self) -> np.ndarray | None:
+        """(n,) whether each return is an object's (object_returns), None when all are walls.
+        Judged on first use: only a sweep with a return within its reach asks, and on most steps
+        none is (the clusters cost more than the rest of the check)."""
+        if self.world is None or self.objects is None:
+            return None
+        return object_returns(self.world, self.objects)
 
     @property
     def still(self) -> bool:
@@ -346,7 +359,8 @@ class SafetyMonitor:
         if t is None:
             return self.dt
         self._answers = [s for s in self._answers if 0.0 <= t - s <= _ANSWER_MEMORY_S] + [t]
-        longest = float(np.diff(self._answers).max()) if len(self._answers) > 1 else 0.0
+        # plain floats: np.diff of a short list costs more than the loop (the same differences)
+        longest = max((b - a for a, b in zip(self._answers, self._answers[1:])), default=0.0)
         return min(_MAX_AGE_S, longest) if longest > self.dt + 1e-6 else self.dt  # a tick's rounding: dt
 
     def _memory_s(self) -> float:
@@ -359,13 +373,22 @@ class SafetyMonitor:
         pose = pose or scan_pose
         world, _ = scan_returns(scan, scan_pose)
         points = to_frame(world, pose)
-        velocity = to_frame(track_velocities(world, tracks, scan.stamp) + [pose.x, pose.y], pose)
+        velocity, closing = self._motion(world, tracks, scan.stamp, pose)
+        age = min(_MAX_AGE_S, max(0.0, pose.stamp - scan.stamp))
+        return Returns(points, velocity, closing, age, world, self.objects)
+
+    def _motion(
+        self, world: np.ndarray, tracks: Sequence[Track], stamp: float, pose: Pose
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Each return's velocity (n, 2) in the frame of the axle at `pose` and its closing speed
+        (n,): a track's velocity where it lies on one (closing 0), else still and closing at
+        monitor_closing_speed. Without tracks (most steps) there is no velocity to rotate."""
+        if not tracks:
+            return np.zeros_like(world), np.full(len(world), float(self.settings.monitor_closing_speed))
+        velocity = to_frame(track_velocities(world, tracks, stamp) + [pose.x, pose.y], pose)
         tracked = ~np.isnan(velocity[:, 0])
         closing = np.where(tracked, 0.0, self.settings.monitor_closing_speed)
-        velocity = np.where(tracked[:, None], velocity, 0.0)
-        age = min(_MAX_AGE_S, max(0.0, pose.stamp - scan.stamp))
-        objects = object_returns(world, self.objects) if self.objects is not None else None
-        return Returns(points, velocity, closing, age, objects)
+        return np.where(tracked[:, None], velocity, 0.0), closing
 
     def _verdict(
         self,
