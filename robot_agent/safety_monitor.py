@@ -96,31 +96,48 @@ class MonitorVerdict:
 
 
 @dataclass(frozen=True)
-class Returns:
-    """A scan's returns around the robot as it is now, and how they move.
+class SeenScan:
+    """A scan's returns in the odometry frame, seen from `scan_pose`, and which are an object's.
+    The same on every step that checks this scan (a 5 Hz scan is checked on four 20 Hz steps),
+    so the monitor keeps the last one (SafetyMonitor._seen)."""
 
-    points: (n, 2) in the axle's frame at the odometry pose; velocity: (n, 2) m/s in that frame
-    (a track's, 0 for the rest); closing: (n,) m/s of an untracked return, head-on against the
-    path, or where `anywhere` is set (an object's return) straight at the footprint; age_s: how
-    long they have moved when the sweep starts (odometry stamp - scan stamp); world: the same
-    returns in the odometry frame and objects: what makes a cluster of them an object (None: all
-    are walls), for `anywhere`."""
+    scan: Scan
+    scan_pose: Pose
+    world: np.ndarray
+    objects: TrackerSettings | None  # what makes a cluster of returns an object (None: all are walls)
 
-    points: np.ndarray
-    velocity: np.ndarray
-    closing: np.ndarray
-    age_s: float
-    world: np.ndarray | None = None
-    objects: TrackerSettings | None = None
+    def shows(self, scan: Scan, scan_pose: Pose) -> bool:
+        """Whether this is `scan` (the same object: a scan is not changed once taken) seen from an equal pose."""
+        return scan is self.scan and scan_pose == self.scan_pose
 
     @cached_property
     def anywhere(self) -> np.ndarray | None:
         """(n,) whether each return is an object's (object_returns), None when all are walls.
         Judged on first use: only a sweep with a return within its reach asks, and on most steps
         none is (the clusters cost more than the rest of the check)."""
-        if self.world is None or self.objects is None:
-            return None
-        return object_returns(self.world, self.objects)
+        return object_returns(self.world, self.objects) if self.objects is not None else None
+
+
+@dataclass(frozen=True)
+class Returns:
+    """A scan's returns around the robot as it is now, and how they move.
+
+    points: (n, 2) in the axle's frame at the odometry pose; velocity: (n, 2) m/s in that frame
+    (a track's, 0 for the rest); closing: (n,) m/s of an untracked return, head-on against the
+    path, or where `anywhere` is set (an object's return) straight at the footprint; age_s: how
+    long they have moved when the sweep starts (odometry stamp - scan stamp); seen: the scan
+    they come from, for `anywhere` (None: all are walls)."""
+
+    points: np.ndarray
+    velocity: np.ndarray
+    closing: np.ndarray
+    age_s: float
+    seen: SeenScan | None = None
+
+    @property
+    def anywhere(self) -> np.ndarray | None:
+        """(n,) whether each return is an object's (SeenScan.anywhere), None when all are walls."""
+        return self.seen.anywhere if self.seen is not None else None
 
     @property
     def still(self) -> bool:
@@ -291,6 +308,7 @@ class SafetyMonitor:
         #: how long this command is taken to stay in force before the next one (see _hold_for)
         self.hold = dt
         self.last_ms = 0.0  # wall time of the last check, ms (for the benchmark)
+        self._seen: SeenScan | None = None  # the last scan checked, in the odometry frame (_seen_scan)
 
     def committed_length(self, v: float, odometry_age: float = 0.0) -> float:
         """Path length along v's direction that the base still covers before this command acts:
@@ -371,11 +389,18 @@ class SafetyMonitor:
         """The scan's returns around the axle at `pose`, each with how it may move (Returns)."""
         scan_pose = scan_pose or pose or Pose(0.0, 0.0, 0.0, scan.stamp)
         pose = pose or scan_pose
-        world, _ = scan_returns(scan, scan_pose)
-        points = to_frame(world, pose)
-        velocity, closing = self._motion(world, tracks, scan.stamp, pose)
+        seen = self._seen_scan(scan, scan_pose)
+        points = to_frame(seen.world, pose)
+        velocity, closing = self._motion(seen.world, tracks, scan.stamp, pose)
         age = min(_MAX_AGE_S, max(0.0, pose.stamp - scan.stamp))
-        return Returns(points, velocity, closing, age, world, self.objects)
+        return Returns(points, velocity, closing, age, seen)
+
+    def _seen_scan(self, scan: Scan, scan_pose: Pose) -> SeenScan:
+        """The scan's returns in the odometry frame: the last step's when it checked this scan
+        from an equal pose (a repeated scan), else placed anew and kept for the next steps."""
+        if self._seen is None or not self._seen.shows(scan, scan_pose):
+            self._seen = SeenScan(scan, scan_pose, scan_returns(scan, scan_pose)[0], self.objects)
+        return self._seen
 
     def _motion(
         self, world: np.ndarray, tracks: Sequence[Track], stamp: float, pose: Pose

@@ -5,6 +5,7 @@ The closed loop: two robots head on in a corridor, no barrier, the monitor, tb3_
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -198,6 +199,24 @@ def test_object_returns_is_the_per_cluster_definition():
             cluster = world[part]
             expected[part] = np.max(np.hypot(*(cluster - cluster.mean(axis=0)).T)) <= settings.track_max_radius
         assert np.array_equal(object_returns(world, settings), expected)
+
+
+def test_a_kept_scan_gives_what_a_fresh_monitor_sees():
+    """The monitor keeps the last scan's returns in the odometry frame (SafetyMonitor._seen_scan):
+    over repeated scans, the same scan from another pose, another scan with the same stamp and
+    an equal pose given anew, every step's returns are a fresh monitor's, bit for bit."""
+    robot, room = disc(0.4, 0.1, stamp=1.0), wall(0.6, 0.3, stamp=1.0)  # the same stamp
+    here, there = Pose(0.1, 0.0, 0.1, 1.0), Pose(0.3, 0.05, 0.4, 1.0)
+    moved = Pose(0.12, 0.01, 0.12, 1.05)
+    steps = [(robot, here), (robot, here), (robot, there), (room, there), (room, Pose(0.3, 0.05, 0.4, 1.0))]
+    steps += [(robot, here), (robot, dataclasses.replace(here, x=0.1 + 1e-12))]
+    kept = monitor()
+    for scan, scan_pose in steps:
+        for tracks in ((), (track_at(0.5, 0.1, -0.2, 0.0, t=1.0, radius=0.105),)):
+            got, fresh = kept.returns(scan, scan_pose, moved, tracks), monitor().returns(scan, scan_pose, moved, tracks)
+            for field in ("points", "velocity", "closing", "anywhere"):
+                assert np.array_equal(getattr(got, field), getattr(fresh, field)), field
+            assert got.anywhere is not None
 
 
 #: Farthest a return can matter to a command of the Burger: its stopping path at 0.22 m/s after
