@@ -103,27 +103,39 @@ class Track:
         return self.state[:2] + dt * self.state[2:]
 
 
-def cluster_runs(points: np.ndarray, gap: float) -> tuple[np.ndarray, np.ndarray]:
-    """The returns' indices laid out cluster by cluster, and each cluster's size: the returns (in
-    ray order) split where consecutive returns are farther apart than `gap`, the last part joined
-    in front of the first when the scan wraps around between them. No array per cluster (the
-    safety monitor judges them all at once every step)."""
-    n = len(points)
-    if n == 0:
-        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+def _cluster_breaks(points: np.ndarray, gap: float) -> tuple[np.ndarray, bool]:
+    """Where the returns (in ray order, at least one) split into clusters: the indices that start
+    one (consecutive returns farther apart than `gap`), and whether the last cluster joins the
+    first (the scan wraps around between them)."""
     breaks = np.nonzero(np.hypot(*np.diff(points, axis=0).T) > gap)[0] + 1
-    order = np.arange(n)
-    sizes = np.diff(np.concatenate([[0], breaks, [n]]))
-    if len(breaks) and math.dist(points[0], points[-1]) <= gap:  # wraps around
-        order = np.concatenate([order[breaks[-1] :], order[: breaks[-1]]])
-        sizes = np.concatenate([[sizes[-1] + sizes[0]], sizes[1:-1]])
-    return order, sizes
+    return breaks, len(breaks) > 0 and math.dist(points[0], points[-1]) <= gap
 
 
 def cluster_parts(points: np.ndarray, gap: float) -> list[np.ndarray]:
-    """Indices of the returns (in ray order) of each cluster of cluster_runs, one array each."""
-    order, sizes = cluster_runs(points, gap)
-    return np.split(order, np.cumsum(sizes)[:-1]) if len(order) else []
+    """Indices of the returns (in ray order) split where consecutive returns are farther apart than
+    `gap`, the last part joined to the first when the scan wraps around between them."""
+    if len(points) == 0:
+        return []
+    breaks, wraps = _cluster_breaks(points, gap)
+    parts = np.split(np.arange(len(points)), breaks)
+    if wraps:
+        parts[0] = np.concatenate([parts.pop(), parts[0]])
+    return parts
+
+
+def cluster_runs(points: np.ndarray, gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """The indices of cluster_parts laid out in one array, and each part's size: no array per
+    cluster (the safety monitor judges them all at once every step)."""
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    breaks, wraps = _cluster_breaks(points, gap)
+    order = np.arange(n)
+    sizes = np.diff(breaks, prepend=0, append=n)
+    if wraps:  # the last part in front of the first
+        order = np.concatenate([order[breaks[-1] :], order[: breaks[-1]]])
+        sizes = np.concatenate([[sizes[-1] + sizes[0]], sizes[1:-1]])
+    return order, sizes
 
 
 def cluster_indices(points: np.ndarray, settings: TrackerSettings) -> list[np.ndarray]:

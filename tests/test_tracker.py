@@ -6,14 +6,20 @@ from a pillar."""
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from test_local_planner import cast
 
 from robot_agent.local_planner import OccupancyGrid
 from robot_agent.observation import Pose
-from robot_agent.tracker import Measurement, Tracker, TrackerSettings, cluster_indices, cluster_parts, measurements
+from robot_agent.tracker import (
+    Measurement,
+    Tracker,
+    TrackerSettings,
+    cluster_indices,
+    cluster_parts,
+    cluster_runs,
+    measurements,
+)
 
 WALL = [(2.5, -2.0, 2.5, 2.0)]
 
@@ -49,21 +55,21 @@ def test_clusters_split_at_gaps_and_drop_specks():
     assert [len(p) for p in parts] == [3, 4]
 
 
-def test_cluster_parts_split_at_gaps_and_join_a_wrapped_scan():
-    """cluster_parts (from cluster_runs) against the split it stands for: np.split at the gaps,
-    the last part joined in front of the first when the first and last returns are close."""
+def test_cluster_runs_are_cluster_parts_in_one_array():
+    """cluster_runs (the safety monitor's) gives cluster_parts' indices (the tracker's), wrapped
+    scans (the last part joined in front of the first) included."""
     rng = np.random.default_rng(0)
+    wrapped = 0
     for _ in range(300):
         points = np.cumsum(rng.normal(size=(int(rng.integers(0, 200)), 2)) * rng.uniform(0.01, 0.3), axis=0)
         if len(points) and rng.random() < 0.5:
             points = np.vstack([points, points[:1] + 0.01])
-        expected = []
-        if len(points):
-            expected = np.split(np.arange(len(points)), np.nonzero(np.hypot(*np.diff(points, axis=0).T) > 0.25)[0] + 1)
-            if len(expected) > 1 and math.dist(points[0], points[-1]) <= 0.25:
-                expected[0] = np.concatenate([expected.pop(), expected[0]])
         parts = cluster_parts(points, 0.25)
-        assert len(parts) == len(expected) and all(np.array_equal(a, b) for a, b in zip(parts, expected))
+        order, sizes = cluster_runs(points, 0.25)
+        assert np.array_equal(sizes, [len(p) for p in parts])
+        assert np.array_equal(order, np.concatenate(parts) if parts else [])
+        wrapped += len(parts) > 0 and len(parts[0]) > 1 and parts[0][0] > parts[0][-1]
+    assert wrapped > 50
 
 
 def test_a_cluster_is_moving_by_the_evidence_of_its_cells_and_measured_whole():
