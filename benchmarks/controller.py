@@ -358,14 +358,19 @@ def _run_tree(root: Path, arguments: list[str], out: Path) -> dict:
 
 
 def compare_with_baseline(
-    ref: str, steps: int, scene_seed: int, rounds: int, json_path: str | None, this_tree_arguments: list[str]
+    ref: str,
+    sequence_arguments: list[str],
+    rounds: int,
+    json_path: str | None,
+    this_tree_arguments: list[str],
 ) -> int:
     """This tree's and commit REF's benchmark, each in its own process, alternating for `rounds`;
     the round with the lowest cpu_ms_per_step p50 counts for each. Prints the table with ratios.
 
-    REF runs with its own defaults; this tree's run also gets `this_tree_arguments` (settings
-    flags and --scan-period), so a ratio can be taken against a configuration that is not the
-    default here (`--solver ipopt`)."""
+    Both run the same sequence (`sequence_arguments`: --steps, --scene-seed and a --scan-period
+    given on the command line). REF runs with its own defaults; this tree's run also gets
+    `this_tree_arguments` (settings flags), so a ratio can be taken against a configuration that
+    is not the default here (`--solver ipopt`)."""
     import tempfile
 
     this_tree = Path(__file__).resolve().parents[1]
@@ -373,7 +378,7 @@ def compare_with_baseline(
         base_tree = Path(tmp) / "tree"
         base_tree.mkdir()
         commit = _checkout(ref, base_tree)
-        common = ["--steps", str(steps), "--scene-seed", str(scene_seed)]
+        common = sequence_arguments
         this_name = " ".join(["this tree", *this_tree_arguments])
         runs = {f"baseline {commit[:7]}": (base_tree, common), this_name: (this_tree, common + this_tree_arguments)}
         results: dict[str, dict] = {}
@@ -392,13 +397,21 @@ def compare_with_baseline(
     return 0
 
 
-#: Options of the comparison itself, not passed on to this tree's run by --baseline.
-_BASELINE_OWN_OPTIONS = ("--baseline", "--rounds", "--json", "--steps", "--scene-seed")
+#: Options of the comparison itself and of the sequence both trees run, not passed on to this
+#: tree's run alone by --baseline.
+_BASELINE_OWN_OPTIONS = ("--baseline", "--rounds", "--json", "--steps", "--scene-seed", "--scan-period")
+
+
+def _sequence_arguments(args: argparse.Namespace) -> list[str]:
+    """The sequence's options for both trees' runs. --scan-period only when it is not the
+    default, so a baseline older than the option (dcbfd53) still runs its scan-every-tick bench."""
+    arguments = ["--steps", str(args.steps), "--scene-seed", str(args.scene_seed)]
+    return arguments + (["--scan-period", str(args.scan_period)] if abs(args.scan_period - DT) > 1e-9 else [])
 
 
 def _this_tree_arguments(argv: list[str]) -> list[str]:
-    """argv without the comparison's own options and their values: the settings flags (and
-    --scan-period) that --baseline applies to this tree's run only."""
+    """argv without the comparison's own options and their values: the settings flags that
+    --baseline applies to this tree's run only."""
     kept, skip = [], False
     for item in argv:
         if skip:
@@ -453,7 +466,7 @@ def main(argv: list[str]) -> int:
         "--baseline",
         metavar="REF",
         help="also run commit REF's own benchmark (its defaults) alternating with this tree's, print ratios; "
-        "settings flags and --scan-period go to this tree's run",
+        "both run the same sequence (--steps, --scene-seed, --scan-period), settings flags go to this tree's run",
     )
     parser.add_argument(
         "--rounds",
@@ -470,12 +483,14 @@ def main(argv: list[str]) -> int:
             parser.error("--compare takes KEY=VALUE ...")
         compares.append(dict(item.split("=", 1) for item in items))
 
+    if not (args.scan_period >= DT - 1e-9 and abs(args.scan_period / DT - round(args.scan_period / DT)) < 1e-6):
+        parser.error(f"--scan-period must be a multiple of {DT} s")
     if args.baseline:
         if compares or args.compare_paper:
             parser.error("--baseline compares the two trees' defaults: it takes no --compare or --compare-paper")
         try:
             return compare_with_baseline(
-                args.baseline, args.steps, args.scene_seed, max(args.rounds, 1), args.json, _this_tree_arguments(argv)
+                args.baseline, _sequence_arguments(args), max(args.rounds, 1), args.json, _this_tree_arguments(argv)
             )
         except BaselineError as exc:
             print(f"nmpc-lbf bench controller: {exc}", file=sys.stderr)
@@ -492,8 +507,6 @@ def main(argv: list[str]) -> int:
     import torch
 
     torch.set_num_threads(1)
-    if not (args.scan_period >= DT - 1e-9 and abs(args.scan_period / DT - round(args.scan_period / DT)) < 1e-6):
-        parser.error(f"--scan-period must be a multiple of {DT} s")
     sequence = generate_sequence(args.steps, args.scene_seed, args.scan_period)
     print(
         f"bench controller: {args.steps} steps, {RAYS} rays, a scan every {args.scan_period:g} s, "
@@ -508,7 +521,7 @@ def main(argv: list[str]) -> int:
     results: dict[str, dict] = {}
     for _ in range(max(args.rounds, 1)):
         for name, config in configs.items():
-            result = run_config(config, sequence, args.learner_process)
+            result = {**run_config(config, sequence, args.learner_process), "scan_period_s": args.scan_period}
             if name not in results or result["cpu_ms_per_step"]["p50"] < results[name]["cpu_ms_per_step"]["p50"]:
                 results[name] = result
     info = machine()

@@ -35,7 +35,18 @@ def test_the_safety_monitor_has_its_own_rows(tmp_path, capsys):
 
 def test_this_tree_arguments_drop_the_comparisons_own_options():
     argv = ["--baseline", "dcbfd53", "--rounds=3", "--solver", "rti", "--json", "x.json", "--scan-period", "0.2"]
-    assert bench._this_tree_arguments(argv) == ["--solver", "rti", "--scan-period", "0.2"]
+    assert bench._this_tree_arguments(argv) == ["--solver", "rti"]
+
+
+def test_both_trees_get_the_sequence_and_a_default_scan_period_is_not_passed_on():
+    """--scan-period shapes the sequence, so the baseline runs it too; at its default it is left
+    out, so a baseline older than the option (dcbfd53) still runs."""
+    import argparse
+
+    args = argparse.Namespace(steps=30, scene_seed=2, scan_period=0.2)
+    assert bench._sequence_arguments(args) == ["--steps", "30", "--scene-seed", "2", "--scan-period", "0.2"]
+    args.scan_period = bench.DT
+    assert bench._sequence_arguments(args) == ["--steps", "30", "--scene-seed", "2"]
 
 
 def test_baseline_runs_another_commits_benchmark_beside_this_trees(tmp_path, capsys):
@@ -43,13 +54,15 @@ def test_baseline_runs_another_commits_benchmark_beside_this_trees(tmp_path, cap
 
     head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
     out = tmp_path / "both.json"
-    assert bench.main(["--baseline", "HEAD", "--steps", "20", "--json", str(out), "--solver", "ipopt"]) == 0
+    argv = ["--baseline", "HEAD", "--steps", "20", "--scan-period", "0.2", "--json", str(out), "--solver", "ipopt"]
+    assert bench.main(argv) == 0
     assert "ratio 1" in capsys.readouterr().out
     results = json.loads(out.read_text())
     assert results["baseline"] == head
     baseline, this_tree = results[f"baseline {head[:7]}"], results["this tree --solver ipopt"]
     for run in (baseline, this_tree):
-        assert run["steps"] == 20 and run["cpu_ms_per_step"]["p50"] > 0
+        assert run["steps"] == 20 and run["rss_mb"] > 0  # 20 steps at 5 Hz: all in start-up
+        assert run["scan_period_s"] == 0.2  # the sequence is both trees': the same scans
     # the settings flags go to this tree's run only: the baseline keeps its own defaults
     assert this_tree["config"]["solver"] == "ipopt" and baseline["config"]["solver"] == "rti"
     assert bench.main(["--baseline", "no-such-ref", "--steps", "20"]) == 2
