@@ -446,18 +446,21 @@ class BarrierLearner:
         )
 
     def _eval_indices(self, samples: Samples) -> tuple[np.ndarray, np.ndarray]:
-        """Every unsafe sample, then a random share of the safe ones, about eval_samples in all.
+        """Every unsafe sample, then a random share of the safe ones, about eval_samples in all
+        and at least eval_samples / 8 safe ones.
 
         Returns the indices and each one's weight (how many samples it stands for): the
         false-safe rates, which only look at unsafe samples, are exact, and loss and accuracy
-        remain means over the whole scan.
+        remain means over the whole scan. The floor keeps them estimates where the unsafe
+        samples alone exceed eval_samples (a cluttered scan): one safe sample stood for 14,000.
         """
         n = len(samples)
         if n <= self.settings.eval_samples:
             return np.arange(n), np.ones(n)
         unsafe = samples.labels < 0
         safe = np.flatnonzero(~unsafe)
-        stride = max(len(safe) // max(self.settings.eval_samples - int(unsafe.sum()), 1), 1)
+        n_safe = max(self.settings.eval_samples - int(unsafe.sum()), self.settings.eval_samples // 8, 1)
+        stride = max(len(safe) // n_safe, 1)
         chosen = safe[int(self._eval_rng.integers(stride)) :: stride]
         idx = np.concatenate([np.flatnonzero(unsafe), chosen])
         share = np.concatenate([np.ones(int(unsafe.sum())), np.full(len(chosen), len(safe) / max(len(chosen), 1))])

@@ -277,3 +277,18 @@ def test_the_gradient_by_hand_is_autograd_s():
     loss = ((learner.net(x) - labels) ** 2).mean()
     expected = torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, params)])
     np.testing.assert_allclose(by_hand.numpy(), expected.numpy(), rtol=1e-4, atol=1e-7)
+
+
+def test_loss_is_estimated_from_safe_samples_even_where_the_unsafe_ones_fill_the_judge():
+    """With more unsafe samples than eval_samples the judge still takes eval_samples / 8 safe ones:
+    the loss stays an estimate of the whole scan's (one safe sample standing for 16,000 put it off
+    by a factor of 4), and the false-safe rates stay exact."""
+    learner, samples = ready_learner(eval_samples=512)
+    assert int((samples.labels < 0).sum()) > 512
+    h = learner.value(samples.points)
+    loss = float(np.mean((h - samples.labels) ** 2))
+    unsafe = samples.labels < 0
+    for _ in range(5):
+        stats = learner.assess(samples)
+        assert 0.75 * loss < stats.loss < 1.25 * loss
+        assert stats.false_safe_rate == np.count_nonzero(h[unsafe] >= 0) / unsafe.sum()
