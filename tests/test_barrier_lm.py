@@ -2,11 +2,11 @@
 
 import numpy as np
 import torch
+from test_barrier import CENTER, POSE, RADIUS, circle_scan
 
 from robot_agent import barrier_lm
 from robot_agent.barrier import BarrierLearner, BarrierSettings
 from robot_agent.sampling import SamplingSettings, sample_scan
-from tests.test_barrier import CENTER, POSE, RADIUS, circle_scan
 
 
 def batch(learner, samples, size=256, seed=3):
