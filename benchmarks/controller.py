@@ -466,7 +466,7 @@ def main(argv: list[str]) -> int:
         "--baseline",
         metavar="REF",
         help="also run commit REF's own benchmark (its defaults) alternating with this tree's, print ratios; "
-        "both run the same sequence (--steps, --scene-seed, --scan-period), settings flags go to this tree's run",
+        "the same sequence, settings flags to this tree's run",
     )
     parser.add_argument(
         "--rounds",
