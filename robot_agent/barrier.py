@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from robot_agent.barrier_export import PAPER_LAYER_SIZES, BarrierSnapshot, n_weights
-from robot_agent.barrier_lm import lm_step
+from robot_agent.barrier_lm import forward_with_inputs, lm_step
 from robot_agent.sampling import Samples
 
 __all__ = ["BarrierLearner", "BarrierNet", "BarrierSettings", "BarrierSnapshot", "TrainStats"]
@@ -370,6 +370,13 @@ class BarrierLearner:
         labels = torch.as_tensor(samples.labels, dtype=torch.float32)
         return torch.cat([torch.as_tensor(samples.points, dtype=torch.float32), labels[:, None]], 1)
 
+    def _draw(self, steps: int, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """steps batches of `size` replay rows drawn at random (steps x size x 3: x, y, label), and
+        their network inputs (steps x size x 2)."""
+        n = sum(len(entry) for entry in self._replay)
+        batches = self._batches(torch.randint(n, (steps, min(size, n)), generator=self._generator))
+        return batches, self._inputs(batches[..., :2])
+
     def _batches(self, draws: torch.Tensor) -> torch.Tensor:
         """The replay rows drawn (indices into the scans one after the other), (*draws.shape, 3)."""
         table = torch.cat(self._replay) if len(self._replay) > 1 else self._replay[0]
@@ -398,10 +405,7 @@ class BarrierLearner:
             self._train_lm(epochs)
             return
         if s.batching == "minibatch":
-            n = sum(len(entry) for entry in self._replay)
-            draws = torch.randint(n, (epochs, min(s.batch_size, n)), generator=self._generator)
-            batches = self._batches(draws)
-            inputs = self._inputs(batches[..., :2])
+            batches, inputs = self._draw(epochs, s.batch_size)
         else:
             table = self._replay[0]
             batches = table[None].expand(epochs, *table.shape)
@@ -413,10 +417,7 @@ class BarrierLearner:
 
     def _train_lm(self, steps: int) -> None:
         """steps Levenberg-Marquardt steps, each on its own draw of _LM_BATCH_SIZE replay rows."""
-        n = sum(len(entry) for entry in self._replay)
-        draws = torch.randint(n, (steps, min(_LM_BATCH_SIZE, n)), generator=self._generator)
-        batches = self._batches(draws)
-        inputs = self._inputs(batches[..., :2])
+        batches, inputs = self._draw(steps, _LM_BATCH_SIZE)
         with torch.no_grad():
             for step in range(steps):
                 self._damping = lm_step(self._layers, inputs[step], batches[step][:, 2], self._damping)
@@ -505,12 +506,8 @@ def _mse_gradient(layers: list[_Layer], x: torch.Tensor, labels: torch.Tensor) -
     The same numbers as autograd (tests compare them) at about half the per-step cost on this tiny
     network: no graph is recorded, and every product writes straight into its gradient view.
     """
-    activations = [x]
-    for layer in layers[:-1]:
-        x = torch.addmm(layer.bias, x, layer.weight_t).tanh_()
-        activations.append(x)
-    last = layers[-1]
-    delta = torch.addmm(last.bias, x, last.weight_t).sub_(labels[:, None])  # (B, 1)
+    out, activations = forward_with_inputs(layers, x)
+    delta = out.sub_(labels[:, None])  # (B, 1)
     delta.mul_(2.0 / len(labels))  # d loss / d out
     for i in range(len(layers) - 1, -1, -1):
         layer, a_in = layers[i], activations[i]

@@ -18,7 +18,7 @@ from typing import Protocol, Sequence
 
 import torch
 
-__all__ = ["LmLayer", "lm_step"]
+__all__ = ["LmLayer", "forward_with_inputs", "lm_step"]
 
 #: Damping factors after a kept and after a rejected step, and the bounds of the damping.
 _DOWN, _UP = 2.0, 4.0
@@ -41,8 +41,8 @@ def lm_step(
     Returns the damping for the next step. When no try lowers the batch's error the weights are
     left as they were. Call under torch.no_grad().
     """
-    out, inputs = _forward(layers, x)
-    residual = (out - labels).double()
+    out, inputs = forward_with_inputs(layers, x)
+    residual = (out[:, 0] - labels).double()
     error = float(residual.square().sum())
     sensitivities = _sensitivities(layers, inputs)
     kernel = _kernel(inputs, sensitivities)
@@ -53,21 +53,22 @@ def lm_step(
         if int(info) == 0:
             coefficients = torch.cholesky_solve(residual[:, None], factor)[:, 0].float()
             _apply(layers, inputs, sensitivities, coefficients)
-            if float((_forward(layers, x)[0] - labels).double().square().sum()) < error:
+            if float((forward_with_inputs(layers, x)[0][:, 0] - labels).double().square().sum()) < error:
                 return max(damping / _DOWN, _MIN_DAMPING)
             _restore(layers, before)
         damping = min(damping * _UP, _MAX_DAMPING)
     return damping
 
 
-def _forward(layers: Sequence[LmLayer], x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    """The network's outputs (B,) and every layer's input (x, then each hidden activation)."""
+def forward_with_inputs(layers: Sequence[LmLayer], x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """The network's outputs (B x 1) and every layer's input (x, then each hidden activation):
+    the forward pass a hand-written gradient or Jacobian needs (Adam's _mse_gradient too)."""
     inputs = [x]
     for layer in layers[:-1]:
         x = torch.addmm(layer.bias, x, layer.weight_t).tanh_()
         inputs.append(x)
     last = layers[-1]
-    return torch.addmm(last.bias, x, last.weight_t)[:, 0], inputs
+    return torch.addmm(last.bias, x, last.weight_t), inputs
 
 
 def _sensitivities(layers: Sequence[LmLayer], inputs: list[torch.Tensor]) -> list[torch.Tensor]:

@@ -26,7 +26,7 @@ def test_the_kernel_is_the_jacobian_times_its_transpose():
     learner = BarrierLearner(BarrierSettings())
     x = torch.rand(40, 2) * 2 - 1
     with torch.no_grad():
-        _, inputs = barrier_lm._forward(learner._layers, x)
+        _, inputs = barrier_lm.forward_with_inputs(learner._layers, x)
         kernel = barrier_lm._kernel(inputs, barrier_lm._sensitivities(learner._layers, inputs))
     params = list(learner.net.parameters())
     out = learner.net(x)
@@ -49,7 +49,7 @@ def test_the_step_applies_minus_j_transpose_c():
     ]
     expected = learner.net.flat_weights() - (torch.stack(rows).T.double() @ c.double()).numpy()
     with torch.no_grad():
-        _, inputs = barrier_lm._forward(learner._layers, x)
+        _, inputs = barrier_lm.forward_with_inputs(learner._layers, x)
         barrier_lm._apply(learner._layers, inputs, barrier_lm._sensitivities(learner._layers, inputs), c)
     np.testing.assert_allclose(learner.net.flat_weights(), expected, rtol=1e-5, atol=1e-6)
 
