@@ -47,9 +47,10 @@ def lm_step(
     sensitivities = _sensitivities(layers, inputs)
     kernel = _kernel(inputs, sensitivities)
     before = [(layer.weight.clone(), layer.bias.clone()) for layer in layers]
-    eye = torch.eye(len(labels), dtype=torch.float64)
+    diagonal = kernel.diagonal().clone()
     for _ in range(max_tries):
-        factor, info = torch.linalg.cholesky_ex(kernel + damping * eye)
+        torch.add(diagonal, damping, out=kernel.diagonal())  # J J^T + lambda I, in place
+        factor, info = torch.linalg.cholesky_ex(kernel)
         if int(info) == 0:
             coefficients = torch.cholesky_solve(residual[:, None], factor)[:, 0].float()
             _apply(layers, inputs, sensitivities, coefficients)
