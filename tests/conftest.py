@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 from nmpc_lbf.process_tuning import single_threaded
@@ -13,6 +14,17 @@ import pytest  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIOS = REPO / "deploy" / "scenarios"
+
+
+def _interrupt(signum, frame) -> None:
+    """SIGTERM as Ctrl-C: pytest then tears the running test's fixtures down, so the processes they
+    started are stopped. Without it a SIGTERM to pytest (a CI job cancelled, `kill` of `.ci/run`'s
+    pytest) left the test's router, recorder and agents running."""
+    raise KeyboardInterrupt
+
+
+def pytest_configure(config) -> None:
+    signal.signal(signal.SIGTERM, _interrupt)
 
 
 class Processes:
