@@ -3,8 +3,9 @@
 Sign convention: h >= 0 safe, h < 0 unsafe (labels from robot_agent.sampling).
 
 Decisions (the measurements behind them: docs/decisions.md, "Barrier learner"):
-- The paper's network (2-32-32-16-16-8-1, tanh, linear output), float32, Adam lr 0.01, warm-started
-  across calls: one learner per agent, `update` once per scan.
+- The paper's network (2-32-32-16-16-8-1, tanh, linear output), float32, warm-started across
+  calls: one learner per agent, `update` once per scan. Levenberg-Marquardt steps by default (2 an
+  update, robot_agent.barrier_lm); the paper's Adam (lr 0.01) is `optimizer = "adam"`.
 - "minibatch" (default): an update is `epochs` Adam steps of batch_size samples drawn from the
   newest `replay_scans` scans; "full" is the paper's (full-batch steps on the newest scan).
 - Inputs centred on the robot and scaled by 1/d_max; re-centring is exact (the first layer's bias
@@ -42,9 +43,10 @@ _INITIAL_DAMPING = 0.1
 #: Samples per Levenberg-Marquardt step: a step solves a system this size (its cost grows with
 #: the cube; 512 took a step 2-3x longer, 128 trusted fewer updates: docs/decisions.md).
 _LM_BATCH_SIZE = 256
-#: Levenberg-Marquardt steps per update once ready: 2 trusted fewer updates at a 5 Hz scan, and
-#: each step costs about what 5 Adam steps of 512 samples cost (docs/decisions.md).
-_LM_STEPS = 3
+#: Levenberg-Marquardt steps per update once ready: each costs about what 5 Adam steps of 512
+#: samples cost; 2 fit as well as 20 Adam steps, and 3 (tighter still) lost doorways in the robust
+#: suite (docs/decisions.md, "Levenberg-Marquardt by default").
+_LM_STEPS = 2
 #: Levenberg-Marquardt steps per start-up update (ready came after 7-8 updates on the bench).
 _LM_STARTUP_STEPS = 5
 
@@ -67,10 +69,10 @@ class BarrierSettings:
     "full" trains on the whole newest scan."""
     batch_size: int = 512
     """Samples per Adam step in "minibatch" mode."""
-    optimizer: Optimizer = "adam"
-    """Training steps: Adam, or Levenberg-Marquardt.
-    "adam": epochs steps of batch_size samples (the paper's optimizer); "lm": 3
-    Levenberg-Marquardt steps of 256 samples (5 in start-up; robot_agent.barrier_lm)."""
+    optimizer: Optimizer = "lm"
+    """Training steps: Levenberg-Marquardt, or Adam.
+    "lm": 2 Levenberg-Marquardt steps of 256 samples (5 in start-up; robot_agent.barrier_lm);
+    "adam": epochs steps of batch_size samples (the paper's optimizer)."""
     replay_scans: int = 4
     """Newest scans minibatches are drawn from.
     "minibatch" samples come from this many of the newest scans (1: the newest only)."""

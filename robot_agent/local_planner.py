@@ -449,8 +449,11 @@ class LocalPlanner:
 
     def line_free(self, a: np.ndarray, b: np.ndarray, clearance: np.ndarray, keep: float | None = None) -> bool:
         """Whether the segment a-b keeps `keep` (default planner_sight) from every occupied cell
-        inside the window (outside it nothing is known: free). The cells within that distance of a
-        are skipped: the robot itself may be nearer a wall than that."""
+        inside the window (outside it nothing is known: free). Within that distance of a the robot
+        itself may be nearer a wall than that, so there the segment need only keep a's own
+        clearance (less half a cell's diagonal): it may leave a wall but not close on one. Skipping
+        those cells let a robot 0.3 m from a door post aim past the post's end, into its barrier,
+        and stand there (robust doorway/000/p0 with optimizer "lm")."""
         keep = self.s.planner_sight if keep is None else keep
         a, b = np.asarray(a, dtype=np.float64), _within(a, np.asarray(b, dtype=np.float64), _FAR)
         length = math.dist(a, b)
@@ -462,12 +465,23 @@ class LocalPlanner:
             return True
         k = np.arange(math.floor(span[0] * (count - 1)), math.ceil(span[1] * (count - 1)) + 1)
         points = a + (k * (1.0 / (count - 1)))[:, None] * (b - a)
-        points = points[np.hypot(*(points - a).T) > keep]
+        floor = np.where(
+            np.hypot(*(points - a).T) > keep,
+            keep,
+            min(keep, self._clearance_at(a, clearance) - _HALF_CELL * self.grid.res),
+        )
         cells = self.grid.cell_of(points)
-        cells = cells[self.grid.inside(cells)]
-        return bool(np.all(clearance[cells[:, 0], cells[:, 1]] >= keep)) if len(cells) else True
+        inside = self.grid.inside(cells)
+        cells, floor = cells[inside], floor[inside]
+        return bool(np.all(clearance[cells[:, 0], cells[:, 1]] >= floor)) if len(cells) else True
+
+    def _clearance_at(self, point: np.ndarray, clearance: np.ndarray) -> float:
+        """The grid's clearance at a point; inf outside the window (nothing known there)."""
+        cell = self.grid.cell_of(point[None])[0]
+        return float(clearance[cell[0], cell[1]]) if self.grid.inside(cell) else math.inf
 
 
+_HALF_CELL = 0.5 * math.sqrt(2.0)  # cells: half a cell's diagonal, the grid clearance's resolution
 _FAR = 1e6  # m: a line's far end beyond this is brought in along the line (its cells in the window are the same)
 
 

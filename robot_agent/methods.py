@@ -11,14 +11,15 @@ agent's --flags) go on top of it.
 - nmpc_lbf: the project's defaults, ControllerSettings().
 - paper: the paper's configuration, everything else as nmpc_lbf: its NLP solved to convergence
   (solver ipopt; nmpc_lbf solves by real-time iteration), its labeling
-  |d_rs - d_lidar| - delta along each ray ("paper"), its training (20 full-batch Adam steps on
-  the newest scan), its order (train on the scan, then solve: Algorithm 1) and its cost without
+  |d_rs - d_lidar| - delta along each ray ("paper") on S = 50 samples a ray (nmpc_lbf: 25), its
+  training (20 full-batch Adam steps on the newest scan; nmpc_lbf: Levenberg-Marquardt steps),
+  its order (train on the scan, then solve: Algorithm 1) and its cost without
   the project's deadlock breaking (detour_angle 0, side_bias 0), without its local planner
   (planner "none": the NMPC heads straight for the goal), without tracked moving obstacles
   (track_slots 0), with its soft condition (slack_tolerance 1e9: no brake on slack) and its
   fixed Q near the goal (goal_align_weight 0: no pull of the heading onto the goal).
   The paper's Np, Ts, Q, R, gamma,
-  delta, S, network, learning rate and epochs are already the defaults. Kept from the project,
+  delta, network, learning rate and epochs are already the defaults. Kept from the project,
   because the paper leaves them open or docs/architecture.md requires them: the start-up hold until the barrier
   is trusted, the fallback when a solve fails, the slack on the barrier condition, the modified
   unicycle's a = 0.05 m, and goal_gain_radius (the paper's loop stops within e_ref of the
@@ -58,6 +59,8 @@ _BASE: dict[str, dict[str, Any]] = {
     "paper": {
         "solver": "ipopt",
         "labeling": "paper",
+        "samples_per_ray": 50,
+        "optimizer": "adam",
         "batching": "full",
         "fit_check": False,
         "train_before_solve": True,

@@ -54,8 +54,9 @@ _LABEL_GROUP_COLUMNS = 10
 class SamplingSettings:
     """How the scan is turned into labelled training samples. Defaults: the paper / docs/settings.md."""
 
-    samples_per_ray: int = 50
-    """S, samples per ray, at d = d_max * s / S for s = 1..S."""
+    samples_per_ray: int = 25
+    """S, samples per ray, at d = d_max * s / S for s = 1..S.
+    The paper's S is 50 (`--method paper`); 25 labels and judges half as many samples."""
     d_max: float = 1.5
     """Sampling range along each ray, m.
     Independent of the LiDAR's range_max (docs/settings.md)."""

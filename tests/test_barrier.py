@@ -25,11 +25,15 @@ def circle_scan(pose, center=CENTER, radius=RADIUS, rays=360):
     return Scan(ranges, -np.pi, 2 * np.pi / rays, 0.12, 3.5, stamp=pose.stamp)
 
 
-@pytest.fixture(scope="module")
-def trained():
+#: Optimizer steps of a start-up update, per optimizer (the settings' defaults).
+STARTUP_STEPS = {"adam": 20, "lm": 5}
+
+
+@pytest.fixture(scope="module", params=sorted(STARTUP_STEPS))
+def trained(request):
     torch.set_num_threads(1)
     samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
-    learner = BarrierLearner(BarrierSettings())
+    learner = BarrierLearner(BarrierSettings(optimizer=request.param))
     calls = 0
     while not learner.ready and calls < 100:
         stats = learner.update(samples, stamp=POSE.stamp)
@@ -37,11 +41,12 @@ def trained():
     return learner, samples, stats
 
 
-def test_cold_start_is_not_trusted():
+@pytest.mark.parametrize("optimizer", sorted(STARTUP_STEPS))
+def test_cold_start_is_not_trusted(optimizer):
     samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
-    learner = BarrierLearner(BarrierSettings())
+    learner = BarrierLearner(BarrierSettings(optimizer=optimizer))
     stats = learner.update(samples)
-    assert not learner.ready and not stats.trusted and stats.epochs == 20
+    assert not learner.ready and not stats.trusted and stats.epochs == STARTUP_STEPS[optimizer]
 
 
 def test_start_up_ends_trusted_and_learns_the_circle(trained):
@@ -50,7 +55,8 @@ def test_start_up_ends_trusted_and_learns_the_circle(trained):
     s = learner.settings
     assert stats.deep_false_safe_rate <= s.max_false_safe_rate
     assert stats.deep_false_safe_rate_near <= s.max_false_safe_rate_near
-    assert learner.epochs_to_ready == learner.epochs_total and learner.epochs_total % 20 == 0
+    startup = STARTUP_STEPS[s.optimizer]
+    assert learner.epochs_to_ready == learner.epochs_total and learner.epochs_total % startup == 0
     # the seen half of the obstacle and its surface are unsafe (within delta of the seen face)
     toward = (CENTER - [POSE.x, POSE.y]) / np.linalg.norm(CENTER - [POSE.x, POSE.y])
     normal = np.array([-toward[1], toward[0]])
@@ -170,12 +176,13 @@ def test_a_network_that_does_not_fit_the_scan_is_trained():
     # a new obstacle 0.55 m to the robot's left, where the network has learned free space
     scan = circle_scan(moved, center=np.array([0.5, 1.05]), radius=0.2)
     stats = learner.update(sample_scan(scan, moved, SamplingSettings()), stamp=moved.stamp)
-    assert not stats.skipped and stats.epochs == learner.settings.epochs
+    assert not stats.skipped and stats.epochs > 0
     assert learner.trained_stamp == learner.snapshot().stamp == moved.stamp
 
 
 def test_never_more_skipped_updates_in_a_row_than_the_cap_and_every_update_is_fresh():
-    learner, samples = ready_learner(max_skipped_updates=2)
+    # Adam: after its training update the network fits the same scan again (the pattern below)
+    learner, samples = ready_learner(max_skipped_updates=2, optimizer="adam")
     skipped = []
     for k in range(1, 10):
         stamp = POSE.stamp + 0.05 * k
@@ -188,7 +195,7 @@ def test_never_more_skipped_updates_in_a_row_than_the_cap_and_every_update_is_fr
 def test_fit_check_off_trains_every_scan_and_the_paper_never_skips():
     learner, samples = ready_learner(fit_check=False)
     stats = [learner.update(samples, stamp=POSE.stamp + 0.05 * k) for k in range(1, 4)]
-    assert all(not s.skipped and s.epochs == learner.settings.epochs for s in stats)
+    assert all(not s.skipped and s.epochs > 0 for s in stats)
     from robot_agent.methods import method_settings
 
     paper = method_settings("paper").barrier

@@ -180,10 +180,14 @@ def line_free_by_every_sample(planner: LocalPlanner, a, b, clearance, keep: floa
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     count = max(2, int(math.ceil(math.dist(a, b) / (0.5 * planner.grid.res))) + 1)
     points = a + np.linspace(0.0, 1.0, count)[:, None] * (b - a)
-    points = points[np.hypot(*(points - a).T) > keep]
+    own = planner.grid.cell_of(a[None])[0]
+    at_a = clearance[own[0], own[1]] if planner.grid.inside(own) else np.inf
+    near_floor = min(keep, at_a - 0.5 * math.sqrt(2.0) * planner.grid.res)
+    floor = np.where(np.hypot(*(points - a).T) > keep, keep, near_floor)
     cells = planner.grid.cell_of(points)
-    cells = cells[planner.grid.inside(cells)]
-    return bool(np.all(clearance[cells[:, 0], cells[:, 1]] >= keep)) if len(cells) else True
+    inside = planner.grid.inside(cells)
+    cells, floor = cells[inside], floor[inside]
+    return bool(np.all(clearance[cells[:, 0], cells[:, 1]] >= floor)) if len(cells) else True
 
 
 COORDINATE = st.floats(-40.0, 40.0, allow_nan=False)

@@ -80,8 +80,8 @@ def test_paper_label_calls_a_point_beside_an_obstacle_safe_nearest_return_does_n
     scan = Scan(ranges, 0.0, np.deg2rad(1.0), 0.12, 3.5, stamp=0.0)
     pose = Pose(0.0, 0.0, 0.0)
     beside = 1 * 50 + 32  # ray 1, d = 1.5 * 33 / 50 = 0.99 m
-    paper = sample_scan(scan, pose, SamplingSettings(labeling="paper"))
-    nearest = sample_scan(scan, pose, SamplingSettings(labeling="nearest_return"))
+    paper = sample_scan(scan, pose, SamplingSettings(samples_per_ray=50, labeling="paper"))
+    nearest = sample_scan(scan, pose, SamplingSettings(samples_per_ray=50, labeling="nearest_return"))
     gap = np.linalg.norm(paper.points[beside] - [1.0, 0.0])
     assert gap < 0.03
     assert paper.labels[beside] == pytest.approx(0.75)  # "safe", 2 cm from the obstacle
