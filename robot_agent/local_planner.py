@@ -452,8 +452,9 @@ class LocalPlanner:
         inside the window (outside it nothing is known: free). Within that distance of a the robot
         itself may be nearer a wall than that, so there the segment need only keep a's own
         clearance (less half a cell's diagonal): it may leave a wall but not close on one. Skipping
-        those cells let a robot 0.3 m from a door post aim past the post's end, into its barrier,
-        and stand there (robust doorway/000/p0 with optimizer "lm")."""
+        those cells let a robot 0.32 m from a door post's end see a line of sight 0.14 m past it
+        (the planner_lethal pass of _subgoal), aim into the post's barrier and stand there for 21 s
+        (robust doorway/000/p0 with optimizer "lm"; tests/data/doorway_post_grid.npz)."""
         keep = self.s.planner_sight if keep is None else keep
         a, b = np.asarray(a, dtype=np.float64), _within(a, np.asarray(b, dtype=np.float64), _FAR)
         length = math.dist(a, b)

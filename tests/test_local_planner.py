@@ -4,6 +4,7 @@ boxed in) and its subgoal (the goal in the open, hysteresis between two sides), 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -280,3 +281,19 @@ def test_planner_after_command_plans_in_learn_and_the_next_step_steers_by_it():
     controller.close()
     assert calls["step"] == 0 and calls["learn"] == len(sequence.scans), calls
     assert steered > 0
+
+
+def test_near_the_robot_a_line_of_sight_may_leave_an_obstacle_but_not_close_on_it():
+    # tests/data/doorway_post_grid.npz: tb3_1's grid in robust doorway/000/p0 (tb3_burger, lm), the
+    # robot 0.32 m from the lower door post's end. The line to a subgoal beyond the door passes
+    # 0.14 m from the post within planner_lethal of the robot, where every cell used to be skipped:
+    # the robot aimed into the post's barrier and stood there for 21 s.
+    saved = np.load(Path(__file__).parent / "data" / "doorway_post_grid.npz")
+    planner = LocalPlanner()
+    grid = planner.grid
+    grid.evidence, grid.seen, grid.origin_index = saved["evidence"], saved["seen"], saved["origin_index"]
+    clearance = grid.clearance()
+    robot, beyond, lethal = saved["robot"], saved["target"], planner.s.planner_lethal
+    assert not planner.line_free(robot, beyond, clearance, lethal)  # past the post's end
+    assert planner.line_free(robot, robot + [0.0, 0.5], clearance, lethal)  # up, along the post
+    assert planner.line_free(robot, robot + [-0.8, 0.3], clearance, lethal)  # back, away from the post
