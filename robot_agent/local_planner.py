@@ -450,8 +450,10 @@ class LocalPlanner:
     def line_free(self, a: np.ndarray, b: np.ndarray, clearance: np.ndarray, keep: float | None = None) -> bool:
         """Whether the segment a-b keeps `keep` (default planner_sight) from every occupied cell
         inside the window (outside it nothing is known: free). Within that distance of a the robot
-        itself may be nearer a wall than that, so there the segment need only keep a's own
-        clearance (less half a cell's diagonal): it may leave a wall but not close on one. Skipping
+        itself may be nearer a wall than that, so there the segment need only keep planner_lethal,
+        or a's own clearance (less half a cell's diagonal) where that is less: it may leave a wall
+        but not close on one past planner_lethal. a's own clearance alone refused safe lines
+        0.3 m from a block's corner (standard corridor4/000 with "lm"). Skipping
         those cells let a robot 0.32 m from a door post's end see a line of sight 0.14 m past it
         (the planner_lethal pass of _subgoal), aim into the post's barrier and stand there for 21 s
         (robust doorway/000/p0 with optimizer "lm"; tests/data/doorway_post_grid.npz)."""
@@ -469,7 +471,7 @@ class LocalPlanner:
         floor = np.where(
             np.hypot(*(points - a).T) > keep,
             keep,
-            min(keep, self._clearance_at(a, clearance) - _HALF_CELL * self.grid.res),
+            min(keep, self.s.planner_lethal, self._clearance_at(a, clearance) - _HALF_CELL * self.grid.res),
         )
         cells = self.grid.cell_of(points)
         inside = self.grid.inside(cells)
