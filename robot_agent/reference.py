@@ -7,8 +7,8 @@ The target is the goal, or the local planner's subgoal while that is not the goa
   p's cost alone barely pays for the turn when the goal is beside or behind the robot;
 - the right-hand rule: while the straight path is blocked in the barrier the reference is rotated
   clockwise about the robot, so robots meeting head on pass on the right with no communication;
-- a robot standing still against its barrier for stall_backup_s with no moving track near backs
-  up (Nav2's BackUp recovery) and plans afresh.
+- a robot standing still for stall_backup_s with no moving track near backs up (Nav2's BackUp
+  recovery), plans afresh and for TURN_S faces its subgoal before it drives on.
 The paper has none of these: detour_angle = goal_align_weight = stall_backup_s = 0 turns them off.
 """
 
@@ -25,8 +25,9 @@ from robot_agent.settings import ControllerSettings
 
 BACKUP_MAX_S = 2.0  # a back-up ends after this long at the latest
 STILL_M = 0.03  # an axle that stayed within this of where it was counts as standing still
-PRESSED_H = 0.05  # a barrier below this at the robot: pressed against an obstacle
 BACKED_UP_M = 0.05  # a back-up ends once the axle is this near the back-up's reference
+TURN_S = 2.0  # after a back-up, the reference faces the target for this long, s
+TURN_WEIGHT = 1.0  # the heading weight of that reference
 GRADIENT_STEP_M = 0.02  # half the step of the barrier slope a back-up follows (central differences)
 
 
@@ -41,6 +42,7 @@ class ReferenceShaper:
         self.backups = 0
         self._axle_history: deque[tuple[float, float, float]] = deque()  # (t, x, y) while navigating
         self._backup: tuple[float, np.ndarray] | None = None  # (until t, reference) while backing up
+        self._turn_until = -math.inf  # after a back-up, the reference faces the target until this time
 
     def reset(self) -> None:
         """A new goal: forget the stall history and any back-up under way."""
@@ -51,6 +53,8 @@ class ReferenceShaper:
         """(reference for the look-ahead point, heading weight) for this navigating step."""
         target = heading_point(goal, subgoal)
         reference, heading_weight = self.reference(axle, goal, target)
+        if t < self._turn_until and len(target) == 2:
+            reference, heading_weight = self._facing(axle, target), TURN_WEIGHT
         reference = self._detour(reference, state, params, goal_distance, planned=target is not goal)
         backup = self._stall_backup(t, axle, state, params, goal, tracks)
         if backup is not None:
@@ -70,6 +74,16 @@ class ReferenceShaper:
             goal_theta, weight = self._goal_alignment(axle, goal, target)
         point = [target[0] + a * math.cos(goal_theta), target[1] + a * math.sin(goal_theta), goal_theta]
         return np.array(point), weight
+
+    def _facing(self, axle, target) -> np.ndarray:
+        """The reference at the target with the heading that faces it from the axle. After a back-up
+        the robot turns toward its subgoal before it drives: without it, it drove back onto the
+        heading it had backed out on, into the same corner (a door post's end, robust doorway/000/p0
+        with optimizer "lm", ideal; a triangle in random_field_dense/000/p0 under tb3_burger)."""
+        bearing = math.atan2(target[1] - axle[1], target[0] - axle[0])
+        theta = float(axle[2]) + math.remainder(bearing - float(axle[2]), 2 * math.pi)
+        a = self.settings.nmpc.lookahead
+        return np.array([target[0] + a * math.cos(theta), target[1] + a * math.sin(theta), theta])
 
     def _goal_alignment(self, axle, goal, target) -> tuple[float, float]:
         """(heading, weight) turning the robot's axis onto the goal when it is near (e_ref <
@@ -123,8 +137,6 @@ class ReferenceShaper:
             return None
         if max(math.dist(first[1:], p[1:]) for p in self._axle_history) > STILL_M:
             return None
-        if float(self.model.evaluate(params, state[None, :2])[0]) > PRESSED_H:
-            return None
         back = axle[:2] + s.stall_backup_distance * self._away(axle, state, params)
         reference, _ = self.reference(axle, goal, (float(back[0]), float(back[1])))  # heading kept
         self._backup = (t + BACKUP_MAX_S, reference)
@@ -148,6 +160,7 @@ class ReferenceShaper:
         if t < until and math.dist(axle[:2], reference[:2]) > BACKED_UP_M:
             return reference
         self._backup = None
+        self._turn_until = t + TURN_S
         self._axle_history.clear()
         self.detour = 0.0
         if self.planner is not None:

@@ -90,9 +90,9 @@ class ControllerSettings:
     The decay keeps the detour from chattering."""
     stall_backup_s: float = 3.0
     """Stall time before backing up, s (0: off).
-    How long a navigating robot may stand still against its barrier.
-    Nav2's BackUp recovery: with the axle moved less than 3 cm, h at it below 0.05 and no moving
-    track, it backs up stall_backup_distance and plans afresh."""
+    How long a navigating robot may stand still.
+    Nav2's BackUp recovery: with the axle moved less than 3 cm and no moving track, it backs up
+    stall_backup_distance, plans afresh and turns to face its subgoal for 2 s."""
     stall_backup_distance: float = 0.3
     """How far the stall recovery backs up, m.
     It ends after 2 s in any case."""

@@ -211,6 +211,16 @@ class _SlopedBarrier:
         return np.asarray(points) @ self.slope + 0.01
 
 
+class _FlatBarrier:
+    """A stand-in barrier with the same value h everywhere."""
+
+    def __init__(self, h: float):
+        self.h = h
+
+    def evaluate(self, params, points):
+        return np.full(len(points), self.h)
+
+
 def test_a_back_up_goes_up_the_barrier_slope_and_straight_back_where_it_is_flat():
     """Straight back was blocked by the door post behind a robot stuck at its corner
     (doorway/001/p0): a back-up heads away from what the robot is pressed against."""
@@ -222,5 +232,45 @@ def test_a_back_up_goes_up_the_barrier_slope_and_straight_back_where_it_is_flat(
         np.testing.assert_allclose(shaper._away(axle, state, None), [0.6, -0.8], atol=1e-9)
         shaper.model = _SlopedBarrier((0.0, 0.0))
         np.testing.assert_allclose(shaper._away(axle, state, None), [-math.cos(0.5), -math.sin(0.5)], atol=1e-12)
+    finally:
+        controller.close()
+
+
+def test_a_robot_standing_still_far_from_its_barrier_backs_up_then_faces_its_subgoal():
+    """A robot standing still with h at p well above 0 and no track near is stuck all the same (it
+    swung between a reverse and a forward plan at a door post's end, h 0.12-0.17, robust
+    doorway/000/p0 with "lm"): it backs up after stall_backup_s. Once the back-up ends, for TURN_S
+    the reference is the subgoal with the heading facing it (weight TURN_WEIGHT); then as before.
+    A moving track near keeps it waiting."""
+    from robot_agent.reference import TURN_S, TURN_WEIGHT
+
+    controller = Controller(goal=(2.0, 0.0))
+    try:
+        shaper, dt, a = controller.shaper, controller.settings.nmpc.dt, controller.settings.nmpc.lookahead
+        shaper.model = _FlatBarrier(0.5)  # far from any obstacle: the back-up goes straight back
+        axle, state, goal, subgoal = np.array([0.0, 0.0, -0.8]), np.array([0.1, 0.0, -0.8]), (2.0, 0.0), (0.3, 0.4)
+        for k in range(int(3.0 / dt) + 1):
+            shaper.shape(k * dt, axle, state, object(), goal, subgoal, 2.0, tracks=[object()])
+        assert shaper.backups == 0  # a moving track near: waiting for it is right
+        shaper.reset()
+        t, backed = 0.0, None
+        while backed is None and t < 4.0:
+            reference, weight = shaper.shape(t, axle, state, object(), goal, subgoal, 2.0, tracks=[])
+            backed = t if shaper.backups else None
+            t += dt
+        assert backed == pytest.approx(3.0, abs=1.5 * dt) and weight == 0.0
+        behind = -np.array([math.cos(-0.8), math.sin(-0.8)])
+        back = controller.settings.stall_backup_distance - a  # p's reference: the axle's, a ahead of it
+        assert np.dot(reference[:2] - axle[:2], behind) == pytest.approx(back)  # straight back (flat)
+        ended = t + 2.0  # BACKUP_MAX_S: the axle stands still, so the back-up ends on its timer
+        while t < ended + dt:
+            shaper.shape(t, axle, state, object(), goal, subgoal, 2.0, tracks=[])
+            t += dt
+        reference, weight = shaper.shape(t, axle, state, object(), goal, subgoal, 2.0, tracks=[])
+        facing = math.atan2(0.4, 0.3)
+        assert weight == TURN_WEIGHT and reference[2] == pytest.approx(facing)
+        np.testing.assert_allclose(reference[:2], [0.3 + a * math.cos(facing), 0.4 + a * math.sin(facing)])
+        reference, weight = shaper.shape(t + TURN_S, axle, state, object(), goal, subgoal, 2.0, tracks=[])
+        assert weight == 0.0 and reference[2] == pytest.approx(-0.8)
     finally:
         controller.close()
