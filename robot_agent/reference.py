@@ -25,6 +25,8 @@ from robot_agent.settings import ControllerSettings
 
 BACKUP_MAX_S = 2.0  # a back-up ends after this long at the latest
 STILL_M = 0.03  # an axle that stayed within this of where it was counts as standing still
+BOXED_M = 0.3  # an axle that stayed within this of where it was for BOXED_STALLS stall times is stuck too
+BOXED_STALLS = 3  # that is, 9 s at stall_backup_s 3
 BACKED_UP_M = 0.05  # a back-up ends once the axle is this near the back-up's reference
 TURN_S = 2.0  # after a back-up, the reference faces the target for this long, s
 TURN_WEIGHT = 1.0  # the heading weight of that reference
@@ -129,19 +131,29 @@ class ReferenceShaper:
             return None
         if self._backup is not None:
             return self._backing_up(t, axle)
-        self._axle_history.append((t, float(axle[0]), float(axle[1])))
-        while self._axle_history and self._axle_history[0][0] < t - s.stall_backup_s - 1e-9:
-            self._axle_history.popleft()
-        first = self._axle_history[0]
-        if t - first[0] < s.stall_backup_s - 1e-9 or tracks:
-            return None
-        if max(math.dist(first[1:], p[1:]) for p in self._axle_history) > STILL_M:
+        if not self._stuck(t, axle) or tracks:
             return None
         back = axle[:2] + s.stall_backup_distance * self._away(axle, state, params)
         reference, _ = self.reference(axle, goal, (float(back[0]), float(back[1])))  # heading kept
         self._backup = (t + BACKUP_MAX_S, reference)
         self.backups += 1
         return reference
+
+    def _stuck(self, t: float, axle) -> bool:
+        """Whether the axle stood still (within STILL_M) for the last stall_backup_s, or stayed
+        within BOXED_M for BOXED_STALLS times that: a robot swinging 0.2 m between a reverse and a
+        forward plan at a door post's end never stood still (robust doorway/000/p2, ideal)."""
+        s, history = self.settings, self._axle_history
+        history.append((t, float(axle[0]), float(axle[1])))
+        while history and history[0][0] < t - BOXED_STALLS * s.stall_backup_s - 1e-9:
+            history.popleft()
+        if t - history[0][0] < s.stall_backup_s - 1e-9:
+            return False
+        recent = [p for p in history if p[0] >= t - s.stall_backup_s - 1e-9]
+        if max(math.dist(recent[0][1:], p[1:]) for p in recent) <= STILL_M:
+            return True
+        boxed = t - history[0][0] >= BOXED_STALLS * s.stall_backup_s - 1e-9
+        return boxed and max(math.dist(history[0][1:], p[1:]) for p in history) <= BOXED_M
 
     def _away(self, axle, state, params) -> np.ndarray:
         """The unit direction a back-up goes: up the barrier's slope at the look-ahead point (away

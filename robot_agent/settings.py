@@ -91,8 +91,8 @@ class ControllerSettings:
     stall_backup_s: float = 3.0
     """Stall time before backing up, s (0: off).
     How long a navigating robot may stand still.
-    Nav2's BackUp recovery: with the axle moved less than 3 cm and no moving track, it backs up
-    stall_backup_distance, plans afresh and turns to face its subgoal for 2 s."""
+    Nav2's BackUp recovery: with the axle moved less than 3 cm (or less than 0.3 m in 3 times this)
+    and no moving track, it backs up stall_backup_distance, plans afresh and faces its subgoal 2 s."""
     stall_backup_distance: float = 0.3
     """How far the stall recovery backs up, m.
     It ends after 2 s in any case."""

@@ -274,3 +274,31 @@ def test_a_robot_standing_still_far_from_its_barrier_backs_up_then_faces_its_sub
         assert weight == 0.0 and reference[2] == pytest.approx(-0.8)
     finally:
         controller.close()
+
+
+def test_a_robot_swinging_in_place_backs_up_once_it_stayed_boxed_for_three_stall_times():
+    """Swinging 0.2 m back and forth (a reverse and a forward plan in turn at a door post's end,
+    robust doorway/000/p2) is never standing still: the back-up comes after BOXED_STALLS stall
+    times within BOXED_M, not before; moving on (0.22 m/s straight) never triggers it."""
+    from robot_agent.reference import BOXED_M, BOXED_STALLS
+
+    for swing, expect in ((0.2, True), (None, False)):
+        controller = Controller(goal=(5.0, 0.0))
+        try:
+            shaper, dt = controller.shaper, controller.settings.nmpc.dt
+            shaper.model = _FlatBarrier(0.3)
+            stall = controller.settings.stall_backup_s
+            assert swing is None or swing < BOXED_M
+            backed, t = None, 0.0
+            while backed is None and t < BOXED_STALLS * stall + 2.0:
+                x = swing * abs(math.sin(t * math.pi / 2.0)) if swing else 0.22 * t  # a 2-s swing
+                axle = np.array([x, 0.0, 0.0])
+                shaper.shape(t, axle, axle + [0.05, 0.0, 0.0], object(), (5.0, 0.0), None, 5.0 - x, tracks=[])
+                backed = t if shaper.backups else None
+                t += dt
+            if expect:
+                assert backed == pytest.approx(BOXED_STALLS * stall, abs=1.5 * dt)
+            else:
+                assert backed is None
+        finally:
+            controller.close()
