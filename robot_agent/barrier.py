@@ -6,8 +6,9 @@ Decisions (the measurements behind them: docs/decisions.md, "Barrier learner"):
 - The paper's network (2-32-32-16-16-8-1, tanh, linear output), float32, warm-started across
   calls: one learner per agent, `update` once per scan. Levenberg-Marquardt steps by default (2 an
   update, robot_agent.barrier_lm); the paper's Adam (lr 0.01) is `optimizer = "adam"`.
-- "minibatch" (default): an update is `epochs` Adam steps of batch_size samples drawn from the
-  newest `replay_scans` scans; "full" is the paper's (full-batch steps on the newest scan).
+- "minibatch" (default): an update's steps (Levenberg-Marquardt's, or `epochs` Adam steps of
+  batch_size) draw their samples from the newest `replay_scans` scans; "full" is the paper's
+  (full-batch steps on the newest scan).
 - Inputs centred on the robot and scaled by 1/d_max; re-centring is exact (the first layer's bias
   absorbs the shift), and the offset and scale are exported with the weights.
 - Trust is judged on the newest scan by deep false-safe rates (label < -trust_margin but h_hat >=
@@ -45,7 +46,7 @@ _INITIAL_DAMPING = 0.1
 _LM_BATCH_SIZE = 256
 #: Levenberg-Marquardt steps per update once ready: each costs about what 5 Adam steps of 512
 #: samples cost; 2 fit as well as 20 Adam steps, and 3 (tighter still) lost doorways in the robust
-#: suite (docs/decisions.md, "Levenberg-Marquardt by default").
+#: suite (docs/decisions.md, "Levenberg-Marquardt on 25 samples a ray").
 _LM_STEPS = 2
 #: Levenberg-Marquardt steps per start-up update (ready came after 7-8 updates on the bench).
 _LM_STARTUP_STEPS = 5

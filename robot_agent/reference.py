@@ -83,9 +83,7 @@ class ReferenceShaper:
         heading it had backed out on, into the same corner (a door post's end, robust doorway/000/p0
         with optimizer "lm", ideal; a triangle in random_field_dense/000/p0 under tb3_burger)."""
         bearing = math.atan2(target[1] - axle[1], target[0] - axle[0])
-        theta = float(axle[2]) + math.remainder(bearing - float(axle[2]), 2 * math.pi)
-        a = self.settings.nmpc.lookahead
-        return np.array([target[0] + a * math.cos(theta), target[1] + a * math.sin(theta), theta])
+        return self.reference(axle, None, (target[0], target[1], bearing))[0]  # a heading: no goal needed
 
     def _goal_alignment(self, axle, goal, target) -> tuple[float, float]:
         """(heading, weight) turning the robot's axis onto the goal when it is near (e_ref <

@@ -183,7 +183,7 @@ def line_free_by_every_sample(planner: LocalPlanner, a, b, clearance, keep: floa
     points = a + np.linspace(0.0, 1.0, count)[:, None] * (b - a)
     own = planner.grid.cell_of(a[None])[0]
     at_a = clearance[own[0], own[1]] if planner.grid.inside(own) else np.inf
-    near_floor = min(keep, at_a - 0.5 * math.sqrt(2.0) * planner.grid.res)
+    near_floor = min(keep, planner.s.planner_lethal, at_a - 0.5 * math.sqrt(2.0) * planner.grid.res)
     floor = np.where(np.hypot(*(points - a).T) > keep, keep, near_floor)
     cells = planner.grid.cell_of(points)
     inside = planner.grid.inside(cells)
