@@ -217,8 +217,7 @@ class BarrierLearner:
             torch.manual_seed(settings.seed)
             self.net = BarrierNet(settings.layer_sizes)
         self._flat, self._grad, self._layers = _flatten_parameters(self.net)
-        # Adam is elementwise: one fused step over the flat vector is the per-layer Adam, cheaper.
-        self._optimizer = torch.optim.Adam([self._flat], lr=settings.learning_rate, fused=True)
+        self._adam: torch.optim.Adam | None = None  # made at the first Adam step (see _optimizer)
         self._damping = _INITIAL_DAMPING  # Levenberg-Marquardt's, carried from step to step
         self._offset = np.zeros(2)
         # per scan an (N, 3) table: global x, y, label
@@ -416,7 +415,15 @@ class BarrierLearner:
         with torch.no_grad():
             for epoch in range(epochs):
                 _mse_gradient(self._layers, inputs[epoch], batches[epoch][:, 2])
-                self._optimizer.step()
+                self._optimizer().step()
+
+    def _optimizer(self) -> torch.optim.Adam:
+        """Adam over the flat parameter, made when first needed: building it imports torch's compiler
+        stack (1.7 s, 70 MB and 117,000 objects for the collector to scan), which "lm" never uses.
+        Adam is elementwise: one fused step over the flat vector is the per-layer Adam, cheaper."""
+        if self._adam is None:
+            self._adam = torch.optim.Adam([self._flat], lr=self.settings.learning_rate, fused=True)
+        return self._adam
 
     def _train_lm(self, steps: int) -> None:
         """steps Levenberg-Marquardt steps, each on its own draw of _LM_BATCH_SIZE replay rows."""

@@ -26,7 +26,7 @@ import time
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
-from nmpc_lbf.process_tuning import THREAD_VARIABLES
+from nmpc_lbf.process_tuning import THREAD_VARIABLES, freeze_heap
 from robot_agent.barrier import BarrierLearner, BarrierSettings, BarrierSnapshot, TrainStats
 from robot_agent.observation import Pose, Scan
 from robot_agent.sampling import SamplingSettings, sample_scan
@@ -148,6 +148,7 @@ def serve(pipe: Connection) -> None:
         pass
     barrier, sampling = pipe.recv()
     learner = BarrierLearner(barrier)
+    freeze_heap()  # as the agent does: no collector pass over torch's heap between two scans
     pipe.send(learner.snapshot())
     while True:
         try:

@@ -32,7 +32,7 @@ import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from typing import Callable  # noqa: E402
 
-from nmpc_lbf.wire.codec import decode, encode, seconds_from_key, seconds_from_stamp, stamp_key  # noqa: E402
+from nmpc_lbf.wire.codec import decode, encode, seconds_from_key, seconds_from_stamp, stamp_key, warm_up  # noqa: E402
 from nmpc_lbf.wire.forms import WireForm  # noqa: E402
 from nmpc_lbf.wire.keys import RobotKeys, key_prefix  # noqa: E402
 from nmpc_lbf.wire.limits import SizeLimit  # noqa: E402
@@ -51,6 +51,8 @@ from robot_agent.ros_messages import (  # noqa: E402
     PATH,
     POINT_STAMPED,
     POSE_STAMPED,
+    TWIST,
+    TWIST_STAMPED,
     barrier_msg,
     check_stamp,
     cmd_vel_msg,
@@ -68,6 +70,10 @@ from robot_agent.ros_messages import (  # noqa: E402
 from robot_agent.throttled_warnings import Throttled  # noqa: E402
 
 log = logging.getLogger("agent")
+
+#: Every type the agent decodes or encodes: warmed up before it declares itself ready (codec.warm_up).
+WIRE_TYPES = (LASER_SCAN, ODOMETRY, POSE_STAMPED, CLOCK_TYPE, TWIST_STAMPED, TWIST, PATH, DIAGNOSTICS, BARRIER)
+WIRE_TYPES += (POINT_STAMPED, MARKER_ARRAY)
 
 
 @dataclass(frozen=True)
@@ -224,6 +230,7 @@ class AgentNode:
 
     # -- the control loop, on its own thread ---------------------------------------------------
     def start(self) -> None:
+        warm_up(WIRE_TYPES)  # a type's first encode costs up to 47 ms: not inside a control tick
         self.worker.start()
         self.endpoints.declare_ready()
 

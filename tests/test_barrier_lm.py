@@ -1,5 +1,7 @@
 """Levenberg-Marquardt steps of the barrier network (robot_agent.barrier_lm) and the learner with them."""
 
+from pathlib import Path
+
 import numpy as np
 import torch
 from test_barrier import CENTER, POSE, RADIUS, circle_scan
@@ -113,3 +115,26 @@ def test_lm_updates_are_reproducible_with_a_seed():
             learner.update(samples, stamp=POSE.stamp)
         weights.append(learner.net.flat_weights())
     np.testing.assert_array_equal(weights[0], weights[1])
+
+
+def test_levenberg_marquardt_never_builds_adam():
+    """Adam's constructor imports torch's compiler stack (1.7 s, 70 MB, 117,000 objects for the
+    collector); an "lm" learner is made and trained without it. A fresh interpreter: other tests
+    build Adam learners."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys\n"
+        "from test_barrier import POSE, circle_scan\n"
+        "from robot_agent.barrier import BarrierLearner, BarrierSettings\n"
+        "from robot_agent.sampling import sample_scan\n"
+        "learner = BarrierLearner(BarrierSettings(optimizer='lm'))\n"
+        "for _ in range(3):\n"
+        "    learner.update(sample_scan(circle_scan(POSE), POSE))\n"
+        "assert learner.epochs_total > 0\n"
+        "assert 'torch._dynamo' not in sys.modules, 'Adam was built'\n"
+    )
+    tests = str(Path(__file__).parent)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, cwd=tests)
+    assert done.returncode == 0, done.stderr[-2000:]

@@ -128,3 +128,22 @@ def test_stamps_are_exact_for_every_step_of_a_long_run():
 def test_garbage_bytes_raise_instead_of_decoding():
     with pytest.raises(Exception):  # noqa: B017 - rosbags raises different types for different garbage
         decode(b"\x00\x01\x00\x00\xff", "geometry_msgs/msg/TwistStamped")
+
+
+def test_warm_up_writes_every_agent_types_serializer_before_the_first_tick():
+    """rosbags writes a type's serializer at its first encode (MarkerArray's took 47 ms, inside a
+    control tick); the agent warms every type it sends or reads up front. A fresh interpreter, so
+    that no other test has encoded them already."""
+    import subprocess
+    import sys
+
+    script = (
+        "from nmpc_lbf.wire.codec import TYPESTORE, warm_up\n"
+        "from robot_agent.node import WIRE_TYPES\n"
+        "assert not set(WIRE_TYPES) & set(TYPESTORE.cache), 'already built at import'\n"
+        "warm_up(WIRE_TYPES)\n"
+        "missing = set(WIRE_TYPES) - set(TYPESTORE.cache)\n"
+        "assert not missing, missing\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]

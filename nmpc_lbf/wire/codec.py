@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,16 @@ TYPESTORE = _build_typestore()
 def encode(msg: Any, typename: str) -> bytes:
     """CDR bytes (little endian, with the 4-byte encapsulation header) of a typestore message."""
     return bytes(TYPESTORE.serialize_cdr(msg, typename))
+
+
+def warm_up(typenames: Iterable[str]) -> None:
+    """Encode and decode one empty message of each type, now rather than in a control loop.
+
+    rosbags writes a type's serializer the first time one is encoded: 47 ms for MarkerArray, 28 ms
+    for Path, 16 ms for NmpcDiagnostics. An agent whose first tracks appeared mid-run spent that
+    inside a 50 ms control tick and missed it (docs/decisions.md, "The first message of a type")."""
+    for typename in typenames:
+        decode(encode(default_msg(typename), typename), typename)
 
 
 def decode(data: bytes | bytearray | memoryview, typename: str) -> Any:
