@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Literal
 
 import numpy as np
@@ -187,8 +188,11 @@ class OccupancyGrid:
         free_end = np.where(hit[valid], reach - 1.5 * self.res, np.minimum(reach, 0.75 * self.s.planner_window))
         d = np.arange(step, max(float(free_end.max(initial=0.0)), step) + step, step)
         mask = d[None, :] <= free_end[:, None]
-        points = origin + (directions[:, None, :] * d[None, :, None])[mask]
-        free = self._mask_of(points)
+        # x and y each as one outer product (an (R, D, 2) broadcast and its mask took 5x as long)
+        free = self._mask_of_xy(
+            origin[0] + np.multiply.outer(directions[:, 0], d)[mask],
+            origin[1] + np.multiply.outer(directions[:, 1], d)[mask],
+        )
         hits = self._mask_of(origin + directions[hit[valid]] * reach[hit[valid], None])
         evidence = self.evidence.reshape(-1)  # views: the updates land in the grid
         seen = self.seen.reshape(-1)
@@ -198,11 +202,16 @@ class OccupancyGrid:
         np.clip(self.evidence, self.EVIDENCE_MIN, self.EVIDENCE_MAX, out=self.evidence)
 
     def _mask_of(self, points: np.ndarray) -> np.ndarray:
-        """Flat boolean mask of the window's cells that contain at least one of the points."""
-        cells = self.cell_of(points)
-        cells = cells[self.inside(cells)]
+        """Flat boolean mask of the window's cells that contain at least one of the points (N, 2)."""
+        return self._mask_of_xy(points[:, 0], points[:, 1])
+
+    def _mask_of_xy(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """_mask_of for the points' x and y apart: the same cells (cell_of's arithmetic per axis)."""
+        i = _cell_index(x, self.res) - self.origin_index[0]
+        j = _cell_index(y, self.res) - self.origin_index[1]
+        inside = (i >= 0) & (i < self.n) & (j >= 0) & (j < self.n)
         mask = np.zeros(self.n * self.n, dtype=bool)
-        mask[cells[:, 0] * self.n + cells[:, 1]] = True
+        mask[i[inside] * self.n + j[inside]] = True
         return mask
 
     def occupied(self) -> np.ndarray:
@@ -262,21 +271,14 @@ def search(
     """
     n0, n1 = cost.shape
     index = np.arange(n0 * n1).reshape(n0, n1)
-    rows, cols, weights = [], [], []
-    for di, dj, length in _NEIGHBOURS:
-        a = index[max(0, -di) : n0 - max(0, di), max(0, -dj) : n1 - max(0, dj)]
-        b = index[max(0, di) : n0 + min(0, di), max(0, dj) : n1 + min(0, dj)]
-        ca = cost.ravel()[a.ravel()]
-        cb = cost.ravel()[b.ravel()]
-        w = 0.5 * (ca + cb) * length * res
-        ok = np.isfinite(w)
-        rows.append(a.ravel()[ok])
-        cols.append(b.ravel()[ok])
-        weights.append(w[ok])
-    rows, cols, weights = np.concatenate(rows), np.concatenate(cols), np.concatenate(weights)
-    graph = csr_matrix((np.maximum(weights, 1e-9), (rows, cols)), shape=(n0 * n1, n0 * n1))
+    sources, targets_of, lengths = _edges(n0, n1)
+    flat_cost = cost.ravel()
+    weights = 0.5 * (flat_cost[sources] + flat_cost[targets_of]) * lengths * res
+    ok = np.isfinite(weights)
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(sources[ok], minlength=n0 * n1))])
+    graph = csr_matrix((np.maximum(weights[ok], 1e-9), targets_of[ok], indptr), shape=(n0 * n1, n0 * n1))
     source = int(index[start])
-    distances, predecessors = dijkstra(graph, directed=False, indices=source, return_predecessors=True)
+    distances, predecessors = dijkstra(graph, directed=True, indices=source, return_predecessors=True)
     flat = index[targets[:, 0], targets[:, 1]]
     totals = distances[flat] + target_extra
     if not len(totals) or not np.isfinite(totals).any():
@@ -294,12 +296,36 @@ def search(
     return cells, float(totals[best])
 
 
+@lru_cache(maxsize=4)
+def _edges(n0: int, n1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every directed edge of the 8-connected n0 x n1 grid, (sources, targets, lengths in cells),
+    by source then target: both directions of each _NEIGHBOURS edge, so a directed search needs no
+    transpose, which scipy's undirected one built at every call (the search took 1.9 ms, now 1.4;
+    the same paths and totals, bit for bit: tests/test_local_planner.py, and 876 searches of the
+    bench sequences; docs/decisions.md, "The planner's tick")."""
+    index = np.arange(n0 * n1).reshape(n0, n1)
+    sources, targets, lengths = [], [], []
+    for di, dj, length in _NEIGHBOURS:
+        a = index[max(0, -di) : n0 - max(0, di), max(0, -dj) : n1 - max(0, dj)].ravel()
+        b = index[max(0, di) : n0 + min(0, di), max(0, dj) : n1 + min(0, dj)].ravel()
+        sources += [a, b]
+        targets += [b, a]
+        lengths += [np.full(a.size, length)] * 2
+    sources, targets, lengths = (np.concatenate(x) for x in (sources, targets, lengths))
+    order = np.lexsort((targets, sources))
+    edges = sources[order], targets[order], lengths[order]
+    for array in edges:
+        array.flags.writeable = False  # shared by every search on this grid size
+    return edges
+
+
 class LocalPlanner:
     """The grid, the search and the subgoal with hysteresis; `step(scan, pose, goal) -> Plan`."""
 
     def __init__(self, settings: LocalPlannerSettings = LocalPlannerSettings()):
         self.s = settings
         self.grid = OccupancyGrid(settings)
+        _edges(self.grid.n, self.grid.n)  # the search's graph layout, built now rather than in a control tick
         self._path: np.ndarray | None = None  # kept path, odometry frame
         self._goal: np.ndarray | None = None
         self._count = 0

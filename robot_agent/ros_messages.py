@@ -212,7 +212,9 @@ def tracks_msg(key: int, tracks, frame: str = PLAN_FRAME, lifetime_s: float = 0.
 
 def diagnostics_msg(key: int, diagnostics, frame: str = PLAN_FRAME, cpu_ms: float = 0.0) -> object:
     """The controller's diagnostics (non-finite values as 0) and the node's cpu_ms of the last cycle."""
-    fields = dict(dataclasses.asdict(diagnostics), cpu_ms=cpu_ms)
+    # its fields are flat scalars: a shallow copy (dataclasses.asdict deep-copies each, 3x the time)
+    fields = {field.name: getattr(diagnostics, field.name) for field in dataclasses.fields(diagnostics)}
+    fields["cpu_ms"] = cpu_ms
     for name, value in fields.items():
         if isinstance(value, float) and not math.isfinite(value):
             fields[name] = 0.0

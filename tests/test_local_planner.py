@@ -297,3 +297,81 @@ def test_near_the_robot_a_line_of_sight_may_leave_an_obstacle_but_not_close_on_i
     assert not planner.line_free(robot, beyond, clearance, lethal)  # past the post's end
     assert planner.line_free(robot, robot + [0.0, 0.5], clearance, lethal)  # up, along the post
     assert planner.line_free(robot, robot + [-0.8, 0.3], clearance, lethal)  # back, away from the post
+
+
+def undirected_search(cost, start, targets, target_extra, res):
+    """The search as it was: each undirected edge once (robot_agent.local_planner._NEIGHBOURS),
+    scipy's undirected Dijkstra. The directed graph of search() must give its answer bit for bit."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    from robot_agent.local_planner import _NEIGHBOURS
+
+    n0, n1 = cost.shape
+    index = np.arange(n0 * n1).reshape(n0, n1)
+    rows, cols, weights = [], [], []
+    for di, dj, length in _NEIGHBOURS:
+        a = index[max(0, -di) : n0 - max(0, di), max(0, -dj) : n1 - max(0, dj)].ravel()
+        b = index[max(0, di) : n0 + min(0, di), max(0, dj) : n1 + min(0, dj)].ravel()
+        w = 0.5 * (cost.ravel()[a] + cost.ravel()[b]) * length * res
+        ok = np.isfinite(w)
+        rows.append(a[ok]), cols.append(b[ok]), weights.append(w[ok])
+    rows, cols, weights = np.concatenate(rows), np.concatenate(cols), np.concatenate(weights)
+    graph = csr_matrix((np.maximum(weights, 1e-9), (rows, cols)), shape=(n0 * n1, n0 * n1))
+    distances, predecessors = dijkstra(graph, directed=False, indices=int(index[start]), return_predecessors=True)
+    return distances, predecessors
+
+
+@hypothesis_settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), ties=st.booleans())
+def test_the_search_answers_as_the_undirected_search_did_to_the_bit(seed, ties):
+    """Uniform costs (ties everywhere: the order edges are relaxed in decides the path) or random
+    ones, with walls of untraversable cells; the same path and total as undirected_search's."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(5, 40))
+    cost = np.ones((n, n)) if ties else 1.0 + rng.random((n, n)) * rng.choice([0.5, 3.0])
+    cost[rng.random((n, n)) < rng.uniform(0.0, 0.35)] = np.inf
+    start = (int(rng.integers(n)), int(rng.integers(n)))
+    cost[start] = 1.0
+    targets = rng.integers(0, n, size=(int(rng.integers(1, 3 * n)), 2))
+    extra = rng.random(len(targets)) * (0.0 if ties else 1.0)
+    found = search(cost, start, targets, extra, 0.05)
+    distances, predecessors = undirected_search(cost, start, targets, extra, 0.05)
+    flat = targets[:, 0] * n + targets[:, 1]
+    totals = distances[flat] + extra
+    if not np.isfinite(totals).any():
+        assert found is None
+        return
+    cells, total = found
+    assert total == float(totals[int(np.argmin(totals))])
+    node, path = int(flat[int(np.argmin(totals))]), []
+    while node >= 0:
+        path.append(node)
+        node = int(predecessors[node])
+    assert [int(i) * n + int(j) for i, j in cells] == path[::-1]
+
+
+def test_a_scan_marks_the_cells_its_sampled_points_fall_in():
+    """integrate's free and hit cells are the cells of the points every half cell along each ray
+    (as cell_of places them), computed here as an (R, D, 2) array of points."""
+    grid = OccupancyGrid(LocalPlannerSettings())
+    pose = Pose(0.31, -0.17, 0.7)
+    scan = cast(pose, box(-1.2, -0.9, 1.4, 1.1) + WALL, circles=[(0.6, 0.5, 0.15)])
+    grid.integrate(scan, pose)
+    ranges, angles = np.asarray(scan.ranges), scan.angles + pose.theta
+    hit = np.isfinite(ranges)
+    reach = np.where(hit, ranges, scan.range_max)
+    directions = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    step = 0.5 * grid.res
+    free_end = np.where(hit, reach - 1.5 * grid.res, np.minimum(reach, 0.75 * grid.s.planner_window))
+    d = np.arange(step, free_end.max() + step, step)
+    points = np.array([pose.x, pose.y]) + (directions[:, None, :] * d[None, :, None])[d[None, :] <= free_end[:, None]]
+    returns = np.array([pose.x, pose.y]) + directions[hit] * reach[hit, None]
+
+    def cells(p):
+        c = grid.cell_of(p)
+        return {tuple(x) for x in c[grid.inside(c)]}
+
+    marked = {tuple(x) for x in np.argwhere(grid.seen)}
+    assert marked == cells(points) | cells(returns)
+    assert {tuple(x) for x in np.argwhere(grid.evidence > 0)} == cells(returns)
