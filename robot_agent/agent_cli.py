@@ -155,13 +155,8 @@ def main(argv: list[str]) -> int:
 
     stop = stop_event_on_signals()
 
-    import torch
-
-    torch.set_num_threads(1)
-    try:
-        torch.set_num_interop_threads(1)
-    except RuntimeError:  # already fixed by an earlier parallel call: harmless
-        pass
+    # No torch here: the barrier learns in a process of its own, which sets torch to one thread
+    # (robot_agent.learner_process); an agent without it saves 200 MB and 2 s of start-up.
     t0 = time.perf_counter()
     # the barrier learns in a process of its own, beside the solve (robot_agent.learner_process)
     controller = build_controller(args.method, overrides, goal=goal, learner_process=True)

@@ -17,16 +17,20 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from robot_agent import barrier_export
-from robot_agent.barrier import BarrierLearner
+from robot_agent.barrier_settings import BarrierSettings
 from robot_agent.learner_process import LearnerProcess, LearnOutcome, learn_scan
 from robot_agent.nmpc_model import BarrierModel, NetworkBarrier
 from robot_agent.observation import Pose, Scan
 from robot_agent.scan_barrier import ScanBarrier
 from robot_agent.settings import ControllerSettings
+
+if TYPE_CHECKING:
+    from robot_agent.barrier import BarrierLearner
 
 
 @dataclass(frozen=True)
@@ -51,7 +55,7 @@ class LearnedBarrier:
     def __init__(self, settings: ControllerSettings, learner_process: bool = False):
         self.sampling = settings.sampling
         #: the in-line learner; None when it runs in `process`
-        self.learner = None if learner_process else BarrierLearner(settings.barrier)
+        self.learner = None if learner_process else _inline_learner(settings.barrier)
         self.process = LearnerProcess(settings.barrier, settings.sampling) if learner_process else None
         self.model: BarrierModel = NetworkBarrier(tuple(settings.barrier.layer_sizes))
         self.snapshot = self.process.snapshot if self.process else self.learner.snapshot()
@@ -189,3 +193,14 @@ def barrier_source(
     if settings.barrier_source == "learned":
         return LearnedBarrier(settings, learner_process)
     return SOURCES[settings.barrier_source](settings)
+
+
+def _inline_learner(settings: BarrierSettings) -> BarrierLearner:
+    """A BarrierLearner in this process (evaluation, bench controller): torch is imported only then;
+    an agent learns in a process of its own and never loads it (robot_agent.learner_process)."""
+    import torch
+
+    from robot_agent.barrier import BarrierLearner
+
+    torch.set_num_threads(1)  # as the learner process does (N agents share the cores)
+    return BarrierLearner(settings)

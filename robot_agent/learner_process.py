@@ -25,11 +25,16 @@ import sys
 import time
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
+from typing import TYPE_CHECKING
 
 from nmpc_lbf.process_tuning import THREAD_VARIABLES, freeze_heap
-from robot_agent.barrier import BarrierLearner, BarrierSettings, BarrierSnapshot, TrainStats
+from robot_agent.barrier_export import BarrierSnapshot
+from robot_agent.barrier_settings import BarrierSettings, TrainStats
 from robot_agent.observation import Pose, Scan
 from robot_agent.sampling import SamplingSettings, sample_scan
+
+if TYPE_CHECKING:  # the agent passes settings and outcomes on; only its child (serve) imports torch
+    from robot_agent.barrier import BarrierLearner
 
 _START_TIMEOUT_S = 120.0
 """How long the child may take to import torch and build its learner (seconds on a loaded machine)."""
@@ -140,6 +145,8 @@ def serve(pipe: Connection) -> None:
     answer every scan until the socket closes. An exception is sent back (the agent logs it and
     carries on with its old barrier)."""
     import torch
+
+    from robot_agent.barrier import BarrierLearner
 
     torch.set_num_threads(1)
     try:

@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from robot_agent.barrier import BarrierSettings
+from robot_agent.barrier_settings import BarrierSettings
 from robot_agent.dwa import DwaSettings
 from robot_agent.local_planner import LocalPlannerSettings
 from robot_agent.nmpc_model import NmpcSettings

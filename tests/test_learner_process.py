@@ -154,3 +154,31 @@ def test_the_learner_process_ends_when_the_agent_is_killed():
         parent.wait(10)
         if child is not None and child.is_running():
             child.kill()
+
+
+def test_an_agent_with_its_learner_in_a_process_never_imports_torch():
+    """The agent passes settings, scans and snapshots on; only its learner process needs torch
+    (200 MB of the agent's memory and 2 s of its start-up). A fresh interpreter, as the agent is:
+    the controller is built, steps on a scan, collects its update, and torch is still not loaded."""
+    script = textwrap.dedent(
+        """
+        import sys
+        import numpy as np
+        from robot_agent.agent_cli import build_parser
+        from robot_agent.methods import build_controller
+        from robot_agent.observation import Pose, Scan
+
+        build_parser()
+        controller = build_controller("nmpc_lbf", {}, goal=(2.0, 0.0), learner_process=True)
+        try:
+            scan = Scan(np.full(360, 1.0), -np.pi, 2 * np.pi / 360, 0.12, 3.5, 0.0)
+            controller.step(scan, Pose(0.0, 0.0, 0.0, 0.0), t=0.0)
+            controller.learn()
+            assert controller.barrier_snapshot() is not None
+        finally:
+            controller.close()
+        assert "torch" not in sys.modules, "the agent imported torch"
+        """
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
