@@ -217,6 +217,8 @@ def free_length_moving(returns: Returns, v: float, w: float, sweep: Sweep, keep:
     lengths = np.linspace(0.0, length, steps + 1)[1:]
     path = arc_points(v, w, lengths)
     moved = returns.age_s + sweep.times(lengths)  # (k,) seconds each return has moved by then
+    if returns.still and np.all(np.isfinite(moved)):
+        return _free_length_still(points[near], path, lengths, length, keep)
     closing = returns.closing[near]
     anywhere = returns.anywhere[near] if returns.anywhere is not None else np.zeros(len(closing), bool)
     where = points[None, near, :] + moved[:, None, None] * returns.velocity[None, near, :]
@@ -230,6 +232,18 @@ def free_length_moving(returns: Returns, v: float, w: float, sweep: Sweep, keep:
         return length
     first = int(np.argmax(blocked))
     return float(lengths[first - 1]) if first > 0 else 0.0  # the last sample before the first blocked one
+
+
+def _free_length_still(points: np.ndarray, path: np.ndarray, lengths: np.ndarray, length: float, keep: float) -> float:
+    """free_length_moving when nothing moves: each return stays where it is at every path sample,
+    so its threshold is computed once, not per sample (the same numbers: moving by 0 m leaves a
+    point as it was). A hold escape judges 19 commands on a still scan: 50 ms a call before."""
+    threshold = np.minimum(keep, np.linalg.norm(points, axis=1)) - 1e-9
+    blocked = np.any(np.linalg.norm(path[:, None, :] - points[None, :, :], axis=2) < threshold, axis=1)
+    if not np.any(blocked):
+        return length
+    first = int(np.argmax(blocked))
+    return float(lengths[first - 1]) if first > 0 else 0.0
 
 
 def returns_seen_from(scan: Scan, scan_pose: Pose, pose: Pose) -> np.ndarray:

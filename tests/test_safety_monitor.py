@@ -18,8 +18,11 @@ from robot_agent.safety_monitor import (
     ACTION_SLOW,
     ACTION_STOP,
     ROBOT_RADIUS,
+    Returns,
     SafetyMonitor,
     SafetyMonitorSettings,
+    Sweep,
+    free_length_moving,
 )
 
 RAYS = 360
@@ -231,3 +234,35 @@ def test_a_base_slowing_down_brakes_from_its_speed_now_and_allowed_speed_inverts
             assert mon.stopping_length(speed, 0.0, previous) == pytest.approx(length, abs=1e-12)
         else:
             assert mon.stopping_length(0.0, 0.0, previous) >= length - 1e-12, "not even braking now fits"
+
+
+class _MovingOracle(Returns):
+    """Returns that claim to move, so that free_length_moving takes its general path: the oracle
+    for its shortcut when nothing moves."""
+
+    @property
+    def still(self) -> bool:
+        return False
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    v=st.sampled_from([0.22, 0.11, -0.22, -0.11, 0.05]),
+    w=st.sampled_from([0.0, 0.35, -0.7, 1.4, -2.84]),
+    length=st.floats(0.01, 1.0),
+    age=st.floats(0.0, 0.3),
+)
+def test_free_length_of_still_returns_is_the_general_answer_to_the_bit(seed, v, w, length, age):
+    """Nothing moving, each return stays where it is at every path sample: the shortcut must give
+    what the general computation (each return moved by 0 m per sample) gives."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 200))
+    points = rng.uniform(-1.2, 1.2, size=(n, 2))
+    points[rng.random(n) < 0.1] *= 0.1  # some right at the footprint
+    zeros = np.zeros(n)
+    still = Returns(points, np.zeros((n, 2)), zeros, age)
+    sweep = Sweep(0.0, 0.0, 1.0, length, 0.0, 1.0)
+    assert still.still
+    answer = free_length_moving(still, v, w, sweep, 0.125)
+    assert answer == free_length_moving(_MovingOracle(points, np.zeros((n, 2)), zeros, age), v, w, sweep, 0.125)
