@@ -72,8 +72,8 @@ from robot_agent.throttled_warnings import Throttled  # noqa: E402
 log = logging.getLogger("agent")
 
 #: Every type the agent decodes or encodes: warmed up before it declares itself ready (codec.warm_up).
-WIRE_TYPES = (LASER_SCAN, ODOMETRY, POSE_STAMPED, CLOCK_TYPE, TWIST_STAMPED, TWIST, PATH, DIAGNOSTICS, BARRIER)
-WIRE_TYPES += (POINT_STAMPED, MARKER_ARRAY)
+WIRE_TYPES = (LASER_SCAN, ODOMETRY, POSE_STAMPED, CLOCK_TYPE, TWIST_STAMPED, TWIST)
+WIRE_TYPES += (PATH, DIAGNOSTICS, BARRIER, POINT_STAMPED, MARKER_ARRAY)  # what it sends besides cmd_vel
 
 
 @dataclass(frozen=True)

@@ -228,10 +228,7 @@ def free_length_moving(returns: Returns, v: float, w: float, sweep: Sweep, keep:
     shrink = moved[:, None] * np.where(anywhere, closing, 0.0)[None, :]
     threshold = np.minimum(keep, np.linalg.norm(where, axis=2) - shrink) - 1e-9
     blocked = np.any(np.linalg.norm(path[:, None, :] - where, axis=2) - shrink < threshold, axis=1)
-    if not np.any(blocked):
-        return length
-    first = int(np.argmax(blocked))
-    return float(lengths[first - 1]) if first > 0 else 0.0  # the last sample before the first blocked one
+    return _free_until(blocked, lengths, length)
 
 
 def _free_length_still(points: np.ndarray, path: np.ndarray, lengths: np.ndarray, length: float, keep: float) -> float:
@@ -240,6 +237,11 @@ def _free_length_still(points: np.ndarray, path: np.ndarray, lengths: np.ndarray
     point as it was). A hold escape judges 19 commands on a still scan: 50 ms a call before."""
     threshold = np.minimum(keep, np.linalg.norm(points, axis=1)) - 1e-9
     blocked = np.any(np.linalg.norm(path[:, None, :] - points[None, :, :], axis=2) < threshold, axis=1)
+    return _free_until(blocked, lengths, length)
+
+
+def _free_until(blocked: np.ndarray, lengths: np.ndarray, length: float) -> float:
+    """The path length before the first blocked sample (the last free one's), `length` if none is."""
     if not np.any(blocked):
         return length
     first = int(np.argmax(blocked))
