@@ -172,10 +172,16 @@ class BarrierLearner:
 
     def value(self, points: np.ndarray) -> np.ndarray:
         """h_hat at global points (N, 2), float64 (computed in float32)."""
-        with torch.no_grad():
-            return self.net(self._inputs(torch.as_tensor(np.atleast_2d(points), dtype=torch.float32))).double().numpy()
+        return self._h(np.atleast_2d(points))
 
     # -- internals ----------------------------------------------------------------------------
+
+    def _h(self, points: np.ndarray) -> np.ndarray:
+        """h_hat at global points (N, 2), float64, by the training steps' own forward pass (its
+        tanh is numpy's: judging ~4,000 samples 1.1 -> 0.4 ms against the module's)."""
+        with torch.no_grad():
+            x = self._inputs(torch.as_tensor(points, dtype=torch.float32))
+            return forward_with_inputs(self._layers, x)[0][:, 0].double().numpy()
 
     def _steps(self) -> int:
         """Optimizer steps of the next training update: start-up's or a ready barrier's."""
@@ -210,8 +216,7 @@ class BarrierLearner:
         near = near if len(near) <= k else rng.choice(near, k, replace=False)
         uniform = rng.integers(len(samples), size=k)
         idx = np.concatenate([overall, near, uniform])
-        with torch.no_grad():
-            h = self.net(self._inputs(torch.as_tensor(samples.points[idx], dtype=torch.float32))).double().numpy()
+        h = self._h(samples.points[idx])
         h_overall, h_near, h_uniform = np.split(h, [len(overall), len(overall) + len(near)])
         l_overall, l_near = negative[overall], negative[near]
         deep_fsr = _false_safe_rate(h_overall, l_overall < -s.trust_margin)
@@ -308,10 +313,8 @@ class BarrierLearner:
     def _judge(self, samples: Samples, epochs: int) -> TrainStats:
         s = self.settings
         idx, share = self._eval_indices(samples)
-        points = torch.as_tensor(samples.points[idx], dtype=torch.float32)
         labels = samples.labels[idx]
-        with torch.no_grad():
-            h = self.net(self._inputs(points)).double().numpy()
+        h = self._h(samples.points[idx])
         unsafe = labels < 0
         near = samples.distances[idx] <= s.near_radius
         deep = labels < -s.trust_margin

@@ -283,7 +283,8 @@ def test_the_gradient_by_hand_is_autograd_s():
         p.grad = None
     loss = ((learner.net(x) - labels) ** 2).mean()
     expected = torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, params)])
-    np.testing.assert_allclose(by_hand.numpy(), expected.numpy(), rtol=1e-4, atol=1e-7)
+    # atol: the hand-written pass takes numpy's tanh, autograd torch's (within 1 ulp of each other)
+    np.testing.assert_allclose(by_hand.numpy(), expected.numpy(), rtol=1e-4, atol=1e-6)
 
 
 def test_loss_is_estimated_from_safe_samples_even_where_the_unsafe_ones_fill_the_judge():

@@ -36,7 +36,27 @@ def test_the_kernel_is_the_jacobian_times_its_transpose():
         torch.cat([g.reshape(-1) for g in torch.autograd.grad(out[i], params, retain_graph=True)]) for i in range(40)
     ]
     jacobian = torch.stack(rows).double()
-    np.testing.assert_allclose(kernel.numpy(), (jacobian @ jacobian.T).numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(kernel, (jacobian @ jacobian.T).numpy(), rtol=1e-4, atol=1e-5)
+
+
+def test_the_damped_system_is_solved_by_cholesky_and_an_indefinite_one_is_refused():
+    rng = np.random.default_rng(5)
+    jacobian = rng.normal(size=(40, 90))
+    matrix, rhs = jacobian @ jacobian.T + 0.1 * np.eye(40), rng.normal(size=40)
+    np.testing.assert_allclose(barrier_lm._solve_spd(matrix, rhs), np.linalg.solve(matrix, rhs), rtol=1e-9)
+    before = matrix.copy()
+    barrier_lm._solve_spd(matrix, rhs)
+    np.testing.assert_array_equal(matrix, before)  # the kernel is reused by the next try
+    matrix[0, 0] = -1.0
+    assert barrier_lm._solve_spd(matrix, rhs) is None
+
+
+def test_numpys_tanh_in_place_is_torchs_within_an_ulp():
+    x = torch.randn(300, 40) * 3
+    expected = torch.tanh(x)
+    result = barrier_lm.tanh_(x)
+    assert result is x
+    np.testing.assert_allclose(x.numpy(), expected.numpy(), rtol=0, atol=1.2e-7)
 
 
 def test_the_step_applies_minus_j_transpose_c():
@@ -75,7 +95,7 @@ def test_a_step_that_cannot_lower_the_error_leaves_the_weights_and_raises_the_da
     learner = BarrierLearner(BarrierSettings())
     x = torch.rand(64, 2) * 2 - 1
     with torch.no_grad():
-        labels = learner.net(x).clone()
+        labels = barrier_lm.forward_with_inputs(learner._layers, x)[0][:, 0].clone()  # the step's own forward
     weights = learner.net.flat_weights()
     with torch.no_grad():
         damping = barrier_lm.lm_step(learner._layers, x, labels, 0.1, max_tries=3)
