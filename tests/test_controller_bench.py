@@ -67,3 +67,24 @@ def test_baseline_runs_another_commits_benchmark_beside_this_trees(tmp_path, cap
     assert this_tree["config"]["solver"] == "ipopt" and baseline["config"]["solver"] == "rti"
     assert bench.main(["--baseline", "no-such-ref", "--steps", "20"]) == 2
     assert "no-such-ref" in capsys.readouterr().err
+
+
+def test_the_learner_cost_script_times_each_part_of_an_update():
+    """scripts/learner_cost.py (docs/decisions.md's learner figures): every part is called, and each
+    Levenberg-Marquardt update makes at least one step (its lm_step wrapper is the one called)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    done = subprocess.run(
+        [sys.executable, "scripts/learner_cost.py", "--steps", "90", "--skip", "40"],
+        capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[1],
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    rows = {line[:24].strip(): line[24:].split() for line in done.stdout.splitlines()[2:]}
+    calls = {part: int(values[0]) for part, values in rows.items()}
+    parts = {"update", "labelling (_remember)", "fit check", "LM steps (_train_lm)", "one LM step", "judging"}
+    assert set(calls) == parts
+    assert calls["update"] == 50 and calls["labelling (_remember)"] == 50  # a scan every tick, each learned
+    assert calls["LM steps (_train_lm)"] > 0 and calls["one LM step"] >= calls["LM steps (_train_lm)"]
+    assert all(float(p50) > 0 for _, p50, _, _ in rows.values())
