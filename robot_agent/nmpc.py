@@ -145,14 +145,14 @@ class Nmpc:
     # ---- packing -----------------------------------------------------------------------------
 
     def _pack(self, states: np.ndarray, inputs: np.ndarray, slack: np.ndarray) -> np.ndarray:
+        """The NLP's variable vector: per stage (state, input[, slack]), then the last state."""
         n = self.settings.horizon
         w = np.empty(self._nw)
-        for k in range(n):
-            i = k * self._stage
-            w[i : i + NX] = states[k]
-            w[i + NX : i + NX + NU] = inputs[k]
-            if self.ns:
-                w[i + NX + NU] = slack[k]
+        stages = w[: n * self._stage].reshape(n, self._stage)
+        stages[:, :NX] = states[:n]
+        stages[:, NX : NX + NU] = inputs
+        if self.ns:
+            stages[:, NX + NU] = slack
         w[n * self._stage :] = states[n]
         return w
 

@@ -120,8 +120,13 @@ class RtiSolver:
         """The QP's step du along the plan: (du (Np, 2), status, solved)."""
         s, n = self.s, self.s.horizon
         g_mat = self._sensitivities(states, inputs)  # (Np + 1, 3, 2 Np)
-        hess, grad = self._cost(states, inputs, reference, heading_weight, scale, g_mat, params)
-        rows, lower = self._conditions(states, params, tracks, g_mat)
+        h, grad_h = (
+            value_and_gradient(self.barrier, params, states[:, :2], GRADIENT_STEP)
+            if s.barrier_condition
+            else (None, None)
+        )
+        hess, grad = self._cost(states, inputs, reference, heading_weight, scale, g_mat, h)
+        rows, lower = self._conditions(states, h, grad_h, tracks, g_mat)
         v_lo = -s.v_max if s.allow_reverse else 0.0
         lbx = np.concatenate([(np.array([v_lo, -s.w_max]) - inputs).ravel(), np.zeros(n)])
         ubx = np.concatenate([(np.array([s.v_max, s.w_max]) - inputs).ravel(), np.full(n, np.inf)])
@@ -133,70 +138,66 @@ class RtiSolver:
         return z[: NU * n].reshape(n, NU), str(stats.get("return_status", "")), ok
 
     def _sensitivities(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        """G[k] = d x(k) / d u (3 x 2 Np) of the rollout: G[0] = 0, G[k+1] = A_k G[k] + B_k E_k."""
+        """G[k] = d x(k) / d u (3 x 2 Np) of the rollout, in closed form (no loop over stages).
+
+        With A_k = I + (a0_k, a1_k, 0) e_theta^T and B_k the input Jacobian, G[k+1] = A_k G[k] +
+        B_k E_k gives, for j < k (0 elsewhere): theta's row dt at w_j; x's and y's rows B_j's at v_j;
+        at w_j, B_j's plus dt times the sum of a_i for j < i < k (a cumulative sum)."""
         s, n = self.s, self.s.horizon
         dt, a = s.dt, s.lookahead
-        g_mat = np.zeros((n + 1, NX, NU * n))
-        for k in range(n):
-            th = states[k, 2]
-            v, w = inputs[k]
-            c, si = np.cos(th), np.sin(th)
-            a_k = np.eye(NX)
-            a_k[0, 2] = dt * (-v * si - a * w * c)
-            a_k[1, 2] = dt * (v * c - a * w * si)
-            b_k = dt * np.array([[c, -a * si], [si, a * c], [0.0, 1.0]])
-            g_mat[k + 1] = a_k @ g_mat[k]
-            g_mat[k + 1][:, NU * k : NU * (k + 1)] += b_k
-        return g_mat
+        th = states[:n, 2]
+        v, w = inputs[:, 0], inputs[:, 1]
+        c, si = np.cos(th), np.sin(th)
+        lower = np.tri(n + 1, n, -1, dtype=bool)  # [k, j]: j < k
+        g_mat = np.zeros((n + 1, NX, n, NU))
+        for row, (b_v, b_w, a_row) in enumerate(((c, -a * si, -v * si - a * w * c), (si, a * c, v * c - a * w * si))):
+            total = np.concatenate([[0.0], np.cumsum(dt * a_row)])  # total[k] = sum of dt a_i, i < k
+            g_mat[:, row, :, 0] = np.where(lower, dt * b_v, 0.0)
+            g_mat[:, row, :, 1] = np.where(lower, dt * (b_w + total[:, None] - total[None, 1:]), 0.0)
+        g_mat[:, 2, :, 1] = np.where(lower, dt, 0.0)
+        return g_mat.reshape(n + 1, NX, NU * n)
 
-    def _cost(self, states, inputs, reference, heading_weight, scale, g_mat, params):
-        """The QP's Hessian (3 Np)^2 and gradient in z = (du, s): Gauss-Newton of the NLP's cost."""
+    def _cost(self, states, inputs, reference, heading_weight, scale, g_mat, h):
+        """The QP's Hessian (3 Np)^2 and gradient in z = (du, s): Gauss-Newton of the NLP's cost.
+        h: the barrier along the plan (Np + 1,), for the side bias's switch (None without it)."""
         s, n = self.s, self.s.horizon
         qx, qy, _ = s.q_weights
-        q = np.array([scale * qx, scale * qy, heading_weight])
+        q = np.tile(np.array([scale * qx, scale * qy, heading_weight]), n)  # per row (k, i) of gk
         r = np.tile(np.array(s.r_weights), n)
-        error = states[1:] - reference  # (Np, 3)
-        gk = g_mat[1:]  # (Np, 3, 2 Np)
-        weighted = gk * q[None, :, None]
-        hess_u = 2.0 * np.einsum("kia,kib->ab", gk, weighted) + 2.0 * np.diag(r)
-        grad_u = 2.0 * np.einsum("kia,ki->a", weighted, error) + 2.0 * r * inputs.ravel()
-        if s.barrier_condition and s.side_bias > 0:
-            h_now = self.barrier.evaluate(params, states[:n, :2])
-            active = 1.0 / (1.0 + np.exp((h_now - s.side_bias_h_on) / s.side_bias_h_width))
-            grad_u[1::2] += s.side_bias * active
+        gk = g_mat[1:].reshape(NX * n, NU * n)
+        weighted = gk * q[:, None]
         hess = np.zeros((3 * n, 3 * n))
-        hess[: NU * n, : NU * n] = hess_u
+        hess_u = hess[: NU * n, : NU * n]
+        np.matmul(gk.T, weighted, out=hess_u)
+        hess_u *= 2.0
+        hess_u.flat[:: NU * n + 1] += 2.0 * r
         hess[NU * n :, NU * n :] = SLACK_REGULARIZATION * np.eye(n)
-        grad = np.concatenate([grad_u, np.full(n, s.slack_weight)])
-        return hess, grad
+        grad_u = 2.0 * (weighted.T @ (states[1:] - reference).ravel()) + 2.0 * r * inputs.ravel()
+        if s.barrier_condition and s.side_bias > 0:
+            active = 1.0 / (1.0 + np.exp((h[:n] - s.side_bias_h_on) / s.side_bias_h_width))
+            grad_u[1::2] += s.side_bias * active
+        return hess, np.concatenate([grad_u, np.full(n, s.slack_weight)])
 
-    def _conditions(self, states, params, tracks, g_mat):
-        """Rows of A z >= lower: the barrier condition at each stage, then every track's."""
+    def _conditions(self, states, h, grad_h, tracks, g_mat):
+        """Rows of A z >= lower: the barrier condition at each stage (h and its gradient along the
+        plan given), then every track's."""
         s, n = self.s, self.s.horizon
         gp = g_mat[:, :2, :]  # (Np + 1, 2, 2 Np): the points' sensitivities
-        slack = np.eye(n)
-        blocks, lowers = [], []
-        if s.barrier_condition:
-            h, grad = value_and_gradient(self.barrier, params, states[:, :2], GRADIENT_STEP)
-            blocks.append(self._condition_rows(grad, gp, s.gamma, slack))
-            lowers.append(-barrier_condition_values(h, s.gamma))
+        rows = np.zeros((n * (int(s.barrier_condition) + len(tracks)), 3 * n))
+        lower = np.empty(len(rows))
         times = np.arange(n + 1) * s.dt
+        blocks = [(grad_h, h, s.gamma)] if s.barrier_condition else []
         for track in tracks:
             g = track_distances(states[:, :2], times, track[None])[0]
-            centres = track[:2] + np.outer(times, track[2:4])
-            offset = states[:, :2] - centres
-            grad = offset / np.maximum(np.hypot(offset[:, 0], offset[:, 1]), 1e-9)[:, None]
-            blocks.append(self._condition_rows(grad, gp, s.track_gamma, slack))
-            lowers.append(-barrier_condition_values(g, s.track_gamma))
-        if not blocks:
-            return np.zeros((0, 3 * n)), np.zeros(0)
-        return np.vstack(blocks), np.concatenate(lowers)
-
-    @staticmethod
-    def _condition_rows(gradients, gp, gamma, slack) -> np.ndarray:
-        """d/dz of c(k) = f(k+1) - (1 - gamma) f(k) + s(k), f's gradient at each point given."""
-        df = np.einsum("ki,kia->ka", gradients, gp)  # (Np + 1, 2 Np)
-        return np.hstack([barrier_condition_values(df, gamma), slack])
+            offset = states[:, :2] - (track[:2] + np.outer(times, track[2:4]))
+            blocks.append((offset / np.maximum(np.hypot(offset[:, 0], offset[:, 1]), 1e-9)[:, None], g, s.track_gamma))
+        for b, (gradients, f, gamma) in enumerate(blocks):
+            block = rows[b * n : (b + 1) * n]
+            df = gp[:, 0, :] * gradients[:, 0:1] + gp[:, 1, :] * gradients[:, 1:2]  # (Np + 1, 2 Np)
+            block[:, : NU * n] = barrier_condition_values(df, gamma)
+            block[:, NU * n :] = np.eye(n)
+            lower[b * n : (b + 1) * n] = -barrier_condition_values(f, gamma)
+        return rows, lower
 
     def _shortfall(self, states: np.ndarray, params, tracks: np.ndarray) -> np.ndarray:
         """max(0, -condition) per stage along the plan, over the barrier's and every track's."""
