@@ -144,16 +144,19 @@ def cluster_indices(points: np.ndarray, settings: TrackerSettings) -> list[np.nd
     return [p for p in cluster_parts(points, settings.track_cluster_gap) if len(p) >= settings.track_min_points]
 
 
-def occluded(ranges: np.ndarray, rays: np.ndarray, first: int, last: int, margin: float = 0.1) -> bool:
-    """Whether the cluster spanning rays[first]..rays[last] is cut by something in front of it: the
-    ray just outside either end returns closer (by margin) than that end. A wall seen between two
-    pillars' shadows is such a piece, and its centroid slides as the shadows move."""
+def occluded(
+    ranges: np.ndarray, rays: np.ndarray, first: np.ndarray, last: np.ndarray, margin: float = 0.1
+) -> np.ndarray:
+    """Per cluster spanning rays[first]..rays[last] (index arrays, (K,)), whether it is cut by
+    something in front of it: the ray just outside either end returns closer (by margin) than that
+    end. A wall seen between two pillars' shadows is such a piece, and its centroid slides as the
+    shadows move."""
     n = len(ranges)
+    cut = np.zeros(len(first), dtype=bool)
     for end, outside in ((rays[first], rays[first] - 1), (rays[last], rays[last] + 1)):
         neighbour = ranges[outside % n]
-        if np.isfinite(neighbour) and neighbour < ranges[end] - margin:
-            return True
-    return False
+        cut |= np.isfinite(neighbour) & (neighbour < ranges[end] - margin)
+    return cut
 
 
 @dataclass(frozen=True)
@@ -186,18 +189,26 @@ def measurements(
     """Small, unoccluded clusters of the returns as Measurements (with the rays and ranges of
     scan_points, clusters cut by something in front are left out); dynamic when the mean evidence
     of their cells (evidence(points): the static grid's, 0 where unknown) is below
-    track_static_evidence."""
-    found = []
-    for index in cluster_indices(points, s):
-        if rays is not None and occluded(ranges, rays, index[0], index[-1]):
-            continue
-        cluster = points[index]
-        centre = cluster.mean(axis=0)
-        radius = float(np.max(np.hypot(*(cluster - centre).T)))
-        if radius <= s.track_max_radius:
-            dynamic = float(np.mean(evidence(cluster))) < s.track_static_evidence
-            found.append(Measurement(centre, radius, dynamic))
-    return found
+    track_static_evidence. Every cluster at once (cluster_runs): no numpy call per cluster."""
+    order, sizes = cluster_runs(points, s.track_cluster_gap)
+    if len(sizes) == 0:
+        return []
+    starts = np.cumsum(sizes) - sizes
+    keep = sizes >= s.track_min_points
+    if rays is not None:
+        keep &= ~occluded(ranges, rays, order[starts], order[starts + sizes - 1])
+    clustered = points[order]
+    centres = np.add.reduceat(clustered, starts, axis=0) / sizes[:, None]
+    offsets = clustered - np.repeat(centres, sizes, axis=0)
+    radii = np.maximum.reduceat(np.hypot(offsets[:, 0], offsets[:, 1]), starts)
+    keep &= radii <= s.track_max_radius
+    if not keep.any():
+        return []
+    mean_evidence = np.add.reduceat(evidence(clustered), starts) / sizes
+    return [
+        Measurement(centres[i], float(radii[i]), bool(mean_evidence[i] < s.track_static_evidence))
+        for i in np.flatnonzero(keep)
+    ]
 
 
 class Tracker:

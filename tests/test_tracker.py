@@ -85,6 +85,28 @@ def test_a_cluster_is_moving_by_the_evidence_of_its_cells_and_measured_whole():
     assert measurements(wall, lambda points: np.zeros(len(points)), TrackerSettings()) == []
 
 
+def test_a_cluster_cut_by_something_in_front_is_left_out_and_each_cluster_is_measured_alone():
+    """Two discs' arcs in one scan (rays in order): each is measured by its own returns; the far
+    one is dropped once the ray beside its end returns nearer (it is seen past an occluder's edge)."""
+    rays = np.arange(40)
+    ranges = np.full(40, np.inf)
+    ranges[5:12], ranges[20:28] = 1.0, 2.0
+    angles = np.radians(rays - 20.0)
+    ok = np.isfinite(ranges)
+    points = np.column_stack([ranges[ok] * np.cos(angles[ok]), ranges[ok] * np.sin(angles[ok])])
+    unknown = lambda p: np.zeros(len(p))  # noqa: E731
+    near, far = measurements(points, unknown, TrackerSettings(), rays[ok], ranges)
+    for m, idx in ((near, slice(0, 7)), (far, slice(7, 15))):
+        np.testing.assert_allclose(m.centre, points[idx].mean(axis=0), atol=1e-12)
+        assert abs(m.radius - np.max(np.hypot(*(points[idx] - m.centre).T))) < 1e-12
+        assert m.dynamic
+    ranges[28] = 1.5  # the ray just past the far arc's end: something nearer, not part of it (gap)
+    ok = np.isfinite(ranges)
+    points = np.column_stack([ranges[ok] * np.cos(angles[ok]), ranges[ok] * np.sin(angles[ok])])
+    (kept,) = measurements(points, unknown, TrackerSettings(), rays[ok], ranges)
+    np.testing.assert_allclose(kept.centre, near.centre, atol=1e-12)
+
+
 def test_the_nmpc_gets_the_nearest_moving_tracks_within_range():
     tracker = Tracker(TrackerSettings(track_confirm=1, track_range=3.0, track_min_speed=0.05))
     found = [Measurement(np.array(c, float), 0.1, True) for c in [(1.0, 0.0), (2.0, 0.0), (5.0, 0.0), (0.0, 1.5)]]
