@@ -44,7 +44,7 @@ def lm_step(
     left as they were. Call under torch.no_grad().
     """
     out, inputs = forward_with_inputs(layers, x)
-    residual = (out[:, 0] - labels).double().numpy()
+    residual = _residual(out, labels)
     error = float(residual @ residual)
     sensitivities = _sensitivities(layers, inputs)
     kernel = _kernel(inputs, sensitivities)
@@ -55,11 +55,18 @@ def lm_step(
         coefficients = _solve_spd(kernel, residual)
         if coefficients is not None:
             _apply(layers, inputs, sensitivities, torch.from_numpy(coefficients).float())
-            if float((forward_with_inputs(layers, x)[0][:, 0] - labels).double().square().sum()) < error:
+            tried = _residual(forward_with_inputs(layers, x)[0], labels)
+            if float(tried @ tried) < error:
                 return max(damping / _DOWN, _MIN_DAMPING)
             _restore(layers, before)
         damping = min(damping * _UP, _MAX_DAMPING)
     return damping
+
+
+def _residual(out: torch.Tensor, labels: torch.Tensor) -> np.ndarray:
+    """The outputs' (B x 1) errors from the labels, float64: the squared error before and after a
+    try is their dot product, one summation order for both."""
+    return (out[:, 0] - labels).double().numpy()
 
 
 def _solve_spd(matrix: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
