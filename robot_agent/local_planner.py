@@ -359,9 +359,8 @@ class LocalPlanner:
         cost = self._cost(clearance)
         if s.planner_right_bias > 0:  # the right-hand rule in the search: passing on the left costs more
             direction = (goal - robot) / max(float(np.hypot(*(goal - robot))), 1e-9)
-            offset = direction[0] * (self._centres[..., 1] - robot[1]) - direction[1] * (
-                self._centres[..., 0] - robot[0]
-            )
+            centres = self._centres  # (n, n, 2), made once: it is a property
+            offset = direction[0] * (centres[..., 1] - robot[1]) - direction[1] * (centres[..., 0] - robot[0])
             cost += s.planner_right_bias * np.clip(offset / 0.5, 0.0, 1.0)
         start = tuple(int(c) for c in grid.cell_of(robot[None])[0])
         if not grid.inside(np.array(start)):
