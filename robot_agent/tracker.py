@@ -198,15 +198,21 @@ def measurements(
     if rays is not None:
         keep &= ~occluded(ranges, rays, order[starts], order[starts + sizes - 1])
     clustered = points[order]
-    centres = np.add.reduceat(clustered, starts, axis=0) / sizes[:, None]
+    # Each centre and mean evidence by numpy's mean of its own cluster: its summation order (a
+    # reduceat's differs in the last bit, and a track 1e-16 m elsewhere turned a standard-suite
+    # doorway episode into a timeout).
+    bounds = [(int(a), int(a + k)) for a, k in zip(starts, sizes)]
+    centres = np.array([clustered[a:b].mean(axis=0) for a, b in bounds]).reshape(-1, 2)
     offsets = clustered - np.repeat(centres, sizes, axis=0)
     radii = np.maximum.reduceat(np.hypot(offsets[:, 0], offsets[:, 1]), starts)
     keep &= radii <= s.track_max_radius
     if not keep.any():
         return []
-    mean_evidence = np.add.reduceat(evidence(clustered), starts) / sizes
+    cell_evidence = evidence(clustered)
     return [
-        Measurement(centres[i], float(radii[i]), bool(mean_evidence[i] < s.track_static_evidence))
+        Measurement(
+            centres[i], float(radii[i]), float(np.mean(cell_evidence[slice(*bounds[i])])) < s.track_static_evidence
+        )
         for i in np.flatnonzero(keep)
     ]
 
