@@ -138,12 +138,6 @@ def cluster_runs(points: np.ndarray, gap: float) -> tuple[np.ndarray, np.ndarray
     return order, sizes
 
 
-def cluster_indices(points: np.ndarray, settings: TrackerSettings) -> list[np.ndarray]:
-    """Indices of the returns (in ray order) of each cluster (cluster_parts at track_cluster_gap);
-    fewer than track_min_points is noise."""
-    return [p for p in cluster_parts(points, settings.track_cluster_gap) if len(p) >= settings.track_min_points]
-
-
 def occluded(
     ranges: np.ndarray, rays: np.ndarray, first: np.ndarray, last: np.ndarray, margin: float = 0.1
 ) -> np.ndarray:
@@ -189,31 +183,29 @@ def measurements(
     """Small, unoccluded clusters of the returns as Measurements (with the rays and ranges of
     scan_points, clusters cut by something in front are left out); dynamic when the mean evidence
     of their cells (evidence(points): the static grid's, 0 where unknown) is below
-    track_static_evidence. Every cluster at once (cluster_runs): no numpy call per cluster."""
+    track_static_evidence. Specks and occluded clusters are dropped for all clusters at once (cluster_runs),
+    before any work per cluster."""
     order, sizes = cluster_runs(points, s.track_cluster_gap)
     if len(sizes) == 0:
         return []
     starts = np.cumsum(sizes) - sizes
-    keep = sizes >= s.track_min_points
+    keep = sizes >= s.track_min_points  # fewer returns is noise
     if rays is not None:
         keep &= ~occluded(ranges, rays, order[starts], order[starts + sizes - 1])
-    clustered = points[order]
+    sizes, starts = sizes[keep], starts[keep]
+    if len(sizes) == 0:
+        return []
     # Each centre and mean evidence by numpy's mean of its own cluster: its summation order (a
     # reduceat's differs in the last bit, and a track 1e-16 m elsewhere turned a standard-suite
     # doorway episode into a timeout).
-    bounds = [(int(a), int(a + k)) for a, k in zip(starts, sizes)]
-    centres = np.array([clustered[a:b].mean(axis=0) for a, b in bounds]).reshape(-1, 2)
-    offsets = clustered - np.repeat(centres, sizes, axis=0)
-    radii = np.maximum.reduceat(np.hypot(offsets[:, 0], offsets[:, 1]), starts)
-    keep &= radii <= s.track_max_radius
-    if not keep.any():
-        return []
-    cell_evidence = evidence(clustered)
+    clusters = [points[order[a : a + k]] for a, k in zip(starts, sizes)]
+    centres = np.array([cluster.mean(axis=0) for cluster in clusters])
+    offsets = np.concatenate(clusters) - np.repeat(centres, sizes, axis=0)
+    radii = np.maximum.reduceat(np.hypot(offsets[:, 0], offsets[:, 1]), np.cumsum(sizes) - sizes)
     return [
-        Measurement(
-            centres[i], float(radii[i]), float(np.mean(cell_evidence[slice(*bounds[i])])) < s.track_static_evidence
-        )
-        for i in np.flatnonzero(keep)
+        Measurement(centre, float(radius), float(np.mean(evidence(cluster))) < s.track_static_evidence)
+        for cluster, centre, radius in zip(clusters, centres, radii)
+        if radius <= s.track_max_radius
     ]
 
 

@@ -15,7 +15,6 @@ from robot_agent.tracker import (
     Measurement,
     Tracker,
     TrackerSettings,
-    cluster_indices,
     cluster_parts,
     cluster_runs,
     measurements,
@@ -51,8 +50,11 @@ def test_a_vanished_obstacle_is_dropped_after_its_lifetime():
 
 def test_clusters_split_at_gaps_and_drop_specks():
     points = np.array([[0, 0], [0.05, 0], [0.1, 0], [1.0, 0], [1.05, 0], [1.1, 0], [1.15, 0], [3, 3]], float)
-    parts = [points[i] for i in cluster_indices(points, TrackerSettings())]
-    assert [len(p) for p in parts] == [3, 4]
+    found = measurements(points, lambda p: np.zeros(len(p)), TrackerSettings())
+    parts = [points[:3], points[3:7]]  # the speck at (3, 3) is one return, fewer than track_min_points
+    assert len(found) == len(parts)
+    for m, part in zip(found, parts):
+        np.testing.assert_array_equal(m.centre, part.mean(axis=0))
 
 
 def test_cluster_runs_are_cluster_parts_in_one_array():
