@@ -60,6 +60,7 @@ _BASE: dict[str, dict[str, Any]] = {
         "solver": "ipopt",
         "labeling": "paper",
         "samples_per_ray": 50,
+        "ray_stride": 1,
         "optimizer": "adam",
         "batching": "full",
         "fit_check": False,

@@ -1,7 +1,8 @@
 """Algorithm 2 of the paper: points sampled along every LiDAR ray, labelled with the barrier value.
 
 S samples per ray at d = d_max * s / S, s = 1..S, at x_c + R(theta) d (cos a, sin a) in the
-global frame; h >= 0 means safe, h < 0 unsafe. Two labelings (`SamplingSettings.labeling`):
+global frame, on every `ray_stride`-th valid ray (the paper's: every ray); h >= 0 means safe,
+h < 0 unsafe. Two labelings (`SamplingSettings.labeling`):
 
 - "paper": h = |d - d_lidar| - delta along each ray alone (the paper's Eq. 2). It is not a
   function of position: a point on a ray that just misses an obstacle is labelled safe 1 cm
@@ -63,6 +64,9 @@ class SamplingSettings:
     delta: float = 0.2
     """Half width of the unsafe band around a return, m.
     It must exceed the robot's radius (0.105 m)."""
+    ray_stride: int = 2
+    """Samples on every ray_stride-th valid ray.
+    2 labels and judges half as many samples (2.6 -> 5.2 cm apart at d_max with a 1-degree LiDAR); the paper's is 1."""
     labeling: Labeling = "nearest_return"
     """Labels: distance to the returns, or per ray.
     "nearest_return": the distance to the returns minus delta; "paper": the paper's per-ray labels."""
@@ -73,6 +77,8 @@ class SamplingSettings:
     def __post_init__(self) -> None:
         if self.samples_per_ray < 1:
             raise ValueError(f"samples_per_ray must be >= 1, got {self.samples_per_ray}")
+        if self.ray_stride < 1:
+            raise ValueError(f"ray_stride must be >= 1, got {self.ray_stride}")
         if not (self.d_max > 0 and self.delta > 0 and self.label_clip > 0):
             raise ValueError("d_max, delta and label_clip must be positive")
         if self.labeling not in ("nearest_return", "paper"):
@@ -81,7 +87,7 @@ class SamplingSettings:
 
 @dataclass(frozen=True, eq=False)
 class Samples:
-    """Labelled samples of one scan. N = (valid rays) x S; rows ray by ray, near to far.
+    """Labelled samples of one scan. N = (sampled rays) x S; rows ray by ray, near to far.
 
     The labels are computed when first asked for, and only as far as asked: `labels` (all of
     them), `labels_at(idx)` (a subset) or `negative_labels()` (min(h, 0), which only the returns
@@ -294,22 +300,22 @@ class _Labeler:
 def sample_scan(scan: Scan, pose: Pose, settings: SamplingSettings = SamplingSettings()) -> Samples:
     """Samples of one scan taken at pose (Algorithm 2, vectorized); labelled when asked (Samples)."""
     rays = _valid_rays(scan, pose)
-    directions = np.stack([np.cos(rays.angles), np.sin(rays.angles)], axis=1)  # (R, 2) global
+    every = np.stack([np.cos(rays.angles), np.sin(rays.angles)], axis=1)  # (R, 2) global
+    directions = every[:: settings.ray_stride]  # the sampled rays; every ray's return labels them
     sample_d = settings.d_max * np.arange(1, settings.samples_per_ray + 1) / settings.samples_per_ray
     # x and y each as one outer product (a broadcast over the last axis of 2 was 4x slower)
-    local = np.empty((len(rays.angles), len(sample_d), 2))
+    local = np.empty((len(directions), len(sample_d), 2))
     np.multiply(directions[:, 0, None], sample_d[None, :], out=local[:, :, 0])
     np.multiply(directions[:, 1, None], sample_d[None, :], out=local[:, :, 1])
     local = local.reshape(-1, 2)
-    distances = np.broadcast_to(sample_d, (len(rays.angles), len(sample_d))).ravel()
+    distances = np.broadcast_to(sample_d, (len(directions), len(sample_d))).ravel()
 
     has_return = np.isfinite(rays.hit_ranges)
-    local_returns = directions[has_return] * rays.hit_ranges[has_return, None]
+    local_returns = every[has_return] * rays.hit_ranges[has_return, None]
     reach = settings.d_max + settings.delta + settings.label_clip
     near = rays.hit_ranges[has_return] <= reach
-    labeler = _Labeler(
-        local, sample_d, rays.hit_ranges, local_returns[near], rays.hit_ranges[has_return][near], settings
-    )
+    sampled_hits = rays.hit_ranges[:: settings.ray_stride]  # the paper's labels: each sampled ray's own return
+    labeler = _Labeler(local, sample_d, sampled_hits, local_returns[near], rays.hit_ranges[has_return][near], settings)
     origin = np.array([pose.x, pose.y], dtype=np.float64)
     points = np.empty_like(local)
     np.add(local[:, 0], origin[0], out=points[:, 0])

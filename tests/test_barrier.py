@@ -146,8 +146,8 @@ def test_bad_settings_are_errors():
 # -- learning only what the scan changes (BarrierSettings.fit_check) -------------------------------
 
 
-def ready_learner(**settings):
-    samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
+def ready_learner(sampling: SamplingSettings = SamplingSettings(), **settings):
+    samples = sample_scan(circle_scan(POSE), POSE, sampling)
     learner = BarrierLearner(BarrierSettings(**settings))
     for _ in range(100):
         if learner.ready:
@@ -291,7 +291,7 @@ def test_loss_is_estimated_from_safe_samples_even_where_the_unsafe_ones_fill_the
     """With more unsafe samples than eval_samples the judge still takes eval_samples / 8 safe ones:
     the loss stays an estimate of the whole scan's (one safe sample standing for 16,000 put it off
     by a factor of 4), and the false-safe rates stay exact."""
-    learner, samples = ready_learner(eval_samples=512)
+    learner, samples = ready_learner(SamplingSettings(ray_stride=1), eval_samples=512)
     assert int((samples.labels < 0).sum()) > 512
     h = learner.value(samples.points)
     loss = float(np.mean((h - samples.labels) ** 2))

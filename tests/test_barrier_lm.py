@@ -77,7 +77,7 @@ def test_the_step_applies_minus_j_transpose_c():
 
 
 def test_a_step_lowers_the_batch_error_and_eases_the_damping():
-    samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
+    samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings(ray_stride=1))
     learner = BarrierLearner(BarrierSettings())
     learner._recenter(samples.origin)
     x, labels = batch(learner, samples)

@@ -33,12 +33,12 @@ SIZES = barrier_export.PAPER_LAYER_SIZES
 def learned_wall_barrier(distance: float) -> np.ndarray:
     """Barrier parameters learned (until trusted) from a wall `distance` m ahead of the robot.
 
-    By the paper's Adam on its 50 samples a ray: the solves below were tuned on that barrier (the
+    By the paper's Adam on its 50 samples on every ray: the solves below were tuned on that barrier (the
     learner is not what these tests test)."""
     torch.set_num_threads(1)
     learner = BarrierLearner(BarrierSettings(optimizer="adam"))
     scan = scan_of(wall_ranges(distance, ray_angles()), dtype=np.float32)
-    samples = sample_scan(scan, Pose(0.0, 0.0, 0.0), SamplingSettings(samples_per_ray=50))
+    samples = sample_scan(scan, Pose(0.0, 0.0, 0.0), SamplingSettings(samples_per_ray=50, ray_stride=1))
     for _ in range(200):
         learner.update(samples, 0.0)
         if learner.trusted:

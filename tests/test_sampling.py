@@ -10,7 +10,7 @@ from robot_agent.sampling import SamplingSettings, nearest_distances, sample_sca
 # Four rays: robot frame +x, +y, -x, -y. With the robot at (1, 2) heading +y (theta = pi/2),
 # they point globally +y, -x, -y, +x.
 POSE = Pose(1.0, 2.0, np.pi / 2, stamp=3.0)
-SETTINGS = SamplingSettings(samples_per_ray=5, d_max=1.0, delta=0.2, label_clip=0.5)
+SETTINGS = SamplingSettings(samples_per_ray=5, d_max=1.0, delta=0.2, label_clip=0.5, ray_stride=1)
 D = np.array([0.2, 0.4, 0.6, 0.8, 1.0])
 
 
@@ -80,8 +80,8 @@ def test_paper_label_calls_a_point_beside_an_obstacle_safe_nearest_return_does_n
     scan = Scan(ranges, 0.0, np.deg2rad(1.0), 0.12, 3.5, stamp=0.0)
     pose = Pose(0.0, 0.0, 0.0)
     beside = 1 * 50 + 32  # ray 1, d = 1.5 * 33 / 50 = 0.99 m
-    paper = sample_scan(scan, pose, SamplingSettings(samples_per_ray=50, labeling="paper"))
-    nearest = sample_scan(scan, pose, SamplingSettings(samples_per_ray=50, labeling="nearest_return"))
+    paper = sample_scan(scan, pose, SamplingSettings(samples_per_ray=50, labeling="paper", ray_stride=1))
+    nearest = sample_scan(scan, pose, SamplingSettings(samples_per_ray=50, labeling="nearest_return", ray_stride=1))
     gap = np.linalg.norm(paper.points[beside] - [1.0, 0.0])
     assert gap < 0.03
     assert paper.labels[beside] == pytest.approx(0.75)  # "safe", 2 cm from the obstacle
@@ -112,6 +112,28 @@ def test_bad_settings_are_errors():
         SamplingSettings(labeling="signed")
     with pytest.raises(ValueError):
         SamplingSettings(samples_per_ray=0)
+    with pytest.raises(ValueError, match="ray_stride"):
+        SamplingSettings(ray_stride=0)
+
+
+def test_a_ray_stride_samples_every_kth_valid_ray_labelled_by_every_return():
+    # a NaN ray among the first ones: the stride counts valid rays, so ray 3 is skipped and the
+    # sampled rays are valid rays 0, 2, 4, ... (scan rays 0, 2, 5, 7, ...)
+    scan, pose = next(cluttered_scans())
+    ranges = scan.ranges.copy()
+    ranges[3] = np.nan
+    scan = Scan(ranges, scan.angle_min, scan.angle_increment, scan.range_min, scan.range_max, stamp=0.0)
+    for labeling in ("nearest_return", "paper"):
+        every = sample_scan(scan, pose, SamplingSettings(labeling=labeling, ray_stride=1))
+        for stride in (2, 3):
+            strided = sample_scan(scan, pose, SamplingSettings(labeling=labeling, ray_stride=stride))
+            s = SamplingSettings().samples_per_ray
+            rows = (np.arange(0, len(every) // s, stride)[:, None] * s + np.arange(s)).ravel()
+            np.testing.assert_array_equal(strided.points, every.points[rows])
+            np.testing.assert_array_equal(strided.distances, every.distances[rows])
+            np.testing.assert_array_equal(strided.returns, every.returns)  # every ray's return
+            np.testing.assert_allclose(strided.labels, every.labels[rows], atol=1e-6)
+            np.testing.assert_array_equal(strided.negative_labels(), np.minimum(strided.labels, 0.0))
 
 
 def cluttered_scans():
