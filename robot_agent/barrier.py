@@ -205,7 +205,8 @@ class BarrierLearner:
 
         Drawn: fit_check_samples of the unsafe samples, as many of those within near_radius (the
         false-safe rates judge only unsafe samples, so drawing among them estimates the rates
-        with few evaluations), and as many from the whole scan for loss and accuracy.
+        with few evaluations), and as many from the whole scan for loss and accuracy, which only a
+        skip reports (evaluated only then: a failed check, the trained update's, costs a third less).
         """
         s = self.settings
         k, rng = s.fit_check_samples, self._check_rng
@@ -215,9 +216,7 @@ class BarrierLearner:
         overall = unsafe if len(unsafe) <= k else rng.choice(unsafe, k, replace=False)
         near = near if len(near) <= k else rng.choice(near, k, replace=False)
         uniform = rng.integers(len(samples), size=k)
-        idx = np.concatenate([overall, near, uniform])
-        h = self._h(samples.points[idx])
-        h_overall, h_near, h_uniform = np.split(h, [len(overall), len(overall) + len(near)])
+        h_overall, h_near = np.split(self._h(samples.points[np.concatenate([overall, near])]), [len(overall)])
         l_overall, l_near = negative[overall], negative[near]
         deep_fsr = _false_safe_rate(h_overall, l_overall < -s.trust_margin)
         deep_fsr_near = _false_safe_rate(h_near, l_near < -s.trust_margin)
@@ -226,7 +225,7 @@ class BarrierLearner:
             or deep_fsr_near > s.fit_tolerance * s.max_false_safe_rate_near
         ):
             return None
-        l_uniform = samples.labels_at(uniform)  # only a skip needs them: loss and accuracy
+        h_uniform, l_uniform = self._h(samples.points[uniform]), samples.labels_at(uniform)  # a skip's loss, accuracy
         return TrainStats(
             loss=float(np.mean((h_uniform - l_uniform) ** 2)),
             accuracy=float(np.mean((h_uniform >= 0) == (l_uniform >= 0))),

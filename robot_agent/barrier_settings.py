@@ -67,10 +67,11 @@ class BarrierSettings:
     near_radius: float = 0.5
     """Radius around the robot of the near false-safe rate, m.
     It covers the region the plan can reach in one horizon, with margin."""
-    eval_samples: int = 2048
+    eval_samples: int = 1024
     """About how many samples an update is judged on.
     Of the newest scan's samples; the number bounds the cost of judging it.
-    Every unsafe one, then every k-th safe one from a seeded random start."""
+    Every unsafe one, then every k-th safe one from a seeded random start: trust, which only the
+    unsafe ones decide, does not depend on it; the loss and accuracy are estimates from the safe ones."""
     fit_check: bool = True
     """Skip an update when the network fits the new scan.
     Only once the barrier is ready and trusted.

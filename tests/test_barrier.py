@@ -300,3 +300,20 @@ def test_loss_is_estimated_from_safe_samples_even_where_the_unsafe_ones_fill_the
         stats = learner.assess(samples)
         assert 0.75 * loss < stats.loss < 1.25 * loss
         assert stats.false_safe_rate == np.count_nonzero(h[unsafe] >= 0) / unsafe.sum()
+
+
+def test_trust_and_the_false_safe_rates_do_not_depend_on_how_many_safe_samples_are_judged():
+    """eval_samples only sets how many safe samples estimate the loss: every unsafe sample is judged,
+    so two learners that differ in it alone train, trust and rate alike, scan after scan."""
+    learners = [BarrierLearner(BarrierSettings(eval_samples=n)) for n in (64, 4096)]
+    kinds = set()
+    for k in range(12):
+        pose = Pose(0.5 + 0.02 * k, 0.5 - 0.01 * k, 0.4, stamp=2.0 + 0.05 * k)
+        samples = sample_scan(circle_scan(pose), pose, SamplingSettings())
+        few, many = (learner.update(samples) for learner in learners)
+        assert (few.trusted, few.skipped, few.epochs) == (many.trusted, many.skipped, many.epochs)
+        assert few.false_safe_rate == pytest.approx(many.false_safe_rate, abs=1e-9)
+        assert few.deep_false_safe_rate_near == pytest.approx(many.deep_false_safe_rate_near, abs=1e-9)
+        np.testing.assert_array_equal(learners[0].snapshot().weights, learners[1].snapshot().weights)
+        kinds.add((few.trusted, few.skipped))
+    assert kinds == {(False, False), (True, False), (True, True)}  # untrusted, trained and skipped updates
