@@ -200,11 +200,14 @@ def measurements(
     # doorway episode into a timeout).
     clusters = [points[order[a : a + k]] for a, k in zip(starts, sizes)]
     centres = np.array([cluster.mean(axis=0) for cluster in clusters])
-    offsets = np.concatenate(clusters) - np.repeat(centres, sizes, axis=0)
-    radii = np.maximum.reduceat(np.hypot(offsets[:, 0], offsets[:, 1]), np.cumsum(sizes) - sizes)
+    kept = np.concatenate(clusters)
+    offsets = kept - np.repeat(centres, sizes, axis=0)
+    bounds = np.cumsum(sizes) - sizes  # each cluster's first row in kept
+    radii = np.maximum.reduceat(np.hypot(offsets[:, 0], offsets[:, 1]), bounds)
+    cell_evidence = evidence(kept)  # per point: one lookup for every cluster, each mean over its own rows
     return [
-        Measurement(centre, float(radius), float(np.mean(evidence(cluster))) < s.track_static_evidence)
-        for cluster, centre, radius in zip(clusters, centres, radii)
+        Measurement(centre, float(radius), float(np.mean(cell_evidence[a : a + k])) < s.track_static_evidence)
+        for a, k, centre, radius in zip(bounds, sizes, centres, radii)
         if radius <= s.track_max_radius
     ]
 
