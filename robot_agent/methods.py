@@ -11,7 +11,8 @@ agent's --flags) go on top of it.
 - nmpc_lbf: the project's defaults, ControllerSettings().
 - paper: the paper's configuration, everything else as nmpc_lbf: its NLP solved to convergence
   (solver ipopt; nmpc_lbf solves by real-time iteration), its labeling
-  |d_rs - d_lidar| - delta along each ray ("paper") on S = 50 samples a ray (nmpc_lbf: 25), its
+  |d_rs - d_lidar| - delta along each ray ("paper") on S = 50 samples on every ray (nmpc_lbf: 25 on
+  every second ray), its
   training (20 full-batch Adam steps on the newest scan; nmpc_lbf: Levenberg-Marquardt steps),
   its order (train on the scan, then solve: Algorithm 1) and its cost without
   the project's deadlock breaking (detour_angle 0, side_bias 0), without its local planner

@@ -1,4 +1,4 @@
-"""Algorithm 2 of the paper: points sampled along every LiDAR ray, labelled with the barrier value.
+"""Algorithm 2 of the paper: points sampled along the LiDAR rays, labelled with the barrier value.
 
 S samples per ray at d = d_max * s / S, s = 1..S, at x_c + R(theta) d (cos a, sin a) in the
 global frame, on every `ray_stride`-th valid ray (the paper's: every ray); h >= 0 means safe,

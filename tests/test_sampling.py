@@ -126,14 +126,16 @@ def test_a_ray_stride_samples_every_kth_valid_ray_labelled_by_every_return():
     for labeling in ("nearest_return", "paper"):
         every = sample_scan(scan, pose, SamplingSettings(labeling=labeling, ray_stride=1))
         for stride in (2, 3):
-            strided = sample_scan(scan, pose, SamplingSettings(labeling=labeling, ray_stride=stride))
+            settings = SamplingSettings(labeling=labeling, ray_stride=stride)
+            negative = sample_scan(scan, pose, settings).negative_labels()  # before any full labels
+            strided = sample_scan(scan, pose, settings)
             s = SamplingSettings().samples_per_ray
             rows = (np.arange(0, len(every) // s, stride)[:, None] * s + np.arange(s)).ravel()
             np.testing.assert_array_equal(strided.points, every.points[rows])
             np.testing.assert_array_equal(strided.distances, every.distances[rows])
             np.testing.assert_array_equal(strided.returns, every.returns)  # every ray's return
             np.testing.assert_allclose(strided.labels, every.labels[rows], atol=1e-6)
-            np.testing.assert_array_equal(strided.negative_labels(), np.minimum(strided.labels, 0.0))
+            np.testing.assert_array_equal(negative, np.minimum(strided.labels, 0.0))
 
 
 def cluttered_scans():

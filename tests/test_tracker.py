@@ -87,6 +87,29 @@ def test_a_cluster_is_moving_by_the_evidence_of_its_cells_and_measured_whole():
     assert measurements(wall, lambda points: np.zeros(len(points)), TrackerSettings()) == []
 
 
+def test_each_cluster_is_moving_by_its_own_cells_among_specks_and_walls():
+    """Clusters of one scan with different evidence, a speck and a wall between them: each mean
+    is over that cluster's own returns (a mean 1.8 against 2.2 around the threshold 2)."""
+    a = np.column_stack([np.full(5, 1.0), np.linspace(0.0, 0.1, 5)])  # settled at its upper end
+    speck = np.array([[1.0, 0.6]])
+    wall = np.column_stack([np.full(40, 1.0), np.linspace(1.2, 2.8, 40)])
+    b = np.column_stack([np.full(5, 1.0), np.linspace(3.4, 3.5, 5)])  # settled at its lower end
+    points = np.vstack([a, speck, wall, b])
+
+    def evidence(p: np.ndarray) -> np.ndarray:
+        """a's upper 2 of 5 returns at 4.5 (mean 1.8), b's lower 3 of 5 at 3.67 (2.2), the wall 6."""
+        y = p[:, 1]
+        return np.select([(y > 0.06) & (y < 0.2), (y > 1.1) & (y < 3.0), (y > 3.0) & (y < 3.46)], [4.5, 6.0, 3.67], 0.0)
+
+    s = TrackerSettings(track_static_evidence=2.0)
+    first, second = measurements(points, evidence, s)
+    for m, part in ((first, a), (second, b)):
+        np.testing.assert_allclose(m.centre, part.mean(axis=0), atol=1e-12)
+        expected = float(np.mean(evidence(part))) < s.track_static_evidence
+        assert m.dynamic == expected
+    assert first.dynamic != second.dynamic  # the two clusters' own means lie on either side
+
+
 def test_a_cluster_cut_by_something_in_front_is_left_out_and_each_cluster_is_measured_alone():
     """Two discs' arcs in one scan (rays in order): each is measured by its own returns; the far
     one is dropped once the ray beside its end returns nearer (it is seen past an occluder's edge)."""
