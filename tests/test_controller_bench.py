@@ -88,3 +88,25 @@ def test_the_learner_cost_script_times_each_part_of_an_update():
     assert calls["update"] == 50 and calls["labelling (_remember)"] == 50  # a scan every tick, each learned
     assert calls["LM steps (_train_lm)"] > 0 and calls["one LM step"] >= calls["LM steps (_train_lm)"]
     assert all(float(p50) > 0 for _, p50, _, _ in rows.values())
+
+
+def test_the_learner_trust_script_counts_untrusted_steps_with_the_overrides():
+    """scripts/learner_trust.py (docs/decisions.md's trust tables): one line a scan period with the
+    untrusted count of each seed, trained updates timed; an unknown setting is a usage error."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    command = [sys.executable, "scripts/learner_trust.py", "--seeds", "2", "--steps", "90", "--scan-period", "0.05"]
+    done = subprocess.run(command + ["--set", "ray_stride=1"], capture_output=True, text=True, timeout=300, cwd=root)
+    assert done.returncode == 0, done.stderr
+    assert "settings ray_stride=1, seeds 0..1, 90 steps" in done.stdout
+    (line,) = [line for line in done.stdout.splitlines() if line.startswith("a scan every 0.05 s")]
+    found = re.search(r"untrusted (\d+) \[(\d+), (\d+)\].*trained updates (\d+)", line)
+    assert found, line
+    total, first, second, trained = map(int, found.groups())
+    assert total == first + second and trained > 0
+    bad = subprocess.run(command + ["--set", "no_such_setting=1"], capture_output=True, text=True, cwd=root)
+    assert bad.returncode == 2 and "no_such_setting" in bad.stderr
