@@ -2,8 +2,8 @@
 
 IPOPT's own per-solve work is most of a solve (docs/decisions.md, "Where a solve goes"). Here each
 control step linearizes the problem around the shifted previous plan and solves one dense QP in
-the inputs and slacks (qpOASES), repeating from the new plan while the true barrier condition is
-broken (at most `rti_iterations` times):
+the inputs and slacks (robot_agent.slack_qp, by quadprog), repeating from the new plan while the
+true barrier condition is broken (at most `rti_iterations` times):
 
 - condensing: the plan's states are the exact rollout of its inputs from the current state, so a
   change du of the inputs moves the states by G du (G from the model's Jacobians along the plan);
@@ -19,12 +19,8 @@ it (the model's h, not the linearization), so the NMPC's acceptance rules apply 
 
 from __future__ import annotations
 
-import contextlib
-import os
-import sys
 from dataclasses import dataclass
 
-import casadi
 import numpy as np
 
 from robot_agent.nmpc_model import (
@@ -37,23 +33,10 @@ from robot_agent.nmpc_model import (
     track_distances,
     value_and_gradient,
 )
+from robot_agent.slack_qp import SlackQp
+from robot_agent.slack_qp import solve as solve_qp
 
 GRADIENT_STEP = 1e-5  # m, central differences of the barrier
-SLACK_REGULARIZATION = 1e-9  # on the slacks' diagonal (their cost is linear)
-
-
-@contextlib.contextmanager
-def _stdout_silenced():
-    """File descriptor 1 to /dev/null for the block (C libraries write there, not to sys.stdout)."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    try:
-        with open(os.devnull, "wb") as null:
-            os.dup2(null.fileno(), 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
 
 
 @dataclass(frozen=True)
@@ -69,21 +52,11 @@ class RtiSolution:
 
 
 class RtiSolver:
-    """Solves NMPC-LBF by real-time iteration; one per Nmpc, QPs built once per track count."""
+    """Solves NMPC-LBF by real-time iteration; one per Nmpc."""
 
     def __init__(self, settings: NmpcSettings, barrier: BarrierModel, n_tracks: int):
         self.s = settings  # NmpcSettings refuses state_bounds with solver rti
         self.barrier = barrier
-        self._qps = {k: self._qp(k) for k in sorted({0, n_tracks})}
-
-    def _qp(self, n_tracks: int) -> casadi.Function:
-        n = self.s.horizon
-        nz, na = 3 * n, n * (int(self.s.barrier_condition) + n_tracks)
-        h = casadi.Sparsity.dense(nz, nz)
-        a = casadi.Sparsity.dense(na, nz)
-        options = {"printLevel": "none", "sparse": False, "error_on_fail": False, "enableRegularisation": True}
-        with _stdout_silenced():  # qpOASES prints its copyright notice when a problem is made
-            return casadi.conic(f"rti_{n_tracks}", "qpoases", {"h": h, "a": a}, options)
 
     def solve(
         self,
@@ -128,14 +101,11 @@ class RtiSolver:
         hess, grad = self._cost(states, inputs, reference, heading_weight, scale, g_mat, h)
         rows, lower = self._conditions(states, h, grad_h, tracks, g_mat)
         v_lo = -s.v_max if s.allow_reverse else 0.0
-        lbx = np.concatenate([(np.array([v_lo, -s.w_max]) - inputs).ravel(), np.zeros(n)])
-        ubx = np.concatenate([(np.array([s.v_max, s.w_max]) - inputs).ravel(), np.full(n, np.inf)])
-        qp = self._qps[len(tracks)]
-        out = qp(h=hess, g=grad, a=rows, lba=lower, uba=np.full(len(lower), np.inf), lbx=lbx, ubx=ubx)
-        stats = qp.stats()
-        z = np.asarray(out["x"]).ravel()
-        ok = bool(stats.get("success", False)) and np.all(np.isfinite(z))
-        return z[: NU * n].reshape(n, NU), str(stats.get("return_status", "")), ok
+        du_lower = (np.array([v_lo, -s.w_max]) - inputs).ravel()
+        du_upper = (np.array([s.v_max, s.w_max]) - inputs).ravel()
+        du, status = solve_qp(SlackQp(hess, grad, rows, lower, du_lower, du_upper, s.slack_weight, n))
+        ok = du is not None and bool(np.all(np.isfinite(du)))
+        return (du.reshape(n, NU) if ok else np.zeros((n, NU))), status, ok
 
     def _sensitivities(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """G[k] = d x(k) / d u (3 x 2 Np) of the rollout, in closed form (no loop over stages).
@@ -158,32 +128,30 @@ class RtiSolver:
         return g_mat.reshape(n + 1, NX, NU * n)
 
     def _cost(self, states, inputs, reference, heading_weight, scale, g_mat, h):
-        """The QP's Hessian (3 Np)^2 and gradient in z = (du, s): Gauss-Newton of the NLP's cost.
-        h: the barrier along the plan (Np + 1,), for the side bias's switch (None without it)."""
+        """The QP's Hessian (2 Np)^2 and gradient in du: Gauss-Newton of the NLP's cost (the slacks'
+        is slack_qp's). h: the barrier along the plan (Np + 1,), for the side bias's switch (None
+        without it)."""
         s, n = self.s, self.s.horizon
         qx, qy, _ = s.q_weights
         q = np.tile(np.array([scale * qx, scale * qy, heading_weight]), n)  # per row (k, i) of gk
         r = np.tile(np.array(s.r_weights), n)
         gk = g_mat[1:].reshape(NX * n, NU * n)
         weighted = gk * q[:, None]
-        hess = np.zeros((3 * n, 3 * n))
-        hess_u = hess[: NU * n, : NU * n]
-        np.matmul(gk.T, weighted, out=hess_u)
-        hess_u *= 2.0
-        hess_u.flat[:: NU * n + 1] += 2.0 * r
-        hess[NU * n :, NU * n :] = SLACK_REGULARIZATION * np.eye(n)
+        hess = gk.T @ weighted
+        hess *= 2.0
+        hess.flat[:: NU * n + 1] += 2.0 * r
         grad_u = 2.0 * (weighted.T @ (states[1:] - reference).ravel()) + 2.0 * r * inputs.ravel()
         if s.barrier_condition and s.side_bias > 0:
             active = 1.0 / (1.0 + np.exp((h[:n] - s.side_bias_h_on) / s.side_bias_h_width))
             grad_u[1::2] += s.side_bias * active
-        return hess, np.concatenate([grad_u, np.full(n, s.slack_weight)])
+        return hess, grad_u
 
     def _conditions(self, states, h, grad_h, tracks, g_mat):
-        """Rows of A z >= lower: the barrier condition at each stage (h and its gradient along the
-        plan given), then every track's."""
+        """Rows of A du + s >= lower (the slacks' columns are slack_qp's): the barrier condition at
+        each stage (h and its gradient along the plan given), then every track's."""
         s, n = self.s, self.s.horizon
         gp = g_mat[:, :2, :]  # (Np + 1, 2, 2 Np): the points' sensitivities
-        rows = np.zeros((n * (int(s.barrier_condition) + len(tracks)), 3 * n))
+        rows = np.zeros((n * (int(s.barrier_condition) + len(tracks)), NU * n))
         lower = np.empty(len(rows))
         times = np.arange(n + 1) * s.dt
         blocks = [(grad_h, h, s.gamma)] if s.barrier_condition else []
@@ -194,8 +162,7 @@ class RtiSolver:
         for b, (gradients, f, gamma) in enumerate(blocks):
             block = rows[b * n : (b + 1) * n]
             df = gp[:, 0, :] * gradients[:, 0:1] + gp[:, 1, :] * gradients[:, 1:2]  # (Np + 1, 2 Np)
-            block[:, : NU * n] = barrier_condition_values(df, gamma)
-            block[:, NU * n :] = np.eye(n)
+            block[:] = barrier_condition_values(df, gamma)
             lower[b * n : (b + 1) * n] = -barrier_condition_values(f, gamma)
         return rows, lower
 

@@ -1,0 +1,80 @@
+"""The real-time iteration's QP: inputs under soft stage conditions, solved by quadprog.
+
+    min  0.5 du' H du + g' du + w * sum_k s_k
+    s.t. rows du + s_{stage(row)} >= lower,  s >= 0,  lo <= du <= hi
+
+Every condition row of stage k (the barrier's and each track's) shares the stage's slack s_k, as
+in the NLP. The slacks' cost is an exact L1 penalty, so the QP is solved first without them (the
+conditions hard, a QP in du alone): where that one is feasible and, per stage, its conditions'
+multipliers sum to at most w, the same du with s = 0 satisfies the whole QP's optimality
+conditions (the slack bounds take w minus that sum), so it is the whole QP's solution. Otherwise
+the whole QP is solved, its slacks' diagonal regularised (the dual active set needs a positive
+definite Hessian). On 957 QPs of bench controller's sequences 820 ended after the first solve;
+the steps equal qpOASES's to 3e-10 (docs/decisions.md, "quadprog for the QP").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import quadprog
+
+__all__ = ["SLACK_REGULARIZATION", "SlackQp", "solve"]
+
+#: On the slacks' diagonal in the whole QP: their cost is linear (1e-9 made some QPs fail to factor).
+SLACK_REGULARIZATION = 1e-6
+
+
+@dataclass(frozen=True)
+class SlackQp:
+    """The QP's data; rows are stacked in blocks of `stages` (row r belongs to stage r % stages)."""
+
+    hess: np.ndarray  # (m, m) positive definite, m = len(du)
+    grad: np.ndarray  # (m,)
+    rows: np.ndarray  # (blocks * stages, m)
+    lower: np.ndarray  # (blocks * stages,)
+    du_lower: np.ndarray  # (m,)
+    du_upper: np.ndarray  # (m,)
+    slack_weight: float
+    stages: int
+
+
+def solve(qp: SlackQp) -> tuple[np.ndarray | None, str]:
+    """(du, status): the QP's optimal du, or (None, why) where quadprog finds no solution."""
+    hard = _hard(qp)
+    if hard is not None:
+        return hard, "solved, conditions hard"
+    try:
+        z = quadprog.solve_qp(*_whole(qp), 0)[0]
+    except ValueError as error:  # "constraints are inconsistent, no solution", "... not positive definite"
+        return None, str(error)
+    return z[: len(qp.grad)], "solved"
+
+
+def _hard(qp: SlackQp) -> np.ndarray | None:
+    """The QP without slacks, where its solution is the whole QP's (the multipliers' test above)."""
+    m = len(qp.grad)
+    constraints = np.vstack([qp.rows, np.eye(m), -np.eye(m)])  # quadprog: C' z >= b, C' by rows
+    bounds = np.concatenate([qp.lower, qp.du_lower, -qp.du_upper])
+    try:
+        du, _, _, _, multipliers, _ = quadprog.solve_qp(qp.hess, -qp.grad, constraints.T, bounds, 0)
+    except ValueError:  # infeasible without slack
+        return None
+    per_stage = multipliers[: len(qp.rows)].reshape(-1, qp.stages).sum(0)
+    return du if np.all(per_stage <= qp.slack_weight) else None
+
+
+def _whole(qp: SlackQp) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """quadprog's (G, a, C, b) of the QP in z = (du, s)."""
+    m, n = len(qp.grad), qp.stages
+    hess = np.zeros((m + n, m + n))
+    hess[:m, :m] = qp.hess
+    hess[m:, m:] = SLACK_REGULARIZATION * np.eye(n)
+    linear = -np.concatenate([qp.grad, np.full(n, qp.slack_weight)])
+    blocks = len(qp.rows) // n
+    conditions = np.hstack([qp.rows, np.tile(np.eye(n), (blocks, 1))])
+    bounds_rows = np.vstack([np.eye(m + n), -np.eye(m, m + n)])  # du and s from below, du from above
+    constraints = np.vstack([conditions, bounds_rows])
+    bounds = np.concatenate([qp.lower, qp.du_lower, np.zeros(n), -qp.du_upper])
+    return hess, linear, constraints.T, bounds
