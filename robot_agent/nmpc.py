@@ -136,7 +136,7 @@ class Nmpc:
         # does not pay for unused slots (measured: control CPU p50 8.7 vs 6.7 ms with 4 idle slots).
         self._problems = {k: build_problem(settings, barrier, k) for k in sorted({0, self.n_tracks})}
         self._problem = self._problems[0]
-        self._rti = RtiSolver(settings, barrier, self.n_tracks) if settings.solver == "rti" else None
+        self._rti = RtiSolver(settings, barrier) if settings.solver == "rti" else None
         plain = self._problem  # every problem has the same variables
         self.ns, self._stage, self._nw = plain.ns, plain.stage, plain.nw
         self._lbx, self._ubx = plain.lbx, plain.ubx

@@ -54,7 +54,7 @@ class RtiSolution:
 class RtiSolver:
     """Solves NMPC-LBF by real-time iteration; one per Nmpc."""
 
-    def __init__(self, settings: NmpcSettings, barrier: BarrierModel, n_tracks: int):
+    def __init__(self, settings: NmpcSettings, barrier: BarrierModel):
         self.s = settings  # NmpcSettings refuses state_bounds with solver rti
         self.barrier = barrier
 

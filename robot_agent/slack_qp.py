@@ -10,7 +10,8 @@ multipliers sum to at most w, the same du with s = 0 satisfies the whole QP's op
 conditions (the slack bounds take w minus that sum), so it is the whole QP's solution. Otherwise
 the whole QP is solved, its slacks' diagonal regularised (the dual active set needs a positive
 definite Hessian). On 957 QPs of bench controller's sequences 820 ended after the first solve;
-the steps equal qpOASES's to 3e-10 (docs/decisions.md, "quadprog for the QP").
+the steps equal qpOASES's to 3e-10 (docs/decisions.md, "quadprog for the QP, its conditions hard
+first").
 """
 
 from __future__ import annotations
@@ -39,9 +40,21 @@ class SlackQp:
     slack_weight: float
     stages: int
 
+    def __post_init__(self) -> None:
+        if len(self.rows) % self.stages or len(self.lower) != len(self.rows):
+            raise ValueError(f"{len(self.rows)} condition rows, {len(self.lower)} bounds: not blocks of {self.stages}")
+
+    def finite(self) -> bool:
+        """Every number finite: quadprog would drop a condition row holding a NaN, silently."""
+        data = (self.hess, self.grad, self.rows, self.lower, self.du_lower, self.du_upper)
+        return all(bool(np.all(np.isfinite(a))) for a in data) and bool(np.isfinite(self.slack_weight))
+
 
 def solve(qp: SlackQp) -> tuple[np.ndarray | None, str]:
-    """(du, status): the QP's optimal du, or (None, why) where quadprog finds no solution."""
+    """(du, status): the QP's optimal du, or (None, why) where its data are not finite or quadprog
+    finds no solution."""
+    if not qp.finite():
+        return None, "non-finite QP data"
     hard = _hard(qp)
     if hard is not None:
         return hard, "solved, conditions hard"

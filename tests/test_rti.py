@@ -31,7 +31,7 @@ def wall_barrier() -> np.ndarray:
 
 def test_the_sensitivities_are_the_rollouts_derivatives():
     rng = np.random.default_rng(5)
-    solver = RtiSolver(RTI, NetworkBarrier(SIZES), 0)
+    solver = RtiSolver(RTI, NetworkBarrier(SIZES))
     state = np.array([0.3, -0.2, 0.7])
     inputs = np.column_stack([rng.uniform(-0.2, 0.2, RTI.horizon), rng.uniform(-2.0, 2.0, RTI.horizon)])
     g = solver._sensitivities(rollout(state, inputs, RTI.dt, RTI.lookahead), inputs)

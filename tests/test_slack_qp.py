@@ -86,3 +86,37 @@ def _hard_solution(qp: SlackQp) -> tuple[np.ndarray, np.ndarray]:
     bounds = np.concatenate([qp.lower, qp.du_lower, -qp.du_upper])
     du, _, _, _, multipliers, _ = quadprog.solve_qp(qp.hess, -qp.grad, constraints.T, bounds, 0)
     return du, multipliers
+
+
+def test_a_stages_conditions_share_its_slack():
+    """Two blocks' rows at one stage, each multiplier (0.6) below the slack weight (1) but their sum
+    (1.2) above it: the stage's shared slack is cheaper, so the hard solution is not the QP's."""
+    qp = SlackQp(
+        hess=np.eye(2),
+        grad=np.array([0.1, 0.1]),
+        rows=np.array([[1.0, 0.0], [0.0, 0.0], [0.0, 1.0], [0.0, 0.0]]),  # rows 0 and 2: stage 0
+        lower=np.array([0.5, -1.0, 0.5, -1.0]),
+        du_lower=np.full(2, -1.0),
+        du_upper=np.full(2, 1.0),
+        slack_weight=1.0,
+        stages=2,
+    )
+    assert slack_qp._hard(qp) is None
+    du, status = slack_qp.solve(qp)
+    assert status == "solved"
+    np.testing.assert_allclose(du, [0.4, 0.4], atol=1e-6)  # the slack takes 0.1 of each condition
+
+
+def test_a_nan_in_a_condition_is_no_solution():
+    """quadprog drops a row holding a NaN without a word: the QP is refused before it gets there."""
+    qp = random_qp(0, lower_shift=0.5)
+    rows = qp.rows.copy()
+    rows[0, 0] = np.nan
+    bad = SlackQp(qp.hess, qp.grad, rows, qp.lower, qp.du_lower, qp.du_upper, qp.slack_weight, qp.stages)
+    assert slack_qp.solve(bad) == (None, "non-finite QP data")
+
+
+def test_rows_not_in_blocks_of_the_stages_are_refused():
+    qp = random_qp(0, lower_shift=0.5)
+    with pytest.raises(ValueError, match="not blocks of 3"):
+        SlackQp(qp.hess, qp.grad, qp.rows[:-1], qp.lower[:-1], qp.du_lower, qp.du_upper, 1.0, STAGES)
