@@ -59,7 +59,7 @@ def solve(qp: SlackQp) -> tuple[np.ndarray | None, str]:
     if hard is not None:
         return hard, "solved, conditions hard"
     try:
-        z = quadprog.solve_qp(*_whole(qp), 0)[0]
+        z = _whole(qp)
     except ValueError as error:  # "constraints are inconsistent, no solution", "... not positive definite"
         return None, str(error)
     return z[: len(qp.grad)], "solved"
@@ -67,27 +67,36 @@ def solve(qp: SlackQp) -> tuple[np.ndarray | None, str]:
 
 def _hard(qp: SlackQp) -> np.ndarray | None:
     """The QP without slacks, where its solution is the whole QP's (the multipliers' test above)."""
-    m = len(qp.grad)
-    constraints = np.vstack([qp.rows, np.eye(m), -np.eye(m)])  # quadprog: C' z >= b, C' by rows
-    bounds = np.concatenate([qp.lower, qp.du_lower, -qp.du_upper])
     try:
-        du, _, _, _, multipliers, _ = quadprog.solve_qp(qp.hess, -qp.grad, constraints.T, bounds, 0)
+        du, multipliers = _quadprog(qp.hess, qp.grad, qp.rows, qp.lower, qp.du_lower, qp.du_upper)
     except ValueError:  # infeasible without slack
         return None
     per_stage = multipliers[: len(qp.rows)].reshape(-1, qp.stages).sum(0)
     return du if np.all(per_stage <= qp.slack_weight) else None
 
 
-def _whole(qp: SlackQp) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """quadprog's (G, a, C, b) of the QP in z = (du, s)."""
+def _whole(qp: SlackQp) -> np.ndarray:
+    """The QP in z = (du, s), solved: its z. Raises ValueError where quadprog finds no solution."""
     m, n = len(qp.grad), qp.stages
     hess = np.zeros((m + n, m + n))
     hess[:m, :m] = qp.hess
     hess[m:, m:] = SLACK_REGULARIZATION * np.eye(n)
-    linear = -np.concatenate([qp.grad, np.full(n, qp.slack_weight)])
-    blocks = len(qp.rows) // n
-    conditions = np.hstack([qp.rows, np.tile(np.eye(n), (blocks, 1))])
-    bounds_rows = np.vstack([np.eye(m + n), -np.eye(m, m + n)])  # du and s from below, du from above
-    constraints = np.vstack([conditions, bounds_rows])
-    bounds = np.concatenate([qp.lower, qp.du_lower, np.zeros(n), -qp.du_upper])
-    return hess, linear, constraints.T, bounds
+    grad = np.concatenate([qp.grad, np.full(n, qp.slack_weight)])
+    rows = np.hstack([qp.rows, np.tile(np.eye(n), (len(qp.rows) // n, 1))])
+    lower = np.concatenate([qp.du_lower, np.zeros(n)])
+    upper = np.concatenate([qp.du_upper, np.full(n, np.inf)])
+    return _quadprog(hess, grad, rows, qp.lower, lower, upper)[0]
+
+
+def _quadprog(
+    hess: np.ndarray, grad: np.ndarray, rows: np.ndarray, lower: np.ndarray, z_lower: np.ndarray, z_upper: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """argmin 0.5 z' H z + g' z  s.t.  rows z >= lower, z_lower <= z <= z_upper (infinite upper bounds
+    dropped), by quadprog (C' z >= b, C' stacked by rows): (z, the constraints' multipliers, rows'
+    first). Raises ValueError where it finds no solution."""
+    n = len(grad)
+    finite_upper = np.isfinite(z_upper)
+    constraints = np.vstack([rows, np.eye(n), -np.eye(n)[finite_upper]])
+    bounds = np.concatenate([lower, z_lower, -z_upper[finite_upper]])
+    z, _, _, _, multipliers, _ = quadprog.solve_qp(hess, -grad, constraints.T, bounds, 0)
+    return z, multipliers
