@@ -270,16 +270,21 @@ def search(
     Returns (path cells (N, 2) start first, total cost in m), or None if no target is reachable.
     """
     n0, n1 = cost.shape
-    index = np.arange(n0 * n1).reshape(n0, n1)
-    sources, targets_of, lengths = _edges(n0, n1)
-    flat_cost = cost.ravel()
-    weights = 0.5 * (flat_cost[sources] + flat_cost[targets_of]) * lengths * res
-    ok = np.isfinite(weights)
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(sources[ok], minlength=n0 * n1))])
-    graph = csr_matrix((np.maximum(weights[ok], 1e-9), targets_of[ok], indptr), shape=(n0 * n1, n0 * n1))
-    source = int(index[start])
+    sources, targets_of, lengths, indptr = _edges(n0, n1)
+    flat_cost = np.asarray(cost, dtype=np.float64).ravel()
+    # Every edge of the grid, untraversable ones at inf weight: Dijkstra never relaxes through
+    # those, so the distances and predecessors are those of the graph without them, and the
+    # graph's layout (indptr) is the same at every call (docs/decisions.md, "The planner's tick").
+    weights = flat_cost[sources]
+    weights += flat_cost[targets_of]
+    weights *= 0.5
+    weights *= lengths
+    weights *= res
+    np.maximum(weights, 1e-9, out=weights)
+    graph = csr_matrix((weights, targets_of, indptr), shape=(n0 * n1, n0 * n1), copy=False)
+    source = start[0] * n1 + start[1]
     distances, predecessors = dijkstra(graph, directed=True, indices=source, return_predecessors=True)
-    flat = index[targets[:, 0], targets[:, 1]]
+    flat = targets[:, 0] * n1 + targets[:, 1]
     totals = distances[flat] + target_extra
     if not len(totals) or not np.isfinite(totals).any():
         return None
@@ -297,12 +302,13 @@ def search(
 
 
 @lru_cache(maxsize=4)
-def _edges(n0: int, n1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Every directed edge of the 8-connected n0 x n1 grid, (sources, targets, lengths in cells),
-    by source then target: both directions of each _NEIGHBOURS edge, so a directed search needs no
-    transpose, which scipy's undirected one built at every call (the search took 1.9 ms, now 1.4;
-    the same paths and totals, bit for bit: tests/test_local_planner.py, and 876 searches of the
-    bench sequences; docs/decisions.md, "The planner's tick")."""
+def _edges(n0: int, n1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every directed edge of the 8-connected n0 x n1 grid, (sources, targets, lengths in cells,
+    and the CSR row pointer of that layout), by source then target: both directions of each
+    _NEIGHBOURS edge, so a directed search needs no transpose, which scipy's undirected one built
+    at every call (the search took 1.9 ms, then 1.4; the same paths and totals, bit for bit:
+    tests/test_local_planner.py, and 876 searches of the bench sequences; docs/decisions.md,
+    "The planner's tick")."""
     index = np.arange(n0 * n1).reshape(n0, n1)
     sources, targets, lengths = [], [], []
     for di, dj, length in _NEIGHBOURS:
@@ -313,7 +319,9 @@ def _edges(n0: int, n1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         lengths += [np.full(a.size, length)] * 2
     sources, targets, lengths = (np.concatenate(x) for x in (sources, targets, lengths))
     order = np.lexsort((targets, sources))
-    edges = sources[order], targets[order], lengths[order]
+    sources, targets, lengths = sources[order], targets[order], lengths[order]
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(sources, minlength=n0 * n1))])
+    edges = sources, targets, lengths, indptr
     for array in edges:
         array.flags.writeable = False  # shared by every search on this grid size
     return edges
@@ -359,8 +367,8 @@ class LocalPlanner:
         cost = self._cost(clearance)
         if s.planner_right_bias > 0:  # the right-hand rule in the search: passing on the left costs more
             direction = (goal - robot) / max(float(np.hypot(*(goal - robot))), 1e-9)
-            centres = self._centres  # (n, n, 2), made once: it is a property
-            offset = direction[0] * (centres[..., 1] - robot[1]) - direction[1] * (centres[..., 0] - robot[0])
+            x, y = self._centre_coordinates()
+            offset = direction[0] * (y[None, :] - robot[1]) - direction[1] * (x[:, None] - robot[0])
             cost += s.planner_right_bias * np.clip(offset / 0.5, 0.0, 1.0)
         start = tuple(int(c) for c in grid.cell_of(robot[None])[0])
         if not grid.inside(np.array(start)):
@@ -383,12 +391,11 @@ class LocalPlanner:
         self._path = path
         return Plan(self._subgoal(robot, path, clearance), path, False)
 
-    @property
-    def _centres(self) -> np.ndarray:
-        """(n, n, 2) odometry-frame centres of the window's cells."""
-        n = self.grid.n
-        ii, jj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-        return self.grid.centre_of(np.stack([ii, jj], axis=-1))
+    def _centre_coordinates(self) -> tuple[np.ndarray, np.ndarray]:
+        """Odometry-frame x of the window's cell centres by i, and y by j (centre_of per axis)."""
+        cells = np.arange(self.grid.n, dtype=np.float64)
+        origin = self.grid.origin_index
+        return (cells + origin[0] + 0.5) * self.grid.res, (cells + origin[1] + 0.5) * self.grid.res
 
     def _cost(self, clearance: np.ndarray) -> np.ndarray:
         s = self.s
