@@ -149,8 +149,11 @@ def run_config(settings: ControllerSettings, sequence: Sequence, learner_process
             p0, c0, t0 = time.process_time(), time.thread_time(), time.perf_counter()
             result = controller.step(scan, pose, t=pose.stamp)
             c1, t1 = time.thread_time(), time.perf_counter()
+            plan_ms = controller.plan_ms
             controller.learn()
             c2, t2, p2 = time.thread_time(), time.perf_counter(), time.process_time()
+            # with planner_after_command the planner runs in learn(): its time is not the update's
+            learn_plan_ms, learn_plan_cpu_ms = controller.plan_ms, controller.plan_cpu_ms
             learner_cpu_ms = controller.barrier_source.take_process_cpu_ms()  # this step's update, in a process
             d = result.diagnostics
             if not all(map(math.isfinite, result.command)):
@@ -158,13 +161,14 @@ def run_config(settings: ControllerSettings, sequence: Sequence, learner_process
             if settings.train_before_solve:
                 update_ms, sample_ms, train_ms = d.sample_ms + d.train_ms, d.sample_ms, d.train_ms
             else:
-                update_ms, (_, sample_ms, train_ms) = 1000 * (t2 - t1), controller.barrier_source.last_update
+                update_ms = 1000 * (t2 - t1) - learn_plan_ms
+                _, sample_ms, train_ms = controller.barrier_source.last_update
             if d.phase == "navigating":
                 navigating += 1
                 control.append(1000 * (t1 - t0))
                 control_cpu.append(1000 * (c1 - c0))
                 solve.append(d.solve_ms)
-                planner.append(controller.plan_ms)  # the grid and the search run every planner_period steps
+                planner.append(plan_ms + learn_plan_ms)  # the grid and the search run every planner_period steps
                 tracker.append(controller.track_ms)
                 monitor.append(controller.monitor.last_ms)
                 tracked += bool(result.tracks)  # the scene is static: every moving track is a false one
@@ -178,7 +182,7 @@ def run_config(settings: ControllerSettings, sequence: Sequence, learner_process
                 untrusted += not d.barrier_trusted
                 false_safe.append(d.false_safe_rate)
             update.append(update_ms)
-            update_cpu.append(1000 * (c1 - c0) if settings.train_before_solve else 1000 * (c2 - c1))
+            update_cpu.append(1000 * (c1 - c0) if settings.train_before_solve else 1000 * (c2 - c1) - learn_plan_cpu_ms)
             sample.append(sample_ms)
             train.append(train_ms)
             fallbacks, failures = d.fallbacks_total, d.solver_failures_total

@@ -105,7 +105,7 @@ class Controller:
         self._sent_slots = max(8, math.ceil((self.settings.command_latency + 0.5) / self.settings.nmpc.dt) + 2)
         self._pending: tuple[Scan, Pose] | None = None  # the scan `learn` trains on
         self._plan_pending: tuple[Scan, Pose] | None = None  # the scan `learn` plans on (planner_after_command)
-        self.plan_ms = 0.0  # wall time of the last local planner call, ms
+        self.plan_ms = 0.0  # the local planner's wall time in the last step() or learn() call, ms
         self.plan_cpu_ms = 0.0  # and its thread CPU time
         self.track_ms = 0.0  # wall time of the last tracker update, ms
         if goal is not None:
@@ -155,6 +155,7 @@ class Controller:
     def learn(self) -> None:
         """Train on the scan of the last `step` (no-op if already done); with planner_after_command,
         plan on that scan first. Call it after publishing that step's command."""
+        self.plan_ms = self.plan_cpu_ms = 0.0
         self._plan_after_command()
         self._learn_pending(wait_if_old_at=self._next_t)
 
@@ -197,6 +198,7 @@ class Controller:
         learned first.
         """
         t_start = time.perf_counter()
+        self.plan_ms = self.plan_cpu_ms = 0.0
         check_finite_pose(pose)
         scan_pose = sensor_pose(scan_pose or pose, self.settings.lidar_offset)
         t = scan.stamp if t is None else t
@@ -354,8 +356,8 @@ class Controller:
         """The local planner's step on this scan: the subgoal and path the solve steers by."""
         t_plan, c_plan = time.perf_counter(), time.thread_time()
         planned = self.planner.step(scan, pose, self.goal)
-        self.plan_ms = 1000 * (time.perf_counter() - t_plan)
-        self.plan_cpu_ms = 1000 * (time.thread_time() - c_plan)
+        self.plan_ms += 1000 * (time.perf_counter() - t_plan)
+        self.plan_cpu_ms += 1000 * (time.thread_time() - c_plan)
         self.subgoal = None if planned.subgoal is None else (float(planned.subgoal[0]), float(planned.subgoal[1]))
         self.local_path = planned.path
 
