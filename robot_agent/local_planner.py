@@ -490,62 +490,76 @@ class LocalPlanner:
         (the planner_lethal pass of _subgoal), aim into the post's barrier and stand there for 21 s
         (robust doorway/000/p0 with optimizer "lm"; tests/data/doorway_post_grid.npz)."""
         keep = self.s.planner_sight if keep is None else keep
-        a, b = np.asarray(a, dtype=np.float64), _within(a, np.asarray(b, dtype=np.float64), _FAR)
-        length = math.dist(a, b)
-        count = max(2, int(math.ceil(length / (0.5 * self.grid.res))) + 1)
+        res, n, origin = self.grid.res, self.grid.n, self.grid.origin_index
+        # a and b as floats: the same arithmetic as on arrays, without numpy's per-call cost
+        ax, ay = float(a[0]), float(a[1])
+        bx, by = _within(ax, ay, float(b[0]), float(b[1]), _FAR)
+        count = max(2, int(math.ceil(math.dist((ax, ay), (bx, by)) / (0.5 * res))) + 1)
         # The samples a + k / (count - 1) * (b - a) that fall in the window, and only those: a goal
         # 1e6 m away must not make 2e7 points (outside the window nothing is known: free).
-        span = _clip_to_box(a, b, self.grid.origin, self.grid.origin + self.grid.n * self.grid.res)
+        lo = (float(origin[0]) * res, float(origin[1]) * res)
+        span = _clip_to_box(ax, ay, bx, by, lo, (lo[0] + n * res, lo[1] + n * res))
         if span is None:
             return True
         k = np.arange(math.floor(span[0] * (count - 1)), math.ceil(span[1] * (count - 1)) + 1)
-        points = a + (k * (1.0 / (count - 1)))[:, None] * (b - a)
+        a_xy = np.array([ax, ay])
+        points = a_xy + (k * (1.0 / (count - 1)))[:, None] * (np.array([bx, by]) - a_xy)
         floor = np.where(
-            np.hypot(*(points - a).T) > keep,
+            np.hypot(*(points - a_xy).T) > keep,
             keep,
-            min(keep, self.s.planner_lethal, self._clearance_at(a, clearance) - _HALF_CELL * self.grid.res),
+            min(keep, self.s.planner_lethal, self._clearance_at(ax, ay, clearance) - _HALF_CELL * res),
         )
         cells = self.grid.cell_of(points)
-        inside = self.grid.inside(cells)
+        inside = ((cells >= 0) & (cells < n)).all(axis=1)
         cells, floor = cells[inside], floor[inside]
-        return bool(np.all(clearance[cells[:, 0], cells[:, 1]] >= floor)) if len(cells) else True
+        return bool((clearance[cells[:, 0], cells[:, 1]] >= floor).all()) if len(cells) else True
 
-    def _clearance_at(self, point: np.ndarray, clearance: np.ndarray) -> float:
+    def _clearance_at(self, x: float, y: float, clearance: np.ndarray) -> float:
         """The grid's clearance at a point; inf outside the window (nothing known there)."""
-        cell = self.grid.cell_of(point[None])[0]
-        return float(clearance[cell[0], cell[1]]) if self.grid.inside(cell) else math.inf
+        i = _cell_index_of(x, self.grid.res) - int(self.grid.origin_index[0])
+        j = _cell_index_of(y, self.grid.res) - int(self.grid.origin_index[1])
+        n = self.grid.n
+        return float(clearance[i, j]) if 0 <= i < n and 0 <= j < n else math.inf
 
 
 _HALF_CELL = 0.5 * math.sqrt(2.0)  # cells: half a cell's diagonal, the grid clearance's resolution
 _FAR = 1e6  # m: a line's far end beyond this is brought in along the line (its cells in the window are the same)
 
 
-def _within(a: np.ndarray, b: np.ndarray, far: float) -> np.ndarray:
+def _cell_index_of(coordinate: float, res: float) -> int:
+    """_cell_index of one coordinate, a finite float: floor(coordinate / res), clipped the same."""
+    return math.floor(min(max(coordinate / res, -_CELL_LIMIT), _CELL_LIMIT))
+
+
+def _within(ax: float, ay: float, bx: float, by: float, far: float) -> tuple[float, float]:
     """b, or the point `far` from a toward b if b is farther (no overflow for any finite a, b)."""
-    half = b / 2 - a / 2  # (b - a) / 2 cannot overflow
-    scale = float(np.max(np.abs(half)))
+    hx, hy = bx / 2 - ax / 2, by / 2 - ay / 2  # (b - a) / 2 cannot overflow
+    scale = max(abs(hx), abs(hy))
     if 2 * scale <= far:
-        return b
-    direction = half / scale
-    return a + direction / float(np.hypot(*direction)) * far
+        return bx, by
+    dx, dy = hx / scale, hy / scale
+    norm = float(np.hypot(dx, dy))
+    return ax + dx / norm * far, ay + dy / norm * far
 
 
-def _clip_to_box(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[float, float] | None:
+def _clip_to_box(
+    ax: float, ay: float, bx: float, by: float, lo: tuple[float, float], hi: tuple[float, float]
+) -> tuple[float, float] | None:
     """Parameters t0 <= t1 in [0, 1] of the part of segment a-b inside the box lo..hi (Liang-Barsky),
-    widened by about 1 m so rounding never drops a border sample; None if the segment misses the box."""
-    d = b - a
+    widened by about 1 m so rounding never drops a border sample; None if the segment misses the box.
+    Python floats: a division's overflow is +-inf, a valid bound here."""
+    a, d = (ax, ay), (bx - ax, by - ay)
     t0, t1 = 0.0, 1.0
     for k in range(2):
         if d[k] == 0.0:
             if not lo[k] <= a[k] <= hi[k]:
                 return None
             continue
-        with np.errstate(over="ignore"):  # +-inf is a valid bound here
-            u0, u1 = sorted(((lo[k] - a[k]) / d[k], (hi[k] - a[k]) / d[k]))
+        u0, u1 = sorted(((lo[k] - a[k]) / d[k], (hi[k] - a[k]) / d[k]))
         t0, t1 = max(t0, u0), min(t1, u1)
         if t0 > t1:
             return None
-    margin = 1.0 / max(float(np.hypot(*d)), 1e-12)  # about 1 m of slack along the segment
+    margin = 1.0 / max(float(np.hypot(d[0], d[1])), 1e-12)  # about 1 m of slack along the segment
     return max(0.0, t0 - margin), min(1.0, t1 + margin)
 
 
