@@ -327,6 +327,25 @@ def _edges(n0: int, n1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nda
     return edges
 
 
+@lru_cache(maxsize=4)
+def _border_cells(n: int) -> np.ndarray:
+    """The cells on the border of an n x n window, each once, sorted (read-only: shared)."""
+    edge = np.arange(n)
+    cells = np.unique(
+        np.vstack(
+            [
+                np.column_stack([edge, np.zeros(n, int)]),
+                np.column_stack([edge, np.full(n, n - 1)]),
+                np.column_stack([np.zeros(n, int), edge]),
+                np.column_stack([np.full(n, n - 1), edge]),
+            ]
+        ),
+        axis=0,
+    )
+    cells.flags.writeable = False
+    return cells
+
+
 class LocalPlanner:
     """The grid, the search and the subgoal with hysteresis; `step(scan, pose, goal) -> Plan`."""
 
@@ -417,18 +436,7 @@ class LocalPlanner:
             )
             cells = np.column_stack([ii.ravel(), jj.ravel()])
         else:
-            edge = np.arange(n)
-            cells = np.unique(
-                np.vstack(
-                    [
-                        np.column_stack([edge, np.zeros(n, int)]),
-                        np.column_stack([edge, np.full(n, n - 1)]),
-                        np.column_stack([np.zeros(n, int), edge]),
-                        np.column_stack([np.full(n, n - 1), edge]),
-                    ]
-                ),
-                axis=0,
-            )
+            cells = _border_cells(n)
         cells = cells[grid.inside(cells)]
         cells = cells[np.isfinite(cost[cells[:, 0], cells[:, 1]])]
         extra = np.hypot(*(grid.centre_of(cells) - goal).T) if len(cells) else np.zeros(0)
