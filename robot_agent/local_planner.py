@@ -151,7 +151,7 @@ class OccupancyGrid:
         return (np.asarray(cells, dtype=np.float64) + self.origin_index + 0.5) * self.res
 
     def inside(self, cells: np.ndarray) -> np.ndarray:
-        return np.all((cells >= 0) & (cells < self.n), axis=-1)
+        return ((cells >= 0) & (cells < self.n)).all(axis=-1)  # the method: no np.all wrapper per call
 
     def recentre(self, x: float, y: float) -> None:
         """Shift the window (whole cells, forgetting what falls out) so (x, y) is near its centre."""
@@ -518,7 +518,7 @@ class LocalPlanner:
             min(keep, self.s.planner_lethal, self._clearance_at(ax, ay, clearance) - _HALF_CELL * res),
         )
         cells = self.grid.cell_of(points)
-        inside = ((cells >= 0) & (cells < n)).all(axis=1)
+        inside = self.grid.inside(cells)
         cells, floor = cells[inside], floor[inside]
         return bool((clearance[cells[:, 0], cells[:, 1]] >= floor).all()) if len(cells) else True
 
