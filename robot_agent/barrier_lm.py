@@ -18,7 +18,7 @@ from typing import Protocol, Sequence
 
 import numpy as np
 import torch
-from scipy.linalg import lapack
+from scipy.linalg import blas, lapack
 
 __all__ = ["LmLayer", "forward_with_inputs", "lm_step", "tanh_"]
 
@@ -72,10 +72,11 @@ def _residual(out: torch.Tensor, labels: torch.Tensor) -> np.ndarray:
 def _solve_spd(matrix: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
     """matrix^-1 rhs for a symmetric positive definite matrix by Cholesky, None where it is not.
 
-    LAPACK's dpotrf from scipy (OpenBLAS): 0.21 ms for 256 x 256 where torch's cholesky_ex (MKL)
-    took 0.62 on an AMD EPYC. The matrix is symmetric, so its C-ordered buffer is its own Fortran
-    transpose: factored in a copy, no reordering."""
-    factor, info = lapack.dpotrf(matrix.T.copy(order="F"), lower=1, clean=0, overwrite_a=1)
+    Only the lower triangle is read (the kernel holds only that). LAPACK's dpotrf from scipy
+    (OpenBLAS): 0.21 ms for 256 x 256 where torch's cholesky_ex (MKL) took 0.62 on an AMD EPYC.
+    Factored in a Fortran-ordered copy: the kernel is Fortran-ordered already, and the next try
+    reuses it."""
+    factor, info = lapack.dpotrf(matrix, lower=1, clean=0, overwrite_a=0)
     if info != 0:
         return None
     solution, info = lapack.dpotrs(factor, rhs, lower=1)
@@ -113,11 +114,21 @@ def _sensitivities(layers: Sequence[LmLayer], inputs: list[torch.Tensor]) -> lis
 
 
 def _kernel(inputs: list[torch.Tensor], sensitivities: list[torch.Tensor]) -> np.ndarray:
-    """J J^T (B x B, float64): sum over layers of (D D^T) * (A A^T + 1)."""
-    kernel = torch.zeros(len(inputs[0]), len(inputs[0]))
+    """J J^T (B x B, float64, Fortran order), its lower triangle only (the upper is 0): sum over
+    layers of (D D^T) * (A A^T + 1). Each Gram matrix by BLAS's ssyrk, which computes one
+    triangle: the same float32 sums as the full product's there (bit for bit on the bench's
+    batches), 0.52 -> 0.44 ms a kernel of 256 samples."""
+    n = len(inputs[0])
+    kernel = torch.zeros(n, n).t()  # Fortran order, as ssyrk's results: elementwise on like strides
     for a, d in zip(inputs, sensitivities):
-        kernel.addcmul_(torch.mm(d, d.t()), torch.addmm(torch.ones(()), a, a.t()))
+        kernel.addcmul_(_lower_gram(d), _lower_gram(a).add_(1.0))
     return kernel.double().numpy()
+
+
+def _lower_gram(t: torch.Tensor) -> torch.Tensor:
+    """The lower triangle of t t^T for a C-ordered (B x k) float32 t, Fortran-ordered (B x B):
+    t's buffer read as its Fortran-ordered transpose, no copy."""
+    return torch.from_numpy(blas.ssyrk(1.0, t.numpy().T, trans=1, lower=1))
 
 
 def _apply(

@@ -23,7 +23,8 @@ def squared_error(learner, x, labels):
 
 
 def test_the_kernel_is_the_jacobian_times_its_transpose():
-    """J J^T from the layers' Gram matrices equals the one from autograd's Jacobian of the outputs."""
+    """J J^T's lower triangle from the layers' Gram matrices equals the one from autograd's Jacobian
+    of the outputs; the upper triangle, which the Cholesky factor never reads, is left 0."""
     torch.manual_seed(0)
     learner = BarrierLearner(BarrierSettings())
     x = torch.rand(40, 2) * 2 - 1
@@ -36,7 +37,8 @@ def test_the_kernel_is_the_jacobian_times_its_transpose():
         torch.cat([g.reshape(-1) for g in torch.autograd.grad(out[i], params, retain_graph=True)]) for i in range(40)
     ]
     jacobian = torch.stack(rows).double()
-    np.testing.assert_allclose(kernel, (jacobian @ jacobian.T).numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(kernel, np.tril((jacobian @ jacobian.T).numpy()), rtol=1e-4, atol=1e-5)
+    assert kernel.flags.f_contiguous and not np.triu(kernel, 1).any()
 
 
 def test_the_damped_system_is_solved_by_cholesky_and_an_indefinite_one_is_refused():
@@ -47,6 +49,7 @@ def test_the_damped_system_is_solved_by_cholesky_and_an_indefinite_one_is_refuse
     before = matrix.copy()
     barrier_lm._solve_spd(matrix, rhs)
     np.testing.assert_array_equal(matrix, before)  # the kernel is reused by the next try
+    np.testing.assert_array_equal(barrier_lm._solve_spd(np.tril(matrix), rhs), barrier_lm._solve_spd(matrix, rhs))
     matrix[0, 0] = -1.0
     assert barrier_lm._solve_spd(matrix, rhs) is None
 
