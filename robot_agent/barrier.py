@@ -4,8 +4,9 @@ Sign convention: h >= 0 safe, h < 0 unsafe (labels from robot_agent.sampling).
 
 Decisions (the measurements behind them: docs/decisions.md, "Barrier learner"):
 - The paper's network (2-32-32-16-16-8-1, tanh, linear output), float32, warm-started across
-  calls: one learner per agent, `update` once per scan. Levenberg-Marquardt steps by default (2 an
-  update, robot_agent.barrier_lm); the paper's Adam (lr 0.01) is `optimizer = "adam"`.
+  calls: one learner per agent, `update` once per scan. Levenberg-Marquardt steps by default (at
+  most 2 an update, robot_agent.barrier_lm; the second only where the first leaves the barrier
+  untrusted: `lm_second_step`); the paper's Adam (lr 0.01) is `optimizer = "adam"`.
 - "minibatch" (default): an update's steps (Levenberg-Marquardt's, or `epochs` Adam steps of
   batch_size) draw their samples from the newest `replay_scans` scans; "full" is the paper's
   (full-batch steps on the newest scan).
@@ -41,9 +42,10 @@ _INITIAL_DAMPING = 0.1
 #: Samples per Levenberg-Marquardt step: a step solves a system this size (its cost grows with
 #: the cube; 512 took a step 2-3x longer, 128 trusted fewer updates: docs/decisions.md).
 _LM_BATCH_SIZE = 256
-#: Levenberg-Marquardt steps per update once ready: each costs about what 5 Adam steps of 512
-#: samples cost; 2 fit as well as 20 Adam steps, and 3 (tighter still) lost doorways in the robust
-#: suite (docs/decisions.md, "Levenberg-Marquardt on 25 samples a ray").
+#: Levenberg-Marquardt steps per update once ready (at most, with lm_second_step "untrusted"):
+#: each costs about what 5 Adam steps of 512 samples cost; 2 fit as well as 20 Adam steps, and 3
+#: (tighter still) lost doorways in the robust suite (docs/decisions.md, "Levenberg-Marquardt on
+#: 25 samples a ray").
 _LM_STEPS = 2
 #: Levenberg-Marquardt steps per start-up update (ready came after 7-8 updates on the bench).
 _LM_STARTUP_STEPS = 5
@@ -134,11 +136,9 @@ class BarrierLearner:
         else:
             self._recenter(samples.origin)  # only before training: a skip keeps the weights as exported
             self._skipped_streak = 0
-            epochs = self._steps()
-            self._train(epochs)
-            self.epochs_total += epochs
+            stats = self._train_and_judge(samples)
+            self.epochs_total += stats.epochs
             self.trained_stamp = self._stamp
-            stats = self._judge(samples, epochs)
         self.trusted = stats.trusted
         self._trusted_streak = self._trusted_streak + 1 if stats.trusted else 0
         if not self.ready and self._trusted_streak >= s.ready_after:
@@ -182,6 +182,21 @@ class BarrierLearner:
         with torch.no_grad():
             x = self._inputs(torch.as_tensor(points, dtype=torch.float32))
             return forward_with_inputs(self._layers, x)[0][:, 0].double().numpy()
+
+    def _train_and_judge(self, samples: Samples) -> TrainStats:
+        """Train on the replay and judge the result on the new scan. A ready Levenberg-Marquardt
+        barrier with lm_second_step "untrusted" is judged after its first step and takes the second
+        (on a batch of its own, judged again) only if the first left it untrusted."""
+        epochs = self._steps()
+        if self.settings.optimizer == "lm" and self.ready and self.settings.lm_second_step == "untrusted":
+            self._train(1)
+            stats = self._judge(samples, 1)
+            if stats.trusted or epochs == 1:
+                return stats
+            self._train(epochs - 1)
+        else:
+            self._train(epochs)
+        return self._judge(samples, epochs)
 
     def _steps(self) -> int:
         """Optimizer steps of the next training update: start-up's or a ready barrier's."""

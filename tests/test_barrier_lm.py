@@ -123,10 +123,51 @@ def test_the_lm_learner_ends_start_up_trusted_in_fewer_updates_than_adam():
     face = CENTER - RADIUS * toward
     assert np.all(learner.value(np.array([face, face + 0.05 * toward])) < 0)
     assert np.all(learner.value(np.array([[POSE.x, POSE.y], [0.0, 0.5], [0.5, 1.2]])) > 0)
-    # once ready an update takes 3 steps
+
+
+def ready_learner(**settings):
+    """An "lm" learner past start-up on circle_scan(POSE), without the fit check (every update trains),
+    and the samples of a scan 5 cm further on."""
+    samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
+    learner = BarrierLearner(BarrierSettings(fit_check=False, **settings))
+    for _ in range(20):
+        learner.update(samples, stamp=POSE.stamp)
+        if learner.ready:
+            break
+    assert learner.ready
     moved = POSE.__class__(POSE.x + 0.05, POSE.y, POSE.theta, stamp=POSE.stamp + 0.2)
-    stats = BarrierLearner.update(learner, sample_scan(circle_scan(moved), moved, SamplingSettings()))
-    assert stats.epochs in (0, 3)
+    return learner, sample_scan(circle_scan(moved), moved, SamplingSettings())
+
+
+def judged(learner):
+    """A list that gets the epochs of each of the learner's judgements."""
+    calls, judge = [], learner._judge
+    learner._judge = lambda samples, epochs: calls.append(epochs) or judge(samples, epochs)
+    return calls
+
+
+def test_a_ready_update_whose_first_step_leaves_it_trusted_takes_no_second():
+    learner, moved = ready_learner()
+    calls = judged(learner)
+    stats = learner.update(moved)
+    assert stats.trusted and stats.epochs == 1 and calls == [1]
+
+
+def test_a_ready_update_left_untrusted_by_its_first_step_takes_the_second_and_is_judged_again():
+    """A circle appears where free space was, and no false safe is allowed: one step leaves some."""
+    learner, _ = ready_learner()
+    learner.settings = BarrierSettings(fit_check=False, max_false_safe_rate=0.0, max_false_safe_rate_near=0.0)
+    calls = judged(learner)
+    weights = learner.net.flat_weights()
+    stats = learner.update(sample_scan(circle_scan(POSE, center=np.array([0.5, 1.0]), radius=0.15), POSE))
+    assert calls == [1, 2] and stats.epochs == 2 and learner.epochs_total >= 2
+    assert not np.array_equal(learner.net.flat_weights(), weights)
+
+
+def test_always_takes_both_steps_and_judges_once():
+    learner, moved = ready_learner(lm_second_step="always")
+    calls = judged(learner)
+    assert learner.update(moved).epochs == 2 and calls == [2]
 
 
 def test_lm_updates_are_reproducible_with_a_seed():
