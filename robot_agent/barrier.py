@@ -4,9 +4,11 @@ Sign convention: h >= 0 safe, h < 0 unsafe (labels from robot_agent.sampling).
 
 Decisions (the measurements behind them: docs/decisions.md, "Barrier learner"):
 - The paper's network (2-32-32-16-16-8-1, tanh, linear output), float32, warm-started across
-  calls: one learner per agent, `update` once per scan. Levenberg-Marquardt steps by default (at
-  most 2 an update, robot_agent.barrier_lm; the second only where the first leaves the barrier
-  untrusted: `lm_second_step`); the paper's Adam (lr 0.01) is `optimizer = "adam"`.
+  calls: one learner per agent, `update` once per scan. Levenberg-Marquardt steps by default
+  (robot_agent.barrier_lm): once ready, the update is judged after its first step and takes a
+  second only where the first leaves the barrier untrusted (fewer untrusted steps than two always,
+  and most updates take one: docs/decisions.md, "One Levenberg-Marquardt step where it is
+  enough"); the paper's Adam (lr 0.01) is `optimizer = "adam"`.
 - "minibatch" (default): an update's steps (Levenberg-Marquardt's, or `epochs` Adam steps of
   batch_size) draw their samples from the newest `replay_scans` scans; "full" is the paper's
   (full-batch steps on the newest scan).
@@ -42,7 +44,8 @@ _INITIAL_DAMPING = 0.1
 #: Samples per Levenberg-Marquardt step: a step solves a system this size (its cost grows with
 #: the cube; 512 took a step 2-3x longer, 128 trusted fewer updates: docs/decisions.md).
 _LM_BATCH_SIZE = 256
-#: Levenberg-Marquardt steps per update once ready (at most, with lm_second_step "untrusted"):
+#: Levenberg-Marquardt steps per update once ready, at most (the second only where the first left
+#: the barrier untrusted):
 #: each costs about what 5 Adam steps of 512 samples cost; 2 fit as well as 20 Adam steps, and 3
 #: (tighter still) lost doorways in the robust suite (docs/decisions.md, "Levenberg-Marquardt on
 #: 25 samples a ray").
@@ -185,10 +188,10 @@ class BarrierLearner:
 
     def _train_and_judge(self, samples: Samples) -> TrainStats:
         """Train on the replay and judge the result on the new scan. A ready Levenberg-Marquardt
-        barrier with lm_second_step "untrusted" is judged after its first step and takes the second
-        (on a batch of its own, judged again) only if the first left it untrusted."""
+        barrier is judged after its first step and takes the second (on a batch of its own, judged
+        again) only if the first left it untrusted."""
         epochs = self._steps()
-        if self.settings.optimizer == "lm" and self.ready and self.settings.lm_second_step == "untrusted":
+        if self.settings.optimizer == "lm" and self.ready:
             self._train(1)
             stats = self._judge(samples, 1)
             if stats.trusted or epochs == 1:

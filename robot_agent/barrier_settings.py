@@ -10,11 +10,10 @@ from typing import Literal
 
 from robot_agent.barrier_export import PAPER_LAYER_SIZES, n_weights
 
-__all__ = ["BarrierSettings", "Batching", "Optimizer", "SecondStep", "TrainStats"]
+__all__ = ["BarrierSettings", "Batching", "Optimizer", "TrainStats"]
 
 Batching = Literal["minibatch", "full"]
 Optimizer = Literal["adam", "lm"]
-SecondStep = Literal["always", "untrusted"]
 
 
 @dataclass(frozen=True)
@@ -37,13 +36,8 @@ class BarrierSettings:
     """Samples per Adam step in "minibatch" mode."""
     optimizer: Optimizer = "lm"
     """Training steps: Levenberg-Marquardt, or Adam.
-    "lm": 2 Levenberg-Marquardt steps of 256 samples (5 in start-up; robot_agent.barrier_lm);
+    "lm": Levenberg-Marquardt steps of 256 samples, 5 in start-up, then 1 or 2 (robot_agent.barrier);
     "adam": epochs steps of batch_size samples (the paper's optimizer)."""
-    lm_second_step: SecondStep = "untrusted"
-    """When a ready barrier's update takes its second Levenberg-Marquardt step.
-    "untrusted": the first step is judged on the new scan, and the second taken only if it left the
-    barrier untrusted (then judged again); "always": both steps, one judgement (before 2026-12-25).
-    Fewer untrusted steps and a cheaper update at a scan every tick (docs/decisions.md)."""
     replay_scans: int = 4
     """Newest scans minibatches are drawn from.
     "minibatch" samples come from this many of the newest scans (1: the newest only)."""
@@ -103,8 +97,6 @@ class BarrierSettings:
             raise ValueError(f"batching must be 'minibatch' or 'full', got {self.batching!r}")
         if self.optimizer not in ("adam", "lm"):
             raise ValueError(f"optimizer must be 'adam' or 'lm', got {self.optimizer!r}")
-        if self.lm_second_step not in ("always", "untrusted"):
-            raise ValueError(f"lm_second_step must be 'always' or 'untrusted', got {self.lm_second_step!r}")
         counts = (
             self.epochs,
             self.batch_size,

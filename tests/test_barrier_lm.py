@@ -125,11 +125,11 @@ def test_the_lm_learner_ends_start_up_trusted_in_fewer_updates_than_adam():
     assert np.all(learner.value(np.array([[POSE.x, POSE.y], [0.0, 0.5], [0.5, 1.2]])) > 0)
 
 
-def ready_learner(**settings):
+def ready_learner():
     """An "lm" learner past start-up on circle_scan(POSE), without the fit check (every update trains),
     and the samples of a scan 5 cm further on."""
     samples = sample_scan(circle_scan(POSE), POSE, SamplingSettings())
-    learner = BarrierLearner(BarrierSettings(fit_check=False, **settings))
+    learner = BarrierLearner(BarrierSettings(fit_check=False))
     for _ in range(20):
         learner.update(samples, stamp=POSE.stamp)
         if learner.ready:
@@ -162,12 +162,6 @@ def test_a_ready_update_left_untrusted_by_its_first_step_takes_the_second_and_is
     stats = learner.update(sample_scan(circle_scan(POSE, center=np.array([0.5, 1.0]), radius=0.15), POSE))
     assert calls == [1, 2] and stats.epochs == 2 and learner.epochs_total >= 2
     assert not np.array_equal(learner.net.flat_weights(), weights)
-
-
-def test_always_takes_both_steps_and_judges_once():
-    learner, moved = ready_learner(lm_second_step="always")
-    calls = judged(learner)
-    assert learner.update(moved).epochs == 2 and calls == [2]
 
 
 def test_lm_updates_are_reproducible_with_a_seed():
