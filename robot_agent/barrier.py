@@ -45,10 +45,9 @@ _INITIAL_DAMPING = 0.1
 #: the cube; 512 took a step 2-3x longer, 128 trusted fewer updates: docs/decisions.md).
 _LM_BATCH_SIZE = 256
 #: Levenberg-Marquardt steps per update once ready, at most (the second only where the first left
-#: the barrier untrusted):
-#: each costs about what 5 Adam steps of 512 samples cost; 2 fit as well as 20 Adam steps, and 3
-#: (tighter still) lost doorways in the robust suite (docs/decisions.md, "Levenberg-Marquardt on
-#: 25 samples a ray").
+#: the barrier untrusted). Each costs about what 5 Adam steps of 512 samples cost; 2 fit as well
+#: as 20 Adam steps, and 3 (tighter still) lost doorways in the robust suite (docs/decisions.md,
+#: "Levenberg-Marquardt on 25 samples a ray").
 _LM_STEPS = 2
 #: Levenberg-Marquardt steps per start-up update (ready came after 7-8 updates on the bench).
 _LM_STARTUP_STEPS = 5
