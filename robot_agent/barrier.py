@@ -189,15 +189,15 @@ class BarrierLearner:
         """Train on the replay and judge the result on the new scan. A ready Levenberg-Marquardt
         barrier is judged after its first step and takes the second (on a batch of its own, judged
         again) only if the first left it untrusted."""
-        epochs = self._steps()
         if self.settings.optimizer == "lm" and self.ready:
             self._train(1)
             stats = self._judge(samples, 1)
-            if stats.trusted or epochs == 1:
+            if stats.trusted:
                 return stats
-            self._train(epochs - 1)
-        else:
-            self._train(epochs)
+            self._train(_LM_STEPS - 1)
+            return self._judge(samples, _LM_STEPS)
+        epochs = self._steps()
+        self._train(epochs)
         return self._judge(samples, epochs)
 
     def _steps(self) -> int:
