@@ -153,7 +153,7 @@ class BarrierLearner:
     def assess(self, samples: Samples) -> TrainStats:
         """Judge the current network on samples without training it (epochs = 0)."""
         start = time.perf_counter()
-        stats = self._judge(samples, 0)
+        stats = self._judge(self._judged_samples(samples), 0)
         return TrainStats(**{**stats.__dict__, "train_ms": (time.perf_counter() - start) * 1e3})
 
     def snapshot(self) -> BarrierSnapshot:
@@ -188,17 +188,18 @@ class BarrierLearner:
     def _train_and_judge(self, samples: Samples) -> TrainStats:
         """Train on the replay and judge the result on the new scan. A ready Levenberg-Marquardt
         barrier is judged after its first step and takes the second (on a batch of its own, judged
-        again) only if the first left it untrusted."""
+        again on the same samples) only if the first left it untrusted."""
+        judged = self._judged_samples(samples)
         if self.settings.optimizer == "lm" and self.ready:
             self._train(1)
-            stats = self._judge(samples, 1)
+            stats = self._judge(judged, 1)
             if stats.trusted:
                 return stats
             self._train(_LM_STEPS - 1)
-            return self._judge(samples, _LM_STEPS)
+            return self._judge(judged, _LM_STEPS)
         epochs = self._steps()
         self._train(epochs)
-        return self._judge(samples, epochs)
+        return self._judge(judged, epochs)
 
     def _steps(self) -> int:
         """Optimizer steps of the next training update: start-up's or a ready barrier's."""
@@ -326,21 +327,30 @@ class BarrierLearner:
             for step in range(steps):
                 self._damping = lm_step(self._layers, inputs[step], batches[step][:, 2], self._damping)
 
-    def _judge(self, samples: Samples, epochs: int) -> TrainStats:
+    def _judged_samples(self, samples: Samples) -> _JudgedSamples:
+        """The samples of the new scan an update is judged on, chosen once however often it is judged."""
         s = self.settings
         idx, share = self._eval_indices(samples)
         labels = samples.labels[idx]
-        h = self._h(samples.points[idx])
-        unsafe = labels < 0
-        near = samples.distances[idx] <= s.near_radius
-        deep = labels < -s.trust_margin
+        return _JudgedSamples(
+            points=samples.points[idx],
+            labels=labels,
+            share=share,
+            unsafe=labels < 0,
+            deep=labels < -s.trust_margin,
+            near=samples.distances[idx] <= s.near_radius,
+        )
+
+    def _judge(self, judged: _JudgedSamples, epochs: int) -> TrainStats:
+        s = self.settings
+        h, labels, near, deep = self._h(judged.points), judged.labels, judged.near, judged.deep
         deep_fsr = _false_safe_rate(h, deep)
         deep_fsr_near = _false_safe_rate(h[near], deep[near])
         return TrainStats(
-            loss=float(np.average((h - labels) ** 2, weights=share)),
-            accuracy=float(np.average((h >= 0) == (labels >= 0), weights=share)),
-            false_safe_rate=_false_safe_rate(h, unsafe),
-            false_safe_rate_near=_false_safe_rate(h[near], unsafe[near]),
+            loss=float(np.average((h - labels) ** 2, weights=judged.share)),
+            accuracy=float(np.average((h >= 0) == (labels >= 0), weights=judged.share)),
+            false_safe_rate=_false_safe_rate(h, judged.unsafe),
+            false_safe_rate_near=_false_safe_rate(h[near], judged.unsafe[near]),
             deep_false_safe_rate=deep_fsr,
             deep_false_safe_rate_near=deep_fsr_near,
             epochs=epochs,
@@ -368,6 +378,19 @@ class BarrierLearner:
         idx = np.concatenate([np.flatnonzero(unsafe), chosen])
         share = np.concatenate([np.ones(int(unsafe.sum())), np.full(len(chosen), len(safe) / max(len(chosen), 1))])
         return idx, share
+
+
+@dataclass(frozen=True)
+class _JudgedSamples:
+    """The new scan's samples an update is judged on (BarrierLearner._eval_indices), with their labels,
+    each one's share of the scan and which are unsafe, deep in the unsafe band and near the robot."""
+
+    points: np.ndarray
+    labels: np.ndarray
+    share: np.ndarray
+    unsafe: np.ndarray
+    deep: np.ndarray
+    near: np.ndarray
 
 
 def _flatten_parameters(net: BarrierNet) -> tuple[torch.nn.Parameter, torch.Tensor, list[_Layer]]:
