@@ -162,7 +162,8 @@ class BarrierLearner:
         # cache) or from outside (a parameter's version counter moves); a skip changes nothing.
         versions = tuple(p._version for p in self.net.parameters())
         if self._exported is None or self._exported[0] != versions:
-            self._exported = (versions, self.net.flat_weights(), self._offset.copy())
+            # the flat parameter is the export order: one conversion, not one a tensor
+            self._exported = (versions, self._flat.detach().double().numpy(), self._offset.copy())
         _, weights, offset = self._exported
         return BarrierSnapshot(
             layer_sizes=self.settings.layer_sizes,
