@@ -54,7 +54,7 @@ def lm_step(
         kernel.flat[:: len(kernel) + 1] = diagonal + damping  # J J^T + lambda I, in place
         coefficients = _solve_spd(kernel, residual)
         if coefficients is not None:
-            _apply(layers, inputs, sensitivities, torch.from_numpy(coefficients).float())
+            _apply(layers, inputs, sensitivities, torch.from_numpy(coefficients))
             tried = _residual(forward_with_inputs(layers, x)[0], labels)
             if float(tried @ tried) < error:
                 return max(damping / _DOWN, _MIN_DAMPING)
@@ -70,16 +70,18 @@ def _residual(out: torch.Tensor, labels: torch.Tensor) -> np.ndarray:
 
 
 def _solve_spd(matrix: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
-    """matrix^-1 rhs for a symmetric positive definite matrix by Cholesky, None where it is not.
+    """matrix^-1 rhs for a symmetric positive definite float32 matrix by Cholesky, None where it is not.
 
-    Only the lower triangle is read (the kernel holds only that). LAPACK's dpotrf from scipy
-    (OpenBLAS): 0.21 ms for 256 x 256 where torch's cholesky_ex (MKL) took 0.62 on an AMD EPYC.
-    Factored in a Fortran-ordered copy: the kernel is Fortran-ordered already, and the next try
-    reuses it."""
-    factor, info = lapack.dpotrf(matrix, lower=1, clean=0, overwrite_a=0)
+    Only the lower triangle is read (the kernel holds only that). LAPACK's spotrf from scipy
+    (OpenBLAS), in float32 as the kernel is computed: 0.35 -> 0.17 ms a try for 256 x 256 in the
+    controller's loop against float64's dpotrf (torch's cholesky_ex, MKL, took 0.62 on an AMD EPYC).
+    The damping keeps the system far from singular (0.025-6.4 over the bench's 954 steps): the same
+    tries a step and as many trusted updates as float64 over 16 seeds (docs/decisions.md). Factored in
+    a copy: the kernel is Fortran-ordered already, and the next try reuses it."""
+    factor, info = lapack.spotrf(matrix, lower=1, clean=0, overwrite_a=0)
     if info != 0:
         return None
-    solution, info = lapack.dpotrs(factor, rhs, lower=1)
+    solution, info = lapack.spotrs(factor, rhs.astype(np.float32), lower=1)
     return solution if info == 0 else None
 
 
@@ -114,7 +116,7 @@ def _sensitivities(layers: Sequence[LmLayer], inputs: list[torch.Tensor]) -> lis
 
 
 def _kernel(inputs: list[torch.Tensor], sensitivities: list[torch.Tensor]) -> np.ndarray:
-    """J J^T (B x B, float64, Fortran order), its lower triangle only (the upper is 0): sum over
+    """J J^T (B x B, float32, Fortran order), its lower triangle only (the upper is 0): sum over
     layers of (D D^T) * (A A^T + 1). Each Gram matrix by BLAS's ssyrk, which computes one
     triangle: the same float32 sums as the full product's there (bit for bit on the bench's
     batches), 0.52 -> 0.44 ms a kernel of 256 samples."""
@@ -122,7 +124,7 @@ def _kernel(inputs: list[torch.Tensor], sensitivities: list[torch.Tensor]) -> np
     kernel = torch.zeros(n, n).t()  # Fortran order, as ssyrk's results: elementwise on like strides
     for a, d in zip(inputs, sensitivities):
         kernel.addcmul_(_lower_gram(d), _lower_gram(a).add_(1.0))
-    return kernel.double().numpy()
+    return kernel.numpy()
 
 
 def _lower_gram(t: torch.Tensor) -> torch.Tensor:

@@ -44,8 +44,10 @@ def test_the_kernel_is_the_jacobian_times_its_transpose():
 def test_the_damped_system_is_solved_by_cholesky_and_an_indefinite_one_is_refused():
     rng = np.random.default_rng(5)
     jacobian = rng.normal(size=(40, 90))
-    matrix, rhs = jacobian @ jacobian.T + 0.1 * np.eye(40), rng.normal(size=40)
-    np.testing.assert_allclose(barrier_lm._solve_spd(matrix, rhs), np.linalg.solve(matrix, rhs), rtol=1e-9)
+    matrix, rhs = (jacobian @ jacobian.T + 0.1 * np.eye(40)).astype(np.float32), rng.normal(size=40)
+    solution = barrier_lm._solve_spd(matrix, rhs)
+    assert solution.dtype == np.float32  # the kernel's precision: the damping keeps it well conditioned
+    np.testing.assert_allclose(solution, np.linalg.solve(matrix.astype(np.float64), rhs), rtol=1e-4, atol=1e-6)
     before = matrix.copy()
     barrier_lm._solve_spd(matrix, rhs)
     np.testing.assert_array_equal(matrix, before)  # the kernel is reused by the next try
