@@ -288,12 +288,16 @@ class BarrierLearner:
         """Move the input offset to origin without changing the function: the first bias absorbs it.
 
         W ((p - o_new) s) + b' = W ((p - o_old) s) + b  <=>  b' = b + s W (o_new - o_old).
+        In numpy on the first layer's views (a fifth of torch's per-operation cost on a 32 x 2 layer),
+        the same float64 product rounded to float32 as torch's.
         """
         shift = np.asarray(origin, dtype=np.float64) - self._offset
-        self._exported = None
-        first = self.net.linears[0]
-        with torch.no_grad():
-            first.bias += self.settings.input_scale * (first.weight.double() @ torch.as_tensor(shift)).float()
+        self._exported = None  # numpy moves no parameter's version counter: the export cache goes here
+        first = self._layers[0]
+        bias = first.bias.numpy()
+        bias += np.float32(self.settings.input_scale) * (first.weight.numpy().astype(np.float64) @ shift).astype(
+            np.float32
+        )
         self._offset = np.asarray(origin, dtype=np.float64).copy()
 
     def _train(self, epochs: int) -> None:
