@@ -333,29 +333,34 @@ class BarrierLearner:
                 self._damping = lm_step(self._layers, inputs[step], batches[step][:, 2], self._damping)
 
     def _judged_samples(self, samples: Samples) -> _JudgedSamples:
-        """The samples of the new scan an update is judged on, chosen once however often it is judged."""
+        """The samples of the new scan an update is judged on, chosen once however often it is judged
+        (their network inputs too: the offset stays while an update trains)."""
         s = self.settings
         idx, share = self._eval_indices(samples)
         labels = samples.labels[idx]
+        near, unsafe, deep = samples.distances[idx] <= s.near_radius, labels < 0, labels < -s.trust_margin
         return _JudgedSamples(
-            points=samples.points[idx],
+            inputs=self._inputs(torch.as_tensor(samples.points[idx], dtype=torch.float32)),
             labels=labels,
-            share=share,
-            unsafe=labels < 0,
-            deep=labels < -s.trust_margin,
-            near=samples.distances[idx] <= s.near_radius,
+            weights=share / share.sum(),
+            safe=~unsafe,
+            unsafe=unsafe,
+            deep=deep,
+            near_unsafe=near & unsafe,
+            near_deep=near & deep,
         )
 
     def _judge(self, judged: _JudgedSamples, epochs: int) -> TrainStats:
         s = self.settings
-        h, labels, near, deep = self._h(judged.points), judged.labels, judged.near, judged.deep
-        deep_fsr = _false_safe_rate(h, deep)
-        deep_fsr_near = _false_safe_rate(h[near], deep[near])
+        with torch.no_grad():
+            h = forward_with_inputs(self._layers, judged.inputs)[0][:, 0].double().numpy()
+        deep_fsr = _false_safe_rate(h, judged.deep)
+        deep_fsr_near = _false_safe_rate(h, judged.near_deep)
         return TrainStats(
-            loss=float(np.average((h - labels) ** 2, weights=judged.share)),
-            accuracy=float(np.average((h >= 0) == (labels >= 0), weights=judged.share)),
+            loss=float(judged.weights @ np.square(h - judged.labels)),
+            accuracy=float(judged.weights @ ((h >= 0) == judged.safe)),
             false_safe_rate=_false_safe_rate(h, judged.unsafe),
-            false_safe_rate_near=_false_safe_rate(h[near], judged.unsafe[near]),
+            false_safe_rate_near=_false_safe_rate(h, judged.near_unsafe),
             deep_false_safe_rate=deep_fsr,
             deep_false_safe_rate_near=deep_fsr_near,
             epochs=epochs,
@@ -387,15 +392,18 @@ class BarrierLearner:
 
 @dataclass(frozen=True)
 class _JudgedSamples:
-    """The new scan's samples an update is judged on (BarrierLearner._eval_indices), with their labels,
-    each one's share of the scan and which are unsafe, deep in the unsafe band and near the robot."""
+    """The new scan's samples an update is judged on (BarrierLearner._eval_indices): their network
+    inputs and labels, each one's weight in the scan's means (its share, normalised), and which are
+    safe, unsafe, deep in the unsafe band, and unsafe or deep within near_radius of the robot."""
 
-    points: np.ndarray
+    inputs: torch.Tensor
     labels: np.ndarray
-    share: np.ndarray
+    weights: np.ndarray
+    safe: np.ndarray
     unsafe: np.ndarray
     deep: np.ndarray
-    near: np.ndarray
+    near_unsafe: np.ndarray
+    near_deep: np.ndarray
 
 
 def _flatten_parameters(net: BarrierNet) -> tuple[torch.nn.Parameter, torch.Tensor, list[_Layer]]:
