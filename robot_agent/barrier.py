@@ -295,9 +295,8 @@ class BarrierLearner:
         self._exported = None  # numpy moves no parameter's version counter: the export cache goes here
         first = self._layers[0]
         bias = first.bias.numpy()
-        bias += np.float32(self.settings.input_scale) * (first.weight.numpy().astype(np.float64) @ shift).astype(
-            np.float32
-        )
+        moved = (first.weight.numpy().astype(np.float64) @ shift).astype(np.float32)  # W (o_new - o_old)
+        bias += np.float32(self.settings.input_scale) * moved
         self._offset = np.asarray(origin, dtype=np.float64).copy()
 
     def _train(self, epochs: int) -> None:
