@@ -141,10 +141,18 @@ def ready_learner():
     return learner, sample_scan(circle_scan(moved), moved, SamplingSettings())
 
 
-def judged(learner):
-    """A list that gets the epochs of each of the learner's judgements."""
+def judged(learner, on=None):
+    """A list that gets the epochs of each of the learner's judgements (and `on`, if given, the
+    samples each judged)."""
     calls, judge = [], learner._judge
-    learner._judge = lambda samples, epochs: calls.append(epochs) or judge(samples, epochs)
+
+    def spy(samples, epochs):
+        calls.append(epochs)
+        if on is not None:
+            on.append(samples)
+        return judge(samples, epochs)
+
+    learner._judge = spy
     return calls
 
 
@@ -159,10 +167,12 @@ def test_a_ready_update_left_untrusted_by_its_first_step_takes_the_second_and_is
     """A circle appears where free space was, and no false safe is allowed: one step leaves some."""
     learner, _ = ready_learner()
     learner.settings = BarrierSettings(fit_check=False, max_false_safe_rate=0.0, max_false_safe_rate_near=0.0)
-    calls = judged(learner)
+    on = []
+    calls = judged(learner, on)
     weights = learner.net.flat_weights()
     stats = learner.update(sample_scan(circle_scan(POSE, center=np.array([0.5, 1.0]), radius=0.15), POSE))
     assert calls == [1, 2] and stats.epochs == 2 and learner.epochs_total >= 2
+    assert on[0] is on[1]  # both judgements on the samples chosen once for the update
     assert not np.array_equal(learner.net.flat_weights(), weights)
 
 
