@@ -73,7 +73,7 @@ def _solve_spd(matrix: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
     """matrix^-1 rhs for a symmetric positive definite float32 matrix by Cholesky, None where it is not.
 
     Only the lower triangle is read (the kernel holds only that). LAPACK's spotrf from scipy
-    (OpenBLAS), in float32 as the kernel is computed: 0.35 -> 0.17 ms a try for 256 x 256 in the
+    (OpenBLAS), in float32 as the kernel is computed: 0.43 -> 0.21 ms a try for 256 x 256 in the
     controller's loop against float64's dpotrf (torch's cholesky_ex, MKL, took 0.62 on an AMD EPYC).
     The damping keeps the system far from singular (0.025-6.4 over the bench's 954 steps): the same
     tries a step and as many trusted updates as float64 over 16 seeds (docs/decisions.md). Factored in
