@@ -182,9 +182,12 @@ class BarrierLearner:
     def _h(self, points: np.ndarray) -> np.ndarray:
         """h_hat at global points (N, 2), float64, by the training steps' own forward pass (its
         tanh is numpy's: judging ~4,000 samples 1.1 -> 0.4 ms against the module's)."""
+        return self._forward(self._inputs(torch.as_tensor(points, dtype=torch.float32)))
+
+    def _forward(self, inputs: torch.Tensor) -> np.ndarray:
+        """h_hat at network inputs (N, 2), float64 (computed in float32)."""
         with torch.no_grad():
-            x = self._inputs(torch.as_tensor(points, dtype=torch.float32))
-            return forward_with_inputs(self._layers, x)[0][:, 0].double().numpy()
+            return forward_with_inputs(self._layers, inputs)[0][:, 0].double().numpy()
 
     def _train_and_judge(self, samples: Samples) -> TrainStats:
         """Train on the replay and judge the result on the new scan. A ready Levenberg-Marquardt
@@ -351,8 +354,7 @@ class BarrierLearner:
 
     def _judge(self, judged: _JudgedSamples, epochs: int) -> TrainStats:
         s = self.settings
-        with torch.no_grad():
-            h = forward_with_inputs(self._layers, judged.inputs)[0][:, 0].double().numpy()
+        h = self._forward(judged.inputs)
         deep_fsr = _false_safe_rate(h, judged.deep)
         deep_fsr_near = _false_safe_rate(h, judged.near_deep)
         return TrainStats(
